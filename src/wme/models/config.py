@@ -1,0 +1,101 @@
+"""Configuration of the probabilistic dynamics ensemble (SPEC 3.1) and its presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+
+@dataclasses.dataclass(frozen=True)
+class EnsembleConfig:
+    """Gaussian MLP ensemble predicting (r, delta s) (or delta s alone when the reward is known).
+
+    Defaults are the paper's D4RL ensemble (SPEC 4.0: 7 members, 5 elites, 6 x 256 SiLU,
+    Adam lr 1e-3, batch 512, 10% hold-out, patience 5).
+    """
+
+    num_members: int = 7
+    """E, the number of independently initialised members (trained at once with vmap)."""
+    num_elites: int = 5
+    """Members with the lowest held-out loss kept as elites (used by step and mixtures)."""
+    hidden_sizes: tuple[int, ...] = (256, 256, 256, 256, 256, 256)
+    """Widths of the hidden layers (depth = len)."""
+    activation: str = "silu"
+    """Hidden activation: one of tanh, relu, silu (= swish), elu, gelu."""
+    learn_reward: bool = True
+    """Predict the reward jointly (target (r, delta s)); False when a reward function is given."""
+    state_independent_logvar: bool = False
+    """Learn one log-variance vector per member instead of an input-dependent head."""
+    max_logvar_init: float = 0.5
+    """Initial learned upper soft bound of the log-variance (normalised target units)."""
+    min_logvar_init: float = -10.0
+    """Initial learned lower soft bound of the log-variance (normalised target units)."""
+    logvar_bound_coef: float = 0.01
+    """Coefficient of sum(max_logvar) - sum(min_logvar) added to the loss (PETS/MBPO)."""
+    learning_rate: float = 1e-3
+    """Adam learning rate."""
+    weight_decay: float = 1e-5
+    """L2 penalty added to the gradient (PyTorch-Adam style weight decay)."""
+    batch_size: int = 512
+    """Minibatch size; the whole training set when it is smaller."""
+    max_epochs: int = 1000
+    """Upper bound on training epochs."""
+    patience: int = 5
+    """Stop after this many epochs without improvement of every member's held-out loss."""
+    min_rel_improvement: float = 0.0
+    """A held-out loss counts as improved when (best - new) / |best| exceeds this."""
+    holdout_fraction: float = 0.1
+    """Fraction of rows held out for early stopping and elite selection."""
+    max_holdout: int = 5000
+    """Cap on the number of held-out rows."""
+    epochs_per_chunk: Optional[int] = None
+    """Epochs fused in one jitted lax.scan call (None: about 4096 gradient steps per call)."""
+    normalize_inputs: bool = True
+    """Standardise (s, a) with statistics of the training rows."""
+    normalize_targets: bool = True
+    """Standardise targets; log_prob is still reported in original units (Jacobian added)."""
+
+
+def pendulum_model_config(**overrides) -> EnsembleConfig:
+    """The authors' pendulum model (SPEC 4.0): ONE hidden layer of 8 tanh units predicting
+    delta s, state-independent learned log-variance, Adam lr 5e-4, batch 32, weight decay
+    1e-4, early stop after 20 epochs without improvement, up to 50,000 epochs (ERM)."""
+    base = EnsembleConfig(
+        num_members=1,
+        num_elites=1,
+        hidden_sizes=(8,),
+        activation="tanh",
+        learn_reward=False,
+        state_independent_logvar=True,
+        learning_rate=5e-4,
+        weight_decay=1e-4,
+        batch_size=32,
+        max_epochs=50_000,
+        patience=20,
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+def mopo_model_config(**overrides) -> EnsembleConfig:
+    """MOPO/MBPO's ensemble: 7 members (5 elites) of 4 x 200 swish units, lr 1e-3, batch 256."""
+    base = EnsembleConfig(hidden_sizes=(200, 200, 200, 200), activation="silu", batch_size=256)
+    return dataclasses.replace(base, **overrides)
+
+
+def paper_d4rl_model_config(**overrides) -> EnsembleConfig:
+    """The paper's D4RL ensemble (SPEC 4.0): 7 members (5 elites), 6 x 256 SiLU, batch 512."""
+    return dataclasses.replace(EnsembleConfig(), **overrides)
+
+
+PRESETS = {
+    "pendulum": pendulum_model_config,
+    "mopo": mopo_model_config,
+    "paper": paper_d4rl_model_config,
+}
+
+
+def model_preset(name: str, **overrides) -> EnsembleConfig:
+    """Look up a named model preset ("pendulum", "mopo", "paper")."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name](**overrides)

@@ -1,0 +1,63 @@
+"""One member of the probabilistic dynamics model: a Gaussian MLP with soft-bounded log-variance."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+ACTIVATIONS = {
+    "tanh": nn.tanh,
+    "relu": nn.relu,
+    "silu": nn.silu,
+    "swish": nn.silu,
+    "elu": nn.elu,
+    "gelu": nn.gelu,
+}
+
+
+def get_activation(name: str):
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r}; choose one of {sorted(ACTIVATIONS)}") from None
+
+
+class GaussianMLP(nn.Module):
+    """x (B, I) -> (mean (B, D), logvar (B, D), max_logvar (D,), min_logvar (D,)).
+
+    logvar = max - softplus(max - raw); logvar = min + softplus(logvar - min)  (PETS/MBPO soft bounds,
+    with learned max/min vectors). With ``state_independent_logvar`` the raw log-variance is a
+    learned vector (the authors' pendulum model) broadcast over the batch.
+    """
+
+    out_dim: int
+    hidden_sizes: Sequence[int]
+    activation: str = "silu"
+    state_independent_logvar: bool = False
+    max_logvar_init: float = 0.5
+    min_logvar_init: float = -10.0
+
+    @nn.compact
+    def __call__(self, x):
+        act = get_activation(self.activation)
+        h = x
+        for i, width in enumerate(self.hidden_sizes):
+            h = act(nn.Dense(width, name=f"hidden_{i}")(h))
+        if self.state_independent_logvar:
+            mean = nn.Dense(self.out_dim, name="mean")(h)
+            raw = self.param("logvar", nn.initializers.zeros, (self.out_dim,))
+            raw = jnp.broadcast_to(raw, mean.shape)
+        else:
+            out = nn.Dense(2 * self.out_dim, name="mean_logvar")(h)
+            mean, raw = jnp.split(out, 2, axis=-1)
+        max_lv = self.param(
+            "max_logvar", nn.initializers.constant(self.max_logvar_init), (self.out_dim,)
+        )
+        min_lv = self.param(
+            "min_logvar", nn.initializers.constant(self.min_logvar_init), (self.out_dim,)
+        )
+        logvar = max_lv - nn.softplus(max_lv - raw)
+        logvar = min_lv + nn.softplus(logvar - min_lv)
+        return mean, logvar, max_lv, min_lv

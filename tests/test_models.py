@@ -1,0 +1,179 @@
+"""Tests of the probabilistic dynamics ensemble (SPEC 3.1): exact densities, ERM invariants,
+per-sample gradients, sampling, early stopping, persistence, and learning on Hopper data."""
+
+import dataclasses
+import math
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wme import models
+from wme.models import losses
+from wme.models.fit import _make_steps
+
+
+def _toy(n=400, seed=0, reward=True):
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, size=(n, 1)).astype(np.float32)
+    nxt = (obs + 0.3 * np.tanh(obs) + 0.2 * act + 0.05 * rng.normal(size=obs.shape)).astype(np.float32)
+    rew = (-(obs[:, 0] ** 2) + 0.01 * rng.normal(size=n)).astype(np.float32)
+    return SimpleNamespace(observations=obs, actions=act, next_observations=nxt, rewards=rew)
+
+
+SMALL = models.EnsembleConfig(
+    num_members=3, num_elites=2, hidden_sizes=(16, 16), activation="tanh", batch_size=64, max_epochs=30, patience=5
+)
+
+
+def test_gaussian_nll_matches_hand_computed_values():
+    mean = jnp.array([[0.0, 1.0]])
+    logvar = jnp.array([[0.0, math.log(4.0)]])
+    target = jnp.array([[1.0, 2.0]])
+    # dim 1: N(1; 0, 1): 0.5*(1 + 0 + log 2pi); dim 2: N(2; 1, 4): 0.5*(1/4 + log 4 + log 2pi)
+    expected = 0.5 * (1.0 + math.log(2 * math.pi)) + 0.5 * (0.25 + math.log(4.0) + math.log(2 * math.pi))
+    np.testing.assert_allclose(np.asarray(losses.gaussian_nll(mean, logvar, target)), [expected], rtol=1e-6)
+    with pytest.raises(ValueError, match="shapes disagree"):
+        losses.gaussian_nll(mean, logvar, target[:, :1])
+
+
+def test_log_prob_is_the_closed_form_density_in_original_units():
+    data = _toy()
+    model, _ = models.fit(jax.random.PRNGKey(0), data, SMALL)
+    obs, act, nxt, rew = (jnp.asarray(x) for x in (data.observations, data.actions, data.next_observations, data.rewards))
+    lp = np.asarray(models.log_prob(model, obs[:20], act[:20], nxt[:20], rew[:20]))
+    mean, var = models.predict(model, obs[:20], act[:20])
+    target = np.concatenate([np.asarray(rew[:20])[:, None], np.asarray(nxt[:20] - obs[:20])], axis=1)
+    m, v = np.asarray(mean, np.float64), np.asarray(var, np.float64)
+    expected = np.sum(-0.5 * (target - m) ** 2 / v - 0.5 * np.log(2 * np.pi * v), axis=-1)
+    assert lp.shape == (SMALL.num_members, 20)
+    np.testing.assert_allclose(lp, expected, rtol=1e-4, atol=1e-3)
+
+
+def test_unit_weights_give_exactly_the_erm_loss_and_fit():
+    data = _toy()
+    model = models.init_ensemble(jax.random.PRNGKey(1), 2, 1, SMALL)
+    train_step, eval_fn, _ = _make_steps(model, SMALL, None)
+    x = jnp.asarray(np.concatenate([data.observations, data.actions], 1))
+    y = jnp.asarray(np.concatenate([data.rewards[:, None], data.next_observations - data.observations], 1))
+    ones = jnp.ones((x.shape[0],))
+    erm = jax.jit(jax.vmap(lambda p: jnp.mean(losses.gaussian_nll(*model.network().apply({"params": p}, x)[:2], y))))(model.params)
+    np.testing.assert_array_equal(np.asarray(eval_fn(model.params, x, y, ones)), np.asarray(erm))
+    # fitting with weights of all ones (= w^alpha with alpha = 0) is bit-identical to ERM
+    key = jax.random.PRNGKey(2)
+    m_erm, h_erm = models.fit(key, data, SMALL)
+    m_one, h_one = models.fit(key, data, SMALL, weights=np.ones(len(data.rewards)))
+    w_alpha0 = np.random.default_rng(0).uniform(0.1, 5, size=len(data.rewards)) ** 0.0
+    m_a0, _ = models.fit(key, data, SMALL, weights=w_alpha0)
+    for a, b, c in zip(jax.tree_util.tree_leaves(m_erm.params), jax.tree_util.tree_leaves(m_one.params), jax.tree_util.tree_leaves(m_a0.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    np.testing.assert_array_equal(h_erm.holdout_loss, h_one.holdout_loss)
+
+
+def test_weights_change_the_fit():
+    data = _toy()
+    key = jax.random.PRNGKey(3)
+    w = np.where(data.observations[:, 0] > 0, 1.9, 0.1).astype(np.float32)
+    m_erm, _ = models.fit(key, data, SMALL)
+    m_w, _ = models.fit(key, data, SMALL, weights=w)
+    diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree_util.tree_leaves(m_erm.params), jax.tree_util.tree_leaves(m_w.params)))
+    assert diff > 1e-3
+    with pytest.raises(ValueError, match="entries"):
+        models.fit(key, data, SMALL, weights=w[:-1])
+    with pytest.raises(ValueError, match="non-finite"):
+        models.fit(key, data, SMALL, weights=np.full_like(w, np.nan))
+    with pytest.raises(ValueError, match="non-negative"):
+        models.fit(key, data, SMALL, weights=-w)
+
+
+def test_weighted_nll_equals_weighted_mean_of_log_prob():
+    data = _toy()
+    model, _ = models.fit(jax.random.PRNGKey(0), data, SMALL)
+    w = np.random.default_rng(1).uniform(0, 2, size=len(data.rewards)).astype(np.float32)
+    lp = np.asarray(models.log_prob(model, data.observations, data.actions, data.next_observations, data.rewards), np.float64)
+    np.testing.assert_allclose(models.evaluate_nll(model, data, w), -(lp * w).mean(axis=1), rtol=1e-5)
+
+
+def test_per_sample_grads_match_finite_differences():
+    data = _toy(n=50)
+    cfg = dataclasses.replace(SMALL, num_members=2, num_elites=1, hidden_sizes=(4,))
+    model, _ = models.fit(jax.random.PRNGKey(0), data, cfg)
+    o, a, o2, r = (jnp.asarray(x[:3]) for x in (data.observations, data.actions, data.next_observations, data.rewards))
+    g = np.asarray(models.per_sample_grads(model, o, a, o2, r, member=1))
+    theta, _, fn = models.member_log_prob_fn(model, member=1)
+    assert g.shape == (3, theta.size)
+    rng = np.random.default_rng(0)
+    for j in rng.choice(theta.size, size=8, replace=False):
+        eps = 1e-2
+        e = jnp.zeros_like(theta).at[j].set(eps)
+        fd = (np.asarray(fn(theta + e, o, a, o2, r), np.float64) - np.asarray(fn(theta - e, o, a, o2, r), np.float64)) / (2 * eps)
+        np.testing.assert_allclose(g[:, j], fd, rtol=2e-2, atol=2e-3)
+    # the flat function agrees with the ensemble's log_prob for that member
+    np.testing.assert_allclose(np.asarray(fn(theta, o, a, o2, r)), np.asarray(models.log_prob(model, o, a, o2, r)[1]), rtol=1e-5)
+
+
+def test_step_samples_match_the_predictive_gaussian():
+    data = _toy()
+    model, _ = models.fit(jax.random.PRNGKey(0), data, SMALL)
+    o = jnp.repeat(jnp.asarray(data.observations[:1]), 20000, 0)
+    a = jnp.repeat(jnp.asarray(data.actions[:1]), 20000, 0)
+    s2, r = models.step(model, o, a, jax.random.PRNGKey(5), member=0)
+    mean, var = models.predict(model, o[:1], a[:1])
+    np.testing.assert_allclose(np.mean(np.asarray(r)), float(mean[0, 0, 0]), atol=4 * math.sqrt(float(var[0, 0, 0]) / 20000) + 1e-6)
+    np.testing.assert_allclose(np.var(np.asarray(s2 - o)[:, 0]), float(var[0, 0, 1]), rtol=0.05)
+    det, _ = models.step(model, o[:1], a[:1], jax.random.PRNGKey(5), member=0, deterministic=True)
+    np.testing.assert_allclose(np.asarray(det - o[:1])[0], np.asarray(mean[0, 0, 1:]), rtol=1e-5, atol=1e-6)
+    # random elites only
+    s_many, _ = models.step(model, o[:64], a[:64], jax.random.PRNGKey(6), deterministic=True)
+    elite_means = np.asarray(models.predict(model, o[:1], a[:1])[0])[np.asarray(model.elites), 0, 1:] + np.asarray(o[:1])
+    dist = np.min(np.abs(np.asarray(s_many)[:, None, :] - elite_means[None]).max(-1), axis=1)
+    assert dist.max() < 1e-5
+    known = dataclasses.replace(SMALL, learn_reward=False)
+    m2, _ = models.fit(jax.random.PRNGKey(0), data, known)
+    with pytest.raises(ValueError, match="reward_fn"):
+        models.step(m2, o[:2], a[:2], jax.random.PRNGKey(0))
+    _, r2 = models.step(m2, o[:2], a[:2], jax.random.PRNGKey(0), reward_fn=lambda s, u: -s[:, 0])
+    np.testing.assert_allclose(np.asarray(r2), -np.asarray(o[:2, 0]))
+
+
+def test_early_stopping_respects_patience_and_keeps_best():
+    data = _toy(n=300)
+    cfg = dataclasses.replace(SMALL, max_epochs=2000, patience=3, learning_rate=3e-2, epochs_per_chunk=7)
+    model, hist = models.fit(jax.random.PRNGKey(0), data, cfg)
+    assert hist.stopped_early and hist.epochs < 2000
+    # stopped exactly when the last member ran out of patience
+    assert hist.epochs == int(hist.best_epoch.max()) + cfg.patience
+    np.testing.assert_allclose(hist.best_holdout, hist.holdout_loss.min(axis=0), rtol=1e-6)
+    assert list(hist.elites) == sorted(np.argsort(hist.best_holdout)[: cfg.num_elites].tolist())
+
+
+def test_warm_start_and_save_load(tmp_path):
+    data = _toy()
+    m, _ = models.fit(jax.random.PRNGKey(0), data, SMALL)
+    models.save_model(m, str(tmp_path / "m"))
+    m2 = models.load_model(str(tmp_path / "m"))
+    lp1 = models.log_prob(m, data.observations, data.actions, data.next_observations, data.rewards)
+    lp2 = models.log_prob(m2, data.observations, data.actions, data.next_observations, data.rewards)
+    np.testing.assert_array_equal(np.asarray(lp1), np.asarray(lp2))
+    np.testing.assert_array_equal(np.asarray(m.elites), np.asarray(m2.elites))
+    # a warm start with zero epochs returns the init model unchanged
+    m3, h3 = models.fit(jax.random.PRNGKey(9), data, SMALL, init=m2, max_epochs=0)
+    np.testing.assert_array_equal(np.asarray(models.log_prob(m3, data.observations, data.actions, data.next_observations, data.rewards)), np.asarray(lp1))
+    with pytest.raises(FileNotFoundError):
+        models.load_model(str(tmp_path / "missing"))
+    with pytest.raises(ValueError, match="different network"):
+        models.fit(jax.random.PRNGKey(0), data, dataclasses.replace(SMALL, hidden_sizes=(8,)), init=m)
+
+
+def test_presets():
+    p = models.pendulum_model_config()
+    assert p.num_members == 1 and p.hidden_sizes == (8,) and p.activation == "tanh" and p.state_independent_logvar
+    assert not p.learn_reward and p.batch_size == 32 and p.patience == 20
+    assert models.mopo_model_config().hidden_sizes == (200,) * 4
+    assert models.paper_d4rl_model_config().hidden_sizes == (256,) * 6
+    with pytest.raises(ValueError, match="unknown model preset"):
+        models.model_preset("nope")
