@@ -177,3 +177,23 @@ def test_presets():
     assert models.paper_d4rl_model_config().hidden_sizes == (256,) * 6
     with pytest.raises(ValueError, match="unknown model preset"):
         models.model_preset("nope")
+
+
+def test_training_lowers_heldout_nll_on_hopper_random_data():
+    from wme.data import collect_random
+
+    data = collect_random("Hopper-v5", 3000, seed=0)
+    train, holdout = data.split_by_episodes(holdout_fraction=0.2, seed=0)
+    cfg = models.EnsembleConfig(num_members=3, num_elites=2, hidden_sizes=(64, 64), batch_size=128, max_epochs=40, patience=5)
+    untrained, _ = models.fit(jax.random.PRNGKey(0), train, cfg, max_epochs=0)
+    fitted, hist = models.fit(jax.random.PRNGKey(0), train, cfg)
+    # (a) the fit's own held-out rows: mean NLL falls by a wide margin from the untrained model
+    assert np.all(hist.best_holdout < hist.holdout_loss[0] + 0.0)
+    assert np.all(hist.best_holdout < models.evaluate_nll(untrained, train) - 10.0)
+    # (b) whole episodes never seen in training: the median per-sample NLL falls by > 10 nats.
+    # (The mean on unseen episodes is dominated by a few contact/fall transitions whose
+    # NLL is in the thousands for a sharp model fitted on 2.4k random-policy rows.)
+    args = (holdout.observations, holdout.actions, holdout.next_observations, holdout.rewards)
+    before = np.median(-np.asarray(models.log_prob(untrained, *args)), axis=1)
+    after = np.median(-np.asarray(models.log_prob(fitted, *args)), axis=1)
+    assert np.all(after < before - 10.0), (before, after)

@@ -1,0 +1,110 @@
+"""Training throughput of the vmapped ensemble versus a loop over separately jitted members.
+
+Hopper sizes (S=11, A=3, reward learned), 7 members of 4 x 200 SiLU, batch 256 per member.
+Both variants run the same Adam update on the same data; the baseline calls one jitted
+single-member step per member per gradient step (how a per-member PyTorch loop works), the
+vmapped variant updates all members in one fused, scanned call. Prints samples/s and the ratio.
+
+    .venv/bin/python benchmarks/ensemble_throughput.py [--steps 200] [--members 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from wme.models import EnsembleConfig, init_ensemble
+from wme.models.fit import _make_steps, make_optimizer
+from wme.models.ensemble import _member_forward
+from wme.models.losses import gaussian_nll, logvar_bound_penalty
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=200, help="gradient steps timed per variant")
+    p.add_argument("--members", type=int, default=7)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200], help="hidden widths")
+    args = p.parse_args()
+
+    S, A, D = 11, 3, 12
+    E, B, T = args.members, args.batch, args.steps
+    cfg = EnsembleConfig(num_members=E, num_elites=min(5, E), hidden_sizes=tuple(args.hidden), activation="silu", batch_size=B)
+    model = init_ensemble(jax.random.PRNGKey(0), S, A, cfg)
+    rng = np.random.default_rng(0)
+    N = 20000
+    x = jnp.asarray(rng.normal(size=(N, S + A)).astype(np.float32))
+    y = jnp.asarray(rng.normal(size=(N, D)).astype(np.float32))
+    w = jnp.ones((N,), jnp.float32)
+    idx = jnp.asarray(rng.integers(0, N, size=(T, E, B)))
+
+    # --- vmapped + scanned: all members, T steps, one call
+    train_step, _, opt = _make_steps(model, cfg, None)
+
+    @jax.jit
+    def run_vmapped(params, opt_state, idx):
+        def body(c, ib):
+            p, s = c
+            p, s, _ = train_step(p, s, x[ib], y[ib], w[ib])
+            return (p, s), None
+
+        return jax.lax.scan(body, (params, opt_state), idx)[0]
+
+    # --- baseline: one jitted single-member step per member per gradient step
+    net = model.network()
+    member_params = [model.member_params(e) for e in range(E)]
+    single_opt = make_optimizer(cfg, member_params[0])
+
+    @jax.jit
+    def single_step(p, s, ib):
+        def loss(p):
+            mean, logvar, mx, mn = _member_forward(net, p, x[ib])
+            return jnp.mean(w[ib] * gaussian_nll(mean, logvar, y[ib])) + logvar_bound_penalty(mx, mn, cfg.logvar_bound_coef)
+
+        g = jax.grad(loss)(p)
+        u, s = single_opt.update(g, s, p)
+        return optax.apply_updates(p, u), s
+
+    def run_loop(ps, ss):
+        for t in range(T):
+            for e in range(E):
+                ps[e], ss[e] = single_step(ps[e], ss[e], idx[t, e])
+        return ps, ss
+
+    # warm-up (compile)
+    params, opt_state = run_vmapped(model.params, opt.init(model.params), idx)
+    jax.block_until_ready(params)
+    ps = list(member_params)
+    ss = [single_opt.init(p) for p in ps]
+    ps[0], ss[0] = single_step(ps[0], ss[0], idx[0, 0])
+    jax.block_until_ready(ps[0])
+
+    t_vm, t_loop = [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        params, opt_state = run_vmapped(params, opt_state, idx)
+        jax.block_until_ready(params)
+        t_vm.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ps, ss = run_loop(ps, ss)
+        jax.block_until_ready(ps)
+        t_loop.append(time.perf_counter() - t0)
+    samples = T * E * B
+    vm, lp = samples / min(t_vm), samples / min(t_loop)
+    hidden_str = "x".join(map(str, args.hidden))
+    print(f"machine: {platform.machine()} {platform.processor() or ''} cpus={jax.local_device_count()} backend={jax.default_backend()} jax={jax.__version__}")
+    print(f"config: members={E} hidden={hidden_str} silu batch={B} steps={T} (Hopper: S={S}, A={A}, D={D}); best of {args.repeats}")
+    print(f"vmapped+scan : {vm:12,.0f} samples/s  ({min(t_vm):.3f} s)")
+    print(f"per-member jit loop: {lp:12,.0f} samples/s  ({min(t_loop):.3f} s)")
+    print(f"ratio (vmapped / loop): {vm / lp:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

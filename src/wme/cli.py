@@ -1,0 +1,126 @@
+"""The ``wme`` command: data | model | evaluate | demo.
+
+The CLI only parses arguments and calls library functions that users can call from Python too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from wme import __version__
+from wme.cli_config import add_dataclass_arguments, dataclass_from_args
+
+
+def _cmd_data_info(args) -> int:
+    from wme.data import inspect_path
+
+    print(inspect_path(args.path))
+    return 0
+
+
+def _cmd_model_fit(args) -> int:
+    import jax
+
+    from wme import data as wdata
+    from wme import models
+
+    ds = wdata.load(args.data, drop_invalid=args.drop_invalid)
+    base = models.model_preset(args.preset)
+    cfg = dataclass_from_args(args, models.EnsembleConfig, "model", base=base)
+    train, holdout = ds.split_by_episodes(holdout_fraction=args.test_fraction, seed=args.seed)
+    model, hist = models.fit(jax.random.PRNGKey(args.seed), train, cfg, progress=True)
+    test_nll = models.evaluate_nll(model, holdout)
+    result = {
+        "data": args.data,
+        "train_rows": train.size,
+        "test_rows": holdout.size,
+        "test_episodes": holdout.num_episodes,
+        "test_nll_per_member": test_nll.tolist(),
+        "fit": hist.to_dict(),
+    }
+    print(json.dumps(result, indent=2))
+    if args.out:
+        models.save_model(model, args.out)
+        with open(os.path.join(args.out, "fit.json"), "w") as f:
+            json.dump(result, f, indent=2)
+        print(f"saved model to {args.out}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    """Embedded default job: fit the paper's pendulum model on a generated offline dataset."""
+    import jax
+    import numpy as np
+
+    from wme import models
+    from wme.envs import generate_offline_dataset
+
+    t0 = time.perf_counter()
+    ds = generate_offline_dataset(seed=args.seed, num_episodes=10)
+    train, test = ds.split_by_episodes(holdout_fraction=0.2, seed=args.seed)
+    cfg = models.pendulum_model_config(max_epochs=args.max_epochs)
+    untrained, _ = models.fit(jax.random.PRNGKey(args.seed), train, cfg, max_epochs=0)
+    model, hist = models.fit(jax.random.PRNGKey(args.seed), train, cfg, progress=True)
+    before = float(models.evaluate_nll(untrained, test)[0])
+    after = float(models.evaluate_nll(model, test)[0])
+    print(f"pendulum offline data: {ds.size} transitions, {ds.num_episodes} episodes (random torque)")
+    print(f"model: 1 hidden layer x 8 tanh, {hist.epochs} epochs (early stop: {hist.stopped_early})")
+    print(f"held-out NLL (unseen episodes): untrained {before:.3f} -> fitted {after:.3f} nats/transition")
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0 if np.isfinite(after) else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from wme import models
+
+    p = argparse.ArgumentParser(prog="wme", description="Weighted model estimation for offline model-based RL.")
+    p.add_argument("--version", action="version", version=f"wme {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    d = sub.add_parser("data", help="inspect datasets")
+    dsub = d.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
+    info = dsub.add_parser("info", help="size, episodes, return statistics and validation problems of a dataset")
+    info.add_argument("path", help="D4RL HDF5 file, Minari dataset directory, or wme .npz")
+    info.set_defaults(func=_cmd_data_info)
+
+    m = sub.add_parser("model", help="fit dynamics models")
+    msub = m.add_subparsers(dest="model_command", metavar="SUBCOMMAND")
+    mf = msub.add_parser("fit", help="fit the ensemble by maximum likelihood and report held-out NLL",
+                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    mf.add_argument("data", help="dataset path or name")
+    mf.add_argument("--preset", default="paper", choices=["pendulum", "mopo", "paper"], help="model preset")
+    mf.add_argument("--seed", type=int, default=0)
+    mf.add_argument("--test-fraction", type=float, default=0.1, help="fraction of episodes held out for the test NLL")
+    mf.add_argument("--drop-invalid", action="store_true", help="drop rows with NaN/inf instead of failing")
+    mf.add_argument("--out", default=None, help="directory to save the model")
+    add_dataclass_arguments(mf, models.EnsembleConfig, "model")
+    mf.set_defaults(func=_cmd_model_fit)
+
+    demo = sub.add_parser("demo", help="run the embedded default job (no downloads)")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--max-epochs", type=int, default=5000)
+    demo.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func = getattr(args, "func", None)
+    if func is None:
+        # a group without its subcommand: show that group's help
+        parser.parse_args((argv or sys.argv[1:]) + ["--help"])
+        return 2
+    try:
+        return int(func(args) or 0)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"wme: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
