@@ -15,6 +15,7 @@ the scan, so the result is exactly "stop after `patience` epochs without improve
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Optional
 
@@ -26,7 +27,7 @@ from tqdm.auto import tqdm
 
 from wme.data.normalizer import Normalizer
 from wme.models.config import EnsembleConfig
-from wme.models.ensemble import EnsembleModel, _member_forward, init_ensemble
+from wme.models.ensemble import EnsembleModel, _member_forward, init_ensemble, make_network
 from wme.models.losses import gaussian_nll, logvar_bound_penalty
 
 
@@ -200,7 +201,8 @@ def fit(
     w_tr_j, w_ho_j = jnp.asarray(w_tr), jnp.asarray(w_ho)
     log_jac = float(np.sum(np.log(np.asarray(model.target_norm.std))))
 
-    train_step_fn, eval_fn, opt = _make_steps(model, config, linear_coef)
+    in_dim, has_linear = model.obs_dim + model.act_dim, linear_coef is not None
+    _, eval_fn, opt = _steps_for(config, in_dim, model.target_dim, has_linear)
     n_tr = xs_tr.shape[0]
     batch = min(config.batch_size, n_tr)
     steps_per_epoch = max(1, n_tr // batch)
@@ -208,7 +210,7 @@ def fit(
 
     params = model.params
     opt_state = opt.init(params)
-    init_ho = eval_fn(params, xs_ho, ys_ho, w_ho_j)
+    init_ho = eval_fn(params, xs_ho, ys_ho, w_ho_j, linear_coef)
     carry = dict(
         params=params,
         opt_state=opt_state,
@@ -220,16 +222,14 @@ def fit(
         epoch=jnp.array(0, jnp.int32),
         key=k_train,
     )
-    run_chunk = _make_chunk_runner(
-        train_step_fn, eval_fn, config, n_tr, batch, steps_per_epoch
-    )
     t0 = time.perf_counter()
     tr_hist, ho_hist = [], []
     epochs_done = 0
     bar = tqdm(total=max_epochs, desc=desc, disable=not progress, leave=False)
     while epochs_done < max_epochs and not bool(carry["done"]):
         length = min(chunk, max_epochs - epochs_done)
-        carry, (tr_l, ho_l, active) = run_chunk(carry, (xs_tr, ys_tr, w_tr_j, xs_ho, ys_ho, w_ho_j), length)
+        run_chunk = _chunk_runner(config, in_dim, model.target_dim, has_linear, n_tr, batch, steps_per_epoch, length)
+        carry, (tr_l, ho_l, active) = run_chunk(carry, (xs_tr, ys_tr, w_tr_j, xs_ho, ys_ho, w_ho_j, linear_coef))
         active = np.asarray(active)
         k = int(active.sum())
         tr_hist.append(np.asarray(tr_l)[:k])
@@ -262,57 +262,83 @@ def fit(
     return fitted, history
 
 
+def _linear(c, p):
+    """<c, p> summed over all leaves of two pytrees of the same structure."""
+    return sum(jnp.vdot(ci, pi) for ci, pi in zip(jax.tree_util.tree_leaves(c), jax.tree_util.tree_leaves(p)))
+
+
 def _make_steps(model: EnsembleModel, config: EnsembleConfig, linear_coef):
-    net = model.network()
+    """(train_step, eval_fn, optimizer) for this model's architecture; see :func:`_steps_for`."""
+    return _steps_for(config, model.obs_dim + model.act_dim, model.target_dim, linear_coef is not None)
+
+
+@functools.lru_cache(maxsize=32)
+def _steps_for(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear: bool):
+    """Pure step functions, cached on the static configuration so repeated fits (the EM and
+    policy-evaluation loops re-fit the same architecture many times) reuse compilations.
+
+    train_step(params, opt_state, x (E,B,I), y (E,B,D), w (E,B), c) and
+    eval_fn(params, x (N,I), y (N,D), w (N,), c) take the linear coefficient c (a pytree like
+    params, or None) as an argument."""
+    net = make_network(config, target_dim)
+    c_axis = 0 if has_linear else None
 
     def member_loss(p, x, y, w, c):
         mean, logvar, max_lv, min_lv = _member_forward(net, p, x)
         nll = gaussian_nll(mean, logvar, y)
         loss = jnp.mean(w * nll) + logvar_bound_penalty(max_lv, min_lv, config.logvar_bound_coef)
         if c is not None:
-            lin = sum(jnp.vdot(ci, pi) for ci, pi in zip(jax.tree_util.tree_leaves(c), jax.tree_util.tree_leaves(p)))
-            loss = loss - lin
+            loss = loss - _linear(c, p)
         return loss, jnp.mean(w * nll)
 
-    def total_loss(params, x, y, w):
-        losses, nlls = jax.vmap(member_loss, in_axes=(0, 0, 0, 0, 0 if linear_coef is not None else None))(
-            params, x, y, w, linear_coef
-        )
+    def total_loss(params, x, y, w, c):
+        losses, nlls = jax.vmap(member_loss, in_axes=(0, 0, 0, 0, c_axis))(params, x, y, w, c)
         return jnp.sum(losses), nlls
 
-    opt = make_optimizer(config, model.params)
+    template = jax.eval_shape(lambda k: net.init(k, jnp.zeros((1, in_dim)))["params"], jax.random.PRNGKey(0))
+    opt = make_optimizer(config, template)
 
-    def train_step(params, opt_state, x, y, w):
-        (_, nlls), grads = jax.value_and_grad(total_loss, has_aux=True)(params, x, y, w)
+    def train_step(params, opt_state, x, y, w, c=None):
+        (_, nlls), grads = jax.value_and_grad(total_loss, has_aux=True)(params, x, y, w, c)
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, nlls
 
-    def eval_fn(params, x, y, w):
-        def one(p):
-            mean, logvar, _, _ = _member_forward(net, p, x)
-            return jnp.mean(w * gaussian_nll(mean, logvar, y))
+    def eval_fn(params, x, y, w, c=None):
+        """Held-out criterion per member: weighted mean NLL (minus the linear term, if any)."""
 
-        return jax.vmap(one)(params)
+        def one(p, c_e):
+            mean, logvar, _, _ = _member_forward(net, p, x)
+            val = jnp.mean(w * gaussian_nll(mean, logvar, y))
+            if c_e is not None:
+                val = val - _linear(c_e, p)
+            return val
+
+        return jax.vmap(one, in_axes=(0, c_axis))(params, c)
 
     return train_step, jax.jit(eval_fn), opt
 
 
-def _make_chunk_runner(train_step, eval_fn, config: EnsembleConfig, n_tr, batch, steps_per_epoch):
+@functools.lru_cache(maxsize=32)
+def _chunk_runner(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear: bool,
+                  n_tr: int, batch: int, steps_per_epoch: int, length: int):
+    """A jitted ``run(carry, data) -> (carry, (train_loss, holdout_loss, active))`` of ``length``
+    epochs; cached on everything static so repeated fits of one architecture compile once."""
+    train_step, eval_fn, _ = _steps_for(config, in_dim, target_dim, has_linear)
     e = config.num_members
 
     def epoch(carry, data):
-        xs_tr, ys_tr, w_tr, xs_ho, ys_ho, w_ho = data
+        xs_tr, ys_tr, w_tr, xs_ho, ys_ho, w_ho, c = data
         key, k_perm = jax.random.split(carry["key"])
         perms = jax.vmap(lambda k: jax.random.permutation(k, n_tr))(jax.random.split(k_perm, e))
         idx = perms[:, : steps_per_epoch * batch].reshape(e, steps_per_epoch, batch).transpose(1, 0, 2)
 
-        def sgd(c, ib):  # ib (E, B)
-            params, opt_state = c
-            params, opt_state, nll = train_step(params, opt_state, xs_tr[ib], ys_tr[ib], w_tr[ib])
+        def sgd(state, ib):  # ib (E, B)
+            params, opt_state = state
+            params, opt_state, nll = train_step(params, opt_state, xs_tr[ib], ys_tr[ib], w_tr[ib], c)
             return (params, opt_state), nll
 
         (params, opt_state), nlls = jax.lax.scan(sgd, (carry["params"], carry["opt_state"]), idx)
-        ho = eval_fn(params, xs_ho, ys_ho, w_ho)
+        ho = eval_fn(params, xs_ho, ys_ho, w_ho, c)
         best = carry["best_loss"]
         improved = (best - ho) > config.min_rel_improvement * jnp.abs(best)
         best_params = jax.tree_util.tree_map(
@@ -335,7 +361,7 @@ def _make_chunk_runner(train_step, eval_fn, config: EnsembleConfig, n_tr, batch,
         )
         return new, (jnp.mean(nlls, axis=0), ho)
 
-    def body(carry, _, data):
+    def body(carry, data):
         def run(c):
             c2, out = epoch(c, data)
             return c2, (out[0], out[1], jnp.array(True))
@@ -346,15 +372,9 @@ def _make_chunk_runner(train_step, eval_fn, config: EnsembleConfig, n_tr, batch,
 
         return jax.lax.cond(carry["done"], skip, run, carry)
 
-    cache = {}
-
-    def run_chunk(carry, data, length):
-        if length not in cache:
-            def f(carry, data):
-                return jax.lax.scan(lambda c, x: body(c, x, data), carry, None, length=length)
-
-            cache[length] = jax.jit(f)
-        return cache[length](carry, data)
+    @jax.jit
+    def run_chunk(carry, data):
+        return jax.lax.scan(lambda c, _: body(c, data), carry, None, length=length)
 
     return run_chunk
 
