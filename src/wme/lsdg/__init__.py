@@ -1,0 +1,42 @@
+"""Extended LSDG (SPEC 3.3) and the Algorithm-1 local surrogate (SPEC 3.4 / 3.5)."""
+
+from wme.lsdg.estimator import (
+    ZEstimate,
+    centre,
+    estimate_omega,
+    estimate_z,
+    estimate_z_from_transitions,
+    evaluate_z,
+    lsdg_moments,
+    per_sample_grads,
+    solve_omega,
+)
+from wme.lsdg.features import FeatureMap, one_hot_features, polynomial_features, rbf_grid_features
+from wme.lsdg.surrogate import (
+    flatten_log_prob_fn,
+    local_surrogate_loss,
+    local_surrogate_loss_from_term,
+    surrogate_linear_term,
+    weighted_nll,
+)
+
+__all__ = [
+    "FeatureMap",
+    "ZEstimate",
+    "centre",
+    "estimate_omega",
+    "estimate_z",
+    "estimate_z_from_transitions",
+    "evaluate_z",
+    "flatten_log_prob_fn",
+    "local_surrogate_loss",
+    "local_surrogate_loss_from_term",
+    "lsdg_moments",
+    "one_hot_features",
+    "per_sample_grads",
+    "polynomial_features",
+    "rbf_grid_features",
+    "solve_omega",
+    "surrogate_linear_term",
+    "weighted_nll",
+]
