@@ -6,6 +6,7 @@ The CLI only parses arguments and calls library functions that users can call fr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -49,6 +50,29 @@ def _cmd_model_fit(args) -> int:
             json.dump(result, f, indent=2)
         print(f"saved model to {args.out}")
     return 0
+
+
+def _cmd_evaluate_pendulum(args) -> int:
+    """The paper's pendulum policy-evaluation study (SPEC 4.1, Fig. 1)."""
+    from wme.bench.pendulum import pendulum_preset, run_pendulum_study
+
+    cfg = pendulum_preset(args.preset)
+    if args.seeds:
+        cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
+    if args.methods:
+        cfg = dataclasses.replace(cfg, methods=tuple(args.methods))
+    out = args.out or os.path.join("runs", f"pendulum-{args.preset}")
+    command = "wme " + " ".join(sys.argv[1:]) if argv_is_cli() else f"wme evaluate pendulum --preset {args.preset}"
+    summary = run_pendulum_study(cfg, out, progress=not args.no_progress, command=command)
+    print(f"true return {summary['true_return']:.2f}")
+    for name, m in summary["methods"].items():
+        print(f"{name:>10}: estimate {m['mean']:8.2f} +- {m['std']:.2f}   |error| {m['abs_error_mean']:.2f}")
+    print(f"wrote {os.path.join(out, 'summary.json')}, report.md and figures")
+    return 0
+
+
+def argv_is_cli() -> bool:
+    return os.path.basename(sys.argv[0]) in ("wme", "cli.py", "__main__.py")
 
 
 def _cmd_demo(args) -> int:
@@ -99,6 +123,17 @@ def build_parser() -> argparse.ArgumentParser:
     mf.add_argument("--out", default=None, help="directory to save the model")
     add_dataclass_arguments(mf, models.EnsembleConfig, "model")
     mf.set_defaults(func=_cmd_model_fit)
+
+    ev = sub.add_parser("evaluate", help="policy-evaluation studies")
+    esub = ev.add_subparsers(dest="evaluate_command", metavar="TASK")
+    ep = esub.add_parser("pendulum", help="ERM vs Algorithm 2 vs Algorithm 1 on the paper's pendulum (Fig. 1)",
+                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ep.add_argument("--preset", default="quick", choices=["smoke", "quick", "paper"])
+    ep.add_argument("--seeds", type=int, nargs="*", default=None, help="override the preset's seeds")
+    ep.add_argument("--methods", nargs="*", default=None, choices=["erm", "simplified", "full"])
+    ep.add_argument("--out", default=None, help="output directory (default runs/pendulum-PRESET); re-running resumes")
+    ep.add_argument("--no-progress", action="store_true")
+    ep.set_defaults(func=_cmd_evaluate_pendulum)
 
     demo = sub.add_parser("demo", help="run the embedded default job (no downloads)")
     demo.add_argument("--seed", type=int, default=0)

@@ -128,6 +128,7 @@ def fit(
     holdout_weights=None,
     init: Optional[EnsembleModel] = None,
     linear_coef=None,
+    proximal: float = 0.0,
     max_epochs: Optional[int] = None,
     progress: bool = False,
     desc: str = "model fit",
@@ -141,6 +142,9 @@ def fit(
       weighted re-fit starts exactly at the ERM solution, as in the authors' code).
     linear_coef: optional pytree like ``model.params`` (stacked over members): the loss gets
       ``- <linear_coef_e, theta_e>`` (Algorithm 1's surrogate, SPEC 3.4).
+    proximal: rho >= 0; with ``linear_coef`` the loss also gets (rho/2) ||theta_e - theta_init,e||^2
+      (a trust region around the warm start that leaves the gradient there unchanged; it keeps
+      the linear surrogate bounded below). Requires ``init``.
     Returns the fitted model (best held-out parameters per member, elites by held-out loss)
     and a :class:`FitHistory`.
     """
@@ -194,6 +198,13 @@ def fit(
         tg_norm = Normalizer.fit(y_tr) if config.normalize_targets else Normalizer.identity(y_tr.shape[1])
         model = init_ensemble(k_init, obs.shape[1], act.shape[1], config, in_norm, tg_norm)
 
+    if proximal:
+        if init is None or linear_coef is None:
+            raise ValueError("proximal needs init (the centre) and linear_coef")
+        # (rho/2)||theta - theta0||^2 = (rho/2)||theta||^2 - rho <theta0, theta> + const
+        linear_coef = jax.tree_util.tree_map(lambda c, p0: c + proximal * p0, linear_coef, init.params)
+    lin_arg = None if linear_coef is None else (linear_coef, jnp.float32(proximal))
+
     xs_tr = jnp.asarray(model.input_norm.normalize(x_tr))
     ys_tr = jnp.asarray(model.target_norm.normalize(y_tr))
     xs_ho = jnp.asarray(model.input_norm.normalize(x_ho))
@@ -210,7 +221,7 @@ def fit(
 
     params = model.params
     opt_state = opt.init(params)
-    init_ho = eval_fn(params, xs_ho, ys_ho, w_ho_j, linear_coef)
+    init_ho = eval_fn(params, xs_ho, ys_ho, w_ho_j, lin_arg)
     carry = dict(
         params=params,
         opt_state=opt_state,
@@ -229,7 +240,7 @@ def fit(
     while epochs_done < max_epochs and not bool(carry["done"]):
         length = min(chunk, max_epochs - epochs_done)
         run_chunk = _chunk_runner(config, in_dim, model.target_dim, has_linear, n_tr, batch, steps_per_epoch, length)
-        carry, (tr_l, ho_l, active) = run_chunk(carry, (xs_tr, ys_tr, w_tr_j, xs_ho, ys_ho, w_ho_j, linear_coef))
+        carry, (tr_l, ho_l, active) = run_chunk(carry, (xs_tr, ys_tr, w_tr_j, xs_ho, ys_ho, w_ho_j, lin_arg))
         active = np.asarray(active)
         k = int(active.sum())
         tr_hist.append(np.asarray(tr_l)[:k])
@@ -281,14 +292,15 @@ def _steps_for(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear:
     eval_fn(params, x (N,I), y (N,D), w (N,), c) take the linear coefficient c (a pytree like
     params, or None) as an argument."""
     net = make_network(config, target_dim)
-    c_axis = 0 if has_linear else None
+    c_axis = (0, None) if has_linear else None
 
     def member_loss(p, x, y, w, c):
         mean, logvar, max_lv, min_lv = _member_forward(net, p, x)
         nll = gaussian_nll(mean, logvar, y)
         loss = jnp.mean(w * nll) + logvar_bound_penalty(max_lv, min_lv, config.logvar_bound_coef)
         if c is not None:
-            loss = loss - _linear(c, p)
+            coef, prox = c
+            loss = loss - _linear(coef, p) + 0.5 * prox * _linear(p, p)
         return loss, jnp.mean(w * nll)
 
     def total_loss(params, x, y, w, c):
@@ -310,7 +322,8 @@ def _steps_for(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear:
             mean, logvar, _, _ = _member_forward(net, p, x)
             val = jnp.mean(w * gaussian_nll(mean, logvar, y))
             if c_e is not None:
-                val = val - _linear(c_e, p)
+                coef, prox = c_e
+                val = val - _linear(coef, p) + 0.5 * prox * _linear(p, p)
             return val
 
         return jax.vmap(one, in_axes=(0, c_axis))(params, c)

@@ -1,0 +1,362 @@
+"""Model-based policy evaluation: ERM, Algorithm 1 (full) and Algorithm 2 (simplified)
+weighted model estimation (SPEC 3.4, 3.5; paper Sec. 4 and 6.1).
+
+One routine, :func:`evaluate`, with a ``method`` switch:
+
+- ``"erm"``: fit P_theta by maximum likelihood; estimate eta_{P_theta}^pi by Monte Carlo.
+- ``"simplified"`` (Algorithm 2): from the ERM fit, repeat K times: simulate D_hat with
+  (P_theta_i, pi) (restart chain, SPEC 1), fit the density ratio w_i = d_theta_i^pi / d^D on
+  the offline (s, a) (SPEC 3.2), take w_i^alpha normalised to mean 1, and re-fit theta
+  (warm-started) on the weighted NLL -(1/N) sum_n w_i,n ln P_theta(s'_n | s_n, a_n) (Eq. 7).
+- ``"full"`` (Algorithm 1): as above, plus the extended-LSDG estimate z_i(s) of
+  grad_theta ln d_theta^pi(s) (SPEC 3.3) and the local surrogate of Eq. 5, whose extra term is
+  linear in theta: the re-fit minimises  weighted NLL - <c_i, theta>,
+  c_i = (1/N) sum_n w_i,n ln P_theta_i(s'_n|s_n,a_n) z_i(s_n). Its gradient at theta_i equals
+  grad L_hat(theta_i) (tested exactly on a tabular MDP in tests/test_lsdg.py).
+
+Every checkpoint theta_0 (ERM), ..., theta_K gets its weighted-loss score
+L_hat(theta_i) = -(1/N) sum_n w_{theta_i}(s_n,a_n) ln P_theta_i(s'_n|s_n,a_n) computed with its
+own weights; following the authors' code the checkpoint with the lowest score is returned
+(``select="best_loss"``; ``select="last"`` returns theta_K).
+
+ln P_theta is the log-density of the single member for one-member models (the pendulum). For an
+ensemble, weights are shared by all members, each member is re-fitted with them, simulation
+uses random elites and L_hat is the mean over elites of the per-member loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+from tqdm.auto import tqdm
+
+from wme import lsdg as wlsdg
+from wme import models as wmodels
+from wme import ratio as wratio
+from wme import rollout as wrollout
+from wme.models.ensemble import EnsembleModel
+from wme.types import InitialStateFn, Policy, TerminationFn
+
+METHODS = ("erm", "simplified", "full")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationConfig:
+    """Settings of model-based policy evaluation. Defaults: the authors' pendulum study (SPEC 4.0)."""
+
+    method: str = "simplified"
+    """One of erm, simplified (Algorithm 2), full (Algorithm 1)."""
+    alpha: float = 1.0
+    """Power of the weight w^alpha (0 = ERM, 1 = full importance weighting; pendulum: 1)."""
+    gamma: float = 0.99
+    """Discount factor of the evaluation (and of d^pi_theta)."""
+    num_iterations: int = 10
+    """K outer iterations of the weighted loop (checkpoints theta_0..theta_K)."""
+    num_sim_samples: int = 1000
+    """Simulated (s, a) ~ d^pi_theta per iteration for the density ratio (N_S)."""
+    sim_burn_in: Optional[int] = None
+    """Burn-in steps of the restart chain (None: smallest n with gamma^n <= 1e-3)."""
+    ratio_method: str = "mlp"
+    """Density-ratio estimator: logistic, rbf, rff, mlp, ulsif (authors: MLP 2 x 16 tanh)."""
+    ratio_warm_start: bool = True
+    """Warm-start the ratio estimator from the previous iteration (authors' code)."""
+    log_weight_clip: float = 10.0
+    """log w is clipped to [-clip, clip] before the power and the renormalisation."""
+    refit_max_epochs: int = 10_000
+    """Maximum epochs of each weighted re-fit (warm-started, early stopping as the model config)."""
+    refit_learning_rate: Optional[float] = None
+    """Learning rate of the re-fits (None: the model config's)."""
+    refit_holdout_fraction: Optional[float] = 0.0
+    """Held-out fraction for early stopping of the weighted re-fits (None: the model config's).
+    0 = stop on the weighted loss over all N rows: with effective sample sizes of a few percent
+    of N, a 10% weighted hold-out is so noisy that early stopping keeps the warm start."""
+    select: str = "best_loss"
+    """Which checkpoint is returned: best_loss (lowest weighted loss, authors) or last."""
+    eval_episodes: int = 1000
+    """Monte-Carlo episodes in the model for eta_{P_theta}^pi."""
+    eval_horizon: int = 200
+    """Steps per Monte-Carlo episode (the pendulum's true value uses 200)."""
+    lsdg_features: str = "rbf"
+    """Features of z (full only): rbf (grid + constant) or polynomial ([1, x, x^2] per dim)."""
+    lsdg_rbf_per_dim: int = 7
+    """RBF centres per state dimension (grid over the 1st-99th percentile of simulated states)."""
+    lsdg_ridge: float = 1e-3
+    """Ridge added to the LSDG system matrix."""
+    lsdg_num_chains: int = 500
+    """Restart chains for the LSDG pairs (full only)."""
+    lsdg_num_steps: int = 200
+    """Recorded steps per LSDG chain: lsdg_num_chains * lsdg_num_steps pairs."""
+    full_proximal: float = 10.0
+    """Algorithm 1: proximal coefficient rho of (rho/2)||theta - theta_i||^2 added to the local
+    surrogate (its gradient at theta_i is unchanged; without it the linear z-term makes the
+    surrogate unbounded below and a long re-fit diverges)."""
+    full_refit_max_epochs: Optional[int] = None
+    """Algorithm 1: epochs of each surrogate re-fit (None: refit_max_epochs)."""
+    max_full_params: int = 20_000
+    """Algorithm 1 is refused for members with more parameters than this (LSDG is K x P)."""
+    max_abs_state: float = 1e10
+    """Divergence threshold of simulated states."""
+
+
+@dataclasses.dataclass
+class EvaluationResult:
+    """Output of :func:`evaluate`.
+
+    estimate / standard_error: eta_{P_theta}^pi of the returned model (Monte Carlo).
+    history: one dict per checkpoint i = 0..K with keys iteration, estimate, standard_error,
+      weighted_loss (L_hat(theta_i) with its own weights), nll (unweighted), ess (effective
+      sample size of w_i^alpha / N), max_weight, fit_epochs, seconds.
+    """
+
+    method: str
+    model: EnsembleModel
+    estimate: float
+    standard_error: float
+    selected_iteration: int
+    history: list
+    config: EvaluationConfig
+    weights: Optional[np.ndarray] = None
+    erm_model: Optional[EnsembleModel] = None
+    checkpoint_models: list = dataclasses.field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {
+            "method": self.method,
+            "estimate": self.estimate,
+            "standard_error": self.standard_error,
+            "selected_iteration": self.selected_iteration,
+            "history": self.history,
+            "config": dataclasses.asdict(self.config),
+        }
+
+
+def _inputs(data) -> np.ndarray:
+    return np.concatenate([np.asarray(data.observations), np.asarray(data.actions)], axis=1).astype(np.float32)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("policy", "init_fn", "reward_fn", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in", "max_abs_state")
+)
+def _simulate(model, key, *, policy, init_fn, reward_fn, termination_fn, gamma, num_chains, num_steps, burn_in, max_abs_state):
+    step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
+    return wrollout.restart_chain(
+        key, step_fn, policy, init_fn, gamma=gamma, num_chains=num_chains, num_steps=num_steps,
+        burn_in=burn_in, termination_fn=termination_fn, max_abs_state=max_abs_state,
+    )
+
+
+@functools.partial(
+    jax.jit, static_argnames=("policy", "init_fn", "reward_fn", "termination_fn", "gamma", "horizon", "num_episodes", "max_abs_state")
+)
+def _mc_returns(model, key, *, policy, init_fn, reward_fn, termination_fn, gamma, horizon, num_episodes, max_abs_state):
+    step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
+    returns, _ = wrollout.discounted_returns(
+        key, step_fn, policy, init_fn, gamma=gamma, horizon=horizon, num_episodes=num_episodes,
+        termination_fn=termination_fn, max_abs_state=max_abs_state,
+    )
+    return returns
+
+
+def model_return(model, key, policy, init_fn, *, gamma, horizon, num_episodes, reward_fn=None,
+                 termination_fn=None, max_abs_state=1e10) -> tuple[float, float]:
+    """Monte-Carlo eta_{P_theta}^pi: mean and standard error of discounted returns in the model."""
+    r = np.asarray(_mc_returns(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn,
+                               termination_fn=termination_fn, gamma=gamma, horizon=horizon,
+                               num_episodes=num_episodes, max_abs_state=max_abs_state))
+    return float(r.mean()), float(r.std(ddof=1) / np.sqrt(len(r)))
+
+
+def simulate_state_actions(model, key, policy, init_fn, *, gamma, num_samples, burn_in=None,
+                           reward_fn=None, termination_fn=None, max_abs_state=1e10) -> np.ndarray:
+    """num_samples (s, a) pairs ~ d_{P_theta}^pi, one per restart chain after burn-in: (n, S+A)."""
+    burn = wrollout.default_burn_in(gamma) if burn_in is None else int(burn_in)
+    cs = _simulate(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn,
+                   gamma=gamma, num_chains=int(num_samples), num_steps=1, burn_in=burn, max_abs_state=max_abs_state)
+    return np.concatenate([np.asarray(cs.obs[0]), np.asarray(cs.actions[0])], axis=1)
+
+
+def _weighted_loss(model, data, w) -> tuple[float, float]:
+    """(L_hat with weights w, unweighted NLL), averaged over elites."""
+    elites = np.asarray(model.elites)
+    lw = wmodels.evaluate_nll(model, data, w)[elites].mean()
+    l1 = wmodels.evaluate_nll(model, data)[elites].mean()
+    return float(lw), float(l1)
+
+
+def _lsdg_linear_coef(model, key, data, w, policy, init_fn, cfg, reward_fn, termination_fn):
+    """Algorithm 1 step 3: z_i at the offline states by extended LSDG; returns the surrogate's
+    linear coefficient c_i (stacked like model.params, E = 1) and z diagnostics."""
+    theta, unravel, fn = wmodels.member_log_prob_fn(model, 0)
+    cs = _simulate(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn,
+                   gamma=cfg.gamma, num_chains=cfg.lsdg_num_chains, num_steps=cfg.lsdg_num_steps,
+                   burn_in=wrollout.default_burn_in(cfg.gamma) if cfg.sim_burn_in is None else cfg.sim_burn_in,
+                   max_abs_state=cfg.max_abs_state)
+    flat = cs.flatten()
+    states = np.asarray(flat.obs)
+    if cfg.lsdg_features == "rbf":
+        lo, hi = np.percentile(states, 1, axis=0), np.percentile(states, 99, axis=0)
+        feature_fn = wlsdg.rbf_grid_features(lo, hi, cfg.lsdg_rbf_per_dim)
+    elif cfg.lsdg_features == "polynomial":
+        feature_fn = wlsdg.polynomial_features(2, state_dim=model.obs_dim)
+    else:
+        raise ValueError(f"unknown lsdg_features {cfg.lsdg_features!r}; choose rbf or polynomial")
+    z_est = wlsdg.estimate_z_from_transitions(
+        lambda th, batch: fn(th, batch[0], batch[1], batch[2], None), theta, feature_fn,
+        flat.obs, flat.actions, flat.next_obs, flat.chain_next_obs, flat.continued, ridge=cfg.lsdg_ridge,
+    )
+    obs = jnp.asarray(data.observations)
+    z = wlsdg.evaluate_z(z_est, feature_fn, obs)  # (N, P)
+    lp_i = fn(theta, obs, jnp.asarray(data.actions), jnp.asarray(data.next_observations), None)
+    # grad_theta w^alpha = alpha w^alpha z  =>  c = (alpha/N) sum_n w^alpha_n ln P_i,n z_n
+    # (the renormalisation of w^alpha to mean 1 is treated as a constant)
+    c = cfg.alpha * (jnp.asarray(w) * lp_i) @ z / obs.shape[0]  # (P,)
+    coef = jax.tree_util.tree_map(lambda x: x[None], unravel(c))
+    return coef, float(jnp.linalg.norm(c))
+
+
+def evaluate(
+    key,
+    data,
+    policy: Policy,
+    init_fn: InitialStateFn,
+    *,
+    config: Optional[EvaluationConfig] = None,
+    model_config: Optional[wmodels.EnsembleConfig] = None,
+    ratio_config: Optional[wratio.RatioConfig] = None,
+    reward_fn: Optional[Callable] = None,
+    termination_fn: Optional[TerminationFn] = None,
+    erm_model: Optional[EnsembleModel] = None,
+    progress: bool = False,
+    **overrides,
+) -> EvaluationResult:
+    """Estimate eta^pi = E[sum_t gamma^t r_t] of ``policy`` from offline ``data`` (a Dataset).
+
+    Args:
+      key: PRNG key. data: offline Dataset. policy: JAX-traceable ``(obs, key) -> action``.
+      init_fn: ``(key, n) -> (n, S)`` start states of the evaluation (rho).
+      config: :class:`EvaluationConfig`; ``**overrides`` replace its fields.
+      model_config: the dynamics model (default: the pendulum model when ``reward_fn`` is given,
+        else the paper's D4RL ensemble).
+      reward_fn: known reward ``(obs, actions) -> (B,)`` (then the model predicts delta s only).
+      erm_model: a previously fitted ERM model to start from (skips the ERM fit; lets several
+        methods share one ERM start, as in Fig. 1(b)).
+    Returns:
+      :class:`EvaluationResult`.
+    """
+    cfg = dataclasses.replace(config or EvaluationConfig(), **overrides)
+    if cfg.method not in METHODS:
+        raise ValueError(f"unknown evaluation method {cfg.method!r}; choose one of {METHODS}")
+    if cfg.select not in ("best_loss", "last"):
+        raise ValueError(f"select must be best_loss or last, got {cfg.select!r}")
+    if not 0.0 <= cfg.gamma < 1.0:
+        raise ValueError(f"gamma must be in [0, 1), got {cfg.gamma}")
+    if model_config is None:
+        model_config = (wmodels.pendulum_model_config() if reward_fn is not None
+                        else wmodels.paper_d4rl_model_config())
+    if model_config.learn_reward == (reward_fn is not None):
+        raise ValueError("pass reward_fn exactly when the model does not learn the reward (learn_reward=False)")
+    ratio_config = ratio_config or wratio.RatioConfig()
+    t_start = time.perf_counter()
+    k_erm, k_loop = jax.random.split(key)
+
+    if erm_model is None:
+        erm_model, erm_hist = wmodels.fit(k_erm, data, model_config, progress=progress, desc="ERM fit")
+        erm_epochs = erm_hist.epochs
+    else:
+        erm_epochs = 0
+    if cfg.method == "full":
+        p = erm_model.num_params_per_member()
+        if erm_model.num_members != 1:
+            raise ValueError(f"Algorithm 1 (full) needs a one-member model, got {erm_model.num_members} members")
+        if erm_model.config.learn_reward:
+            raise ValueError("Algorithm 1 (full) supports models with a known reward (learn_reward=False)")
+        if p > cfg.max_full_params:
+            raise ValueError(
+                f"Algorithm 1 (full) is limited to models with at most max_full_params={cfg.max_full_params} "
+                f"parameters (LSDG solves a K x P system); this model has {p}. Use method='simplified'."
+            )
+    refit_over = {}
+    if cfg.refit_learning_rate is not None:
+        refit_over["learning_rate"] = cfg.refit_learning_rate
+    if cfg.refit_holdout_fraction is not None:
+        refit_over["holdout_fraction"] = cfg.refit_holdout_fraction
+    refit_cfg = dataclasses.replace(erm_model.config, **refit_over)
+    x_off = _inputs(data)
+    n = x_off.shape[0]
+    common = dict(policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn)
+
+    model = erm_model
+    ratio_est = None
+    history = []
+    checkpoints = []
+    iters = 0 if cfg.method == "erm" else cfg.num_iterations
+    bar = tqdm(total=iters + 1, desc=f"{cfg.method} iterations", disable=not progress, leave=False)
+    keys = jax.random.split(k_loop, iters + 1)
+    for i in range(iters + 1):
+        t0 = time.perf_counter()
+        k_eval, k_sim, k_ratio, k_lsdg, k_fit = jax.random.split(keys[i], 5)
+        est, se = model_return(model, k_eval, policy, init_fn, gamma=cfg.gamma, horizon=cfg.eval_horizon,
+                               num_episodes=cfg.eval_episodes, reward_fn=reward_fn,
+                               termination_fn=termination_fn, max_abs_state=cfg.max_abs_state)
+        row = {"iteration": i, "estimate": est, "standard_error": se}
+        if cfg.method == "erm" or cfg.alpha == 0.0:
+            # w^0 = 1 exactly: the weighted loss is the ERM loss (no ratio needed)
+            w = np.ones((n,), np.float32)
+        else:
+            x_sim = simulate_state_actions(model, k_sim, policy, init_fn, gamma=cfg.gamma,
+                                           num_samples=cfg.num_sim_samples, burn_in=cfg.sim_burn_in,
+                                           reward_fn=reward_fn, termination_fn=termination_fn,
+                                           max_abs_state=cfg.max_abs_state)
+            ratio_est = wratio.fit(x_off, x_sim, cfg.ratio_method, key=k_ratio, config=ratio_config,
+                                   init=ratio_est if cfg.ratio_warm_start else None)
+            w = np.asarray(wratio.compute_weights(ratio_est, x_off, alpha=cfg.alpha,
+                                                  clip=(-cfg.log_weight_clip, cfg.log_weight_clip)))
+        lw, l1 = _weighted_loss(model, data, w)
+        row.update(weighted_loss=lw, nll=l1, ess=float(wratio.effective_sample_size(w)) / n,
+                   max_weight=float(np.max(w)))
+        if i == 0:
+            row["erm_epochs"] = erm_epochs
+        checkpoints.append((model, w))
+        if i < iters and cfg.alpha == 0.0:
+            # alpha = 0: the E-step objective is the ERM loss the warm start already minimises
+            # (and grad w^0 = 0 removes Algorithm 1's z-term): the ERM model is the fixed point.
+            row["refit_epochs"] = 0
+        elif i < iters:
+            coef = None
+            if cfg.method == "full":
+                coef, c_norm = _lsdg_linear_coef(model, k_lsdg, data, w, policy, init_fn, cfg, reward_fn, termination_fn)
+                row["lsdg_coef_norm"] = c_norm
+            full = cfg.method == "full"
+            epochs = cfg.full_refit_max_epochs if (full and cfg.full_refit_max_epochs is not None) else cfg.refit_max_epochs
+            model, hist = wmodels.fit(k_fit, data, refit_cfg, weights=w, init=model, linear_coef=coef,
+                                      proximal=cfg.full_proximal if full else 0.0, max_epochs=epochs)
+            row["refit_epochs"] = hist.epochs
+        row["seconds"] = time.perf_counter() - t0
+        history.append(row)
+        bar.update(1)
+        bar.set_postfix(estimate=f"{est:.2f}", loss=f"{lw:.3f}")
+    bar.close()
+    if cfg.select == "best_loss":
+        sel = int(np.argmin([h["weighted_loss"] for h in history]))
+    else:
+        sel = len(history) - 1
+    chosen, w_sel = checkpoints[sel]
+    return EvaluationResult(
+        method=cfg.method,
+        model=chosen,
+        estimate=history[sel]["estimate"],
+        standard_error=history[sel]["standard_error"],
+        selected_iteration=sel,
+        history=history,
+        config=cfg,
+        weights=w_sel,
+        erm_model=erm_model,
+        checkpoint_models=[m for m, _ in checkpoints],
+    )
