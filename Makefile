@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/wme demo
+	$(BIN)/wme evaluate pendulum --preset quick --out runs/pendulum-quick
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
