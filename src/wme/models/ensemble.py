@@ -260,20 +260,24 @@ def replace_member_params(model: EnsembleModel, member: int, theta) -> EnsembleM
 # save / load
 # ----------------------------------------------------------------------------------------------
 
+def _state_dict(model: EnsembleModel) -> dict:
+    """The array state saved by :func:`save_model` (params, normalisers, elites)."""
+    return {
+        "params": model.params,
+        "input_norm": {"mean": model.input_norm.mean, "std": model.input_norm.std},
+        "target_norm": {"mean": model.target_norm.mean, "std": model.target_norm.std},
+        "elites": model.elites,
+    }
+
+
 def save_model(model: EnsembleModel, path: str) -> None:
     """Write ``path/config.json`` (config, dims) and ``path/state.msgpack`` (params, normalisers, elites)."""
     os.makedirs(path, exist_ok=True)
     meta = {"config": dataclasses.asdict(model.config), "obs_dim": model.obs_dim, "act_dim": model.act_dim}
     with open(os.path.join(path, "config.json"), "w") as f:
         json.dump(meta, f, indent=2)
-    state = {
-        "params": model.params,
-        "input_norm": {"mean": model.input_norm.mean, "std": model.input_norm.std},
-        "target_norm": {"mean": model.target_norm.mean, "std": model.target_norm.std},
-        "elites": model.elites,
-    }
     with open(os.path.join(path, "state.msgpack"), "wb") as f:
-        f.write(flax.serialization.to_bytes(jax.device_get(state)))
+        f.write(flax.serialization.to_bytes(jax.device_get(_state_dict(model))))
 
 
 def load_model(path: str) -> EnsembleModel:
@@ -287,14 +291,8 @@ def load_model(path: str) -> EnsembleModel:
     cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
     config = EnsembleConfig(**cfg)
     template = init_ensemble(jax.random.PRNGKey(0), meta["obs_dim"], meta["act_dim"], config)
-    target = {
-        "params": template.params,
-        "input_norm": {"mean": template.input_norm.mean, "std": template.input_norm.std},
-        "target_norm": {"mean": template.target_norm.mean, "std": template.target_norm.std},
-        "elites": template.elites,
-    }
     with open(os.path.join(path, "state.msgpack"), "rb") as f:
-        state = flax.serialization.from_bytes(target, f.read())
+        state = flax.serialization.from_bytes(_state_dict(template), f.read())
     to_j = lambda t: jax.tree_util.tree_map(jnp.asarray, t)
     return template.replace(
         params=to_j(state["params"]),
