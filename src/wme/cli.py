@@ -1,4 +1,4 @@
-"""The ``wme`` command: data | model | evaluate | demo.
+"""The ``wme`` command: data (info, build, behaviour, list) | model | evaluate | demo.
 
 The CLI only parses arguments and calls library functions that users can call from Python too.
 """
@@ -20,6 +20,51 @@ def _cmd_data_info(args) -> int:
     from wme.data import inspect_path
 
     print(inspect_path(args.path))
+    return 0
+
+
+def _cmd_data_build(args) -> int:
+    from wme.data.build import build_command, build_dataset
+
+    command = build_command(args.name, args.size, args.seed, args.behaviour_steps)
+    path, card = build_dataset(
+        args.name, size=args.size, seed=args.seed, behaviour_steps=args.behaviour_steps,
+        behaviour_seed=args.behaviour_seed, behaviour_preset=args.behaviour_preset,
+        train_missing=not args.no_train, progress=not args.no_progress, force=args.force, command=command,
+    )
+    print(json.dumps({k: v for k, v in card.items() if not k.endswith("_card")}, indent=2))
+    print(f"wrote {path}")
+    return 0
+
+
+def _cmd_data_behaviour(args) -> int:
+    from wme.agents.sac import online_preset, train_online
+    from wme.data import cache
+    from wme.eval.scores import GYM_IDS, task_of
+
+    task = task_of(args.task)
+    cfg = online_preset(args.preset, GYM_IDS[task], seed=args.seed,
+                        **({} if args.steps is None else {"total_steps": args.steps}))
+    out = args.out or str(cache.behaviour_dir(task, args.seed, cfg.total_steps))
+    summary = train_online(cfg, out, progress=not args.no_progress)
+    print(json.dumps({k: v for k, v in summary.items() if k != "checkpoints"}, indent=2))
+    print(f"run directory: {out}")
+    return 0
+
+
+def _cmd_data_list(args) -> int:
+    from wme.data import cache
+
+    root = cache.data_dir()
+    cards = sorted(root.glob("*.card.json")) if root.is_dir() else []
+    print(f"dataset cache: {root}")
+    if not cards:
+        print("(no built datasets; build one with `wme data build hopper-medium --size 200000`)")
+    for c in cards:
+        with open(c) as f:
+            card = json.load(f)
+        print(f"{card['name']:<26} {card['size']:>8} rows {card['episodes']:>5} episodes  "
+              f"return {card['return_mean']:9.1f}  normalized {card['normalized_score_mean']:6.1f}")
     return 0
 
 
@@ -110,6 +155,34 @@ def build_parser() -> argparse.ArgumentParser:
     info = dsub.add_parser("info", help="size, episodes, return statistics and validation problems of a dataset")
     info.add_argument("path", help="D4RL HDF5 file, Minari dataset directory, or wme .npz")
     info.set_defaults(func=_cmd_data_info)
+    from wme.data.build import DEFAULT_SIZE, KINDS, TASKS
+
+    build = dsub.add_parser(
+        "build", help="build a D4RL-protocol dataset (<task>-<kind>) into the cache",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description=f"tasks: {', '.join(TASKS)}; kinds: {', '.join(KINDS)}. Trains (resumably) the SAC "
+                    "behaviour run first if it is missing. See wme.data.build for the rules.")
+    build.add_argument("name", help="e.g. hopper-medium, walker2d-medium-expert")
+    build.add_argument("--size", type=int, default=DEFAULT_SIZE, help="transitions per rollout dataset")
+    build.add_argument("--seed", type=int, default=0, help="rollout seed")
+    build.add_argument("--behaviour-steps", type=int, default=150_000, help="SAC environment steps of the behaviour run")
+    build.add_argument("--behaviour-seed", type=int, default=0)
+    build.add_argument("--behaviour-preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    build.add_argument("--no-train", action="store_true", help="fail instead of training a missing behaviour run")
+    build.add_argument("--force", action="store_true", help="rebuild even if built with the same settings")
+    build.add_argument("--no-progress", action="store_true")
+    build.set_defaults(func=_cmd_data_build)
+    beh = dsub.add_parser("behaviour", help="train (or resume) a SAC behaviour run in a MuJoCo task",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    beh.add_argument("task", choices=list(TASKS))
+    beh.add_argument("--steps", type=int, default=None, help="environment steps (default: the preset's)")
+    beh.add_argument("--seed", type=int, default=0)
+    beh.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    beh.add_argument("--out", default=None, help="run directory (default: the cache's behaviour/ folder)")
+    beh.add_argument("--no-progress", action="store_true")
+    beh.set_defaults(func=_cmd_data_behaviour)
+    lst = dsub.add_parser("list", help="datasets built in the cache, with their cards")
+    lst.set_defaults(func=_cmd_data_list)
 
     m = sub.add_parser("model", help="fit dynamics models")
     msub = m.add_subparsers(dest="model_command", metavar="SUBCOMMAND")

@@ -8,7 +8,7 @@
    and its data file, e.g. ``data/main_data.hdf5``), or the ``data`` folder itself;
 3. a Minari dataset id found under the local Minari root
    (``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``); nothing is downloaded;
-4. :func:`_resolve_name` (hook for a named-dataset cache; today: ``$WME_DATA_DIR/<name>.hdf5``);
+4. :func:`_resolve_name`: a dataset name in the cache (``$WME_DATA_DIR/<name>.hdf5``, default ``~/.cache/wme``);
 5. otherwise FileNotFoundError saying where it looked and which formats are supported.
 
 D4RL files without ``next_observations`` are converted with the rule of D4RL's
@@ -82,23 +82,30 @@ def load(path_or_name, *, drop_invalid: bool = False) -> Dataset:
 
 
 def _resolve_name(name: str, looked_for: list[str] | None = None) -> Path:
-    """HOOK for the named-dataset cache (a later issue): map a dataset name to a file.
+    """Map a dataset name to a built file in the cache (:mod:`wme.data.cache`).
 
-    Currently it only checks ``$WME_DATA_DIR/<name>.hdf5``; otherwise it raises
-    FileNotFoundError listing everything looked for and the supported formats.
+    ``name`` resolves to ``data_dir()/<name>.hdf5`` (``$WME_DATA_DIR`` or
+    ``~/.cache/wme``). A D4RL-protocol name (``hopper-medium``...) that is not built yet
+    raises FileNotFoundError giving the exact ``wme data build`` command.
     """
+    from wme.data import cache
+
     looked = list(looked_for or [])
-    data_dir = os.environ.get("WME_DATA_DIR")
-    if data_dir:
-        candidate = Path(data_dir).expanduser() / f"{name}.hdf5"
-        if candidate.is_file():
-            return candidate
-        looked.append(f"{candidate} (from $WME_DATA_DIR)")
-    else:
-        looked.append("$WME_DATA_DIR/<name>.hdf5 ($WME_DATA_DIR is not set)")
+    candidate = cache.dataset_path(name)
+    if candidate.is_file():
+        return candidate
+    looked.append(f"{candidate} (the dataset cache: $WME_DATA_DIR or ~/.cache/wme)")
+    hint = ""
+    try:
+        from wme.data.build import build_command, parse_name
+
+        parse_name(name)
+        hint = f" The dataset {name!r} is not built yet: build it with `{build_command(name)}`."
+    except ValueError:
+        pass
     raise FileNotFoundError(
-        f"no dataset found for {name!r}; looked for: " + "; ".join(looked)
-        + f". Supported formats: {SUPPORTED_FORMATS}"
+        f"no dataset found for {name!r}; looked for: " + "; ".join(looked) + "."
+        + hint + f" Supported formats: {SUPPORTED_FORMATS}"
     )
 
 

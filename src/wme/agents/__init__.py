@@ -1,0 +1,2 @@
+"""Agents: soft actor-critic (``wme.agents.sac``), used online in real environments and
+offline inside a learned model."""

@@ -1,0 +1,53 @@
+"""SAC losses (Haarnoja et al., 2018, "Soft Actor-Critic Algorithms and Applications").
+
+All functions are pure; ``batch`` is a dict with observations (B, S), actions (B, A),
+rewards (B,), next_observations (B, S) and dones (B,) in {0, 1} (1 = true termination;
+time-limit truncations are not dones).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from wme.agents.sac.networks import sample_tanh_gaussian
+
+
+def make_losses(actor, critic, *, gamma: float, action_scale, action_bias, target_entropy: float):
+    """Returns (critic_loss, actor_loss, alpha_loss), each ``(...) -> (loss, aux dict)``.
+
+    critic_loss(critic_params, target_params, actor_params, log_alpha, batch, key):
+        y = r + gamma (1 - done) [ min_j Q'_j(s', a') - alpha log pi(a'|s') ],  a' ~ pi(.|s')
+        L_Q = sum_j mean_B (Q_j(s, a) - y)^2 / 2          (soft Bellman residual, Eq. 5)
+    actor_loss(actor_params, critic_params, log_alpha, obs, key):
+        L_pi = mean_B [ alpha log pi(a|s) - min_j Q_j(s, a) ],  a ~ pi(.|s) reparameterised (Eq. 7)
+    alpha_loss(log_alpha, log_pi):
+        L_alpha = -mean_B [ log_alpha (log pi + target_entropy) ]   (Eq. 18, on log alpha)
+    """
+
+    def policy_sample(actor_params, obs, key):
+        mean, log_std = actor.apply(actor_params, obs)
+        return sample_tanh_gaussian(mean, log_std, key, action_scale, action_bias)
+
+    def critic_loss(critic_params, target_params, actor_params, log_alpha, batch, key):
+        next_act, next_logp = policy_sample(actor_params, batch["next_observations"], key)
+        q_next = critic.apply(target_params, batch["next_observations"], next_act)  # (2, B)
+        v_next = jnp.min(q_next, axis=0) - jnp.exp(log_alpha) * next_logp
+        y = batch["rewards"] + gamma * (1.0 - batch["dones"]) * v_next
+        y = jax.lax.stop_gradient(y)
+        q = critic.apply(critic_params, batch["observations"], batch["actions"])
+        loss = 0.5 * jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
+        return loss, {"critic_loss": loss, "q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
+
+    def actor_loss(actor_params, critic_params, log_alpha, obs, key):
+        act, logp = policy_sample(actor_params, obs, key)
+        q = jnp.min(critic.apply(critic_params, obs, act), axis=0)
+        alpha = jnp.exp(log_alpha)
+        loss = jnp.mean(alpha * logp - q)
+        return loss, {"actor_loss": loss, "entropy": -jnp.mean(logp), "log_pi": logp}
+
+    def alpha_loss(log_alpha, log_pi):
+        loss = -jnp.mean(log_alpha * jax.lax.stop_gradient(log_pi + target_entropy))
+        return loss, {"alpha_loss": loss, "alpha": jnp.exp(log_alpha)}
+
+    return critic_loss, actor_loss, alpha_loss

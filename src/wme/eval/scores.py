@@ -1,0 +1,33 @@
+"""D4RL normalised scores (SPEC 4.2).
+
+normalized_score = 100 * (return - random_ref) / (expert_ref - random_ref), with the
+reference returns of D4RL (Fu et al., 2020; ``REF_MIN_SCORE`` / ``REF_MAX_SCORE`` in
+d4rl/infos.py, the same for the v0, v1 and v2 MuJoCo datasets).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+REFERENCE_RETURNS: dict[str, dict[str, float]] = {
+    "halfcheetah": {"random": -280.178953, "expert": 12135.0},
+    "hopper": {"random": -20.272305, "expert": 3234.3},
+    "walker2d": {"random": 1.629008, "expert": 4592.3},
+}
+
+GYM_IDS = {"halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5", "walker2d": "Walker2d-v5"}
+
+
+def task_of(name: str) -> str:
+    """'hopper-medium-expert' / 'Hopper-v5' / 'hopper' -> 'hopper'."""
+    key = name.lower().split("-")[0]
+    if key not in REFERENCE_RETURNS:
+        raise ValueError(f"no D4RL reference returns for {name!r}; known tasks: {sorted(REFERENCE_RETURNS)}")
+    return key
+
+
+def normalized_score(task: str, undiscounted_return):
+    """D4RL-normalised score of an (array of) undiscounted episode return(s)."""
+    ref = REFERENCE_RETURNS[task_of(task)]
+    value = 100.0 * (np.asarray(undiscounted_return, np.float64) - ref["random"]) / (ref["expert"] - ref["random"])
+    return float(value) if np.ndim(value) == 0 else value
