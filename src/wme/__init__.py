@@ -2,6 +2,17 @@
 
 Hishinuma & Senda, "Weighted model estimation for offline model-based
 reinforcement learning", NeurIPS 2021. See SPEC.md for the mathematics.
+
+``wme.evaluate_policy`` (see :mod:`wme.api`) is imported lazily so that ``import wme``
+stays cheap.
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    if name in ("evaluate_policy", "PolicyEvaluation"):
+        from wme import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'wme' has no attribute {name!r}")

@@ -1,4 +1,4 @@
-"""The ``wme`` command: data (info, build, behaviour, list) | model | evaluate | demo.
+"""The ``wme`` command: data (info, build, behaviour, list) | model | evaluate | bench | demo.
 
 The CLI only parses arguments and calls library functions that users can call from Python too.
 """
@@ -116,6 +116,34 @@ def _cmd_evaluate_pendulum(args) -> int:
     return 0
 
 
+def _cmd_bench_ope(args) -> int:
+    from wme.bench.ope import ope_preset, run_ope_benchmark
+
+    over = {}
+    if args.datasets:
+        over["datasets"] = tuple(args.datasets)
+    if args.policies is not None:
+        over["num_policies"] = args.policies
+    if args.methods:
+        over["methods"] = tuple(args.methods)
+    if args.alphas:
+        over["alphas"] = tuple(args.alphas)
+    if args.seeds is not None:
+        over["seeds"] = tuple(range(args.seeds))
+    cfg = ope_preset(args.preset, **over)
+    out = args.out or os.path.join("runs", f"ope-{args.preset}")
+    command = "wme " + " ".join(sys.argv[1:]) if argv_is_cli() else f"wme bench ope --preset {args.preset}"
+    summary = run_ope_benchmark(cfg, out, progress=not args.no_progress, backend=args.backend,
+                                ray_address=args.ray_address, command=command)
+    for name, d in summary["datasets"].items():
+        for m, md in d["methods"].items():
+            print(f"{name:<24} {m:<22} |err| {md['abs_error']['mean']:8.1f}  spearman "
+                  f"{md['spearman']['mean'] if md['spearman']['mean'] is not None else float('nan'):6.2f}  "
+                  f"regret@1 {md['regret_at_1']['mean'] if md['regret_at_1']['mean'] is not None else float('nan'):5.2f}")
+    print(f"wrote {os.path.join(out, 'summary.json')}, report.md and scatter.png")
+    return 0
+
+
 def argv_is_cli() -> bool:
     return os.path.basename(sys.argv[0]) in ("wme", "cli.py", "__main__.py")
 
@@ -207,6 +235,22 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--out", default=None, help="output directory (default runs/pendulum-PRESET); re-running resumes")
     ep.add_argument("--no-progress", action="store_true")
     ep.set_defaults(func=_cmd_evaluate_pendulum)
+
+    bench = sub.add_parser("bench", help="benchmark grids (off-policy evaluation, D4RL policy optimisation)")
+    bsub = bench.add_subparsers(dest="bench_command", metavar="BENCHMARK")
+    ope = bsub.add_parser("ope", help="DOPE-style OPE benchmark: ERM vs weighted model estimates of SAC checkpoints",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ope.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    ope.add_argument("--datasets", nargs="*", default=None, help="dataset names (default: the preset's)")
+    ope.add_argument("--policies", type=int, default=None, help="target policies per dataset")
+    ope.add_argument("--methods", nargs="*", default=None, choices=["erm", "simplified"])
+    ope.add_argument("--alphas", type=float, nargs="*", default=None, help="alphas of the simplified method")
+    ope.add_argument("--seeds", type=int, default=None, help="number of seeds (0..N-1)")
+    ope.add_argument("--backend", default="local", choices=["local", "ray"])
+    ope.add_argument("--ray-address", default=None, help="Ray cluster address (default: $RAY_ADDRESS or a local instance)")
+    ope.add_argument("--out", default=None, help="output directory (default runs/ope-PRESET); re-running resumes")
+    ope.add_argument("--no-progress", action="store_true")
+    ope.set_defaults(func=_cmd_bench_ope)
 
     demo = sub.add_parser("demo", help="run the embedded default job (no downloads)")
     demo.add_argument("--seed", type=int, default=0)

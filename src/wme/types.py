@@ -26,3 +26,22 @@ StepFn = Callable[[Array, Array, PRNGKey], tuple[Array, Array]]
 InitialStateFn = Callable[[PRNGKey, int], Array]
 # termination_fn(obs (B, S), action (B, A), next_obs (B, S)) -> done (B,) bool
 TerminationFn = Callable[[Array, Array, Array], Array]
+
+
+class ParametricPolicy:
+    """A policy written as ``apply(params, obs, key)`` plus its ``params``; callable as a Policy.
+
+    Jitted routines that take a policy as a static argument (model rollouts, restart chains)
+    treat ``apply`` as static and ``params`` as a traced input, so policies that share an
+    ``apply`` (e.g. SAC checkpoints of one architecture) share one compilation.
+    ``apply`` must be hashable and stable (a module-level or cached function).
+    """
+
+    __slots__ = ("apply", "params")
+
+    def __init__(self, apply: Callable, params: Any):
+        self.apply = apply
+        self.params = params
+
+    def __call__(self, obs: Array, key: PRNGKey) -> Array:
+        return self.apply(self.params, obs, key)

@@ -42,7 +42,7 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
 from wme.models.ensemble import EnsembleModel
-from wme.types import InitialStateFn, Policy, TerminationFn
+from wme.types import InitialStateFn, ParametricPolicy, Policy, TerminationFn
 
 METHODS = ("erm", "simplified", "full")
 
@@ -141,27 +141,52 @@ def _inputs(data) -> np.ndarray:
     return np.concatenate([np.asarray(data.observations), np.asarray(data.actions)], axis=1).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=None)
+def _closed_apply(policy):
+    """``apply(params, obs, key)`` for a plain policy callable (params unused)."""
+    return lambda params, obs, key: policy(obs, key)
+
+
+def split_policy(policy):
+    """(static apply, traced params) of a policy: see :class:`wme.types.ParametricPolicy`."""
+    if isinstance(policy, ParametricPolicy):
+        return policy.apply, policy.params
+    return _closed_apply(policy), None
+
+
 @functools.partial(
-    jax.jit, static_argnames=("policy", "init_fn", "reward_fn", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in", "max_abs_state")
+    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in", "max_abs_state")
 )
-def _simulate(model, key, *, policy, init_fn, reward_fn, termination_fn, gamma, num_chains, num_steps, burn_in, max_abs_state):
+def _simulate_jit(model, key, policy_params, *, policy_apply, init_fn, reward_fn, termination_fn, gamma, num_chains,
+                  num_steps, burn_in, max_abs_state):
     step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
     return wrollout.restart_chain(
-        key, step_fn, policy, init_fn, gamma=gamma, num_chains=num_chains, num_steps=num_steps,
-        burn_in=burn_in, termination_fn=termination_fn, max_abs_state=max_abs_state,
+        key, step_fn, ParametricPolicy(policy_apply, policy_params), init_fn, gamma=gamma, num_chains=num_chains,
+        num_steps=num_steps, burn_in=burn_in, termination_fn=termination_fn, max_abs_state=max_abs_state,
     )
+
+
+def _simulate(model, key, *, policy, **kw):
+    apply, params = split_policy(policy)
+    return _simulate_jit(model, key, params, policy_apply=apply, **kw)
 
 
 @functools.partial(
-    jax.jit, static_argnames=("policy", "init_fn", "reward_fn", "termination_fn", "gamma", "horizon", "num_episodes", "max_abs_state")
+    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "horizon", "num_episodes", "max_abs_state")
 )
-def _mc_returns(model, key, *, policy, init_fn, reward_fn, termination_fn, gamma, horizon, num_episodes, max_abs_state):
+def _mc_returns_jit(model, key, policy_params, *, policy_apply, init_fn, reward_fn, termination_fn, gamma, horizon,
+                    num_episodes, max_abs_state):
     step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
     returns, _ = wrollout.discounted_returns(
-        key, step_fn, policy, init_fn, gamma=gamma, horizon=horizon, num_episodes=num_episodes,
-        termination_fn=termination_fn, max_abs_state=max_abs_state,
+        key, step_fn, ParametricPolicy(policy_apply, policy_params), init_fn, gamma=gamma, horizon=horizon,
+        num_episodes=num_episodes, termination_fn=termination_fn, max_abs_state=max_abs_state,
     )
     return returns
+
+
+def _mc_returns(model, key, *, policy, **kw):
+    apply, params = split_policy(policy)
+    return _mc_returns_jit(model, key, params, policy_apply=apply, **kw)
 
 
 def model_return(model, key, policy, init_fn, *, gamma, horizon, num_episodes, reward_fn=None,

@@ -33,7 +33,6 @@ import functools
 import json
 import math
 import os
-import platform
 import shlex
 import sys
 import time
@@ -49,6 +48,7 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme.algorithms.evaluation import METHODS, EvaluationConfig, evaluate, simulate_state_actions
 from wme.bench import plots
+from wme.bench.common import _clean, _read_json, _write_json, machine_info
 
 _STUDY_SALT = 2021
 """Folded into PRNGKey(seed) to derive the study key of a seed (keeps it apart from the data key)."""
@@ -206,37 +206,6 @@ def make_target_policy(noise_std: float = 0.0):
 _real_rollout = jax.jit(envs.rollout, static_argnums=(0, 3))
 
 
-def _clean(x):
-    """JSON-safe copy: numpy -> Python, tuples -> lists, non-finite floats -> None."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    return x
-
-
-def _write_json(path: Path, obj) -> None:
-    """Atomic JSON write (a partial file either exists completely or not at all)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(_clean(obj), f, indent=2, allow_nan=False)
-    os.replace(tmp, path)
-
-
-def _read_json(path: Path):
-    with open(path) as f:
-        return json.load(f)
-
-
 def _fingerprint(config: PendulumStudyConfig) -> dict:
     """What partial results depend on: the study fields except seeds / methods, and the
     resolved evaluation, model and ratio configurations (so a change of a library default
@@ -264,19 +233,6 @@ def _check_fingerprint(part: Path, config: PendulumStudyConfig) -> None:
             )
     else:
         _write_json(path, fp)
-
-
-def machine_info() -> dict:
-    """Platform, Python, CPU count and JAX backend of this process."""
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
-    }
 
 
 def default_reference_path() -> Path:

@@ -27,6 +27,7 @@ import optax
 
 from wme.agents.sac.losses import make_losses
 from wme.agents.sac.networks import TanhGaussianActor, TwinCritic, sample_tanh_gaussian
+from wme.types import ParametricPolicy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,12 +78,13 @@ class SACSpec:
     config: SACConfig = SACConfig()
 
     @property
-    def action_scale(self):
-        return (jnp.asarray(self.action_high, jnp.float32) - jnp.asarray(self.action_low, jnp.float32)) / 2.0
+    def action_scale(self) -> np.ndarray:
+        """(A,) float32 numpy (a constant, safe to capture in cached traced functions)."""
+        return ((np.asarray(self.action_high, np.float64) - np.asarray(self.action_low, np.float64)) / 2.0).astype(np.float32)
 
     @property
-    def action_bias(self):
-        return (jnp.asarray(self.action_high, jnp.float32) + jnp.asarray(self.action_low, jnp.float32)) / 2.0
+    def action_bias(self) -> np.ndarray:
+        return ((np.asarray(self.action_high, np.float64) + np.asarray(self.action_low, np.float64)) / 2.0).astype(np.float32)
 
     @property
     def target_entropy(self) -> float:
@@ -231,23 +233,33 @@ def make_train_steps(spec: SACSpec, sample_fn: Callable, num_steps: int):
 # ----------------------------------------------------------------------------- policies
 
 
-def make_policy(spec: SACSpec, actor_params, deterministic: bool = False):
-    """A JAX-traceable policy ``(obs (..., S), key) -> action (..., A)``.
+@functools.lru_cache(maxsize=None)
+def policy_apply_fn(spec: SACSpec, deterministic: bool = False):
+    """``apply(actor_params, obs (..., S), key) -> action (..., A)``, one per (spec, mode).
 
-    Stochastic: a ~ scale * tanh(u) + bias with u ~ N(mean, std^2); deterministic:
+    Stochastic: a = scale * tanh(u) + bias with u ~ N(mean, std^2); deterministic:
     scale * tanh(mean) + bias (the key is ignored).
     """
     actor = spec.actor
     scale, bias = spec.action_scale, spec.action_bias
 
-    def policy(obs, key):
+    def apply(actor_params, obs, key):
         obs = jnp.asarray(obs, jnp.float32)
         mean, log_std = actor.apply(actor_params, obs)
         if deterministic:
             return scale * jnp.tanh(mean) + bias
         return sample_tanh_gaussian(mean, log_std, key, scale, bias)[0]
 
-    return policy
+    return apply
+
+
+def make_policy(spec: SACSpec, actor_params, deterministic: bool = False) -> ParametricPolicy:
+    """A JAX-traceable policy ``(obs (..., S), key) -> action (..., A)`` (see :func:`policy_apply_fn`).
+
+    It is a :class:`~wme.types.ParametricPolicy`: model rollouts compiled for one SAC checkpoint
+    are reused for every checkpoint of the same architecture.
+    """
+    return ParametricPolicy(policy_apply_fn(spec, bool(deterministic)), actor_params)
 
 
 def policy_log_prob(spec: SACSpec, actor_params, obs, key):
