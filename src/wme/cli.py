@@ -1,4 +1,4 @@
-"""The ``wme`` command: data (info, build, behaviour, list) | model | evaluate | bench | demo.
+"""The ``wme`` command: data (info, build, behaviour, list) | model | evaluate | train | bench | demo.
 
 The CLI only parses arguments and calls library functions that users can call from Python too.
 """
@@ -177,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wme", description="Weighted model estimation for offline model-based RL.")
     p.add_argument("--version", action="version", version=f"wme {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    from wme.cli_train import add_bench_d4rl_parser, add_train_parser
 
     d = sub.add_parser("data", help="inspect datasets")
     dsub = d.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
@@ -235,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--out", default=None, help="output directory (default runs/pendulum-PRESET); re-running resumes")
     ep.add_argument("--no-progress", action="store_true")
     ep.set_defaults(func=_cmd_evaluate_pendulum)
+    add_train_parser(sub)
 
     bench = sub.add_parser("bench", help="benchmark grids (off-policy evaluation, D4RL policy optimisation)")
     bsub = bench.add_subparsers(dest="bench_command", metavar="BENCHMARK")
@@ -251,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     ope.add_argument("--out", default=None, help="output directory (default runs/ope-PRESET); re-running resumes")
     ope.add_argument("--no-progress", action="store_true")
     ope.set_defaults(func=_cmd_bench_ope)
+    add_bench_d4rl_parser(bsub)
 
     demo = sub.add_parser("demo", help="run the embedded default job (no downloads)")
     demo.add_argument("--seed", type=int, default=0)

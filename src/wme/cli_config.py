@@ -11,6 +11,7 @@ import ast
 import dataclasses
 import inspect
 import textwrap
+import types
 import typing
 from typing import Any
 
@@ -58,7 +59,7 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls, prefix: str = 
         help_text = f"{docs.get(f.name, '')} (default: {default!r})"
         origin = typing.get_origin(tp)
         args = typing.get_args(tp)
-        if origin is typing.Union and type(None) in args:
+        if (origin is typing.Union or origin is types.UnionType) and type(None) in args:
             inner = [a for a in args if a is not type(None)][0]
             conv = _converter(inner)
             group.add_argument(name, dest=dest, type=lambda s, c=conv: None if s.lower() == "none" else c(s), default=argparse.SUPPRESS, help=help_text)

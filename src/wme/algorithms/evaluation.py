@@ -97,6 +97,13 @@ class EvaluationConfig:
     """Algorithm 1: proximal coefficient rho of (rho/2)||theta - theta_i||^2 added to the local
     surrogate (its gradient at theta_i is unchanged; without it the linear z-term makes the
     surrogate unbounded below and a long re-fit diverges)."""
+    full_proximal_centre: str = "weighted_fit"
+    """Algorithm 1: where the proximal term is centred. "weighted_fit": first re-fit theta on the
+    weighted NLL exactly as Algorithm 2 (the part of the surrogate that is exact for the current
+    weights), then minimise the full surrogate with (rho/2)||theta - theta_wfit||^2, so the
+    trust region bounds only the move caused by the linearised z-term; "previous": centre on
+    theta_i (the whole re-fit is damped: with rho far above the NLL curvature, the re-fit is a
+    small gradient step and the weighted fit never happens)."""
     full_refit_max_epochs: Optional[int] = None
     """Algorithm 1: epochs of each surrogate re-fit (None: refit_max_epochs)."""
     max_full_params: int = 20_000
@@ -239,11 +246,29 @@ def _lsdg_linear_coef(model, key, data, w, policy, init_fn, cfg, reward_fn, term
     obs = jnp.asarray(data.observations)
     z = wlsdg.evaluate_z(z_est, feature_fn, obs)  # (N, P)
     lp_i = fn(theta, obs, jnp.asarray(data.actions), jnp.asarray(data.next_observations), None)
-    # grad_theta w^alpha = alpha w^alpha z  =>  c = (alpha/N) sum_n w^alpha_n ln P_i,n z_n
-    # (the renormalisation of w^alpha to mean 1 is treated as a constant)
-    c = cfg.alpha * (jnp.asarray(w) * lp_i) @ z / obs.shape[0]  # (P,)
+    c = lsdg_coefficient(jnp.asarray(w), lp_i, z, cfg.alpha)
     coef = jax.tree_util.tree_map(lambda x: x[None], unravel(c))
     return coef, float(jnp.linalg.norm(c))
+
+
+def lsdg_coefficient(w, log_p, z, alpha: float = 1.0):
+    """Linear coefficient c (P,) of Algorithm 1's surrogate: the gradient of
+    L_hat(theta) = -(1/N) sum_n w~_theta,n ln P_theta_i,n through the weights is -c.
+
+    The weights of L_hat are SELF-NORMALISED, w~_n = w_n^alpha / mean_m w_m^alpha (SPEC 3.2), and
+    grad w^alpha = alpha w^alpha z (SPEC 3.3), so
+      grad w~_n = alpha w~_n (z_n - zbar),   zbar = (1/N) sum_m w~_m z_m,
+      c = (alpha/N) sum_n w~_n ln P_theta_i,n (z_n - zbar).
+    (zbar -> E_d[z] = 0 for exact w and z, but not on the sample: without it c picks up
+    -L_hat * zbar, which grows with L_hat.)
+
+    Args: w (N,) normalised weights w~; log_p (N,) ln P_theta_i(s'_n|s_n,a_n); z (N, P) z_i(s_n).
+    """
+    n = w.shape[0]
+    if log_p.shape != (n,) or z.ndim != 2 or z.shape[0] != n:
+        raise ValueError(f"need w (N,), log_p (N,), z (N, P); got {w.shape}, {log_p.shape}, {z.shape}")
+    zbar = w @ z / n
+    return alpha * (w * log_p) @ (z - zbar[None, :]) / n
 
 
 def evaluate(
@@ -280,6 +305,8 @@ def evaluate(
         raise ValueError(f"unknown evaluation method {cfg.method!r}; choose one of {METHODS}")
     if cfg.select not in ("best_loss", "last"):
         raise ValueError(f"select must be best_loss or last, got {cfg.select!r}")
+    if cfg.full_proximal_centre not in ("weighted_fit", "previous"):
+        raise ValueError(f"full_proximal_centre must be weighted_fit or previous, got {cfg.full_proximal_centre!r}")
     if not 0.0 <= cfg.gamma < 1.0:
         raise ValueError(f"gamma must be in [0, 1), got {cfg.gamma}")
     if model_config is None:
@@ -360,6 +387,12 @@ def evaluate(
                 row["lsdg_coef_norm"] = c_norm
             full = cfg.method == "full"
             epochs = cfg.full_refit_max_epochs if (full and cfg.full_refit_max_epochs is not None) else cfg.refit_max_epochs
+            if full and cfg.full_proximal_centre == "weighted_fit":
+                k_fit, k_fit2 = jax.random.split(k_fit)
+                model, hist0 = wmodels.fit(k_fit, data, refit_cfg, weights=w, init=model,
+                                           max_epochs=cfg.refit_max_epochs)
+                row["wfit_epochs"] = hist0.epochs
+                k_fit = k_fit2
             model, hist = wmodels.fit(k_fit, data, refit_cfg, weights=w, init=model, linear_coef=coef,
                                       proximal=cfg.full_proximal if full else 0.0, max_epochs=epochs)
             row["refit_epochs"] = hist.epochs

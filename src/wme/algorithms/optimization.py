@@ -38,7 +38,8 @@ Run directory (``out_dir``)::
   config.json             the resolved OptimizationConfig, dataset, task, seed / key
   metrics.jsonl           one line per stage (model, mstep evaluations)
   iter{i}/model/          theta_{i+1} (save_model)   iter{i}/error_model/  c_hat
-  iter{i}/weights.npy     E-step weights (i >= 1)    iter{i}/stage.json    b_hat, h_min, losses, fit info
+  iter{i}/weights.npy     E-step weights (i >= 1)    iter{i}/bhat_weights.npy  weights of b_hat (i >= 1)
+  iter{i}/stage.json      b_hat, h_min, losses, fit info
   iter{i}/mstep/          policy/ (save_policy), sac_state.msgpack, mstep.json (curve; marks it finished)
   policy/                 the final policy           summary.json, fig2.png
 Re-running with the same ``out_dir`` skips finished stages (model stages and whole M-steps); an
@@ -155,7 +156,8 @@ class OptimizationConfig:
     """branched mode: iterations between rollout rounds (MOPO: 1000)."""
     real_ratio: Optional[float] = None
     """Fraction of each SAC minibatch from the offline data (None: 0.5 in episodes mode, the
-    authors' half; 0.05 in branched mode, MOPO's)."""
+    authors' half; 0.05 in branched mode, MOPO's). Offline rows keep their recorded reward (not
+    penalised, as in MOPO) and terminal flags."""
     mstep_steps: int = 500_000
     """Iterations per M-step (authors: 500,000 model steps, one update each)."""
     learning_starts: int = 10_000
@@ -328,13 +330,6 @@ def _clipped_penalty(r_hat, err, coef, reward_clip):
 # ----------------------------------------------------------------------------------------------
 
 
-def _prepare_policy(spec: SACSpec) -> None:
-    """Build the (cached) policy functions of ``spec`` outside any trace, so constants they hold
-    (action scale and bias) are concrete arrays rather than tracers of the first jitted caller."""
-    for det in (False, True):
-        make_policy(spec, None, deterministic=det)
-
-
 def _uniform_rows(init_obs):
     """init_fn(key, n) drawing rows of init_obs (M, S) uniformly (the empirical rho)."""
 
@@ -360,7 +355,6 @@ def simulate_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpe
     """(num_samples, S + A) samples of d^pi_theta: ``config.sim_num_chains`` restart chains of the
     stochastic policy in the model from rows of ``init_obs`` (M, S) (SPEC 1 "Simulated data"), after
     ``config.sim_burn_in`` steps, recorded until num_samples states are collected."""
-    _prepare_policy(spec)
     burn = wrollout.default_burn_in(config.gamma) if config.sim_burn_in is None else int(config.sim_burn_in)
     chains = int(min(config.sim_num_chains, num_samples))
     steps = int(math.ceil(num_samples / chains))
@@ -684,7 +678,6 @@ def simulated_returns(key, model, actor_params, spec, init_obs, config: Optimiza
                       reward_clip=np.inf) -> np.ndarray:
     """Undiscounted predicted-reward returns of ``config.sim_eval_episodes`` model episodes from
     init_obs rows (at most eval_max_episode_steps steps): (n,) numpy."""
-    _prepare_policy(spec)
     fn = _sim_eval_fn(spec, int(config.sim_eval_episodes), int(config.eval_max_episode_steps), float(config.gamma),
                       termination_fn, bool(config.deterministic_eval))
     r, _ = fn(model, actor_params, jnp.asarray(init_obs, jnp.float32), key, jnp.float32(config.max_abs_state),
@@ -741,7 +734,6 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     in the real task (``task``; None skips it) and in the model; ``on_eval(point)`` is called with
     each evaluation point. ``key`` is split into (loop key, evaluation key).
     """
-    _prepare_policy(spec)
     k_loop, k_eval = jax.random.split(key)
     static = _static_for(spec, config, termination_fn)
     carry = init_mstep_carry(k_loop, sac_state, spec, data.initial_observations, config)
@@ -749,7 +741,8 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
          "rewards": jnp.asarray(data.rewards), "next_observations": jnp.asarray(data.next_observations),
          "dones": jnp.asarray(data.terminals.astype(np.float32))}
     init_obs = jnp.asarray(data.initial_observations, jnp.float32)
-    inp = MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef), reward_clip=jnp.float32(reward_clip),
+    inp = MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
+                      reward_clip=jnp.float32(reward_clip),
                       max_abs_state=jnp.float32(config.max_abs_state), data=d, init_obs=init_obs)
     total = int(config.mstep_steps)
     done, curve, n_eval = 0, [], 0
@@ -821,7 +814,11 @@ class _Metrics:
             return
         with open(self.path) as f:
             lines = [ln for ln in f if ln.strip()]
-        keep = [ln for ln in lines if not (json.loads(ln).get("stage") == stage and json.loads(ln).get("iteration") == iteration)]
+        def same(ln):
+            rec = json.loads(ln)
+            return rec.get("stage") == stage and rec.get("iteration") == iteration
+
+        keep = [ln for ln in lines if not same(ln)]
         with open(self.path + ".tmp", "w") as f:
             f.writelines(keep)
         os.replace(self.path + ".tmp", self.path)
@@ -952,7 +949,6 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     if data.act_dim != low.shape[0]:
         raise ValueError(f"dataset has actions of dim {data.act_dim} but {task} has {low.shape[0]}")
     spec = make_spec(data.obs_dim, low, high, dataclasses.replace(cfg.sac, gamma=float(cfg.gamma)))
-    _prepare_policy(spec)
     max_abs_r = float(np.max(np.abs(data.rewards)))
     reward_clip = cfg.reward_clip_factor * max(max_abs_r, 1e-6)
     init_obs = data.initial_observations
@@ -1029,6 +1025,9 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 stage["bhat_weights"] = winfo
             else:
                 w_b = weights
+            if w_b is not None and idir is not None:
+                os.makedirs(idir, exist_ok=True)
+                np.save(os.path.join(idir, "bhat_weights.npy"), w_b)
             loss = werr.weighted_loss(nll, w_b)
             b = werr.b_hat(cfg.bprime, loss, h_min)
             em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
@@ -1104,7 +1103,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     }
     if out_dir is not None:
         save_policy(os.path.join(out_dir, "policy"), spec, sac_state.actor_params,
-                    {"dataset": name, "alpha": cfg.alpha, "seed": seed, "normalized_score": summary["normalized_score"]})
+                    {"dataset": name, "alpha": cfg.alpha, "seed": seed,
+                     "normalized_score": summary["normalized_score"]})
         plot_curves(_read_json(os.path.join(out_dir, f"iter{cfg.num_iterations - 1}", "mstep", "mstep.json"))["curve"],
                     os.path.join(out_dir, "fig2.png"),
                     title=f"{name}, alpha={cfg.alpha}: M-step {cfg.num_iterations} (real vs simulated return)")
@@ -1115,7 +1115,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
 
 __all__ = [
     "EStepResult", "MStepCarry", "MStepInputs", "MStepResult", "OptimizationConfig", "OptimizationResult", "PRESETS",
-    "ROLLOUT_MODES", "e_step", "estimate_weights", "init_mstep_carry", "m_step", "model_env_step", "optimization_preset",
+    "ROLLOUT_MODES", "e_step", "estimate_weights", "init_mstep_carry", "m_step", "model_env_step",
+    "optimization_preset",
     "optimize", "penalized_reward", "penalty_coefficient", "plot_curves", "real_returns", "refit_model_config",
     "simulate_state_actions", "simulated_returns",
 ]

@@ -62,13 +62,13 @@ class OPEConfig:
     """steps of the real and the model episodes"""
     true_episodes: int = 20
     """real episodes per target policy for its true return"""
-    model_episodes: int = 100
+    model_episodes: int = 50
     """Monte-Carlo episodes in the model per estimate"""
-    max_transitions: Optional[int] = 50_000
+    max_transitions: Optional[int] = 20_000
     """episodes drawn at random (per seed) until this many rows; None = the whole dataset"""
     num_iterations: int = 2
     """K iterations of Algorithm 2"""
-    refit_max_epochs: int = 20
+    refit_max_epochs: int = 10
     """epochs of each weighted re-fit (warm-started from the ERM model)"""
     num_sim_samples: int = 2000
     """simulated (s, a) per density-ratio fit"""
@@ -76,9 +76,9 @@ class OPEConfig:
     """ensemble members"""
     elites: int = 3
     """elite members"""
-    hidden: tuple[int, ...] = (200, 200, 200)
+    hidden: tuple[int, ...] = (128, 128, 128)
     """hidden widths of each member"""
-    model_max_epochs: int = 200
+    model_max_epochs: int = 60
     """maximum epochs of the ERM fit (early stopping on a 10% hold-out)"""
     ratio_hidden: tuple[int, ...] = (64, 64)
     """hidden widths of the density-ratio MLP classifier"""
@@ -111,9 +111,9 @@ def ope_preset(name: str, **overrides) -> OPEConfig:
                       num_sim_samples=200, members=2, elites=1, hidden=(32, 32), model_max_epochs=10,
                       ratio_hidden=(16,), dataset_size=400, behaviour_steps=1500, behaviour_preset="smoke"),
         "cpu": dict(),
-        "paper": dict(max_transitions=None, members=7, elites=5, hidden=(200, 200, 200, 200),
+        "paper": dict(max_transitions=None, members=7, elites=5,
                       model_max_epochs=1000, num_iterations=5, refit_max_epochs=100, true_episodes=100,
-                      model_episodes=1000, dataset_size=1_000_000, behaviour_steps=1_000_000,
+                      model_episodes=1000, hidden=(200, 200, 200, 200), dataset_size=1_000_000, behaviour_steps=1_000_000,
                       behaviour_preset="paper", ratio_hidden=(256, 256, 256, 256)),
     }
     if name not in presets:

@@ -1,0 +1,270 @@
+"""The D4RL-style policy-optimisation benchmark (SPEC 4.2, paper Table 1 and Fig. 2).
+
+:func:`run_d4rl_grid` runs Algorithm 3 (:func:`wme.algorithms.optimization.optimize`) for every
+(dataset, alpha, seed) cell, locally one after another or as one Ray task per cell, and writes a
+Table-1-style report (``report.md`` + ``report.json``): our D4RL-normalised score (mean +- std over
+seeds of each cell's final real-environment evaluation) beside the paper's CQL, MOPO, alpha = 0 and
+alpha = 0.2 columns.
+
+Our numbers come from datasets built locally by the D4RL protocol (``wme data build``) in the
+gymnasium MuJoCo v5 tasks; the paper's come from the original D4RL v2 files. They are reported side
+by side, clearly labelled, not as a like-for-like comparison.
+
+Layout of ``out_dir``: ``cells/<dataset>/alpha<a>/seed<s>/`` (an :func:`optimize` run directory,
+resumable: a re-run skips finished stages and finished cells), ``grid.json`` (the grid and preset),
+``report.md``, ``report.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import os
+import time
+from pathlib import Path
+from typing import Optional, Sequence, Union
+
+import numpy as np
+
+from wme.bench.common import _read_json, _write_json, machine_info
+
+PAPER_TABLE1_SOURCE = (
+    "Hishinuma & Senda (NeurIPS 2021), 'Weighted model estimation for offline model-based reinforcement "
+    "learning', Table 1: D4RL MuJoCo v2, normalized scores, mean and std over 5 runs; the CQL and original "
+    "MOPO columns are quoted by the paper from their own papers (no std given for CQL)."
+)
+"""Citation of :data:`PAPER_TABLE1` (also in /work/shared/reference/paper_table1.json)."""
+
+PAPER_COLUMNS = ("CQL", "MOPO", "alpha=0", "alpha=0.2")
+
+PAPER_TABLE1: dict[str, dict[str, tuple[float, Optional[float]]]] = {
+    name: dict(zip(PAPER_COLUMNS, row))
+    for name, row in {
+        "halfcheetah-random": [(35.4, None), (35.4, 2.5), (48.7, 2.8), (49.1, 3.2)],
+        "halfcheetah-medium": [(44.4, None), (42.3, 1.6), (75.7, 1.5), (73.1, 5.2)],
+        "halfcheetah-medium-replay": [(46.2, None), (53.1, 2.0), (72.1, 1.4), (65.5, 6.4)],
+        "halfcheetah-medium-expert": [(62.4, None), (63.3, 38.0), (73.9, 24.2), (85.7, 21.6)],
+        "hopper-random": [(10.8, None), (11.7, 0.4), (30.2, 4.4), (32.7, 0.5)],
+        "hopper-medium": [(86.6, None), (28.0, 12.4), (100.9, 2.7), (104.1, 1.2)],
+        "hopper-medium-replay": [(48.6, None), (67.5, 24.7), (97.2, 10.9), (104.0, 3.2)],
+        "hopper-medium-expert": [(111.0, None), (23.7, 6.0), (109.3, 1.1), (104.9, 10.1)],
+        "walker2d-random": [(7.0, None), (13.6, 2.6), (16.5, 6.6), (18.4, 7.6)],
+        "walker2d-medium": [(74.5, None), (17.8, 19.3), (81.7, 1.2), (60.7, 29.0)],
+        "walker2d-medium-replay": [(32.6, None), (39.0, 9.6), (80.7, 3.1), (82.7, 3.3)],
+        "walker2d-medium-expert": [(98.7, None), (44.6, 12.9), (59.5, 49.4), (108.2, 0.5)],
+    }.items()
+}
+"""Paper Table 1 (normalised score mean, std) per dataset and column; see :data:`PAPER_TABLE1_SOURCE`."""
+
+DEFAULT_DATASETS = tuple(PAPER_TABLE1)
+"""The 12 datasets of Table 1."""
+
+DEFAULT_ALPHAS = (0.0, 0.2)
+"""The paper's alphas."""
+
+
+def paper_row(dataset: str) -> Optional[dict]:
+    """Paper Table 1 entries of a dataset name ('hopper-medium', 'hopper-medium-v2', a path ...), or None."""
+    base = os.path.basename(str(dataset)).lower()
+    for suffix in (".hdf5", ".h5", ".npz"):
+        if base.endswith(suffix):
+            base = base[: -len(suffix)]
+    for v in ("-v0", "-v1", "-v2"):
+        if base.endswith(v):
+            base = base[: -len(v)]
+    return PAPER_TABLE1.get(base)
+
+
+def _alpha_tag(alpha: float) -> str:
+    return f"alpha{float(alpha):g}"
+
+
+def cell_dir(out_dir, dataset: str, alpha: float, seed: int) -> Path:
+    """Run directory of one cell: ``out_dir/cells/<dataset>/alpha<a>/seed<s>``."""
+    name = os.path.basename(str(dataset)).replace(os.sep, "_") or "dataset"
+    return Path(out_dir) / "cells" / name / _alpha_tag(alpha) / f"seed{int(seed)}"
+
+
+def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overrides: Optional[dict] = None,
+             progress: bool = False) -> dict:
+    """One (dataset, alpha, seed) cell: :func:`optimize` with ``optimization_preset(preset, alpha=alpha,
+    **overrides)`` and ``key = PRNGKey(seed)``; returns its summary (finished cells are read back)."""
+    from wme.algorithms.optimization import optimization_preset, optimize
+
+    summary_path = Path(out) / "summary.json"
+    cfg = optimization_preset(preset, alpha=float(alpha), **(overrides or {}))
+    if summary_path.is_file():
+        s = _read_json(summary_path)
+        cfg_path = Path(out) / "config.json"
+        if cfg_path.is_file() and _read_json(cfg_path).get("config") == cfg.to_dict():
+            return s
+    res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress)
+    return res.summary
+
+
+def _run_local(cells, preset, overrides, progress):
+    results = {}
+    for i, (ds, a, s, out) in enumerate(cells):
+        t0 = time.perf_counter()
+        try:
+            results[(ds, a, s)] = run_cell(ds, a, s, preset, str(out), overrides, progress)
+            status = f"score {results[(ds, a, s)]['normalized_score']:.1f}"
+        except (ValueError, FileNotFoundError, RuntimeError) as e:
+            results[(ds, a, s)] = {"error": f"{type(e).__name__}: {e}"}
+            status = f"FAILED ({e})"
+        if progress:
+            print(f"[{i + 1}/{len(cells)}] {ds} alpha={a:g} seed={s}: {status} ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)
+    return results
+
+
+def _run_ray(cells, preset, overrides, address, num_cpus, num_gpus):
+    try:
+        import ray
+    except ImportError as e:
+        raise ValueError("backend 'ray' needs the optional extra: pip install 'wme[ray]'") from e
+    address = address or os.environ.get("RAY_ADDRESS")
+    if not ray.is_initialized():
+        ray.init(address=address) if address else ray.init()
+    env_vars = {k: os.environ[k] for k in ("WME_DATA_DIR", "XDG_CACHE_HOME") if k in os.environ}
+    remote = ray.remote(num_cpus=num_cpus, num_gpus=num_gpus)(run_cell)
+    if env_vars:
+        remote = remote.options(runtime_env={"env_vars": env_vars})
+    refs = {(ds, a, s): remote.remote(ds, a, s, preset, str(out), overrides, False) for ds, a, s, out in cells}
+    results = {}
+    for k, ref in refs.items():
+        try:
+            results[k] = ray.get(ref)
+        except Exception as e:  # a failed remote task is reported, the others kept
+            results[k] = {"error": f"{type(e).__name__}: {e}"}
+    return results
+
+
+def _stats(values: list) -> dict:
+    v = np.asarray(values, np.float64)
+    if v.size == 0:
+        return {"mean": None, "std": None, "n": 0, "values": []}
+    return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size), "values": v.tolist()}
+
+
+def _fmt(mean, std) -> str:
+    if mean is None:
+        return "-"
+    return f"{mean:.1f}" if std is None else f"{mean:.1f} ± {std:.1f}"
+
+
+def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float], seeds: Sequence[int],
+                 preset: str) -> dict:
+    """Table-1 report dict from cell summaries ``results[(dataset, alpha, seed)]``."""
+    rows = {}
+    for ds in datasets:
+        ours = {}
+        for a in alphas:
+            cells = [results.get((ds, a, s), {}) for s in seeds]
+            ok = [c for c in cells if "normalized_score" in c]
+            st = _stats([c["normalized_score"] for c in ok])
+            st["returns"] = [c["return_mean"] for c in ok]
+            st["failed"] = [s for s, c in zip(seeds, cells) if "normalized_score" not in c]
+            st["b_hat"] = [c.get("b_hat") for c in ok]
+            st["last_curve_normalized"] = _stats([c["last_curve_normalized"] for c in ok
+                                                  if c.get("last_curve_normalized") is not None])
+            ours[f"alpha={float(a):g}"] = st
+        paper = paper_row(ds)
+        rows[ds] = {"ours": ours,
+                    "paper": None if paper is None else {k: {"mean": v[0], "std": v[1]} for k, v in paper.items()}}
+    return {
+        "title": "Policy optimisation by weighted model estimation (Algorithm 3): D4RL-normalised scores",
+        "ours_label": "ours, locally built data (D4RL protocol, gymnasium MuJoCo v5)",
+        "paper_label": "paper, original D4RL data (v2)",
+        "paper_source": PAPER_TABLE1_SOURCE,
+        "preset": preset, "alphas": [float(a) for a in alphas], "seeds": [int(s) for s in seeds],
+        "score": "final real-environment evaluation of the last M-step, D4RL-normalised; mean ± std "
+                 "(population std) over seeds",
+        "rows": rows,
+        "created": datetime.datetime.now().isoformat(timespec="seconds"),
+        "machine": machine_info(),
+    }
+
+
+def report_markdown(report: dict) -> str:
+    """The report as a Markdown table."""
+    alphas = [f"alpha={a:g}" for a in report["alphas"]]
+    head = ["dataset"] + [f"ours {a}" for a in alphas] + [f"paper {c}" for c in PAPER_COLUMNS]
+    lines = [f"# {report['title']}", "",
+             f"- **ours**: {report['ours_label']}; preset `{report['preset']}`, seeds {report['seeds']}.",
+             f"- **paper**: {report['paper_label']}. Source: {report['paper_source']}",
+             f"- Score: {report['score']}.",
+             "- The two halves use different data (ours are built locally), so they are shown side by side, "
+             "not as a like-for-like comparison.", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for ds, row in report["rows"].items():
+        cells = [ds]
+        for a in alphas:
+            o = row["ours"][a]
+            txt = _fmt(o["mean"], o["std"] if o["n"] > 1 else None)
+            if o["n"]:
+                txt += f" (n={o['n']})"
+            if o["failed"]:
+                txt += f" [failed seeds {o['failed']}]"
+            cells.append(txt)
+        p = row["paper"]
+        cells += ([_fmt(p[c]["mean"], p[c]["std"]) for c in PAPER_COLUMNS] if p else ["-"] * len(PAPER_COLUMNS))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[float] = DEFAULT_ALPHAS,
+                  seeds: Union[int, Sequence[int]] = 5, preset: str = "cpu", out_dir: str = "runs/d4rl",
+                  backend: str = "local", ray_address: Optional[str] = None, *, overrides: Optional[dict] = None,
+                  progress: bool = True, ray_num_cpus: float = 1, ray_num_gpus: float = 0) -> dict:
+    """Run Algorithm 3 on every (dataset, alpha, seed) and write the Table-1 report.
+
+    Args:
+      datasets: dataset names resolved by :func:`wme.data.load` (build them first with
+        ``wme data build NAME``) or paths.
+      alphas: E-step weight powers (paper: 0 and 0.2).
+      seeds: a number N (seeds 1..N, as the authors' seeds 1-5) or explicit seeds.
+      preset: :func:`wme.algorithms.optimization.optimization_preset` name; ``overrides`` replace
+        OptimizationConfig fields of every cell.
+      backend: "local" (cells in turn, in this process) or "ray" (one remote task per cell with
+        ``ray_num_cpus`` / ``ray_num_gpus``; ``ray.init(address=ray_address or $RAY_ADDRESS)``;
+        WME_DATA_DIR is forwarded to the workers, which must see the same paths).
+    Returns the report dict (also ``out_dir/report.json``; ``report.md`` beside it). A failing cell
+    is recorded (its seeds listed under "failed") and the other cells still run.
+    """
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be local or ray, got {backend!r}")
+    from wme.algorithms.optimization import PRESETS
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    if isinstance(seeds, (int, np.integer)):
+        if seeds < 1:
+            raise ValueError(f"seeds must be >= 1, got {seeds}")
+        seeds = tuple(range(1, int(seeds) + 1))
+    seeds = tuple(int(s) for s in seeds)
+    datasets, alphas = tuple(datasets), tuple(float(a) for a in alphas)
+    if not datasets or not alphas or not seeds:
+        raise ValueError("datasets, alphas and seeds must each be non-empty")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "grid.json", {"datasets": list(datasets), "alphas": list(alphas), "seeds": list(seeds),
+                                    "preset": preset, "backend": backend,
+                                    "overrides": {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+                                                  for k, v in (overrides or {}).items()}})
+    cells = [(ds, a, s, cell_dir(out, ds, a, s)) for ds in datasets for a in alphas for s in seeds]
+    if backend == "local":
+        results = _run_local(cells, preset, overrides, progress)
+    else:
+        results = _run_ray(cells, preset, overrides, ray_address, ray_num_cpus, ray_num_gpus)
+    report = build_report(results, datasets, alphas, seeds, preset)
+    _write_json(out / "report.json", report)
+    with open(out / "report.md", "w") as f:
+        f.write(report_markdown(report))
+    return report
+
+
+__all__ = [
+    "DEFAULT_ALPHAS", "DEFAULT_DATASETS", "PAPER_COLUMNS", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "build_report",
+    "cell_dir", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
+]

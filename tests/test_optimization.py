@@ -1,0 +1,415 @@
+"""Algorithm 3 (policy optimisation by weighted model estimation, SPEC 3.6) at smoke scale: the run
+directory and summary, alpha = 0 vs alpha > 0, the b_hat / h_min / penalised-reward formulas, the
+termination rule in model episodes, resuming, the D4RL grid report and the CLI."""
+
+import argparse
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from wme import models as wmodels
+from wme.agents.sac import init_state, load_policy
+from wme.algorithms import optimization as O
+from wme.bench import d4rl as D
+from wme.data import load
+from wme.data.build import build_dataset
+from wme.envs.termination import get_termination_fn
+from wme.eval import normalized_score
+from wme.models import error_model as E
+
+SEED = 1
+ALPHAS = (0.0, 0.2)
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    """A smoke hopper-medium dataset and the smoke grid {alpha 0, 0.2} x {seed 1} (both full runs)."""
+    root = tmp_path_factory.mktemp("wme_cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("WME_DATA_DIR", str(root))
+    build_dataset("hopper-medium", size=400, seed=0, behaviour_steps=1500, behaviour_preset="smoke", progress=False)
+    out = tmp_path_factory.mktemp("d4rl_grid")
+    report = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(out), progress=False)
+    yield {"out": out, "report": report, "data": load("hopper-medium")}
+    mp.undo()
+
+
+def _cell(grid, alpha):
+    return D.cell_dir(grid["out"], "hopper-medium", alpha, SEED)
+
+
+def _summary(grid, alpha):
+    with open(_cell(grid, alpha) / "summary.json") as f:
+        return json.load(f)
+
+
+def _leaves(model):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(model.params)]
+
+
+# ------------------------------------------------------------------------------ full runs
+
+
+@pytest.mark.parametrize("alpha", ALPHAS)
+def test_smoke_run_writes_a_complete_run_directory(grid, alpha):
+    cfg = O.optimization_preset("smoke", alpha=alpha)
+    d = _cell(grid, alpha)
+    s = _summary(grid, alpha)
+    for k in ("dataset", "alpha", "seed", "normalized_score", "return_mean", "return_std", "b_hat", "h_min", "curves"):
+        assert k in s, k
+    assert s["dataset"] == "hopper-medium" and s["alpha"] == alpha and s["seed"] == SEED
+    assert np.isclose(s["normalized_score"], normalized_score("hopper", s["return_mean"]))
+    with open(d / "final_eval.json") as f:
+        final = json.load(f)
+    assert len(final["returns"]) == cfg.final_eval_episodes
+    assert np.isclose(np.mean(final["returns"]), s["return_mean"])
+    # one curve per M-step, one point per eval interval, real and simulated returns finite
+    assert len(s["curves"]) == cfg.num_iterations
+    for i, c in enumerate(s["curves"]):
+        assert c["iteration"] == i
+        assert c["steps"] == list(range(cfg.eval_interval, cfg.mstep_steps + 1, cfg.eval_interval))
+        assert np.all(np.isfinite(c["real_return"])) and np.all(np.isfinite(c["simulated_return"]))
+    assert s["b_hat"] > 0 and np.isfinite(s["h_min"])
+    # SAC updates start after learning_starts iterations; at most num_envs transitions per iteration
+    for i in range(cfg.num_iterations):
+        with open(d / f"iter{i}" / "mstep" / "mstep.json") as f:
+            curve = json.load(f)["curve"]
+        assert sum(p["updates"] for p in curve) == cfg.mstep_steps - cfg.learning_starts
+        assert 0 < sum(p["transitions"] for p in curve) <= cfg.mstep_steps * cfg.num_envs
+    # files: config, metrics, checkpoints, plot
+    with open(d / "config.json") as f:
+        assert json.load(f)["config"] == cfg.to_dict()
+    lines = [json.loads(x) for x in open(d / "metrics.jsonl") if x.strip()]
+    assert [(r["stage"], r["iteration"]) for r in lines if r["stage"] == "model"] == [("model", 0), ("model", 1)]
+    assert len([r for r in lines if r["stage"] == "mstep"]) == cfg.num_iterations * len(s["curves"][0]["steps"])
+    for i in range(cfg.num_iterations):
+        wmodels.load_model(str(d / f"iter{i}" / "model"))
+        E.load_error_model(str(d / f"iter{i}" / "error_model"))
+        _, spec, _, info = load_policy(str(d / f"iter{i}" / "mstep" / "policy"))
+        assert info["iteration"] == i and spec.config.gamma == cfg.gamma
+    policy, _, _, info = load_policy(str(d / "policy"))
+    assert info["alpha"] == alpha
+    assert (d / "fig2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_alpha_only_changes_the_estep_weights(grid):
+    s0, s2 = _summary(grid, 0.0), _summary(grid, 0.2)
+    # iteration 0 (ERM, unit weights, first M-step) does not depend on alpha: identical
+    m0 = wmodels.load_model(str(_cell(grid, 0.0) / "iter0" / "model"))
+    m2 = wmodels.load_model(str(_cell(grid, 0.2) / "iter0" / "model"))
+    for a, b in zip(_leaves(m0), _leaves(m2)):
+        np.testing.assert_array_equal(a, b)
+    assert s0["b_hat_per_iteration"][0] == s2["b_hat_per_iteration"][0]
+    assert s0["curves"][0] == s2["curves"][0]
+    # the E-step weights: exactly ones for alpha = 0, not for alpha = 0.2 (both of mean 1)
+    w0 = np.load(_cell(grid, 0.0) / "iter1" / "weights.npy")
+    w2 = np.load(_cell(grid, 0.2) / "iter1" / "weights.npy")
+    assert w0.shape == w2.shape == (grid["data"].size,)
+    assert np.all(w0 == 1.0)
+    assert not np.all(w2 == 1.0) and np.isclose(w2.mean(), 1.0, atol=1e-4) and np.all(w2 > 0)
+    assert np.all(np.load(_cell(grid, 0.0) / "iter1" / "bhat_weights.npy") == 1.0)
+
+
+def test_alpha_zero_estep_is_the_warm_started_erm_refit(grid):
+    """Same code path: with alpha = 0 the E-step (simulation, ratio fit, weights) ends in the re-fit
+    with weights exactly one, i.e. bit-exactly fit(weights=None) warm-started from theta_i."""
+    data = grid["data"]
+    d = _cell(grid, 0.0)
+    model = wmodels.load_model(str(d / "iter0" / "model"))
+    _, spec, actor, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
+    key = jax.random.PRNGKey(7)
+    term = get_termination_fn("hopper")
+    res = {}
+    for alpha in ALPHAS:
+        cfg = O.optimization_preset("smoke", alpha=alpha)
+        res[alpha] = O.e_step(key, model, actor, spec, data, data.initial_observations, cfg, termination_fn=term,
+                              reward_clip=10 * float(np.abs(data.rewards).max()))
+    cfg0 = O.optimization_preset("smoke", alpha=0.0)
+    expected, _ = wmodels.fit(jax.random.split(key)[1], data, O.refit_model_config(cfg0, model.config), weights=None,
+                              init=model, max_epochs=cfg0.refit_max_epochs)
+    assert np.all(res[0.0].weights == 1.0) and res[0.0].info["ess_fraction"] == 1.0
+    for a, b in zip(_leaves(res[0.0].model), _leaves(expected)):
+        np.testing.assert_array_equal(a, b)
+    assert not np.all(res[0.2].weights == 1.0)
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(res[0.2].model), _leaves(expected)))
+
+
+# ------------------------------------------------------------------------------ formulas
+
+
+def test_bhat_and_hmin_match_a_hand_computation(grid):
+    data = grid["data"]
+    for alpha in ALPHAS:
+        d = _cell(grid, alpha)
+        for i in range(2):
+            with open(d / f"iter{i}" / "stage.json") as f:
+                stage = json.load(f)
+            model = wmodels.load_model(str(d / f"iter{i}" / "model"))
+            # Gaussian log-density of (r, s' - s) by hand from the predicted mean / variance, elite mean
+            mean, var = (np.asarray(x, np.float64) for x in wmodels.predict(model, jnp.asarray(data.observations),
+                                                                              jnp.asarray(data.actions)))
+            y = np.concatenate([data.rewards[:, None], data.next_observations - data.observations], axis=1)
+            lp = -0.5 * np.sum(np.log(2 * np.pi * var) + (y[None] - mean) ** 2 / var, axis=-1)  # (E, N)
+            nll = -lp[np.asarray(model.elites)].mean(axis=0)
+            np.testing.assert_allclose(E.dataset_nll(model, data), nll, rtol=1e-4, atol=1e-3)
+            h_min = nll.min()
+            w = np.ones(data.size) if i == 0 else np.load(d / f"iter{i}" / "bhat_weights.npy")
+            loss = np.mean(w * nll)
+            b = 0.01 / (2 * np.sqrt(loss - h_min))
+            assert np.isclose(stage["h_min"], h_min, rtol=1e-4, atol=1e-3)
+            assert np.isclose(stage["weighted_loss"], loss, rtol=1e-4, atol=1e-3)
+            assert np.isclose(stage["b_hat"], b, rtol=1e-3)
+            assert np.isclose(stage["penalty_coef"], (1 - 0.995) * stage["b_hat"], rtol=1e-6)
+            em = E.load_error_model(str(d / f"iter{i}" / "error_model"))
+            assert np.isclose(float(em.h_min), stage["h_min"], rtol=1e-6)
+
+
+def test_formula_helpers_exact_values():
+    assert E.h_hat_min([3.0, -1.5, 2.0]) == -1.5
+    assert E.weighted_loss([1.0, 2.0, 3.0], [0.5, 1.0, 1.5]) == pytest.approx((0.5 + 2 + 4.5) / 3)
+    assert E.b_hat(0.01, 3.0, -1.0) == pytest.approx(0.01 / (2 * 2.0))
+    assert E.b_hat(0.0, 3.0, -1.0) == 0.0
+    with pytest.raises(ValueError, match="below h_hat_min"):
+        E.b_hat(0.01, -2.0, -1.0)
+    with pytest.raises(ValueError, match="B'"):
+        E.b_hat(-0.1, 3.0, -1.0)
+
+
+def test_penalized_reward_exact_and_clipped():
+    r = np.array([1.0, 2.0, -3.0, 50.0, -20.0])
+    c = np.array([5.0, 7.0, 4.0, 1.0, 1.0])
+    # (1 - gamma) b = 0.1 * 2 = 0.2;  r - 0.2 (c - 1) = [0.2, 0.8, -3.6, 50, -20] -> clip +-10
+    out = O.penalized_reward(r, c, b_hat=2.0, h_min=1.0, gamma=0.9, reward_clip=10.0)
+    np.testing.assert_allclose(out, [0.2, 0.8, -3.6, 10.0, -10.0], rtol=1e-12)
+    # the authors' variant without (1 - gamma): r - 2 (c - 1) = [-7, -10, -9, 50, -20] -> clip
+    out = O.penalized_reward(r, c, b_hat=2.0, h_min=1.0, gamma=0.9, reward_clip=10.0, one_minus_gamma=False)
+    np.testing.assert_allclose(out, [-7.0, -10.0, -9.0, 10.0, -10.0], rtol=1e-12)
+    assert O.penalty_coefficient(2.0, 0.9) == pytest.approx(0.2)
+
+
+# ------------------------------------------------------------------------------ model episodes
+
+
+def _dummy_step(targets, rewards):
+    """A 'model' that moves env p to targets[p] with reward rewards[p] whatever the action."""
+
+    def step_fn(obs, act, key):
+        return jnp.asarray(targets, jnp.float32), jnp.asarray(rewards, jnp.float32)
+
+    return step_fn
+
+
+def test_model_episodes_end_by_termination_divergence_and_time_limit():
+    s = 11
+    healthy = np.zeros(s, np.float32)
+    healthy[0] = 1.25  # torso height, angle 0: a healthy Hopper state
+    fallen = healthy.copy()
+    fallen[0] = 0.5  # z < 0.7: Hopper-v5 terminates
+    tilted = healthy.copy()
+    tilted[1] = 0.3  # |angle| > 0.2: terminates
+    huge = healthy.copy()
+    huge[3] = 1e11  # beyond max_abs_state: diverges
+    obs = np.stack([healthy + 0.01 * k for k in range(5)])
+    targets = np.stack([fallen, healthy, huge, healthy, tilted])
+    env_t = jnp.asarray([3, 3, 3, 9, 0])  # env 3 reaches the time limit of 10 steps
+    init_obs = jnp.asarray(np.stack([healthy + 7.0, healthy + 8.0]))
+    init_rows = {tuple(np.asarray(x)) for x in init_obs}
+    policy = lambda o, k: jnp.zeros((o.shape[0], 3))  # noqa: E731
+    penalty = lambda o, a: jnp.full((o.shape[0],), 2.0)  # noqa: E731
+    rewards = np.array([1.0, 2.0, 3.0, 4.0, 5.0], np.float32)
+    trans, valid, new_obs, new_t, ev = O.model_env_step(
+        jax.random.PRNGKey(0), jnp.asarray(obs), env_t, step_fn=_dummy_step(targets, rewards), policy=policy,
+        penalty_fn=penalty, coef=jnp.float32(0.5), reward_clip=jnp.float32(100.0),
+        init_fn=O._uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
+        max_abs_state=1e10)
+    np.testing.assert_array_equal(np.asarray(ev["terminated"]), [True, False, False, False, True])
+    np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False, False, True, False, False])
+    np.testing.assert_array_equal(np.asarray(ev["truncated"]), [False, False, False, True, False])
+    np.testing.assert_array_equal(np.asarray(valid), [True, True, False, True, True])
+    np.testing.assert_array_equal(np.asarray(trans["dones"]), [1.0, 0.0, 0.0, 0.0, 1.0])
+    # stored reward = r_hat - coef * penalty, the stored next state is the reached one
+    np.testing.assert_allclose(np.asarray(trans["rewards"])[[0, 1, 3, 4]], rewards[[0, 1, 3, 4]] - 1.0)
+    np.testing.assert_allclose(np.asarray(trans["next_observations"])[1], healthy)
+    # ended episodes restart from the initial states with t = 0; the healthy one continues
+    np.testing.assert_array_equal(np.asarray(new_t), [0, 4, 0, 0, 0])
+    np.testing.assert_allclose(np.asarray(new_obs)[1], healthy)
+    for p in (0, 2, 3, 4):
+        assert tuple(np.asarray(new_obs)[p]) in init_rows
+
+
+def test_branched_mstep_runs_mopo_style_rollouts(grid):
+    data = grid["data"]
+    d = _cell(grid, 0.0)
+    model = wmodels.load_model(str(d / "iter0" / "model"))
+    em = E.load_error_model(str(d / "iter0" / "error_model"))
+    _, spec, _, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
+    cfg = O.optimization_preset("smoke", rollout_mode="branched", branch_batch_size=50, branch_every=10,
+                                mstep_steps=20, eval_interval=20, learning_starts=5)
+    state = init_state(jax.random.PRNGKey(0), spec)
+    res = O.m_step(jax.random.PRNGKey(1), state, spec, model, em, 1e-3, data, None, cfg,
+                   termination_fn=get_termination_fn("hopper"), reward_clip=10 * float(np.abs(data.rewards).max()))
+    (point,) = res.curve
+    assert point["step"] == 20 and point["real_return"] is None and np.isfinite(point["simulated_return"])
+    assert point["updates"] == 15
+    assert 0 < point["transitions"] <= 2 * 50 * cfg.branch_horizon  # two rollout rounds (iterations 0, 10)
+    assert int(res.sac_state.steps) == 15
+
+
+def test_buffer_insert_drops_invalid_rows_and_wraps():
+    buf = {"rewards": jnp.zeros((4,)), "observations": jnp.zeros((4, 1))}
+    trans = {"rewards": jnp.asarray([1.0, 2.0, 3.0]), "observations": jnp.asarray([[1.0], [2.0], [3.0]])}
+    # two valid rows written contiguously from ptr = 3 (the second wraps to row 0), the invalid one dropped
+    buf, ptr, size = O._insert(buf, jnp.int32(3), jnp.int32(2), trans, jnp.asarray([True, False, True]))
+    np.testing.assert_array_equal(np.asarray(buf["rewards"]), [3.0, 0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(buf["observations"])[:, 0], [3.0, 0.0, 0.0, 1.0])
+    assert int(ptr) == 1 and int(size) == 4
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="rollout_mode"):
+        O.OptimizationConfig(rollout_mode="mbpo")
+    with pytest.raises(ValueError, match="buffer_size"):
+        O.optimization_preset("smoke", rollout_mode="branched", branch_batch_size=1000)
+    with pytest.raises(ValueError, match="alpha"):
+        O.OptimizationConfig(alpha=-0.1)
+    with pytest.raises(ValueError, match="unknown optimization preset"):
+        O.optimization_preset("huge")
+    assert O.optimization_preset("smoke", rollout_mode="branched", branch_batch_size=50, buffer_size=2000
+                                 ).resolved_real_ratio == 0.05
+    paper = O.optimization_preset("paper")
+    assert (paper.num_iterations, paper.gamma, paper.bprime, paper.mstep_steps, paper.resolved_real_ratio) == (
+        2, 0.995, 0.01, 500_000, 0.5)
+
+
+# ------------------------------------------------------------------------------ resume
+
+
+def test_resume_skips_finished_stages_and_redoes_only_missing_work(grid):
+    d = _cell(grid, 0.2)
+    cfg = O.optimization_preset("smoke", alpha=0.2)
+    before = _summary(grid, 0.2)
+    stamps = {p: p.stat().st_mtime_ns for p in d.rglob("*") if p.is_file()}
+    res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    for k in ("normalized_score", "return_mean", "b_hat", "h_min", "curves"):
+        assert res.summary[k] == before[k]
+    for p, t in stamps.items():
+        if p.name not in ("summary.json", "fig2.png") and "policy" not in p.parts[-2:]:
+            assert p.stat().st_mtime_ns == t, f"{p} was rewritten by a resumed run"
+    # drop the second M-step: only it (and the final evaluation) is redone, with the same result
+    os.remove(d / "iter1" / "mstep" / "mstep.json")
+    os.remove(d / "final_eval.json")
+    res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    for p in ("iter0/model/state.msgpack", "iter0/mstep/mstep.json", "iter1/model/state.msgpack", "iter1/stage.json"):
+        assert (d / p).stat().st_mtime_ns == stamps[d / p]
+    np.testing.assert_allclose(res.summary["curves"][1]["simulated_return"], before["curves"][1]["simulated_return"],
+                               rtol=1e-5)
+    lines = [json.loads(x) for x in open(d / "metrics.jsonl") if x.strip()]
+    assert len([r for r in lines if r["stage"] == "mstep" and r["iteration"] == 1]) == len(before["curves"][1]["steps"])
+    with pytest.raises(ValueError, match="other settings"):
+        O.optimize(SEED, "hopper-medium", None, dataclasses.replace(cfg, bprime=0.5), out_dir=str(d), progress=False)
+
+
+# ------------------------------------------------------------------------------ report and CLI
+
+
+def test_grid_report_beside_the_paper(grid):
+    rep = grid["report"]
+    row = rep["rows"]["hopper-medium"]
+    for alpha in ALPHAS:
+        o = row["ours"][f"alpha={alpha:g}"]
+        assert o["n"] == 1 and o["failed"] == []
+        assert o["mean"] == pytest.approx(_summary(grid, alpha)["normalized_score"])
+    assert row["paper"]["alpha=0"] == {"mean": 100.9, "std": 2.7}
+    assert row["paper"]["alpha=0.2"] == {"mean": 104.1, "std": 1.2}
+    assert row["paper"]["CQL"] == {"mean": 86.6, "std": None}
+    md = (grid["out"] / "report.md").read_text()
+    assert "ours, locally built data" in md and "paper, original D4RL data" in md and "| hopper-medium |" in md
+    ref = Path("/work/shared/reference/paper_table1.json")
+    if ref.is_file():  # the embedded copy equals the shared reference file
+        table = json.loads(ref.read_text())
+        assert tuple(table["columns"]) == D.PAPER_COLUMNS
+        for name, cols in table["rows"].items():
+            assert [list(D.PAPER_TABLE1[name][c]) for c in D.PAPER_COLUMNS] == cols
+    assert D.paper_row("hopper-medium-v2") == D.PAPER_TABLE1["hopper-medium"]
+
+
+def test_cli_train_and_bench_resume_finished_cells(grid, capsys):
+    from wme.cli_train import add_bench_d4rl_parser, add_train_parser, config_from_args
+
+    p = argparse.ArgumentParser(prog="wme")
+    sub = p.add_subparsers(dest="command")
+    add_train_parser(sub)
+    bsub = sub.add_parser("bench").add_subparsers(dest="bench_command")
+    add_bench_d4rl_parser(bsub)
+    a = p.parse_args(["train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "smoke", "--seed", str(SEED),
+                      "--out", str(_cell(grid, 0.2)), "--no-progress"])
+    assert config_from_args(a, "smoke", alpha=0.2, bprime=None) == O.optimization_preset("smoke", alpha=0.2)
+    assert a.func(a) == 0
+    assert json.loads(capsys.readouterr().out.split("run directory")[0])["alpha"] == 0.2
+    a = p.parse_args(["train", "--dataset", "x", "--alpha", "0", "--mstep_steps", "30", "--model.hidden_sizes", "8",
+                      "8", "--real_ratio", "none", "--bprime", "0.5"])
+    c = config_from_args(a, "smoke", alpha=a.alpha, bprime=a.bprime)
+    assert (c.mstep_steps, c.model.hidden_sizes, c.real_ratio, c.bprime) == (30, (8, 8), None, 0.5)
+    a = p.parse_args(["bench", "d4rl", "--datasets", "hopper-medium", "--seeds", "1", "--preset", "smoke",
+                      "--out", str(grid["out"]), "--no-progress"])
+    assert a.func(a) == 0
+    assert "| hopper-medium |" in capsys.readouterr().out
+
+
+class _FakeRay:
+    """Stands in for the ray module: remote tasks run at once in this process; calls are recorded."""
+
+    def __init__(self):
+        self.inits, self.remotes, self.options = [], [], []
+        self._init = False
+
+    def is_initialized(self):
+        return self._init
+
+    def init(self, address=None):
+        self._init = True
+        self.inits.append(address)
+
+    def remote(self, **resources):
+        fake = self
+
+        def wrap(fn):
+            class Remote:
+                def options(self, **kw):
+                    fake.options.append(kw)
+                    return self
+
+                def remote(self, *args):
+                    fake.remotes.append((resources, args))
+                    return fn(*args)
+
+            return Remote()
+
+        return wrap
+
+    def get(self, ref):
+        return ref
+
+
+def test_ray_backend_one_task_per_cell_and_clear_error_without_ray(grid, monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "ray", None)
+    with pytest.raises(ValueError, match=r"pip install 'wme\[ray\]'"):
+        D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(grid["out"]), backend="ray", progress=False)
+    with pytest.raises(ValueError, match="backend"):
+        D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(grid["out"]), backend="spark")
+    fake = _FakeRay()
+    monkeypatch.setitem(__import__("sys").modules, "ray", fake)
+    monkeypatch.setenv("RAY_ADDRESS", "ray://head:10001")
+    rep = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(grid["out"]), backend="ray", progress=False)
+    assert fake.inits == ["ray://head:10001"]
+    assert sorted((args[0], args[1], args[2]) for _, args in fake.remotes) == [("hopper-medium", 0.0, 1),
+                                                                              ("hopper-medium", 0.2, 1)]
+    assert all(r == {"num_cpus": 1, "num_gpus": 0} for r, _ in fake.remotes)
+    assert fake.options and fake.options[0]["runtime_env"]["env_vars"]["WME_DATA_DIR"] == os.environ["WME_DATA_DIR"]
+    assert rep["rows"] == grid["report"]["rows"]
