@@ -8,6 +8,7 @@ import pytest
 
 from wme import models, ratio
 from wme.algorithms import EvaluationConfig, evaluate
+from wme.algorithms.evaluation import full_proximal_coefficient, lsdg_coefficient
 from wme.envs import evaluation_initial_states, generate_offline_dataset, make_swing_up_policy, pendulum_reward
 
 SMOKE = EvaluationConfig(num_iterations=2, refit_max_epochs=40, eval_episodes=64, num_sim_samples=300,
@@ -69,6 +70,13 @@ def test_full_runs_and_refuses_large_models(setup):
     res = evaluate(jax.random.PRNGKey(2), data, policy, evaluation_initial_states, config=SMOKE,
                    model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="full", erm_model=erm.model)
     assert all(np.isfinite(h["lsdg_coef_norm"]) for h in res.history[:-1])
+    for h in res.history[:-1]:  # the per-iteration trust region (weight space) is what was used
+        assert h["full_proximal"] == pytest.approx(
+            full_proximal_coefficient(SMOKE.full_proximal, h["lsdg_dlogw"], SMOKE.full_max_log_weight_change))
+        assert h["full_proximal"] >= SMOKE.full_proximal and h["wfit_epochs"] >= 1
+    with pytest.raises(ValueError, match="full_proximal_centre"):
+        evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE, model_config=MODEL,
+                 reward_fn=_reward, method="full", erm_model=erm.model, full_proximal_centre="nope")
     big = models.pendulum_model_config(hidden_sizes=(256, 256), max_epochs=1)
     with pytest.raises(ValueError, match=r"at most max_full_params=20000 parameters .* this model has \d+"):
         evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE, model_config=big,
@@ -86,3 +94,36 @@ def test_bad_arguments(setup):
                  model_config=MODEL, method="nope")
     with pytest.raises(ValueError, match="reward_fn"):
         evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE, model_config=MODEL)
+
+
+@pytest.mark.parametrize("alpha", [1.0, 0.5])
+def test_lsdg_coefficient_is_gradient_of_self_normalised_weighted_loss(alpha):
+    """Weights w_theta(x) = exp(theta . f(x)) have grad ln w = f exactly, so z = f. L_hat uses the
+    weights w^alpha renormalised to mean 1; -lsdg_coefficient must equal grad L_hat through the
+    weights, exactly (autodiff). Dropping the renormalisation term zbar fails this test."""
+    import jax.numpy as jnp
+
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(3), 3)
+    n, p = 200, 6
+    f = jax.random.normal(k1, (n, p)) + 0.7  # mean far from 0, as an estimated z on D is
+    lnp = jax.random.normal(k2, (n,)) * 2.0 - 1.0
+    theta = 0.3 * jax.random.normal(k3, (p,))
+
+    def loss(th):
+        wa = jnp.exp(alpha * (f @ th))
+        return -jnp.mean(wa / jnp.mean(wa) * lnp)
+
+    wa = jnp.exp(alpha * (f @ theta))
+    w = wa / jnp.mean(wa)
+    c = lsdg_coefficient(w, lnp, f, alpha)
+    np.testing.assert_allclose(np.asarray(-c), np.asarray(jax.grad(loss)(theta)), rtol=1e-4, atol=1e-6)
+    c_old = alpha * (w * lnp) @ f / n  # the formula without the renormalisation term
+    assert float(jnp.linalg.norm(c_old - c)) > 0.1 * float(jnp.linalg.norm(c))
+    with pytest.raises(ValueError, match="need w"):
+        lsdg_coefficient(w, lnp[:-1], f)
+
+
+def test_full_proximal_coefficient():
+    assert full_proximal_coefficient(10.0, 2.0, 0.5) == 10.0  # step c/10 changes log w by 0.2 < 0.5
+    assert full_proximal_coefficient(10.0, 40.0, 0.5) == 80.0  # raised: c/80 changes log w by 0.5
+    assert full_proximal_coefficient(10.0, 40.0, None) == 10.0

@@ -11,8 +11,14 @@ One routine, :func:`evaluate`, with a ``method`` switch:
 - ``"full"`` (Algorithm 1): as above, plus the extended-LSDG estimate z_i(s) of
   grad_theta ln d_theta^pi(s) (SPEC 3.3) and the local surrogate of Eq. 5, whose extra term is
   linear in theta: the re-fit minimises  weighted NLL - <c_i, theta>,
-  c_i = (1/N) sum_n w_i,n ln P_theta_i(s'_n|s_n,a_n) z_i(s_n). Its gradient at theta_i equals
-  grad L_hat(theta_i) (tested exactly on a tabular MDP in tests/test_lsdg.py).
+  c_i = (alpha/N) sum_n w_i,n ln P_theta_i(s'_n|s_n,a_n) (z_i(s_n) - zbar_i), zbar_i = (1/N) sum_n w_i,n z_i(s_n)
+  (:func:`lsdg_coefficient`; zbar is the derivative of the renormalisation of w^alpha to mean 1).
+  Its gradient at theta_i equals grad L_hat(theta_i) (tested exactly on a tabular MDP in
+  tests/test_lsdg.py and for self-normalised weights in tests/test_evaluation.py).
+  The linear term makes the surrogate unbounded below, so it gets a trust region: each
+  iteration first re-fits theta on the weighted NLL exactly as Algorithm 2, then minimises the
+  surrogate plus (rho_i/2)||theta - theta_wfit||^2, with rho_i large enough that the linearised
+  z-step changes log w by at most ``full_max_log_weight_change`` (:func:`full_proximal_coefficient`).
 
 Every checkpoint theta_0 (ERM), ..., theta_K gets its weighted-loss score
 L_hat(theta_i) = -(1/N) sum_n w_{theta_i}(s_n,a_n) ln P_theta_i(s'_n|s_n,a_n) computed with its
@@ -94,9 +100,15 @@ class EvaluationConfig:
     lsdg_num_steps: int = 200
     """Recorded steps per LSDG chain: lsdg_num_chains * lsdg_num_steps pairs."""
     full_proximal: float = 10.0
-    """Algorithm 1: proximal coefficient rho of (rho/2)||theta - theta_i||^2 added to the local
-    surrogate (its gradient at theta_i is unchanged; without it the linear z-term makes the
-    surrogate unbounded below and a long re-fit diverges)."""
+    """Algorithm 1: smallest proximal coefficient rho of (rho/2)||theta - theta_c||^2 added to the
+    local surrogate (theta_c: see full_proximal_centre; without it the linear z-term makes the
+    surrogate unbounded below and a long re-fit diverges). Raised per iteration by
+    full_max_log_weight_change."""
+    full_max_log_weight_change: Optional[float] = 0.5
+    """Algorithm 1: trust region in weight space. The proximal coefficient of an iteration is
+    raised above full_proximal until the linearised z-step c / rho changes log w by at most
+    this much (rms over the weighted offline sample), see full_proximal_coefficient. None or 0:
+    always full_proximal."""
     full_proximal_centre: str = "weighted_fit"
     """Algorithm 1: where the proximal term is centred. "weighted_fit": first re-fit theta on the
     weighted NLL exactly as Algorithm 2 (the part of the surrogate that is exact for the current
@@ -105,7 +117,8 @@ class EvaluationConfig:
     theta_i (the whole re-fit is damped: with rho far above the NLL curvature, the re-fit is a
     small gradient step and the weighted fit never happens)."""
     full_refit_max_epochs: Optional[int] = None
-    """Algorithm 1: epochs of each surrogate re-fit (None: refit_max_epochs)."""
+    """Algorithm 1: epochs of each surrogate re-fit (None: refit_max_epochs); with
+    full_proximal_centre="weighted_fit" the preceding weighted-NLL re-fit uses refit_max_epochs."""
     max_full_params: int = 20_000
     """Algorithm 1 is refused for members with more parameters than this (LSDG is K x P)."""
     max_abs_state: float = 1e10
@@ -246,9 +259,24 @@ def _lsdg_linear_coef(model, key, data, w, policy, init_fn, cfg, reward_fn, term
     obs = jnp.asarray(data.observations)
     z = wlsdg.evaluate_z(z_est, feature_fn, obs)  # (N, P)
     lp_i = fn(theta, obs, jnp.asarray(data.actions), jnp.asarray(data.next_observations), None)
-    c = lsdg_coefficient(jnp.asarray(w), lp_i, z, cfg.alpha)
+    wj = jnp.asarray(w)
+    c = lsdg_coefficient(wj, lp_i, z, cfg.alpha)
     coef = jax.tree_util.tree_map(lambda x: x[None], unravel(c))
-    return coef, float(jnp.linalg.norm(c))
+    # predicted change of log w~ per unit step along c: alpha (z_n - zbar) . c  (rms under w~)
+    zc = (z - (wj @ z / obs.shape[0])[None, :]) @ c
+    dlogw = cfg.alpha * float(jnp.sqrt(jnp.mean(wj * zc**2)))
+    return coef, float(jnp.linalg.norm(c)), dlogw
+
+
+def full_proximal_coefficient(rho_min: float, dlogw_per_step: float, max_change: float) -> float:
+    """rho of Algorithm 1's proximal term for this iteration: the larger of ``rho_min`` and the
+    rho at which the linearised z-step Delta theta ~ c / rho changes log w~ by ``max_change``
+    (rms over the weighted offline sample): rho = dlogw_per_step / max_change, where
+    ``dlogw_per_step`` = alpha * rms_w~[(z_n - zbar) . c]. The linearisation of w in theta is only
+    valid for small weight changes, so the trust region is set in weight space, not in theta."""
+    if max_change is None or max_change <= 0:
+        return float(rho_min)
+    return float(max(rho_min, dlogw_per_step / max_change))
 
 
 def lsdg_coefficient(w, log_p, z, alpha: float = 1.0):
@@ -383,8 +411,10 @@ def evaluate(
         elif i < iters:
             coef = None
             if cfg.method == "full":
-                coef, c_norm = _lsdg_linear_coef(model, k_lsdg, data, w, policy, init_fn, cfg, reward_fn, termination_fn)
-                row["lsdg_coef_norm"] = c_norm
+                coef, c_norm, dlogw = _lsdg_linear_coef(model, k_lsdg, data, w, policy, init_fn, cfg, reward_fn,
+                                                        termination_fn)
+                rho = full_proximal_coefficient(cfg.full_proximal, dlogw, cfg.full_max_log_weight_change)
+                row.update(lsdg_coef_norm=c_norm, lsdg_dlogw=dlogw, full_proximal=rho)
             full = cfg.method == "full"
             epochs = cfg.full_refit_max_epochs if (full and cfg.full_refit_max_epochs is not None) else cfg.refit_max_epochs
             if full and cfg.full_proximal_centre == "weighted_fit":
@@ -394,7 +424,7 @@ def evaluate(
                 row["wfit_epochs"] = hist0.epochs
                 k_fit = k_fit2
             model, hist = wmodels.fit(k_fit, data, refit_cfg, weights=w, init=model, linear_coef=coef,
-                                      proximal=cfg.full_proximal if full else 0.0, max_epochs=epochs)
+                                      proximal=rho if full else 0.0, max_epochs=epochs)
             row["refit_epochs"] = hist.epochs
         row["seconds"] = time.perf_counter() - t0
         history.append(row)

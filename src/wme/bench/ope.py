@@ -70,8 +70,11 @@ class OPEConfig:
     """K iterations of Algorithm 2"""
     refit_max_epochs: int = 10
     """epochs of each weighted re-fit (warm-started from the ERM model)"""
-    num_sim_samples: int = 2000
-    """simulated (s, a) per density-ratio fit"""
+    num_sim_samples: int = 500
+    """simulated (s, a) per density-ratio fit (one per restart chain)"""
+    sim_burn_in: Optional[int] = 300
+    """restart-chain burn-in (TV to d^pi <= gamma^burn_in = 0.049 at 300; None: the 1e-3 default,
+    688 steps at gamma 0.99, which costs 2.3x more and dominates the CPU time)"""
     members: int = 5
     """ensemble members"""
     elites: int = 3
@@ -108,11 +111,11 @@ def ope_preset(name: str, **overrides) -> OPEConfig:
     presets = {
         "smoke": dict(datasets=("hopper-medium",), num_policies=3, seeds=(0,), horizon=100, true_episodes=3,
                       model_episodes=20, max_transitions=None, num_iterations=1, refit_max_epochs=3,
-                      num_sim_samples=200, members=2, elites=1, hidden=(32, 32), model_max_epochs=10,
+                      num_sim_samples=200, sim_burn_in=50, members=2, elites=1, hidden=(32, 32), model_max_epochs=10,
                       ratio_hidden=(16,), dataset_size=400, behaviour_steps=1500, behaviour_preset="smoke"),
         "cpu": dict(),
         "paper": dict(max_transitions=None, members=7, elites=5,
-                      model_max_epochs=1000, num_iterations=5, refit_max_epochs=100, true_episodes=100,
+                      model_max_epochs=1000, num_iterations=5, num_sim_samples=2000, sim_burn_in=None, refit_max_epochs=100, true_episodes=100,
                       model_episodes=1000, hidden=(200, 200, 200, 200), dataset_size=1_000_000, behaviour_steps=1_000_000,
                       behaviour_preset="paper", ratio_hidden=(256, 256, 256, 256)),
     }
@@ -240,7 +243,7 @@ class _Runner:
         common = dict(gamma=cfg.gamma, task=task, horizon=cfg.horizon, model_config=cfg.model_config(),
                       ratio_config=cfg.ratio_config(), eval_episodes=cfg.model_episodes,
                       num_iterations=cfg.num_iterations, refit_max_epochs=cfg.refit_max_epochs,
-                      num_sim_samples=cfg.num_sim_samples)
+                      num_sim_samples=cfg.num_sim_samples, sim_burn_in=cfg.sim_burn_in)
         policies = [load_policy(p["path"], deterministic=True)[0] for p in pols]
         erm_model = None
         rows = {m: [] for m in cfg.method_names()}
