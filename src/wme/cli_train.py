@@ -22,7 +22,7 @@ import os
 import sys
 import typing
 
-from wme.cli_config import add_dataclass_arguments, dataclass_from_args, field_docs
+from wme.cli_config import _parse_bool, add_dataclass_arguments, dataclass_from_args, field_docs
 
 _NESTED = {"model": "model", "ratio": "ratio", "error_model": "error", "sac": "sac"}
 """OptimizationConfig's nested config fields and their option prefixes."""
@@ -31,13 +31,6 @@ _EXPLICIT = ("alpha", "bprime")
 """OptimizationConfig fields with their own explicit option."""
 
 
-def _parse_bool(s: str) -> bool:
-    v = s.lower()
-    if v in ("1", "true", "yes", "on"):
-        return True
-    if v in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
 
 
 def _converter(tp):
