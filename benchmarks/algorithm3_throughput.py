@@ -1,0 +1,247 @@
+"""Algorithm 3 (SPEC 3.6) throughput: the M-step's fused model-rollout + SAC loop and one E-step.
+
+For an optimisation preset (``wme.algorithms.optimization.optimization_preset``) on an offline
+dataset (``wme.data.load``), with the library's own entry points and nothing re-implemented:
+
+1. ERM fit ``wme.models.fit(key, data, preset.model)`` (theta_1, iteration 0 of ``optimize``),
+   timed; then c_hat (``wme.models.error_model.fit_error_model`` on the per-sample NLL) and b_hat
+   with unit weights, timed separately (they only supply the M-step's penalised reward).
+2. M-step: ``m_step`` itself with ``task=None`` (no real-environment evaluation), the preset's
+   settings except ``mstep_steps`` / ``eval_interval``, which set the number and length of its
+   jitted chunks (the same ``_chunk_fn(_static_for(...), length)`` that ``optimize`` runs: one
+   iteration = ``num_envs`` model steps + ``updates_per_iteration`` SAC updates on minibatches
+   half offline, half rollout buffer). Chunks that compile the function or contain iterations
+   before ``learning_starts`` are warm-up; the timed chunks are the rest, each timed as m_step
+   times it (``chunk_seconds``: the chunk call plus fetching its statistics; the simulated-return
+   evaluation between chunks is excluded). Reported: SAC gradient steps/s, iterations/s, ms per
+   iteration, model transitions/s (best and median over the timed chunks).
+3. E-step: ``e_step(...)`` from the ERM model with the policy left by step 2: simulation of
+   d^pi_theta, density-ratio fit, weighted warm-started re-fit. Its wall time is reported with a
+   breakdown measured by timing wrappers around the three calls e_step makes
+   (``simulate_state_actions``, ``wme.ratio.fit``, ``wme.models.fit``). The first repeat
+   includes compilation, as in a real run (the paper runs one E-step).
+
+    WME_DATA_DIR=... .venv/bin/python benchmarks/algorithm3_throughput.py [--preset cpu]
+        [--dataset hopper-medium] [--max-rows 50000] [--chunk-iters N] [--chunks 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+
+import jax
+import numpy as np
+
+from wme import models as wmodels
+from wme.agents.sac import init_state, make_spec
+from wme.algorithms import optimization as opt
+from wme.data import load
+from wme.envs.termination import get_termination_fn
+from wme.models import error_model as werr
+
+
+def subsample_episodes(data, max_rows: int, seed: int):
+    """Whole episodes of ``data`` in a random order (numpy Generator(seed)) while their total rows
+    stay <= max_rows (at least one episode). Returns ``data`` itself when it already fits."""
+    if max_rows is None or data.size <= max_rows:
+        return data
+    if max_rows < 2:
+        raise ValueError(f"--max-rows must be >= 2, got {max_rows}")
+    order = np.random.default_rng(seed).permutation(data.num_episodes)
+    lengths = data.episode_lengths()[order]
+    keep = order[np.cumsum(lengths) <= max_rows]
+    if keep.size == 0:
+        keep = order[:1]
+    return data.select_episodes(keep)
+
+
+def _block(out):
+    for leaf in jax.tree_util.tree_leaves(out):
+        if isinstance(leaf, jax.Array):
+            leaf.block_until_ready()
+    return out
+
+
+class _TimedModule:
+    """Stands in for a module inside wme.algorithms.optimization: every attribute is the module's,
+    except ``name``, which is wrapped to add its wall time (until its outputs are ready) to ``times``."""
+
+    def __init__(self, module, name, times, label):
+        self._module, self._name = module, name
+        self._fn = _timed(getattr(module, name), times, label)
+
+    def __getattr__(self, attr):
+        return self._fn if attr == self._name else getattr(self._module, attr)
+
+
+def _timed(fn, times, label):
+    def wrapper(*a, **kw):
+        t0 = time.perf_counter()
+        out = _block(fn(*a, **kw))
+        times[label] = times.get(label, 0.0) + time.perf_counter() - t0
+        return out
+
+    return wrapper
+
+
+def timed_e_step(*args, **kwargs):
+    """``opt.e_step(*args, **kwargs)`` with its wall time and the time of its three parts."""
+    times: dict = {}
+    saved = (opt.simulate_state_actions, opt.wratio, opt.wmodels)
+    opt.simulate_state_actions = _timed(saved[0], times, "simulation")
+    opt.wratio = _TimedModule(saved[1], "fit", times, "ratio_fit")
+    opt.wmodels = _TimedModule(saved[2], "fit", times, "weighted_refit")
+    try:
+        t0 = time.perf_counter()
+        res = opt.e_step(*args, **kwargs)
+        _block(res.model)
+        times["total"] = time.perf_counter() - t0
+    finally:
+        opt.simulate_state_actions, opt.wratio, opt.wmodels = saved
+    times["other"] = times["total"] - sum(times.get(k, 0.0) for k in ("simulation", "ratio_fit", "weighted_refit"))
+    return res, times
+
+
+def command_line() -> str:
+    env = f"WME_DATA_DIR={shlex.quote(os.environ['WME_DATA_DIR'])} " if os.environ.get("WME_DATA_DIR") else ""
+    return env + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="cpu", choices=sorted(opt.PRESETS), help="optimization_preset name")
+    p.add_argument("--dataset", default="hopper-medium", help="name or path for wme.data.load")
+    p.add_argument("--max-rows", type=int, default=None,
+                   help="keep random whole episodes with at most this many rows in total (default: all rows)")
+    p.add_argument("--chunk-iters", type=int, default=None,
+                   help="M-step iterations per jitted chunk (default: the preset's eval_interval)")
+    p.add_argument("--chunks", type=int, default=3, help="timed M-step chunks (after the warm-up chunks)")
+    p.add_argument("--alpha", type=float, default=None, help="override the preset's alpha (E-step weight power)")
+    p.add_argument("--estep-repeats", type=int, default=1,
+                   help="E-steps timed (the first includes compilation; later ones reuse the compiled code)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    args = p.parse_args()
+    if args.chunks < 1 or args.estep_repeats < 1:
+        p.error("--chunks and --estep-repeats must be >= 1")
+    if args.chunk_iters is not None and args.chunk_iters < 1:
+        p.error("--chunk-iters must be >= 1")
+
+    over = {} if args.alpha is None else {"alpha": args.alpha}
+    base = opt.optimization_preset(args.preset, **over)
+    full, name = opt._resolve_data(args.dataset)
+    data = subsample_episodes(full, args.max_rows, args.seed)
+    task = opt._resolve_task(None, data, name)
+    termination_fn = get_termination_fn(task) if base.use_termination else None
+    low, high = opt._action_bounds(task)
+    spec = make_spec(data.obs_dim, low, high, dataclasses.replace(base.sac, gamma=float(base.gamma)))
+    reward_clip = base.reward_clip_factor * max(float(np.max(np.abs(data.rewards))), 1e-6)
+    init_obs = data.initial_observations
+
+    # M-step chunking: the preset's static settings (same compiled chunk function as optimize),
+    # warm-up chunks = the compiling one and any that contain iterations before learning_starts.
+    length = int(args.chunk_iters or base.eval_interval)
+    warm = max(1, math.ceil(base.learning_starts / length))
+    cfg = dataclasses.replace(base, eval_interval=length, mstep_steps=(warm + args.chunks) * length)
+
+    k_model, k_c, k_init, k_m, k_e = jax.random.split(jax.random.PRNGKey(args.seed), 5)
+
+    # ---- 1. ERM fit, c_hat, b_hat (iteration 0 of optimize)
+    t0 = time.perf_counter()
+    model, hist = wmodels.fit(k_model, data, cfg.model)
+    _block(model)
+    erm_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    nll = werr.dataset_nll(model, data)
+    h_min = werr.h_hat_min(nll)
+    b = werr.b_hat(cfg.bprime, werr.weighted_loss(nll, None), h_min)
+    em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
+    _block(em)
+    err_s = time.perf_counter() - t0
+    coef = opt.penalty_coefficient(b if cfg.penalty_coef is None else float(cfg.penalty_coef), cfg.gamma,
+                                   cfg.penalty_one_minus_gamma)
+
+    # ---- 2. M-step chunks
+    mr = opt.m_step(k_m, init_state(k_init, spec), spec, model, em, coef, data, None, cfg,
+                    termination_fn=termination_fn, reward_clip=reward_clip, progress=False)
+    timed = mr.curve[warm:]
+    full_updates = [pt["updates"] == length for pt in timed]
+    if not all(full_updates):
+        raise RuntimeError(f"timed chunks did not update every iteration: {[pt['updates'] for pt in timed]}")
+    upi = int(cfg.updates_per_iteration)
+    secs = np.array([pt["chunk_seconds"] for pt in timed])
+    trans = np.array([pt["transitions"] for pt in timed])
+    best, med = float(secs.min()), float(np.median(secs))
+    mstep = {
+        "chunk_iterations": length, "warmup_chunks": warm, "timed_chunks": len(timed),
+        "warmup_chunk_seconds": [pt["chunk_seconds"] for pt in mr.curve[:warm]],
+        "chunk_seconds": secs.tolist(),
+        "sac_steps_per_second_best": length * upi / best, "sac_steps_per_second_median": length * upi / med,
+        "iterations_per_second_best": length / best, "ms_per_iteration_best": 1e3 * best / length,
+        "ms_per_iteration_median": 1e3 * med / length,
+        "model_transitions_per_second_median": float(np.median(trans / secs)),
+        "updates_per_iteration": upi, "sac_batch": int(spec.config.batch_size),
+        "rollout_mode": cfg.rollout_mode, "num_envs": int(cfg.num_envs),
+        "projected_mstep_seconds": base.mstep_steps * med / length,
+    }
+
+    # ---- 3. E-step from the ERM model with the M-step's policy
+    esteps = []
+    for r in range(args.estep_repeats):
+        es, times = timed_e_step(jax.random.fold_in(k_e, r), model, mr.sac_state.actor_params, spec, data, init_obs,
+                                 cfg, termination_fn=termination_fn, reward_clip=reward_clip)
+        esteps.append({**times, "refit_epochs": int(es.history.epochs), "ess_fraction": es.info["ess_fraction"],
+                       "num_sim_samples": es.info["num_sim_samples"]})
+
+    dev = jax.devices()[0]
+    res = {
+        "device": f"{dev.platform} ({getattr(dev, 'device_kind', '')}; host {platform.processor() or platform.machine()}, "
+                  f"{os.cpu_count()} cpus)",
+        "jax": jax.__version__, "preset": args.preset, "alpha": float(cfg.alpha), "dataset": name, "task": task,
+        "rows": data.size, "rows_full": full.size, "episodes": data.num_episodes,
+        "erm_fit": {"seconds": erm_s, "epochs": int(hist.epochs), "max_epochs": int(cfg.model.max_epochs),
+                    "members": int(cfg.model.num_members), "hidden": list(cfg.model.hidden_sizes)},
+        "error_model_and_bhat": {"seconds": err_s, "epochs": int(einfo.epochs), "b_hat": float(b), "h_min": h_min},
+        "mstep": mstep, "estep": esteps, "command": command_line(),
+    }
+
+    m = mstep
+    print(f"device: {res['device']}, jax {jax.__version__}")
+    print(f"preset: {args.preset} (alpha {cfg.alpha})  dataset: {name} ({task}), {data.size} rows / "
+          f"{data.num_episodes} episodes (of {full.size} rows)")
+    print(f"ERM fit        : {erm_s:8.2f} s  ({hist.epochs}/{cfg.model.max_epochs} epochs, "
+          f"{cfg.model.num_members} x {list(cfg.model.hidden_sizes)}, incl. compilation)")
+    print(f"c_hat + b_hat  : {err_s:8.2f} s  ({einfo.epochs} epochs; b_hat {b:.4g})")
+    print(f"M-step         : {m['timed_chunks']} chunks x {length} iterations timed after {warm} warm-up chunk(s) "
+          f"({', '.join(f'{s:.2f}' for s in m['warmup_chunk_seconds'])} s); {cfg.rollout_mode} rollouts, "
+          f"{cfg.num_envs} env(s), {upi} update(s)/iteration, SAC batch {spec.config.batch_size}")
+    print(f"  SAC steps/s incl. rollouts: best {m['sac_steps_per_second_best']:9.1f}   "
+          f"median {m['sac_steps_per_second_median']:9.1f}")
+    print(f"  ms / iteration            : best {m['ms_per_iteration_best']:9.3f}   "
+          f"median {m['ms_per_iteration_median']:9.3f}")
+    print(f"  model transitions/s       : median {m['model_transitions_per_second_median']:9.1f}")
+    print(f"  => one M-step of {base.mstep_steps} iterations: ~{m['projected_mstep_seconds']:.0f} s "
+          "(chunks only, without evaluations)")
+    for r, e in enumerate(esteps):
+        tag = "incl. compilation" if r == 0 else "compiled"
+        print(f"E-step #{r}      : {e['total']:8.2f} s  ({tag}) = simulation {e.get('simulation', 0.0):.2f} "
+              f"({e['num_sim_samples']} samples) + ratio fit {e.get('ratio_fit', 0.0):.2f} + weighted re-fit "
+              f"{e.get('weighted_refit', 0.0):.2f} ({e['refit_epochs']} epochs) + other {e['other']:.2f}; "
+              f"ESS {e['ess_fraction']:.3f}")
+    print(f"command: {res['command']}")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2, default=float)
+
+
+if __name__ == "__main__":
+    main()
