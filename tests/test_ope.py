@@ -121,3 +121,19 @@ def test_ope_smoke_benchmark(tmp_path, monkeypatch):
     assert again["datasets"]["hopper-medium"]["methods"]["erm"]["estimates"] == d["methods"]["erm"]["estimates"]
     with pytest.raises(ValueError, match="another OPE configuration"):
         ope.run_ope_benchmark(ope.ope_preset("smoke", horizon=50), str(tmp_path / "out"), progress=False)
+
+
+def test_divergence_bound_ends_model_episodes():
+    """A state bound (OPEConfig.divergence_factor -> EvaluationConfig.max_abs_state) ends model
+    episodes without further reward: with a bound below every state the estimate is exactly 0."""
+    from wme import models
+
+    data = _toy_dataset()
+    pol = lambda obs, key: jnp.zeros(obs.shape[:-1] + (1,))  # noqa: E731
+    cfg = models.mopo_model_config(num_members=2, num_elites=1, hidden_sizes=(16,), max_epochs=3)
+    free = wme.evaluate_policy(data, pol, "erm", horizon=20, eval_episodes=8, model_config=cfg)
+    bounded = wme.evaluate_policy(data, pol, "erm", horizon=20, eval_episodes=8, model_config=cfg,
+                                  erm_model=free.result.erm_model, max_abs_state=1e-6)
+    assert free.estimate != 0.0
+    assert bounded.estimate == 0.0
+    assert ope.ope_preset("cpu", divergence_factor=10.0).divergence_factor == 10.0

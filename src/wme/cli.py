@@ -130,6 +130,8 @@ def _cmd_bench_ope(args) -> int:
         over["alphas"] = tuple(args.alphas)
     if args.seeds is not None:
         over["seeds"] = tuple(range(args.seeds))
+    if args.divergence_factor is not None:
+        over["divergence_factor"] = args.divergence_factor
     cfg = ope_preset(args.preset, **over)
     out = args.out or os.path.join("runs", f"ope-{args.preset}")
     command = "wme " + " ".join(sys.argv[1:]) if argv_is_cli() else f"wme bench ope --preset {args.preset}"
@@ -248,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     ope.add_argument("--methods", nargs="*", default=None, choices=["erm", "simplified"])
     ope.add_argument("--alphas", type=float, nargs="*", default=None, help="alphas of the simplified method")
     ope.add_argument("--seeds", type=int, default=None, help="number of seeds (0..N-1)")
+    ope.add_argument("--divergence-factor", type=float, default=None,
+                     help="end a model episode once a state exceeds this factor x the data's max |s| (None: 1e10)")
     ope.add_argument("--backend", default="local", choices=["local", "ray"])
     ope.add_argument("--ray-address", default=None, help="Ray cluster address (default: $RAY_ADDRESS or a local instance)")
     ope.add_argument("--out", default=None, help="output directory (default runs/ope-PRESET); re-running resumes")

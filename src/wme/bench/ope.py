@@ -85,6 +85,10 @@ class OPEConfig:
     """maximum epochs of the ERM fit (early stopping on a 10% hold-out)"""
     ratio_hidden: tuple[int, ...] = (64, 64)
     """hidden widths of the density-ratio MLP classifier"""
+    divergence_factor: Optional[float] = None
+    """a model episode ends (no further reward) once |s_j| > factor x max_{n,j} |s_n,j| of the
+    dataset for some dimension j; None: only non-finite values or |s| > 1e10 end it. Needed for tasks
+    without a termination rule (HalfCheetah), whose 1000-step model rollouts otherwise explode."""
     dataset_size: int = 200_000
     """size used when a missing dataset is built"""
     behaviour_steps: int = 150_000
@@ -244,6 +248,9 @@ class _Runner:
                       ratio_config=cfg.ratio_config(), eval_episodes=cfg.model_episodes,
                       num_iterations=cfg.num_iterations, refit_max_epochs=cfg.refit_max_epochs,
                       num_sim_samples=cfg.num_sim_samples, sim_burn_in=cfg.sim_burn_in)
+        if cfg.divergence_factor is not None:
+            # one bound for all dimensions: factor x the largest |s| seen in the data
+            common["max_abs_state"] = float(cfg.divergence_factor * np.max(np.abs(sub.observations)))
         policies = [load_policy(p["path"], deterministic=True)[0] for p in pols]
         erm_model = None
         rows = {m: [] for m in cfg.method_names()}
