@@ -8,12 +8,8 @@ normaliser is included), i.e. ln P_theta(s', r | s, a) or ln P_theta(s' | s, a).
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import os
 from typing import Callable, Optional
 
-import flax.serialization
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -272,31 +268,22 @@ def _state_dict(model: EnsembleModel) -> dict:
 
 def save_model(model: EnsembleModel, path: str) -> None:
     """Write ``path/config.json`` (config, dims) and ``path/state.msgpack`` (params, normalisers, elites)."""
-    os.makedirs(path, exist_ok=True)
-    meta = {"config": dataclasses.asdict(model.config), "obs_dim": model.obs_dim, "act_dim": model.act_dim}
-    with open(os.path.join(path, "config.json"), "w") as f:
-        json.dump(meta, f, indent=2)
-    with open(os.path.join(path, "state.msgpack"), "wb") as f:
-        f.write(flax.serialization.to_bytes(jax.device_get(_state_dict(model))))
+    from wme.models.io import write_model_files
+
+    write_model_files(path, "config.json", {"config": model.config, "obs_dim": model.obs_dim,
+                                            "act_dim": model.act_dim}, "state.msgpack", _state_dict(model))
 
 
 def load_model(path: str) -> EnsembleModel:
     """Inverse of :func:`save_model`."""
-    cfg_path = os.path.join(path, "config.json")
-    if not os.path.exists(cfg_path):
-        raise FileNotFoundError(f"no saved model at {path!r} (expected {cfg_path})")
-    with open(cfg_path) as f:
-        meta = json.load(f)
-    cfg = dict(meta["config"])
-    cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
-    config = EnsembleConfig(**cfg)
+    from wme.models.io import read_model_meta, read_model_state
+
+    meta, config = read_model_meta(path, "config.json", "model", EnsembleConfig)
     template = init_ensemble(jax.random.PRNGKey(0), meta["obs_dim"], meta["act_dim"], config)
-    with open(os.path.join(path, "state.msgpack"), "rb") as f:
-        state = flax.serialization.from_bytes(_state_dict(template), f.read())
-    to_j = lambda t: jax.tree_util.tree_map(jnp.asarray, t)
+    state = read_model_state(path, "state.msgpack", _state_dict(template))
     return template.replace(
-        params=to_j(state["params"]),
-        input_norm=Normalizer(**to_j(state["input_norm"])),
-        target_norm=Normalizer(**to_j(state["target_norm"])),
+        params=state["params"],
+        input_norm=Normalizer(**state["input_norm"]),
+        target_norm=Normalizer(**state["target_norm"]),
         elites=jnp.asarray(state["elites"], jnp.int32),
     )

@@ -24,13 +24,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import os
 from typing import Optional
 
 import flax.linen as nn
-import flax.serialization
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -367,35 +364,24 @@ def _state(em: ErrorModel) -> dict:
 
 def save_error_model(em: ErrorModel, path: str) -> None:
     """Write ``path/error_config.json`` and ``path/error_state.msgpack``."""
-    os.makedirs(path, exist_ok=True)
-    cfg = dataclasses.asdict(em.config)
-    cfg["hidden_sizes"] = list(em.config.hidden_sizes)
-    with open(os.path.join(path, "error_config.json"), "w") as f:
-        json.dump({"config": cfg, "in_dim": em.in_dim}, f, indent=2)
-    with open(os.path.join(path, "error_state.msgpack"), "wb") as f:
-        f.write(flax.serialization.to_bytes(jax.device_get(_state(em))))
+    from wme.models.io import write_model_files
+
+    write_model_files(path, "error_config.json", {"config": em.config, "in_dim": em.in_dim},
+                      "error_state.msgpack", _state(em))
 
 
 def load_error_model(path: str) -> ErrorModel:
     """Inverse of :func:`save_error_model`."""
-    cfg_path = os.path.join(path, "error_config.json")
-    if not os.path.isfile(cfg_path):
-        raise FileNotFoundError(f"no saved error model at {path!r} (expected {cfg_path})")
-    with open(cfg_path) as f:
-        meta = json.load(f)
-    cfg = dict(meta["config"])
-    cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
-    config = ErrorModelConfig(**cfg)
+    from wme.models.io import read_model_meta, read_model_state
+
+    meta, config = read_model_meta(path, "error_config.json", "error model", ErrorModelConfig)
     in_dim = int(meta["in_dim"])
     params = _net(config).init(jax.random.PRNGKey(0), jnp.zeros((1, in_dim), jnp.float32))["params"]
     template = ErrorModel(params=params, input_norm=Normalizer.identity(in_dim), target_mean=jnp.float32(0),
                           target_std=jnp.float32(1), h_min=jnp.float32(0), config=config, in_dim=in_dim)
-    with open(os.path.join(path, "error_state.msgpack"), "rb") as f:
-        st = flax.serialization.from_bytes(_state(template), f.read())
-    j = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
-    return template.replace(params=j(st["params"]), input_norm=Normalizer(**j(st["input_norm"])),
-                            target_mean=jnp.asarray(st["target_mean"]), target_std=jnp.asarray(st["target_std"]),
-                            h_min=jnp.asarray(st["h_min"]))
+    st = read_model_state(path, "error_state.msgpack", _state(template))
+    return template.replace(params=st["params"], input_norm=Normalizer(**st["input_norm"]),
+                            target_mean=st["target_mean"], target_std=st["target_std"], h_min=st["h_min"])
 
 
 __all__ = [
