@@ -61,6 +61,9 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from wme.jsonio import json_default as _json_default
+from wme.jsonio import read_json as _read_json
+from wme.jsonio import write_json_atomic
 from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
@@ -783,24 +786,8 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
 # ----------------------------------------------------------------------------------------------
 
 
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
 def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=_json_default)
-    os.replace(tmp, path)
-
-
-def _read_json(path: str):
-    with open(path) as f:
-        return json.load(f)
+    write_json_atomic(path, obj)
 
 
 class _Metrics:

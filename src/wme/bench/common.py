@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
@@ -10,6 +9,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from wme.jsonio import read_json as _read_json
+from wme.jsonio import write_json_atomic
 
 
 def _clean(x):
@@ -31,16 +33,8 @@ def _clean(x):
 
 
 def _write_json(path: Path, obj) -> None:
-    """Atomic JSON write (a partial file either exists completely or not at all)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(_clean(obj), f, indent=2, allow_nan=False)
-    os.replace(tmp, path)
-
-
-def _read_json(path: Path):
-    with open(path) as f:
-        return json.load(f)
+    """Atomic JSON write of the JSON-safe copy (:func:`_clean`; non-finite floats become null)."""
+    write_json_atomic(path, _clean(obj), allow_nan=False)
 
 
 def machine_info() -> dict:

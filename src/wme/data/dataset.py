@@ -20,22 +20,11 @@ from dataclasses import field
 import numpy as np
 
 from wme.data.validation import ARRAY_FIELDS, validate_fields
+from wme.jsonio import json_default as _json_default
 
 
 class DataWarning(UserWarning):
     """Something about a dataset was repaired or approximated (missing timeouts, dropped rows...)."""
-
-
-def _json_default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, (os.PathLike,)):
-        return os.fspath(obj)
-    if isinstance(obj, (set, tuple)):
-        return list(obj)
-    return str(obj)
 
 
 def metadata_to_json(value) -> str:

@@ -38,6 +38,7 @@ from wme.agents.sac.agent import (
     state_to_bytes,
 )
 from wme.agents.sac.buffer import ReplayBuffer
+from wme.jsonio import write_json_atomic as _write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,13 +125,6 @@ def evaluate_greedy(env, greedy, actor_params, episodes: int, seed: int) -> dict
         return np.asarray(greedy(actor_params, np.asarray(obs, np.float32)))
 
     return run_episodes(env, act, episodes, seed)
-
-
-def _write_json(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
 
 
 def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resume: bool = True,
