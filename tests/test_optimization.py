@@ -413,3 +413,33 @@ def test_ray_backend_one_task_per_cell_and_clear_error_without_ray(grid, monkeyp
     assert all(r == {"num_cpus": 1, "num_gpus": 0} for r, _ in fake.remotes)
     assert fake.options and fake.options[0]["runtime_env"]["env_vars"]["WME_DATA_DIR"] == os.environ["WME_DATA_DIR"]
     assert rep["rows"] == grid["report"]["rows"]
+
+
+def test_local_process_pool_reads_back_finished_cells(grid, capsys):
+    """workers=2 runs the cells in spawned processes: finished cells are read back there (the config
+    in each cell's config.json matches), so the report equals the sequential one."""
+    rep = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(grid["out"]), progress=True, workers=2)
+    assert rep["rows"] == grid["report"]["rows"]
+    printed = capsys.readouterr().out
+    assert printed.count("hopper-medium alpha=") == 2 and "FAILED" not in printed
+    with pytest.raises(ValueError, match="workers"):
+        D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(grid["out"]), workers=0)
+
+
+def test_ray_backend_against_a_local_ray_instance(grid, tmp_path):
+    """The real Ray path: a local instance started here runs one smoke cell as a remote task in a
+    Ray worker process (WME_DATA_DIR forwarded) and gets the same summary as the local run."""
+    import ray  # in the test extra, so this runs (never skips) wherever the tests run
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        rep = D.run_d4rl_grid(["hopper-medium"], [0.0], 1, "smoke", str(tmp_path), backend="ray", progress=False)
+    finally:
+        if started:
+            ray.shutdown()
+    ours = rep["rows"]["hopper-medium"]["ours"]["alpha=0"]
+    local = grid["report"]["rows"]["hopper-medium"]["ours"]["alpha=0"]
+    assert ours["failed"] == [] and ours["n"] == 1
+    assert ours["values"] == pytest.approx(local["values"], rel=1e-5, abs=1e-4)
+    assert (D.cell_dir(tmp_path, "hopper-medium", 0.0, 1) / "summary.json").is_file()

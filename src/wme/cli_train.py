@@ -148,7 +148,7 @@ def _cmd_bench_d4rl(args) -> int:
     out = args.out or os.path.join("runs", f"d4rl-{args.preset}")
     report = run_d4rl_grid(tuple(args.datasets or DEFAULT_DATASETS), tuple(args.alphas), args.seeds, args.preset, out,
                            backend=args.backend, ray_address=args.ray_address, overrides=overrides,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, workers=args.workers)
     sys.stdout.write(report_markdown(report))
     print(f"wrote {os.path.join(out, 'report.md')} and report.json")
     failed = any(o["failed"] for r in report["rows"].values() for o in r["ours"].values())
@@ -172,6 +172,8 @@ def add_bench_d4rl_parser(bench_subparsers) -> argparse.ArgumentParser:
     p.add_argument("--backend", default="local", choices=["local", "ray"])
     p.add_argument("--ray-address", default=None,
                    help="Ray cluster address (default: $RAY_ADDRESS or a local instance)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="local backend: cells run at once in spawned processes (1 = in turn, in this process)")
     p.add_argument("--out", default=None, help="output directory (default runs/d4rl-PRESET); re-running resumes")
     p.add_argument("--no-progress", action="store_true")
     _add_config_options(p)

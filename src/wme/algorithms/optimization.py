@@ -268,13 +268,13 @@ def _smoke(**kw) -> OptimizationConfig:
 def _cpu(**kw) -> OptimizationConfig:
     base = dict(
         model=wmodels.EnsembleConfig(num_members=5, num_elites=3, hidden_sizes=(200, 200, 200, 200),
-                                     batch_size=256, max_epochs=30),
-        refit_max_epochs=10,
+                                     batch_size=512, max_epochs=15),
+        refit_max_epochs=4,
         ratio=wratio.d4rl_ratio_config(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=20),
         num_sim_samples=50_000,
         error_model=ErrorModelConfig(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=30),
         sac=dataclasses.replace(_paper_sac(), batch_size=256),
-        mstep_steps=50_000, learning_starts=5_000, eval_interval=5_000, buffer_size=200_000,
+        mstep_steps=40_000, learning_starts=2_000, eval_interval=5_000, buffer_size=200_000,
     )
     base.update(kw)
     return OptimizationConfig(**base)
@@ -291,9 +291,10 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
     """Named settings of Algorithm 3.
 
     - ``smoke``: seconds (tests): 2 x (32, 32) members, a 120-iteration M-step with 4 envs.
-    - ``cpu``: one run in about half an hour on 2 CPU cores for a ~100k-200k transition dataset:
-      5 members (3 elites) of 4 x 200 SiLU, capped fits, 2 x 50,000 SAC steps (batch 256),
-      50,000 simulated samples per ratio fit, evaluation every 5,000 steps.
+    - ``cpu``: one run in about 15 minutes on 2 CPU cores for a 200k-transition dataset
+      (the budget: 2 x 40,000 SAC steps of batch 256, i.e. 8% of the paper's 1M; 5 members
+      (3 elites) of 4 x 200 SiLU with batch 512, ERM capped at 15 epochs and each E-step re-fit at
+      4; 50,000 simulated samples per ratio fit; evaluation every 5,000 steps).
     - ``paper``: the authors' D4RL settings (SPEC 4.0): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
     """

@@ -102,19 +102,45 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
     return res.summary
 
 
-def _run_local(cells, preset, overrides, progress):
+def _cell_or_error(ds, a, s, preset, out, overrides, progress) -> dict:
+    """run_cell, with a failure returned as {"error": ...} so the other cells still run."""
+    try:
+        return run_cell(ds, a, s, preset, str(out), overrides, progress)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        return {"error": f"{type(e).__name__}: {e}"}
+
+
+def _report_cell(i, n, ds, a, s, res, seconds):
+    status = f"score {res['normalized_score']:.1f}" if "normalized_score" in res else f"FAILED ({res.get('error')})"
+    print(f"[{i}/{n}] {ds} alpha={a:g} seed={s}: {status} ({seconds:.0f} s)", flush=True)
+
+
+def _run_local(cells, preset, overrides, progress, workers: int = 1):
+    """Cells in turn in this process (workers = 1) or in a pool of ``workers`` spawned processes."""
     results = {}
-    for i, (ds, a, s, out) in enumerate(cells):
-        t0 = time.perf_counter()
-        try:
-            results[(ds, a, s)] = run_cell(ds, a, s, preset, str(out), overrides, progress)
-            status = f"score {results[(ds, a, s)]['normalized_score']:.1f}"
-        except (ValueError, FileNotFoundError, RuntimeError) as e:
-            results[(ds, a, s)] = {"error": f"{type(e).__name__}: {e}"}
-            status = f"FAILED ({e})"
-        if progress:
-            print(f"[{i + 1}/{len(cells)}] {ds} alpha={a:g} seed={s}: {status} ({time.perf_counter() - t0:.0f} s)",
-                  flush=True)
+    if workers <= 1:
+        for i, (ds, a, s, out) in enumerate(cells):
+            t0 = time.perf_counter()
+            results[(ds, a, s)] = _cell_or_error(ds, a, s, preset, out, overrides, progress)
+            if progress:
+                _report_cell(i + 1, len(cells), ds, a, s, results[(ds, a, s)], time.perf_counter() - t0)
+        return results
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    t0 = time.perf_counter()
+    # spawn, not fork: a forked child of a process that has started JAX's thread pools can deadlock
+    with cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(_cell_or_error, ds, a, s, preset, str(out), overrides, False): (ds, a, s)
+                for ds, a, s, out in cells}
+        for i, fut in enumerate(cf.as_completed(futs)):
+            key = futs[fut]
+            try:
+                results[key] = fut.result()
+            except Exception as e:  # a crashed worker process is recorded, the others kept
+                results[key] = {"error": f"{type(e).__name__}: {e}"}
+            if progress:
+                _report_cell(i + 1, len(cells), *key, results[key], time.perf_counter() - t0)
     return results
 
 
@@ -216,7 +242,8 @@ def report_markdown(report: dict) -> str:
 def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[float] = DEFAULT_ALPHAS,
                   seeds: Union[int, Sequence[int]] = 5, preset: str = "cpu", out_dir: str = "runs/d4rl",
                   backend: str = "local", ray_address: Optional[str] = None, *, overrides: Optional[dict] = None,
-                  progress: bool = True, ray_num_cpus: float = 1, ray_num_gpus: float = 0) -> dict:
+                  progress: bool = True, ray_num_cpus: float = 1, ray_num_gpus: float = 0,
+                  workers: int = 1) -> dict:
     """Run Algorithm 3 on every (dataset, alpha, seed) and write the Table-1 report.
 
     Args:
@@ -226,7 +253,8 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
       seeds: a number N (seeds 1..N, as the authors' seeds 1-5) or explicit seeds.
       preset: :func:`wme.algorithms.optimization.optimization_preset` name; ``overrides`` replace
         OptimizationConfig fields of every cell.
-      backend: "local" (cells in turn, in this process) or "ray" (one remote task per cell with
+      backend: "local" (cells in turn in this process, or in a pool of ``workers`` spawned
+        processes) or "ray" (one remote task per cell with
         ``ray_num_cpus`` / ``ray_num_gpus``; ``ray.init(address=ray_address or $RAY_ADDRESS)``;
         WME_DATA_DIR is forwarded to the workers, which must see the same paths).
     Returns the report dict (also ``out_dir/report.json``; ``report.md`` beside it). A failing cell
@@ -234,6 +262,8 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
     """
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be local or ray, got {backend!r}")
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     from wme.algorithms.optimization import PRESETS
 
     if preset not in PRESETS:
@@ -254,7 +284,7 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                                                   for k, v in (overrides or {}).items()}})
     cells = [(ds, a, s, cell_dir(out, ds, a, s)) for ds in datasets for a in alphas for s in seeds]
     if backend == "local":
-        results = _run_local(cells, preset, overrides, progress)
+        results = _run_local(cells, preset, overrides, progress, workers)
     else:
         results = _run_ray(cells, preset, overrides, ray_address, ray_num_cpus, ray_num_gpus)
     report = build_report(results, datasets, alphas, seeds, preset)

@@ -96,6 +96,9 @@ class PendulumStudyConfig:
     """Algorithm 1: recorded steps per LSDG chain."""
     ratio_max_epochs: int = 1000
     """Epoch cap of each density-ratio fit (early stopping, patience 20)."""
+    model_hidden_sizes: tuple[int, ...] = (8,)
+    """Hidden widths of the tanh dynamics model (authors' code: one layer of 8; the paper's text:
+    "two-layer neural networks with 8 units")."""
     evaluation_overrides: tuple[tuple[str, Any], ...] = ()
     """Further (field, value) pairs for EvaluationConfig (e.g. (("alpha", 0.5),)); the
     fields above and ``method`` cannot be given here."""
@@ -126,6 +129,8 @@ class PendulumStudyConfig:
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if len(self.model_hidden_sizes) == 0 or any(int(h) < 1 for h in self.model_hidden_sizes):
+            raise ValueError(f"model_hidden_sizes must be positive widths, got {self.model_hidden_sizes}")
         if self.true_return_episodes < 2:
             raise ValueError(f"true_return_episodes must be >= 2 (for a standard error), got {self.true_return_episodes}")
         if self.full_refit_max_epochs is not None and self.full_refit_max_epochs < 1:
@@ -158,7 +163,8 @@ class PendulumStudyConfig:
 
     def model_config(self) -> wmodels.EnsembleConfig:
         """The authors' pendulum model (SPEC 4.0) with ``erm_max_epochs``."""
-        return wmodels.pendulum_model_config(max_epochs=int(self.erm_max_epochs))
+        return wmodels.pendulum_model_config(max_epochs=int(self.erm_max_epochs),
+                                             hidden_sizes=tuple(int(h) for h in self.model_hidden_sizes))
 
     def ratio_config(self) -> wratio.RatioConfig:
         """The authors' pendulum ratio model (SPEC 4.0) with ``ratio_max_epochs``."""
