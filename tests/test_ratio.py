@@ -277,3 +277,28 @@ def test_ulsif_closed_form_loo_matches_brute_force():
                 scores.append(0.5 * float(phi[i] @ alpha) ** 2 - float(psi[i] @ alpha))
             closed = float(R.ulsif_loo_score(phi, psi, lam, n_pairs))
             assert closed == pytest.approx(np.mean(scores), rel=1e-8)
+
+
+def test_ulsif_repeated_fits_return(tmp_path):
+    """Regression: back-to-back uLSIF fits on pendulum-like (s, a) samples used to hang inside the
+    first LOO call (all threads asleep; fixed by materialising the grid inputs). Run in a child
+    process so a hang fails the test after a timeout instead of blocking the suite."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import numpy as np, jax
+        from wme import ratio
+        rng = np.random.default_rng(0)
+        x_off = np.c_[rng.uniform(-2 * np.pi, 4 * np.pi, 1000), rng.uniform(-15, 15, 1000),
+                      rng.uniform(-2.5, 2.5, 1000)].astype(np.float32)
+        x_sim = np.c_[rng.normal(np.pi, 1.0, 1000), rng.normal(0, 3, 1000), rng.uniform(-2.5, 2.5, 1000)]
+        for i in range(4):
+            est = ratio.fit(x_off, x_sim.astype(np.float32), "ulsif", key=jax.random.PRNGKey(i))
+            w = np.asarray(ratio.compute_weights(est, x_off))
+            assert np.isfinite(w).all() and abs(w.mean() - 1) < 1e-4
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]

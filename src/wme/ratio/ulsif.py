@@ -68,7 +68,9 @@ def _loo_grid(xr, xt, centers, sigma, lambdas, *, n_pairs: int):
     """LOO scores for one sigma and a vector of lambdas (L,) -> (L,)."""
     phi = gaussian_kernel(xr, centers, sigma)
     psi = gaussian_kernel(xt, centers, sigma)
-    return jax.vmap(lambda lam: ulsif_loo_score(phi, psi, lam, n_pairs))(lambdas)
+    # lax.map, not vmap: the vmapped (batched) LAPACK solve sometimes never returned on the CPU
+    # backend (all threads asleep; JAX 0.10.2, 2026-12-14); one solve per lambda in a loop does.
+    return jax.lax.map(lambda lam: ulsif_loo_score(phi, psi, lam, n_pairs), lambdas)
 
 
 @jax.jit
