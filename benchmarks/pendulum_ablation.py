@@ -66,13 +66,17 @@ def run_variant(name: str, out_root: Path, base: Path | None) -> dict:
     study_over, eval_over, methods, what = VARIANTS[name]
     cfg = pendulum_preset("quick", methods=methods, evaluation_overrides=tuple(eval_over.items()), **study_over)
     out = out_root / name
-    if base is not None and not any(k in study_over for k in _ERM_FIELDS):
+    reuse_erm = base is not None and not any(k in study_over for k in _ERM_FIELDS)
+    if reuse_erm:
         _seed_erm_from_base(base, out)
-    t0 = time.perf_counter()
     s = run_pendulum_study(cfg, str(out), progress=False)
     true = s["true_return"]
+    # compute time of the weighted methods (and of a fresh ERM), summed over the per-(seed, method)
+    # records, so a resumed or read-back variant reports the time its fits took
+    secs = sum(json.loads(f.read_text())["seconds"] for m in methods + (() if reuse_erm else ("erm",))
+               for f in (out / "partial").glob(f"seed*_{m}.json"))
     row = {"variant": name, "what": what, "study_overrides": study_over, "evaluation_overrides": eval_over,
-           "true_return": true, "seconds": time.perf_counter() - t0, "methods": {}}
+           "true_return": true, "seconds": secs, "methods": {}}
     for m, v in s["methods"].items():
         est = np.asarray(v["estimates"], float)
         row["methods"][m] = {"abs_error_mean": v["abs_error_mean"], "estimates": est.tolist(),
@@ -81,7 +85,7 @@ def run_variant(name: str, out_root: Path, base: Path | None) -> dict:
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| variant | what | ERM err | Alg 2 err (escaped) | Alg 1 err (escaped) | seconds |",
+    lines = ["| variant | what | ERM err | Alg 2 err (escaped) | Alg 1 err (escaped) | compute seconds |",
              "|---|---|---|---|---|---|"]
     for r in rows:
         def cell(m):
@@ -105,17 +109,22 @@ def main(argv=None) -> int:
     for name in a.variants:
         rows.append(run_variant(name, out_root, Path(a.base) if a.base else None))
         print(table(rows[-1:]).splitlines()[-1], flush=True)
+        if a.json:  # after every variant, so an interrupted sweep keeps what it finished
+            _write_rows(a.json, rows)
     print(table(rows))
-    if a.json:
-        old = {}
-        if os.path.exists(a.json):
-            with open(a.json) as f:
-                old = {r["variant"]: r for r in json.load(f)["rows"]}
-        old.update({r["variant"]: r for r in rows})
-        write_json_atomic(a.json, {"command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-                                   "machine": machine_info(), "date": time.strftime("%Y-%m-%dT%H:%MZ", time.gmtime()),
-                                   "escape_threshold": ESCAPE, "rows": list(old.values())})
     return 0
+
+
+def _write_rows(path: str, rows: list[dict]) -> None:
+    """Merge ``rows`` into the JSON file at ``path`` (by variant name)."""
+    old = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            old = {r["variant"]: r for r in json.load(f)["rows"]}
+    old.update({r["variant"]: r for r in rows})
+    write_json_atomic(path, {"command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+                             "machine": machine_info(), "date": time.strftime("%Y-%m-%dT%H:%MZ", time.gmtime()),
+                             "escape_threshold": ESCAPE, "rows": list(old.values())})
 
 
 if __name__ == "__main__":
