@@ -110,9 +110,9 @@ def _cell_or_error(ds, a, s, preset, out, overrides, progress) -> dict:
         return {"error": f"{type(e).__name__}: {e}"}
 
 
-def _report_cell(i, n, ds, a, s, res, seconds):
+def _report_cell(i, n, ds, a, s, res, seconds, clock="s"):
     status = f"score {res['normalized_score']:.1f}" if "normalized_score" in res else f"FAILED ({res.get('error')})"
-    print(f"[{i}/{n}] {ds} alpha={a:g} seed={s}: {status} ({seconds:.0f} s)", flush=True)
+    print(f"[{i}/{n}] {ds} alpha={a:g} seed={s}: {status} ({seconds:.0f} {clock})", flush=True)
 
 
 def _run_local(cells, preset, overrides, progress, workers: int = 1):
@@ -140,7 +140,7 @@ def _run_local(cells, preset, overrides, progress, workers: int = 1):
             except Exception as e:  # a crashed worker process is recorded, the others kept
                 results[key] = {"error": f"{type(e).__name__}: {e}"}
             if progress:
-                _report_cell(i + 1, len(cells), *key, results[key], time.perf_counter() - t0)
+                _report_cell(i + 1, len(cells), *key, results[key], time.perf_counter() - t0, "s since the start")
     return results
 
 
