@@ -211,8 +211,10 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
 
     def evaluate_and_checkpoint(step):
         nonlocal index
+        t_eval = time.perf_counter()
         ev = evaluate_greedy(eval_env, greedy, state.actor_params, cfg.eval_episodes, seed=10_000 + cfg.seed)
         row = {"step": step, "eval_return": ev["mean"], "eval_return_std": ev["std"],
+               "eval_time_s": time.perf_counter() - t_eval,
                "eval_length": float(np.mean(ev["lengths"])), "time_s": time.perf_counter() - t_start,
                "train_return_recent": float(np.mean(episode_returns[-10:])) if episode_returns else None}
         if scored:
