@@ -7,11 +7,15 @@ update per environment step on average (the SpinningUp ``update_every`` schedule
 Run directory layout (``out_dir``):
   config.json            resolved OnlineConfig and SAC spec
   metrics.jsonl          one line per evaluation: step, returns, train metrics, timing
-  checkpoints/step_XXXXXXXX/   policy.msgpack + sac_spec.json (info: step, evaluated return)
+  checkpoints/step_XXXXXXXX/   policy.msgpack + sac_spec.json (info: step, evaluated returns)
   checkpoints.json       index of the checkpoints with their evaluated returns
-  replay.npz             the replay buffer in environment-step order (never wraps)
-  resume/                SAC state, rng state and counters, written at every evaluation
+  resume/step_XXXXXXXX/  SAC state, replay buffer, RNG states, counters and the environment's
+                         exact state, with a manifest of sizes and hashes (the latest two)
+  replay.npz             the whole replay buffer in environment-step order (never wraps), at the end
   summary.json           written when the run finishes
+
+Checkpoints and resume states are step-stamped directories published by an atomic
+rename (``wme.agents.sac.run_state``): a kill at any moment leaves a resumable run.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import functools
 import json
 import os
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +42,10 @@ from wme.agents.sac.agent import (
     state_from_bytes,
     state_to_bytes,
 )
+from wme.agents.sac import run_state
 from wme.agents.sac.buffer import ReplayBuffer
+from wme.agents.sac.run_state import CorruptRunError
+from wme.envs import snapshot as env_snapshot
 from wme.jsonio import write_json_atomic as _write_json
 
 
@@ -127,14 +135,88 @@ def evaluate_greedy(env, greedy, actor_params, episodes: int, seed: int) -> dict
     return run_episodes(env, act, episodes, seed)
 
 
+def _open_run_dir(cfg: OnlineConfig, spec: SACSpec, out_dir: str) -> None:
+    cfg_path = os.path.join(out_dir, "config.json")
+    if os.path.exists(cfg_path):
+        try:
+            with open(cfg_path) as f:
+                old = json.load(f)["online"]
+        except (ValueError, KeyError) as e:
+            raise CorruptRunError(f"{cfg_path}: unreadable run config ({e}); delete {out_dir} to start anew") from None
+        new = _config_dict(cfg)
+        if old != new:
+            raise ValueError(
+                f"{out_dir} holds a run with another config; use a new --out or delete it. "
+                f"Differences: { {k: (old.get(k), v) for k, v in new.items() if old.get(k) != v} }"
+            )
+    else:
+        _write_json(cfg_path, {"online": _config_dict(cfg), "spec": spec.to_dict()})
+
+
+class _Loop:
+    """The mutable state of an online run: what a resume state must restore exactly."""
+
+    def __init__(self, cfg: OnlineConfig, spec: SACSpec, env):
+        key = jax.random.PRNGKey(cfg.seed)
+        key, k_init = jax.random.split(key)
+        self.key, self.k_explore = jax.random.split(key)
+        self.state = init_state(k_init, spec)
+        self.buffer = ReplayBuffer(spec.obs_dim, spec.action_dim, cfg.total_steps)
+        self.step = 0
+        self.rng = np.random.default_rng(cfg.seed)
+        self.index: list[dict] = []
+        self.elapsed = 0.0
+        self.episode_returns: list[float] = []
+        self.train_metrics: dict = {}
+        env.action_space.seed(int(cfg.seed))
+        obs, _ = env.reset(seed=int(cfg.seed))
+        self.obs = np.asarray(obs)
+        self.ep_return, self.ep_len = 0.0, 0
+
+    def progress(self, env, elapsed: float) -> dict:
+        return {
+            "step": self.step, "numpy_rng": self.rng.bit_generator.state,
+            "jax_key": np.asarray(self.key).tolist(), "explore_key": np.asarray(self.k_explore).tolist(),
+            "index": self.index, "elapsed_s": elapsed, "episode_returns": self.episode_returns,
+            "train_metrics": {k: float(v) for k, v in self.train_metrics.items()},
+            "obs": np.asarray(self.obs, np.float64).tolist(), "ep_return": self.ep_return, "ep_len": self.ep_len,
+            "env": env_snapshot.snapshot(env) if env_snapshot.supports_snapshot(env) else None,
+        }
+
+    def restore(self, cfg: OnlineConfig, spec: SACSpec, env, found: dict) -> None:
+        prog, path = found["progress"], found["path"]
+        with open(path / "state.msgpack", "rb") as f:
+            self.state = state_from_bytes(spec, f.read())
+        self.buffer = ReplayBuffer.load(str(path / "replay.npz"), capacity=cfg.total_steps)
+        self.step = int(prog["step"])
+        self.rng.bit_generator.state = prog["numpy_rng"]
+        self.key = jnp.asarray(np.asarray(prog["jax_key"], np.uint32))
+        self.k_explore = jnp.asarray(np.asarray(prog["explore_key"], np.uint32))
+        self.index = prog["index"]
+        self.elapsed = float(prog["elapsed_s"])
+        self.episode_returns = list(prog["episode_returns"])
+        self.train_metrics = dict(prog["train_metrics"])
+        if prog.get("env") is not None:
+            env_snapshot.restore(env, prog["env"], seed=cfg.seed)
+            self.obs = np.asarray(prog["obs"], np.float64)
+            self.ep_return, self.ep_len = float(prog["ep_return"]), int(prog["ep_len"])
+        else:  # not a MuJoCo env: the interrupted episode ends at the resume point
+            self.buffer.mark_cut()
+            obs, _ = env.reset(seed=int(cfg.seed) + self.step)
+            self.obs = np.asarray(obs)
+            self.ep_return, self.ep_len = 0.0, 0
+
+
 def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resume: bool = True,
                  stop_at: int | None = None) -> dict:
     """Train SAC in ``cfg.env_id``; returns the summary dict (also written to summary.json).
 
-    Re-running with the same ``out_dir`` resumes from the last evaluation point (the
-    environment is reset there; the interrupted episode is marked as a time-out).
-    ``stop_at`` pauses the run at the first evaluation point at or after that step
-    (a time-boxed session); the returned dict then has ``"finished": False``.
+    Re-running with the same ``out_dir`` resumes from the last complete resume state
+    (``wme.agents.sac.run_state``). For MuJoCo environments the interrupted episode
+    continues exactly (``wme.envs.snapshot``), so a resumed run equals an uninterrupted
+    one with the same seed. ``stop_at`` pauses the run at the first evaluation point at
+    or after that step (a time-boxed session); the returned dict then has
+    ``"finished": False``.
     """
     import gymnasium as gym
 
@@ -147,154 +229,100 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
     task = cfg.env_id.lower().split("-")[0]
     scored = task in REFERENCE_RETURNS
     train_on_batches, explore, greedy = _compiled(spec)
-    cfg_path = os.path.join(out_dir, "config.json")
-    resume_dir = os.path.join(out_dir, "resume")
-    progress_path = os.path.join(resume_dir, "progress.json")
-    index_path = os.path.join(out_dir, "checkpoints.json")
-    summary_path = os.path.join(out_dir, "summary.json")
+    run = Path(out_dir)
+    summary_path = run / "summary.json"
+    _open_run_dir(cfg, spec, out_dir)
 
-    if os.path.exists(cfg_path):
-        with open(cfg_path) as f:
-            old = json.load(f)["online"]
-        if old != _config_dict(cfg):
-            raise ValueError(
-                f"{out_dir} holds a run with another config; use a new --out or delete it. "
-                f"Differences: { {k: (old.get(k), v) for k, v in _config_dict(cfg).items() if old.get(k) != v} }"
-            )
+    if resume and summary_path.is_file():
+        with open(summary_path) as f:
+            summary = json.load(f)
+        if summary.get("finished") and summary.get("total_steps") == cfg.total_steps:
+            return summary
+
+    loop = _Loop(cfg, spec, env)
+    found = run_state.latest_resume(run) if resume else None
+    if found is not None:
+        run_state.drop_after(run, int(found["progress"]["step"]))
+        loop.restore(cfg, spec, env, found)
+        run_state.check_checkpoints(run, loop.index)
     else:
-        _write_json(cfg_path, {"online": _config_dict(cfg), "spec": spec.to_dict()})
-
-    if resume and os.path.exists(summary_path) and os.path.exists(progress_path):
-        with open(progress_path) as f:
-            if json.load(f)["step"] >= cfg.total_steps:
-                with open(summary_path) as g:
-                    return json.load(g)
-
-    if resume and os.path.exists(progress_path):
-        with open(progress_path) as f:
-            prog = json.load(f)
-        with open(os.path.join(resume_dir, "state.msgpack"), "rb") as f:
-            state = state_from_bytes(spec, f.read())
-        buffer = ReplayBuffer.load(os.path.join(resume_dir, "replay.npz"), capacity=cfg.total_steps)
-        buffer.mark_cut()
-        step = int(prog["step"])
-        rng = np.random.default_rng()
-        rng.bit_generator.state = prog["numpy_rng"]
-        key = jnp.asarray(np.asarray(prog["jax_key"], np.uint32))
-        index = prog["index"]
-        elapsed = float(prog["elapsed_s"])
-        episode_returns = prog.get("episode_returns", [])
-    else:
-        key = jax.random.PRNGKey(cfg.seed)
-        key, k_init = jax.random.split(key)
-        state = init_state(k_init, spec)
-        buffer = ReplayBuffer(spec.obs_dim, spec.action_dim, cfg.total_steps)
-        step = 0
-        rng = np.random.default_rng(cfg.seed)
-        index = []
-        elapsed = 0.0
-        episode_returns = []
-        with open(os.path.join(out_dir, "metrics.jsonl"), "w"):
+        run_state.drop_after(run, -1)
+        with open(run / "metrics.jsonl", "w"):
             pass
 
-    key, k_explore = jax.random.split(key)
-    env.action_space.seed(int(cfg.seed) + step)
-    obs, _ = env.reset(seed=int(cfg.seed) + step)
-    ep_return, ep_len = 0.0, 0
-    train_metrics: dict = {}
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=cfg.total_steps, initial=step, desc=f"SAC {cfg.env_id}", unit="step", dynamic_ncols=True)
-    t_start = time.perf_counter() - elapsed
+        bar = tqdm(total=cfg.total_steps, initial=loop.step, desc=f"SAC {cfg.env_id}", unit="step", dynamic_ncols=True)
+    t_start = time.perf_counter() - loop.elapsed
 
-    def evaluate_and_checkpoint(step):
-        nonlocal index
+    def evaluate_and_checkpoint():
         t_eval = time.perf_counter()
-        ev = evaluate_greedy(eval_env, greedy, state.actor_params, cfg.eval_episodes, seed=10_000 + cfg.seed)
+        ev = evaluate_greedy(eval_env, greedy, loop.state.actor_params, cfg.eval_episodes, seed=10_000 + cfg.seed)
+        step = loop.step
         row = {"step": step, "eval_return": ev["mean"], "eval_return_std": ev["std"],
                "eval_time_s": time.perf_counter() - t_eval,
                "eval_length": float(np.mean(ev["lengths"])), "time_s": time.perf_counter() - t_start,
-               "train_return_recent": float(np.mean(episode_returns[-10:])) if episode_returns else None}
+               "train_return_recent": float(np.mean(loop.episode_returns[-10:])) if loop.episode_returns else None}
         if scored:
             row["eval_normalized"] = normalized_score(task, ev["mean"])
-        row.update({k: float(v) for k, v in train_metrics.items()})
-        with open(os.path.join(out_dir, "metrics.jsonl"), "a") as f:
-            f.write(json.dumps(row) + "\n")
+        row.update({k: float(v) for k, v in loop.train_metrics.items()})
         name = checkpoint_name(step)
         info = {"step": step, "eval_return": ev["mean"], "eval_return_std": ev["std"],
-                "eval_episodes": cfg.eval_episodes, "env_id": cfg.env_id, "seed": cfg.seed}
+                "eval_returns": ev["returns"], "eval_episodes": cfg.eval_episodes, "env_id": cfg.env_id,
+                "seed": cfg.seed}
         if scored:
             info["eval_normalized"] = row["eval_normalized"]
-        save_policy(os.path.join(out_dir, "checkpoints", name), spec, state.actor_params, info)
-        index = [c for c in index if c["step"] != step] + [dict(info, name=name)]
-        _write_json(index_path, index)
-        # resume point
-        os.makedirs(resume_dir, exist_ok=True)
-        with open(os.path.join(resume_dir, "state.msgpack.tmp"), "wb") as f:
-            f.write(state_to_bytes(state))
-        os.replace(os.path.join(resume_dir, "state.msgpack.tmp"), os.path.join(resume_dir, "state.msgpack"))
-        buffer.save(os.path.join(resume_dir, "replay.tmp.npz"))
-        os.replace(os.path.join(resume_dir, "replay.tmp.npz"), os.path.join(resume_dir, "replay.npz"))
-        _write_json(progress_path, {
-            "step": step, "numpy_rng": rng.bit_generator.state, "jax_key": np.asarray(key).tolist(),
-            "index": index, "elapsed_s": time.perf_counter() - t_start,
-            "episode_returns": episode_returns[-100:],
-        })
+        actor = jax.device_get(loop.state.actor_params)
+        run_state.publish_dir(run / "checkpoints" / name, lambda tmp: save_policy(str(tmp), spec, actor, info))
+        loop.index = [c for c in loop.index if c["step"] != step] + [dict(info, name=name)]
+        with open(run / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        # the resume point: published last, so everything it refers to exists
+        run_state.write_resume(run, step, state_bytes=state_to_bytes(loop.state), buffer=loop.buffer,
+                               progress=loop.progress(env, time.perf_counter() - t_start))
+        _write_json(run / "checkpoints.json", loop.index)
         if bar is not None:
             bar.set_postfix(eval_return=f"{ev['mean']:.1f}", refresh=False)
         return row
 
-    if step == 0 and not index:
-        evaluate_and_checkpoint(0)  # the untrained policy: D4RL's "random" behaviour
+    if loop.step == 0 and not loop.index:
+        evaluate_and_checkpoint()  # the untrained policy: D4RL's "random" behaviour
 
-    while step < cfg.total_steps:
-        chunk = min(cfg.update_every, cfg.total_steps - step)
-        for _ in range(chunk):
-            if step < cfg.learning_starts:
-                action = env.action_space.sample()
-            else:
-                action = np.asarray(explore(state.actor_params, np.asarray(obs, np.float32), k_explore, step))
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            buffer.add(obs, action, reward, next_obs, bool(terminated), bool(truncated))
-            ep_return += float(reward)
-            ep_len += 1
-            step += 1
-            if terminated or truncated:
-                episode_returns.append(ep_return)
-                obs, _ = env.reset()
-                ep_return, ep_len = 0.0, 0
-            else:
-                obs = next_obs
-        if step >= cfg.learning_starts:
-            batches = buffer.sample_batches(rng, chunk, cfg.sac.batch_size)
-            key, k_up = jax.random.split(key)
-            state, m = train_on_batches(state, batches, k_up)
-            train_metrics = m
+    while loop.step < cfg.total_steps:
+        chunk = min(cfg.update_every, cfg.total_steps - loop.step)
+        _collect(cfg, env, explore, loop, chunk)
+        if loop.step >= cfg.learning_starts:
+            batches = loop.buffer.sample_batches(loop.rng, chunk, cfg.sac.batch_size)
+            loop.key, k_up = jax.random.split(loop.key)
+            loop.state, loop.train_metrics = train_on_batches(loop.state, batches, k_up)
         if bar is not None:
             bar.update(chunk)
-            if episode_returns:
-                bar.set_postfix(train_return=f"{np.mean(episode_returns[-10:]):.1f}", refresh=False)
-        if step % cfg.eval_every == 0 or step >= cfg.total_steps:
-            evaluate_and_checkpoint(step)
-            if stop_at is not None and step >= stop_at and step < cfg.total_steps:
+            if loop.episode_returns:
+                bar.set_postfix(train_return=f"{np.mean(loop.episode_returns[-10:]):.1f}", refresh=False)
+        if loop.step % cfg.eval_every == 0 or loop.step >= cfg.total_steps:
+            evaluate_and_checkpoint()
+            if stop_at is not None and stop_at <= loop.step < cfg.total_steps:
                 if bar is not None:
                     bar.close()
                 env.close()
                 eval_env.close()
-                return {"finished": False, "step": step, "checkpoints": index}
+                return {"finished": False, "step": loop.step, "checkpoints": loop.index}
     if bar is not None:
         bar.close()
-    buffer.mark_cut()
-    buffer.save(os.path.join(out_dir, "replay.npz"))
-    final = index[-1]
+    loop.buffer.mark_cut()
+    tmp = run / "replay.tmp.npz"
+    loop.buffer.save(str(tmp))
+    os.replace(tmp, run / "replay.npz")
+    final = loop.index[-1]
     summary = {
         "env_id": cfg.env_id, "total_steps": cfg.total_steps, "seed": cfg.seed,
         "wall_time_s": time.perf_counter() - t_start,
         "final_eval_return": final["eval_return"],
-        "best_eval_return": max(c["eval_return"] for c in index),
-        "checkpoints": index,
+        "best_eval_return": max(c["eval_return"] for c in loop.index),
+        "checkpoints": loop.index,
+        "replay_sha256": run_state.sha256_file(run / "replay.npz"),
         "finished": True,
     }
     if scored:
@@ -303,3 +331,25 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
     env.close()
     eval_env.close()
     return summary
+
+
+def _collect(cfg: OnlineConfig, env, explore, loop: _Loop, n: int) -> None:
+    """``n`` environment steps into the replay buffer (uniform actions before learning_starts)."""
+    for _ in range(n):
+        if loop.step < cfg.learning_starts:
+            action = env.action_space.sample()
+        else:
+            action = np.asarray(explore(loop.state.actor_params, np.asarray(loop.obs, np.float32),
+                                        loop.k_explore, loop.step))
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        loop.buffer.add(loop.obs, action, reward, next_obs, bool(terminated), bool(truncated))
+        loop.ep_return += float(reward)
+        loop.ep_len += 1
+        loop.step += 1
+        if terminated or truncated:
+            loop.episode_returns = (loop.episode_returns + [loop.ep_return])[-100:]
+            obs, _ = env.reset()
+            loop.obs = np.asarray(obs)
+            loop.ep_return, loop.ep_len = 0.0, 0
+        else:
+            loop.obs = np.asarray(next_obs)

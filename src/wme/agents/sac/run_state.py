@@ -1,0 +1,189 @@
+"""Crash-safe run directories for online SAC: atomic step-stamped checkpoints and resume states.
+
+Layout under a run directory:
+
+  checkpoints/step_XXXXXXXX/   policy.msgpack + sac_spec.json   (every evaluation; kept)
+  resume/step_XXXXXXXX/        state.msgpack  SAC state (parameters, optimisers, log alpha)
+                               replay.npz     the replay buffer, rows 0 .. step-1
+                               progress.json  counters, RNG states, the environment snapshot
+                               manifest.json  step, buffer rows, and each file's size and sha256
+                               (the latest ``KEEP_RESUME`` are kept)
+
+Every directory is written under a temporary name (``.tmp-...``) and renamed into place
+only once complete, so a kill at any moment leaves either the old or the new directory,
+never a mixture. :func:`latest_resume` validates a resume directory against its
+manifest (sizes, hashes, and that the progress, buffer and manifest agree on the step)
+and falls back to the previous complete one, saying which file was bad.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import warnings
+from pathlib import Path
+
+KEEP_RESUME = 2
+MANIFEST = "manifest.json"
+RESUME_FILES = ("state.msgpack", "replay.npz", "progress.json")
+
+
+class CorruptRunError(ValueError):
+    """A run directory's resume state is incomplete or inconsistent."""
+
+
+def step_name(step: int) -> str:
+    return f"step_{int(step):08d}"
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def publish_dir(final: Path, write) -> Path:
+    """Create ``final`` atomically: ``write(tmp_dir)`` fills a temporary sibling, then rename.
+
+    An existing ``final`` (left by a run that crashed after publishing it but before its
+    resume state) is replaced.
+    """
+    final = Path(final)
+    tmp = final.parent / f".tmp-{final.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    write(tmp)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def write_resume(run_dir: Path, step: int, *, state_bytes: bytes, buffer, progress: dict) -> Path:
+    """Publish ``resume/step_XXXXXXXX`` and prune all but the newest ``KEEP_RESUME``."""
+    root = Path(run_dir) / "resume"
+
+    def write(tmp: Path):
+        (tmp / "state.msgpack").write_bytes(state_bytes)
+        buffer.save(str(tmp / "replay.npz"))
+        with open(tmp / "progress.json", "w") as f:
+            json.dump(progress, f)
+        files = {n: {"bytes": (tmp / n).stat().st_size, "sha256": sha256_file(tmp / n)} for n in RESUME_FILES}
+        with open(tmp / MANIFEST, "w") as f:
+            json.dump({"step": int(step), "buffer_rows": int(buffer.size), "files": files}, f, indent=1)
+
+    out = publish_dir(root / step_name(step), write)
+    for old in sorted(_resume_dirs(root))[:-KEEP_RESUME]:
+        shutil.rmtree(old[1], ignore_errors=True)
+    return out
+
+
+def _resume_dirs(root: Path) -> list[tuple[int, Path]]:
+    if not root.is_dir():
+        return []
+    out = []
+    for p in root.iterdir():
+        if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit():
+            out.append((int(p.name[5:]), p))
+    return sorted(out)
+
+
+def validate_resume(path: Path) -> dict:
+    """The manifest and progress of a resume directory, or CorruptRunError naming the bad file."""
+    path = Path(path)
+    man_path = path / MANIFEST
+    try:
+        with open(man_path) as f:
+            man = json.load(f)
+        files = man["files"]
+        step = int(man["step"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise CorruptRunError(f"{man_path}: missing or unreadable manifest ({e})") from None
+    for name in RESUME_FILES:
+        fp = path / name
+        if name not in files:
+            raise CorruptRunError(f"{man_path} does not list {name}")
+        if not fp.is_file():
+            raise CorruptRunError(f"{fp}: missing")
+        size = fp.stat().st_size
+        if size != files[name]["bytes"]:
+            raise CorruptRunError(f"{fp}: {size} bytes, the manifest says {files[name]['bytes']} (truncated or replaced)")
+        if sha256_file(fp) != files[name]["sha256"]:
+            raise CorruptRunError(f"{fp}: content does not match the manifest's sha256 (garbled or from another step)")
+    with open(path / "progress.json") as f:
+        progress = json.load(f)
+    if int(progress.get("step", -1)) != step or path.name != step_name(step):
+        raise CorruptRunError(f"{path / 'progress.json'} is for step {progress.get('step')}, the directory for {step}")
+    if int(man["buffer_rows"]) != step:
+        raise CorruptRunError(f"{path / 'replay.npz'} holds {man['buffer_rows']} rows, expected {step} (one per step)")
+    return {"manifest": man, "progress": progress, "path": path}
+
+
+def latest_resume(run_dir: Path) -> dict | None:
+    """The newest valid resume directory of ``run_dir`` (see :func:`validate_resume`), or None.
+
+    A newer directory that fails validation is skipped with a warning naming the bad
+    file; if every one fails, CorruptRunError says how to recover.
+    """
+    run_dir = Path(run_dir)
+    legacy = run_dir / "resume" / "progress.json"
+    if legacy.is_file():
+        raise CorruptRunError(
+            f"{run_dir} was written by an older wme (resume/progress.json, not step-stamped resume "
+            f"directories); it cannot be resumed safely. Start a new run directory or delete {run_dir}.")
+    problems = []
+    for step, path in reversed(_resume_dirs(run_dir / "resume")):
+        try:
+            found = validate_resume(path)
+        except CorruptRunError as e:
+            problems.append(str(e))
+            continue
+        for p in problems:
+            warnings.warn(f"skipping a bad resume state: {p}; resuming from step {step}", stacklevel=2)
+        return found
+    if problems:
+        raise CorruptRunError(
+            "no complete resume state in " + str(run_dir / "resume") + ": " + "; ".join(problems)
+            + f". Delete the bad directories to restart from the beginning, or the whole run directory {run_dir}.")
+    return None
+
+
+def drop_after(run_dir: Path, step: int) -> None:
+    """Remove what a crashed run wrote beyond ``step``: later checkpoints and metrics rows."""
+    run_dir = Path(run_dir)
+    ckpts = run_dir / "checkpoints"
+    if ckpts.is_dir():
+        for p in ckpts.iterdir():
+            if p.name.startswith(".tmp-"):
+                shutil.rmtree(p, ignore_errors=True)
+            elif p.name.startswith("step_") and p.name[5:].isdigit() and int(p.name[5:]) > step:
+                shutil.rmtree(p, ignore_errors=True)
+    for p in (run_dir / "resume").glob(".tmp-*"):
+        shutil.rmtree(p, ignore_errors=True)
+    metrics = run_dir / "metrics.jsonl"
+    if metrics.is_file():
+        keep = []
+        with open(metrics) as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue  # a partial last line from a kill
+                if int(row.get("step", -1)) <= step:
+                    keep.append(json.dumps(row))
+        tmp = metrics.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(k + "\n" for k in keep))
+        os.replace(tmp, metrics)
+
+
+def check_checkpoints(run_dir: Path, index: list[dict]) -> None:
+    """Every checkpoint the index lists must exist with its policy file."""
+    for c in index:
+        d = Path(run_dir) / "checkpoints" / c["name"]
+        if not (d / "policy.msgpack").is_file() or not (d / "sac_spec.json").is_file():
+            raise CorruptRunError(f"{d}: listed in the resume state's checkpoint index but missing or incomplete")
