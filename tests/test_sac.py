@@ -173,8 +173,9 @@ def test_online_run_writes_checkpoints_and_resumes(tmp_path):
         assert os.path.isfile(os.path.join(out, "checkpoints", c["name"], "policy.msgpack"))
     with np.load(os.path.join(out, "replay.npz")) as z:
         assert int(z["size"]) == 1000
-        # the episode interrupted by the pause at step 500 ends there with a flag
-        assert z["terminals"][499] or z["timeouts"][499]
+        # the episode interrupted by the pause at step 500 goes on after the resume
+        assert not (z["terminals"][499] or z["timeouts"][499])
+        np.testing.assert_array_equal(z["next_observations"][499], z["observations"][500])
         np.testing.assert_array_equal(z["rewards"].shape, (1000,))
     lines = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
     assert [line["step"] for line in lines] == steps

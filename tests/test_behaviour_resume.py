@@ -1,0 +1,126 @@
+"""Crash-safe behaviour runs: atomic step-stamped checkpoints, validated resume states, and a
+resumed run that equals an uninterrupted one (same seed), including after a real SIGKILL."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from wme.agents.sac import load_policy, online_preset, train_online
+from wme.agents.sac.run_state import CorruptRunError
+
+CFG = online_preset("smoke", "Hopper-v5")  # 1,500 steps, a checkpoint every 500
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("beh") / "uninterrupted"
+    summary = train_online(CFG, str(out), progress=False)
+    return out, summary
+
+
+def _final_params(run):
+    return load_policy(str(Path(run) / "checkpoints" / "step_00001500"))[2]
+
+
+def _assert_same_run(run, reference):
+    ref_dir, ref_summary = reference
+    summary = json.loads((Path(run) / "summary.json").read_text())
+    assert summary["replay_sha256"] == ref_summary["replay_sha256"]
+    assert [c["eval_return"] for c in summary["checkpoints"]] == [c["eval_return"] for c in ref_summary["checkpoints"]]
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), _final_params(run), _final_params(ref_dir))
+    assert all(jax.tree_util.tree_leaves(same)), "the resumed run's final policy differs from the uninterrupted run's"
+    rows = [json.loads(line) for line in open(Path(run) / "metrics.jsonl")]
+    assert [r["step"] for r in rows] == [0, 500, 1000, 1500]
+
+
+def test_paused_and_resumed_run_equals_uninterrupted(reference, tmp_path):
+    run = tmp_path / "run"
+    part = train_online(CFG, str(run), progress=False, stop_at=500)
+    assert part["finished"] is False and not (run / "summary.json").exists()
+    assert sorted(p.name for p in (run / "resume").iterdir()) == ["step_00000000", "step_00000500"]
+    train_online(CFG, str(run), progress=False)
+    _assert_same_run(run, reference)
+    # only the newest two resume states are kept
+    assert sorted(p.name for p in (run / "resume").iterdir()) == ["step_00001000", "step_00001500"]
+
+
+def _paused_at_1000(tmp_path):
+    run = tmp_path / "run"
+    train_online(CFG, str(run), progress=False, stop_at=1000)
+    return run
+
+
+def test_truncated_newest_resume_state_falls_back_to_the_previous_one(reference, tmp_path):
+    run = _paused_at_1000(tmp_path)
+    replay = run / "resume" / "step_00001000" / "replay.npz"
+    replay.write_bytes(replay.read_bytes()[:1000])           # a file cut short
+    (run / "resume" / ".tmp-step_00001500-999").mkdir()       # a half-written state from a kill
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"step": 1500, "eval_ret')                    # a partial metrics line
+    with pytest.warns(UserWarning, match=r"step_00001000/replay.npz: .* bytes, the manifest says"):
+        train_online(CFG, str(run), progress=False)
+    _assert_same_run(run, reference)
+    assert not list((run / "resume").glob(".tmp-*"))
+
+
+def test_pieces_from_two_steps_are_refused(tmp_path):
+    run = _paused_at_1000(tmp_path)
+    shutil.rmtree(run / "resume" / "step_00000500")
+    newest = run / "resume" / "step_00001000"
+    # the progress file of another step (what a non-atomic writer could leave behind)
+    prog = json.loads((newest / "progress.json").read_text())
+    prog["step"] = 500
+    (newest / "progress.json").write_text(json.dumps(prog))
+    with pytest.raises(CorruptRunError, match=r"step_00001000/progress.json: .*(truncated or replaced|does not match)"):
+        train_online(CFG, str(run), progress=False)
+    # a missing manifest is named too
+    (newest / "manifest.json").unlink()
+    with pytest.raises(CorruptRunError, match=r"step_00001000/manifest.json: missing or unreadable manifest"):
+        train_online(CFG, str(run), progress=False)
+
+
+def test_checkpoint_published_after_the_last_resume_state_is_redone(reference, tmp_path):
+    run = _paused_at_1000(tmp_path)
+    # a kill after checkpoint 1000 was published but before its resume state
+    shutil.rmtree(run / "resume" / "step_00001000")
+    train_online(CFG, str(run), progress=False)
+    _assert_same_run(run, reference)
+
+
+def test_sigkill_during_a_behaviour_run_then_resume(reference, tmp_path):
+    """A real kill of ``wme data behaviour`` (anywhere after the first trained checkpoint)."""
+    run = tmp_path / "killed"
+    exe = Path(sys.executable).with_name("wme")
+    cmd = [str(exe), "data", "behaviour", "hopper", "--preset", "smoke", "--out", str(run), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (run / "resume" / "step_00000500").is_dir():
+        assert proc.poll() is None, "the behaviour run ended before it could be killed"
+        assert time.time() < deadline
+        time.sleep(0.02)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (run / "summary.json").exists()
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    _assert_same_run(run, reference)
+
+
+def test_run_directory_of_an_older_layout_is_refused(tmp_path):
+    run = tmp_path / "old"
+    train_online(CFG, str(run), progress=False, stop_at=500)
+    shutil.rmtree(run / "resume")
+    (run / "resume").mkdir()
+    (run / "resume" / "progress.json").write_text("{}")
+    with pytest.raises(CorruptRunError, match="older wme"):
+        train_online(CFG, str(run), progress=False)
