@@ -24,28 +24,31 @@ def _cmd_data_info(args) -> int:
 
 
 def _cmd_data_build(args) -> int:
-    from wme.data.build import build_command, build_dataset
+    from wme.data.names import build_command
+    from wme.datasets import build_dataset
 
-    command = build_command(args.name, args.size, args.seed, args.behaviour_steps)
+    source = "train" if args.retrain else "shipped"
+    command = build_command(args.name, args.size, args.seed, retrain=args.retrain, out=args.out, fmt=args.format)
     path, card = build_dataset(
-        args.name, size=args.size, seed=args.seed, behaviour_steps=args.behaviour_steps,
+        args.name, size=args.size, seed=args.seed, source=source, behaviour_steps=args.behaviour_steps,
         behaviour_seed=args.behaviour_seed, behaviour_preset=args.behaviour_preset,
-        train_missing=not args.no_train, progress=not args.no_progress, force=args.force, command=command,
+        train_missing=not args.no_train, progress=not args.no_progress, force=args.force,
+        out_dir=args.out, fmt=args.format, command=command,
     )
-    print(json.dumps({k: v for k, v in card.items() if not k.endswith("_card")}, indent=2))
+    print(json.dumps({k: v for k, v in card.items() if k != "behaviour"}, indent=2))
     print(f"wrote {path}")
     return 0
 
 
 def _cmd_data_behaviour(args) -> int:
-    from wme.agents.sac import online_preset, train_online
+    from wme.agents.sac import train_online
     from wme.data import cache
-    from wme.eval.scores import GYM_IDS, task_of
+    from wme.datasets.behaviour import behaviour_config
+    from wme.eval.scores import task_of
 
     task = task_of(args.task)
-    cfg = online_preset(args.preset, GYM_IDS[task], seed=args.seed,
-                        **({} if args.steps is None else {"total_steps": args.steps}))
-    out = args.out or str(cache.behaviour_dir(task, args.seed, cfg.total_steps))
+    cfg = behaviour_config(task, args.preset, seed=args.seed, total_steps=args.steps)
+    out = args.out or str(cache.behaviour_dir(task, args.seed, cfg.total_steps, tag=args.preset))
     summary = train_online(cfg, out, progress=not args.no_progress)
     print(json.dumps({k: v for k, v in summary.items() if k != "checkpoints"}, indent=2))
     print(f"run directory: {out}")
@@ -186,20 +189,28 @@ def build_parser() -> argparse.ArgumentParser:
     info = dsub.add_parser("info", help="size, episodes, return statistics and validation problems of a dataset")
     info.add_argument("path", help="D4RL HDF5 file, Minari dataset directory, or wme .npz")
     info.set_defaults(func=_cmd_data_info)
-    from wme.data.build import DEFAULT_SIZE, KINDS, TASKS
+    from wme.data.names import KINDS, TASKS
+    from wme.datasets import DEFAULT_SIZE, FORMATS
+    from wme.datasets.behaviour import BEHAVIOUR_PRESETS
 
     build = dsub.add_parser(
-        "build", help="build a D4RL-protocol dataset (<task>-<kind>) into the cache",
+        "build", help="build a D4RL-protocol dataset (<task>-<kind>) from the shipped behaviour policies",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        description=f"tasks: {', '.join(TASKS)}; kinds: {', '.join(KINDS)}. Trains (resumably) the SAC "
-                    "behaviour run first if it is missing. See wme.data.build for the rules.")
+        description=f"tasks: {', '.join(TASKS)}; kinds: {', '.join(KINDS)}. Rolls out the behaviour policy shipped "
+                    "with wme (no training; medium-replay re-runs the shipped run's seeded training to the medium "
+                    "step for its replay buffer). --retrain trains (resumably) a behaviour run in the cache "
+                    "instead. See wme.datasets.build for the rules.")
     build.add_argument("name", help="e.g. hopper-medium, walker2d-medium-expert")
     build.add_argument("--size", type=int, default=DEFAULT_SIZE, help="transitions per rollout dataset")
     build.add_argument("--seed", type=int, default=0, help="rollout seed")
-    build.add_argument("--behaviour-steps", type=int, default=150_000, help="SAC environment steps of the behaviour run")
-    build.add_argument("--behaviour-seed", type=int, default=0)
-    build.add_argument("--behaviour-preset", default="cpu", choices=["smoke", "cpu", "paper"])
-    build.add_argument("--no-train", action="store_true", help="fail instead of training a missing behaviour run")
+    build.add_argument("--out", default=None, help="directory for the file and its card (default: the cache, $WME_DATA_DIR)")
+    build.add_argument("--format", default="hdf5", choices=list(FORMATS),
+                       help="hdf5 (D4RL layout) or minari (a Minari dataset wme/<name>-v0, under --out if given)")
+    build.add_argument("--retrain", action="store_true", help="use a behaviour run trained here instead of the shipped policies")
+    build.add_argument("--behaviour-preset", default="d4rl", choices=list(BEHAVIOUR_PRESETS), help="with --retrain")
+    build.add_argument("--behaviour-steps", type=int, default=None, help="with --retrain: SAC steps (default: the preset's)")
+    build.add_argument("--behaviour-seed", type=int, default=0, help="with --retrain")
+    build.add_argument("--no-train", action="store_true", help="fail instead of training anything")
     build.add_argument("--force", action="store_true", help="rebuild even if built with the same settings")
     build.add_argument("--no-progress", action="store_true")
     build.set_defaults(func=_cmd_data_build)
@@ -208,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     beh.add_argument("task", choices=list(TASKS))
     beh.add_argument("--steps", type=int, default=None, help="environment steps (default: the preset's)")
     beh.add_argument("--seed", type=int, default=0)
-    beh.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    beh.add_argument("--preset", default="d4rl", choices=list(BEHAVIOUR_PRESETS),
+                     help="d4rl: the per-task settings of the shipped policies")
     beh.add_argument("--out", default=None, help="run directory (default: the cache's behaviour/ folder)")
     beh.add_argument("--no-progress", action="store_true")
     beh.set_defaults(func=_cmd_data_behaviour)

@@ -91,10 +91,10 @@ class OPEConfig:
     without a termination rule (HalfCheetah), whose 1000-step model rollouts otherwise explode."""
     dataset_size: int = 200_000
     """size used when a missing dataset is built"""
-    behaviour_steps: int = 150_000
-    """SAC steps of the behaviour run used for missing datasets (and the target policies)"""
-    behaviour_preset: str = "cpu"
-    """preset of that behaviour run"""
+    behaviour_steps: Optional[int] = None
+    """SAC steps of the behaviour run whose checkpoints are the target policies (None: the preset's)"""
+    behaviour_preset: str = "d4rl"
+    """preset of that behaviour run (wme.datasets.behaviour); it is trained in the cache if missing"""
 
     def model_config(self) -> wmodels.EnsembleConfig:
         return wmodels.mopo_model_config(num_members=self.members, num_elites=self.elites,
@@ -205,14 +205,15 @@ class _Runner:
         _write_json(fp_path, fp)
 
     def dataset(self, name: str):
-        from wme.data.build import build_dataset
+        from wme.datasets import build_dataset
 
-        path, card = build_dataset(name, size=self.cfg.dataset_size, behaviour_steps=self.cfg.behaviour_steps,
+        path, card = build_dataset(name, size=self.cfg.dataset_size, source="train",
+                                   behaviour_steps=self.cfg.behaviour_steps,
                                    behaviour_preset=self.cfg.behaviour_preset, progress=self.progress)
         return path, card
 
     def policies(self, card) -> list[dict]:
-        run = Path(card["behaviour_run"])
+        run = Path(card["behaviour"]["run_dir"])
         index = json.loads((run / "checkpoints.json").read_text())
         chosen = select_target_policies(index, self.cfg.num_policies)
         return [dict(c, path=str(run / "checkpoints" / c["name"])) for c in chosen]
@@ -293,7 +294,7 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
         if m not in ("erm", "simplified"):
             raise ValueError(f"OPE methods are erm and simplified (Algorithm 1 is limited to tiny models), got {m!r}")
     from wme.data import load
-    from wme.data.build import parse_name
+    from wme.data.names import parse_name
 
     out = Path(out_dir)
     runner = _Runner(cfg, out, progress)

@@ -30,7 +30,7 @@ def _check_spaces(env) -> None:
         )
 
 
-def collect(env, policy_fn: NumpyPolicy, num_transitions: int, seed: int = 0) -> Dataset:
+def collect(env, policy_fn: NumpyPolicy, num_transitions: int, seed: int = 0, progress: bool = False) -> Dataset:
     """Run ``policy_fn`` in ``env`` for ``num_transitions`` steps.
 
     Determinism: the first ``env.reset`` gets ``seed`` (later resets continue the
@@ -60,7 +60,14 @@ def collect(env, policy_fn: NumpyPolicy, num_transitions: int, seed: int = 0) ->
     terminals = np.zeros(num_transitions, bool)
     timeouts = np.zeros(num_transitions, bool)
     actions = None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=num_transitions, desc="rollouts", unit="step", dynamic_ncols=True, mininterval=1.0)
     for n in range(num_transitions):
+        if bar is not None and n % 1000 == 0 and n:
+            bar.update(1000)
         action = np.asarray(policy_fn(np.asarray(obs), rng))
         flat_action = np.asarray(action, np.float32).reshape(-1)
         if actions is None:
@@ -81,6 +88,8 @@ def collect(env, policy_fn: NumpyPolicy, num_transitions: int, seed: int = 0) ->
             obs, _ = env.reset()
         else:
             obs = next_obs
+    if bar is not None:
+        bar.close()
     if not terminals[-1]:
         timeouts[-1] = True  # cut by the collection budget
     spec = getattr(env, "spec", None)

@@ -97,7 +97,7 @@ def _resolve_name(name: str, looked_for: list[str] | None = None) -> Path:
     looked.append(f"{candidate} (the dataset cache: $WME_DATA_DIR or ~/.cache/wme)")
     hint = ""
     try:
-        from wme.data.build import build_command, parse_name
+        from wme.data.names import build_command, parse_name
 
         parse_name(name)
         hint = f" The dataset {name!r} is not built yet: build it with `{build_command(name)}`."

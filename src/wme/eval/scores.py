@@ -31,3 +31,12 @@ def normalized_score(task: str, undiscounted_return):
     ref = REFERENCE_RETURNS[task_of(task)]
     value = 100.0 * (np.asarray(undiscounted_return, np.float64) - ref["random"]) / (ref["expert"] - ref["random"])
     return float(value) if np.ndim(value) == 0 else value
+
+
+def d4rl_dataset_scores() -> dict[str, float]:
+    """{dataset name: D4RL's own approximate data score} (``reference/d4rl_dataset_scores.json``)."""
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).with_name("reference") / "d4rl_dataset_scores.json"
+    return dict(json.loads(path.read_text())["scores"])

@@ -88,6 +88,14 @@ def online_preset(name: str, env_id: str = "Hopper-v5", **overrides) -> OnlineCo
     return OnlineConfig(**kw)
 
 
+def config_from_dict(d: dict) -> OnlineConfig:
+    """Inverse of :func:`_config_dict` (a run's ``config.json["online"]``)."""
+    d = dict(d)
+    sac = dict(d.pop("sac"))
+    sac["hidden_sizes"] = tuple(sac["hidden_sizes"])
+    return OnlineConfig(**d, sac=SACConfig(**sac))
+
+
 def _config_dict(cfg: OnlineConfig) -> dict:
     d = dataclasses.asdict(cfg)
     d["sac"]["hidden_sizes"] = list(cfg.sac.hidden_sizes)

@@ -1,0 +1,244 @@
+"""Behaviour policies of the D4RL-protocol datasets: training settings, runs, shipped policies.
+
+D4RL (Fu et al., 2020) shipped the policies its MuJoCo datasets were rolled out from; wme
+does the same. For each task, ``policies/<task>/`` in this package holds the actor
+parameters and SAC spec of the ``random`` (step 0), ``medium`` and ``expert``
+checkpoints of one behaviour run, and ``run.json``: the exact training command and
+settings, every checkpoint's evaluation record, which checkpoint each kind uses and why,
+the sha256 of every shipped file, and the sha256 of the replay-buffer prefix that
+``medium-replay`` is (so a re-run can be checked against it).
+
+``BEHAVIOUR_PRESETS['d4rl']`` are the per-task settings the shipped runs were trained
+with (``wme data behaviour <task>`` uses them); ``smoke``, ``cpu`` and ``paper`` are the
+generic :func:`wme.agents.sac.online_preset` sizes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from wme.data import cache
+from wme.data.names import KINDS, TASKS
+
+MEDIUM_FRACTION = 1.0 / 3.0
+SHIPPED_KINDS = ("random", "medium", "expert")
+RUN_FILE = "run.json"
+
+# Per-task behaviour settings of the shipped runs (chosen for speed on a 2-core CPU; see
+# the README's dataset section for the runs that led to them).
+D4RL_BEHAVIOUR = {
+    "hopper": dict(total_steps=300_000, hidden_sizes=(128, 128), batch_size=128),
+    "walker2d": dict(total_steps=400_000, hidden_sizes=(128, 128), batch_size=128),
+    "halfcheetah": dict(total_steps=400_000, hidden_sizes=(256, 256), batch_size=256),
+}
+BEHAVIOUR_PRESETS = ("d4rl", "smoke", "cpu", "paper")
+
+
+def behaviour_config(task: str, preset: str = "d4rl", *, seed: int = 0, total_steps: int | None = None):
+    """The OnlineConfig of a behaviour run for ``task`` (``preset`` in BEHAVIOUR_PRESETS)."""
+    from wme.agents.sac import SACConfig, online_preset
+    from wme.eval.scores import GYM_IDS
+
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of {list(TASKS)}")
+    if preset not in BEHAVIOUR_PRESETS:
+        raise ValueError(f"unknown behaviour preset {preset!r}; choose one of {list(BEHAVIOUR_PRESETS)}")
+    over: dict = {"seed": int(seed)}
+    if preset == "d4rl":
+        s = D4RL_BEHAVIOUR[task]
+        over.update(total_steps=s["total_steps"],
+                    sac=SACConfig(hidden_sizes=tuple(s["hidden_sizes"]), batch_size=s["batch_size"]))
+        base = "cpu"
+    else:
+        base = preset
+    if total_steps is not None:
+        over["total_steps"] = int(total_steps)
+    return online_preset(base, GYM_IDS[task], **over)
+
+
+def behaviour_command(task: str, preset: str, seed: int, total_steps: int | None) -> str:
+    cmd = f"wme data behaviour {task}"
+    if preset != "d4rl":
+        cmd += f" --preset {preset}"
+    if total_steps is not None:
+        cmd += f" --steps {int(total_steps)}"
+    if seed:
+        cmd += f" --seed {int(seed)}"
+    return cmd
+
+
+def ensure_behaviour_run(task: str, preset: str = "d4rl", seed: int = 0, total_steps: int | None = None, *,
+                         train_missing: bool = True, progress: bool = True, stop_at: int | None = None) -> Path:
+    """Directory of a behaviour run for ``task`` in the cache, trained or resumed if allowed.
+
+    With ``stop_at`` the run is only brought to that step (enough for a replay prefix).
+    """
+    from wme.agents.sac import train_online
+
+    cfg = behaviour_config(task, preset, seed=seed, total_steps=total_steps)
+    out = cache.behaviour_dir(task, seed, cfg.total_steps, tag=preset)
+    if (out / "summary.json").is_file():
+        return out
+    if stop_at is not None and _resume_step(out) >= stop_at:
+        return out
+    if not train_missing:
+        raise FileNotFoundError(
+            f"no finished behaviour run at {out}; train it with "
+            f"`{behaviour_command(task, preset, seed, total_steps)}` (resumable), or drop --no-train")
+    train_online(cfg, str(out), progress=progress, stop_at=stop_at)
+    return out
+
+
+def train_to(cfg, run_dir: Path, step: int, *, train_missing: bool, progress: bool, command: str) -> None:
+    """Bring the behaviour run ``cfg`` in ``run_dir`` at least to ``step`` (resumably)."""
+    from wme.agents.sac import train_online
+
+    if (Path(run_dir) / "summary.json").is_file() or _resume_step(run_dir) >= step:
+        return
+    if not train_missing:
+        raise FileNotFoundError(
+            f"{command} needs the behaviour run's replay buffer up to step {step}: it re-runs the seeded "
+            f"behaviour training into {run_dir} (about {step:,} SAC steps); drop --no-train to allow it")
+    if progress:
+        import sys
+
+        print(f"re-running the behaviour run to step {step} for its replay buffer ({run_dir})", file=sys.stderr)
+    train_online(cfg, str(run_dir), progress=progress, stop_at=step)
+
+
+def _resume_step(run_dir: Path) -> int:
+    root = Path(run_dir) / "resume"
+    steps = [int(p.name[5:]) for p in root.glob("step_*") if p.name[5:].isdigit()] if root.is_dir() else []
+    return max(steps, default=-1)
+
+
+def medium_threshold(task: str) -> float:
+    from wme.eval.scores import REFERENCE_RETURNS
+
+    return MEDIUM_FRACTION * REFERENCE_RETURNS[task]["expert"]
+
+
+def select_checkpoint(index: list[dict], kind: str, task: str) -> tuple[dict, bool]:
+    """The behaviour checkpoint for ``kind`` from a run's checkpoint index (D4RL's rules).
+
+    random: step 0 (untrained); expert: the final checkpoint; medium / medium-replay: the
+    first checkpoint whose evaluated return reaches MEDIUM_FRACTION x D4RL's expert
+    reference, else the best one. Returns (entry, rule_met); rule_met is False only for
+    the medium rule when no checkpoint reached the threshold.
+    """
+    index = sorted(index, key=lambda c: c["step"])
+    if not index:
+        raise ValueError("the behaviour run has no checkpoints")
+    if kind == "random":
+        if index[0]["step"] != 0:
+            raise ValueError("the behaviour run has no step-0 (untrained) checkpoint")
+        return index[0], True
+    if kind == "expert":
+        return index[-1], True
+    if kind in ("medium", "medium-replay"):
+        thr = medium_threshold(task)
+        for c in index:
+            if c["eval_return"] >= thr:
+                return c, True
+        return max(index, key=lambda c: c["eval_return"]), False
+    raise ValueError(f"no single checkpoint for kind {kind!r}; kinds: {list(KINDS)}")
+
+
+def replay_prefix_sha256(arrays: dict, rows: int) -> str:
+    """sha256 over the first ``rows`` rows of the D4RL fields, in a fixed order and dtype."""
+    h = hashlib.sha256()
+    for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
+        a = np.ascontiguousarray(arrays[k][:rows])
+        h.update(k.encode())
+        h.update(a.astype(bool if k in ("terminals", "timeouts") else np.float32).tobytes())
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- shipped policies
+
+
+def shipped_root() -> Path:
+    """``$WME_SHIPPED_POLICIES`` if set (your own behaviour policies), else the package's."""
+    env = os.environ.get("WME_SHIPPED_POLICIES")
+    return Path(env).expanduser() if env else Path(__file__).with_name("policies")
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def shipped_run(task: str) -> dict:
+    """The shipped ``run.json`` of ``task`` (FileNotFoundError if none is shipped)."""
+    path = shipped_root() / task / RUN_FILE
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no shipped behaviour policies for {task!r} at {path.parent}; train them with "
+            f"`wme data build {task}-medium --retrain` or `wme data behaviour {task}`")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path}: not valid JSON ({e}); reinstall wme or restore the file") from None
+
+
+def shipped_policy(task: str, kind: str) -> tuple[Path, dict, str]:
+    """(checkpoint directory, its selection entry, policy sha256) of a shipped policy.
+
+    The policy file's sha256 is checked against ``run.json``.
+    """
+    if kind not in SHIPPED_KINDS:
+        raise ValueError(f"no shipped policy for kind {kind!r}; shipped kinds: {list(SHIPPED_KINDS)}")
+    run = shipped_run(task)
+    d = shipped_root() / task / kind
+    for name in ("policy.msgpack", "sac_spec.json"):
+        fp = d / name
+        if not fp.is_file():
+            raise FileNotFoundError(f"{fp}: the shipped {task}-{kind} policy is missing this file")
+        want = run["files"][f"{kind}/{name}"]
+        if _sha256(fp) != want:
+            raise ValueError(f"{fp}: sha256 does not match {shipped_root() / task / RUN_FILE} (corrupt or replaced)")
+    return d, run["selected"][kind], run["files"][f"{kind}/policy.msgpack"]
+
+
+def export_shipped(run_dir, task: str, dest_root=None, *, command: str | None = None) -> Path:
+    """Write ``<dest_root>/<task>/`` (see the module docstring) from a finished behaviour run."""
+    from wme import __version__
+
+    run_dir = Path(run_dir)
+    with open(run_dir / "summary.json") as f:
+        summary = json.load(f)
+    with open(run_dir / "config.json") as f:
+        config = json.load(f)
+    index = summary["checkpoints"]
+    dest = Path(dest_root or shipped_root()) / task
+    if dest.exists():
+        shutil.rmtree(dest)
+    dest.mkdir(parents=True)
+    selected, files = {}, {}
+    for kind in SHIPPED_KINDS:
+        entry, rule_met = select_checkpoint(index, kind, task)
+        shutil.copytree(run_dir / "checkpoints" / entry["name"], dest / kind)
+        selected[kind] = dict(entry, rule_met=bool(rule_met))
+        for name in ("policy.msgpack", "sac_spec.json"):
+            files[f"{kind}/{name}"] = _sha256(dest / kind / name)
+    medium_step = selected["medium"]["step"]
+    with np.load(run_dir / "replay.npz") as z:
+        arrays = {k: z[k] for k in z.files if k not in ("size", "capacity")}
+    run = {
+        "task": task, "env_id": config["online"]["env_id"], "command": command,
+        "config": config["online"], "spec": config["spec"], "wme_version": __version__,
+        "wall_time_s": summary["wall_time_s"], "total_steps": summary["total_steps"],
+        "medium_threshold": medium_threshold(task), "medium_rule": (
+            f"first checkpoint with evaluated return >= {MEDIUM_FRACTION:.4f} x D4RL expert reference"),
+        "selected": selected, "files": files,
+        "medium_replay": {"rows": int(medium_step), "sha256": replay_prefix_sha256(arrays, medium_step)},
+        "checkpoints": [{k: c[k] for k in ("step", "eval_return", "eval_return_std", "eval_normalized", "name")
+                         if k in c} for c in index],
+    }
+    (dest / RUN_FILE).write_text(json.dumps(run, indent=1))
+    return dest
