@@ -1,16 +1,19 @@
-"""D4RL-protocol dataset builds (smoke size, Hopper-v5): layout, flags, checkpoint rules,
-cards, the cache and determinism."""
+"""D4RL-protocol dataset builds (smoke size, Hopper-v5): layout, flags, checkpoint rules, cards,
+the cache and determinism; shipped policies (no training), --out, Minari export."""
 
 import json
+import os
 
 import h5py
 import numpy as np
 import pytest
 
-from wme.data import build as B
 from wme.data import cache, load
+from wme.data.names import KINDS, parse_name
+from wme.datasets import behaviour as BH
+from wme.datasets import build as B
 
-SMOKE = dict(size=400, seed=0, behaviour_steps=1500, behaviour_preset="smoke", progress=False)
+SMOKE = dict(size=400, seed=0, source="train", behaviour_preset="smoke", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -18,9 +21,14 @@ def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("wme_cache")
     mp = pytest.MonkeyPatch()
     mp.setenv("WME_DATA_DIR", str(root))
-    out = {kind: B.build_dataset(f"hopper-{kind}", **SMOKE) for kind in B.KINDS}
+    out = {kind: B.build_dataset(f"hopper-{kind}", **SMOKE) for kind in KINDS}
     yield root, out
     mp.undo()
+
+
+@pytest.fixture(scope="module")
+def smoke_run(built):
+    return cache.behaviour_dir("hopper", 0, 1500, tag="smoke")
 
 
 def _episode_ends_consistent(f):
@@ -40,54 +48,63 @@ def _episode_ends_consistent(f):
     assert np.all(np.diff(np.concatenate([[-1], ends])) <= B.MAX_EPISODE_STEPS)
 
 
-@pytest.mark.parametrize("kind", B.KINDS)
-def test_build_writes_a_valid_d4rl_file(built, kind):
-    root, out = built
-    path, card = out[kind]
-    assert path == root / f"hopper-{kind}.hdf5"
+def _assert_valid_d4rl_file(path, obs_dim, act_dim):
     with h5py.File(path, "r") as f:
         for key in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
             assert key in f
         n = f["rewards"].shape[0]
-        assert f["observations"].shape == (n, 11) and f["actions"].shape == (n, 3)
+        assert f["observations"].shape == (n, obs_dim) and f["actions"].shape == (n, act_dim)
         assert f["terminals"].dtype == bool
+        assert np.all(np.abs(f["actions"][:]) <= 1.0)
         _episode_ends_consistent(f)
+    return n
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_build_writes_a_valid_d4rl_file(built, kind):
+    root, out = built
+    path, card = out[kind]
+    assert path == root / f"hopper-{kind}.hdf5"
+    n = _assert_valid_d4rl_file(path, 11, 3)
     data = load(f"hopper-{kind}")  # resolved through the cache by name
     assert data.size == n == card["size"]
     assert card["episodes"] == data.num_episodes
     np.testing.assert_allclose(card["return_mean"], np.mean(data.episode_returns()), rtol=1e-5)
     for field in ("task", "kind", "size", "episodes", "return_mean", "return_min", "return_max",
-                  "normalized_score_mean", "behaviour_checkpoint", "seed", "wme_version", "command"):
+                  "normalized_score_mean", "d4rl_normalized_score", "seed", "wme_version", "command",
+                  "behaviour"):
         assert field in card
+    assert card["behaviour"]["source"] == "train" and card["behaviour"]["config"]["total_steps"] == 1500
+    if kind != "medium-expert":
+        assert len(card["policy_sha256"]) == 64
     on_disk = json.loads((root / f"hopper-{kind}.card.json").read_text())
     assert on_disk["size"] == card["size"]
     expected = 2 * SMOKE["size"] if kind == "medium-expert" else SMOKE["size"]
     assert n == expected
 
 
-def test_checkpoint_rules(built):
+def test_checkpoint_rules(built, smoke_run):
     root, out = built
-    index = json.loads((cache.behaviour_dir("hopper", 0, 1500) / "checkpoints.json").read_text())
+    index = json.loads((smoke_run / "checkpoints.json").read_text())
     steps = [c["step"] for c in index]
     assert out["random"][1]["behaviour_checkpoint"]["step"] == 0
     assert out["expert"][1]["behaviour_checkpoint"]["step"] == max(steps)
     med = out["medium"][1]
-    thr = B.medium_threshold("hopper")
-    reached = [c for c in index if c["eval_return"] >= thr]
-    if reached:
-        assert med["medium_rule_met"] and med["behaviour_checkpoint"]["step"] == reached[0]["step"]
-    else:  # the smoke budget cannot reach 1078: the best checkpoint stands in, and the card says so
-        assert med["medium_rule_met"] is False
-        assert med["behaviour_checkpoint"]["eval_return"] == max(c["eval_return"] for c in index)
+    # the smoke budget (1,500 steps) cannot reach 1078: the best checkpoint stands in, and the card says so
+    assert max(c["eval_return"] for c in index) < BH.medium_threshold("hopper")
+    assert med["medium_rule_met"] is False
+    assert med["behaviour_checkpoint"]["eval_return"] == max(c["eval_return"] for c in index)
     # synthetic index: the first checkpoint over the threshold wins
+    thr = BH.medium_threshold("hopper")
     fake = [{"step": s, "eval_return": r, "name": f"s{s}"} for s, r in [(0, 1), (10, thr + 5), (20, thr + 50)]]
-    assert B.select_checkpoint(fake, "medium", "hopper")[0]["step"] == 10
-    assert B.select_checkpoint(fake, "expert", "hopper")[0]["step"] == 20
+    assert BH.select_checkpoint(fake, "medium", "hopper") == (fake[1], True)
+    assert BH.select_checkpoint(fake, "expert", "hopper")[0]["step"] == 20
+    assert BH.select_checkpoint(fake[:1] + [{"step": 10, "eval_return": thr - 1, "name": "x"}], "medium", "hopper") == (
+        {"step": 10, "eval_return": thr - 1, "name": "x"}, False)
 
 
-def test_medium_replay_is_the_buffer_prefix_and_medium_expert_the_concatenation(built):
-    root, out = built
-    with np.load(cache.behaviour_dir("hopper", 0, 1500) / "replay.npz") as z:
+def test_medium_replay_is_the_buffer_prefix_and_medium_expert_the_concatenation(built, smoke_run):
+    with np.load(smoke_run / "replay.npz") as z:
         buf_obs = z["observations"]
     mr = load("hopper-medium-replay")
     np.testing.assert_array_equal(mr.observations, buf_obs[: mr.size])
@@ -112,10 +129,79 @@ def test_bad_names_and_missing_builds(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="unknown dataset name 'hopper-great'"):
         B.build_dataset("hopper-great", **SMOKE)
     with pytest.raises(ValueError, match="unknown dataset name 'ant-medium'"):
-        B.parse_name("ant-medium")
+        parse_name("ant-medium")
     with pytest.raises(FileNotFoundError, match=r"build it with `wme data build walker2d-medium`"):
         load("walker2d-medium")
-    with pytest.raises(FileNotFoundError, match="wme data behaviour hopper --steps 1500"):
+    with pytest.raises(FileNotFoundError, match="wme data behaviour hopper --preset smoke"):
         B.build_dataset("hopper-medium", train_missing=False, **SMOKE)
     with pytest.raises(ValueError, match="size must be positive"):
         B.build_dataset("hopper-medium", **{**SMOKE, "size": 0})
+    with pytest.raises(ValueError, match="unknown format 'csv'"):
+        B.build_dataset("hopper-medium", fmt="csv", **SMOKE)
+
+
+# ----------------------------------------------------------------------------- shipped policies
+
+
+@pytest.fixture(scope="module")
+def fake_shipped(built, smoke_run, tmp_path_factory):
+    """The smoke behaviour run exported the way the real policies are shipped."""
+    root = tmp_path_factory.mktemp("shipped")
+    BH.export_shipped(smoke_run, "hopper", root, command="wme data behaviour hopper --preset smoke")
+    return root
+
+
+def test_export_records_files_selection_and_replay_hash(fake_shipped, smoke_run):
+    run = json.loads((fake_shipped / "hopper" / "run.json").read_text())
+    assert run["selected"]["random"]["step"] == 0 and run["selected"]["expert"]["step"] == 1500
+    assert set(run["files"]) == {f"{k}/{f}" for k in BH.SHIPPED_KINDS for f in ("policy.msgpack", "sac_spec.json")}
+    assert run["medium_replay"]["rows"] == run["selected"]["medium"]["step"]
+    assert run["config"]["total_steps"] == 1500 and run["command"].startswith("wme data behaviour")
+
+
+def test_shipped_build_needs_no_training(fake_shipped, tmp_path, monkeypatch):
+    monkeypatch.setenv("WME_SHIPPED_POLICIES", str(fake_shipped))
+    monkeypatch.setenv("WME_DATA_DIR", str(tmp_path / "cache"))
+    for kind in ("random", "medium", "expert", "medium-expert"):
+        path, card = B.build_dataset(f"hopper-{kind}", size=300, train_missing=False, progress=False)
+        assert card["behaviour"]["source"] == "shipped"
+        _assert_valid_d4rl_file(path, 11, 3)
+    assert not (tmp_path / "cache" / "behaviour").exists(), "a shipped build trained something"
+    # the shipped file is checked against its recorded hash
+    (fake_shipped / "hopper" / "expert" / "policy.msgpack").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match=r"expert/policy.msgpack: sha256 does not match"):
+        B.build_dataset("hopper-expert", size=300, force=True, progress=False)
+
+
+def test_shipped_medium_replay_reruns_the_seeded_run_and_matches_its_hash(fake_shipped, tmp_path, monkeypatch):
+    monkeypatch.setenv("WME_SHIPPED_POLICIES", str(fake_shipped))
+    monkeypatch.setenv("WME_DATA_DIR", str(tmp_path / "cache"))
+    with pytest.raises(FileNotFoundError, match="needs the behaviour run's replay buffer up to step"):
+        B.build_dataset("hopper-medium-replay", size=10_000, train_missing=False, progress=False)
+    path, card = B.build_dataset("hopper-medium-replay", size=10_000, progress=False)
+    assert card["replay_matches_shipped_run"] is True
+    assert card["size"] == card["behaviour_checkpoint"]["step"]
+
+
+def test_out_dir_and_minari_export(fake_shipped, tmp_path, monkeypatch):
+    import minari
+
+    monkeypatch.setenv("WME_SHIPPED_POLICIES", str(fake_shipped))
+    monkeypatch.setenv("WME_DATA_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "elsewhere"
+    path, card = B.build_dataset("hopper-medium", size=300, out_dir=out, progress=False)
+    assert path == out / "hopper-medium.hdf5" and (out / "hopper-medium.card.json").is_file()
+    assert not (tmp_path / "cache" / "hopper-medium.hdf5").exists()
+    assert "--out" in card["command"]
+    mpath, mcard = B.build_dataset("hopper-medium", size=300, out_dir=out, fmt="minari", progress=False)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out))
+    mds = minari.load_dataset("wme/hopper-medium-v0")
+    ref = load(path)
+    assert mds.total_steps == ref.size and mds.total_episodes == ref.num_episodes
+    eps = list(mds.iterate_episodes())
+    np.testing.assert_array_equal(np.concatenate([e.observations[:-1] for e in eps]), ref.observations)
+    np.testing.assert_array_equal(np.concatenate([e.rewards for e in eps]), ref.rewards)
+    # and wme reads its own export back
+    back = load(mpath)
+    np.testing.assert_array_equal(back.next_observations, ref.next_observations)
+    np.testing.assert_array_equal(back.terminals, ref.terminals)

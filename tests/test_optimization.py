@@ -18,7 +18,7 @@ from wme.agents.sac import init_state, load_policy
 from wme.algorithms import optimization as O
 from wme.bench import d4rl as D
 from wme.data import load
-from wme.data.build import build_dataset
+from wme.datasets import build_dataset
 from wme.envs.termination import get_termination_fn
 from wme.eval import normalized_score
 from wme.models import error_model as E
@@ -33,7 +33,7 @@ def grid(tmp_path_factory):
     root = tmp_path_factory.mktemp("wme_cache")
     mp = pytest.MonkeyPatch()
     mp.setenv("WME_DATA_DIR", str(root))
-    build_dataset("hopper-medium", size=400, seed=0, behaviour_steps=1500, behaviour_preset="smoke", progress=False)
+    build_dataset("hopper-medium", size=400, seed=0, source="train", behaviour_preset="smoke", progress=False)
     out = tmp_path_factory.mktemp("d4rl_grid")
     report = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(out), progress=False)
     yield {"out": out, "report": report, "data": load("hopper-medium")}

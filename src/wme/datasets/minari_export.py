@@ -11,6 +11,7 @@ default root, and ``minari.load_dataset(id)`` opens it (with the same
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -56,12 +57,15 @@ def write_minari(data: Dataset, name: str, card: dict, root=None) -> Path:
             pass
         env = gym.make(GYM_IDS[task], max_episode_steps=1000)
         try:
-            ds = minari.create_dataset_from_buffers(
-                dataset_id, episode_buffers(data), env=env, algorithm_name="SAC behaviour policy (wme D4RL protocol)",
-                author="wme", ref_min_score=REFERENCE_RETURNS[task]["random"],
-                ref_max_score=REFERENCE_RETURNS[task]["expert"],
-                description=f"{name}: built by `{card['command']}`; normalised score {card['normalized_score_mean']:.1f}",
-            )
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*(code_permalink|author_email|eval_env)", category=UserWarning)
+                ds = minari.create_dataset_from_buffers(
+                    dataset_id, episode_buffers(data), env=env,
+                    algorithm_name="SAC behaviour policy (wme D4RL protocol)", author="wme",
+                    ref_min_score=REFERENCE_RETURNS[task]["random"], ref_max_score=REFERENCE_RETURNS[task]["expert"],
+                    description=f"{name}: built by `{card['command']}`; "
+                                f"normalised score {card['normalized_score_mean']:.1f}",
+                )
         finally:
             env.close()
         return Path(ds.spec.data_path).parent
