@@ -1,4 +1,5 @@
-"""Normalised scores against the shared D4RL reference file, and real-environment evaluation."""
+"""Normalised scores against the package's D4RL reference file (and the project's shared copy
+where one exists beside the repository), and real-environment evaluation."""
 
 import json
 from pathlib import Path
@@ -9,13 +10,24 @@ import pytest
 
 from wme.eval import REFERENCE_RETURNS, evaluate_policy_returns, normalized_score, task_of
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "reference" / "d4rl_reference_scores.json"
+import wme.eval.scores as _scores
+
+IN_REPO = Path(_scores.__file__).with_name("reference")
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "reference"
 
 
-def test_reference_returns_match_the_shared_copy():
-    ref = json.loads(SHARED.read_text())
+def test_reference_returns_match_the_packaged_data_files():
+    ref = json.loads((IN_REPO / "d4rl_reference_scores.json").read_text())
+    assert set(REFERENCE_RETURNS) == {k for k in ref if not k.startswith("_")}
     for task, r in REFERENCE_RETURNS.items():
         assert r["random"] == ref[task]["min"] and r["expert"] == ref[task]["max"]
+    # the project's shared copy, where it exists beside the repository, holds the same numbers
+    checked = []
+    for name in ("d4rl_reference_scores.json", "paper_table1.json"):
+        if (SHARED / name).is_file():
+            assert json.loads((SHARED / name).read_text()) == json.loads((IN_REPO / name).read_text())
+            checked.append(name)
+    print(f"cross-checked with {SHARED}: {checked or 'not present'}")
 
 
 @pytest.mark.parametrize("task", sorted(REFERENCE_RETURNS))

@@ -330,12 +330,13 @@ def test_grid_report_beside_the_paper(grid):
     assert row["paper"]["CQL"] == {"mean": 86.6, "std": None}
     md = (grid["out"] / "report.md").read_text()
     assert "ours, locally built data" in md and "paper, original D4RL data" in md and "| hopper-medium |" in md
-    ref = Path("/work/shared/reference/paper_table1.json")
-    if ref.is_file():  # the embedded copy equals the shared reference file
-        table = json.loads(ref.read_text())
-        assert tuple(table["columns"]) == D.PAPER_COLUMNS
-        for name, cols in table["rows"].items():
-            assert [list(D.PAPER_TABLE1[name][c]) for c in D.PAPER_COLUMNS] == cols
+    # the embedded table equals the package's data file of the paper's Table 1
+    import wme.eval.scores
+
+    table = json.loads((Path(wme.eval.scores.__file__).with_name("reference") / "paper_table1.json").read_text())
+    assert tuple(table["columns"]) == D.PAPER_COLUMNS
+    for name, cols in table["rows"].items():
+        assert [list(D.PAPER_TABLE1[name][c]) for c in D.PAPER_COLUMNS] == cols
     assert D.paper_row("hopper-medium-v2") == D.PAPER_TABLE1["hopper-medium"]
 
 

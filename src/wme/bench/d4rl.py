@@ -33,7 +33,7 @@ PAPER_TABLE1_SOURCE = (
     "learning', Table 1: D4RL MuJoCo v2, normalized scores, mean and std over 5 runs; the CQL and original "
     "MOPO columns are quoted by the paper from their own papers (no std given for CQL)."
 )
-"""Citation of :data:`PAPER_TABLE1` (also in /work/shared/reference/paper_table1.json)."""
+"""Citation of :data:`PAPER_TABLE1` (also in wme/eval/reference/paper_table1.json)."""
 
 PAPER_COLUMNS = ("CQL", "MOPO", "alpha=0", "alpha=0.2")
 

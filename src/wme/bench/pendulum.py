@@ -242,9 +242,8 @@ def _check_fingerprint(part: Path, config: PendulumStudyConfig) -> None:
 
 
 def default_reference_path() -> Path:
-    """``<repo>/../shared/reference/paper_table1.json`` (the repo root is three levels above
-    this package directory)."""
-    return Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "paper_table1.json"
+    """The package's copy of the paper's tables: ``wme/eval/reference/paper_table1.json``."""
+    return Path(__file__).resolve().parents[1] / "eval" / "reference" / "paper_table1.json"
 
 
 def load_paper_reference(path: Optional[str] = None) -> tuple[Optional[dict], str]:
