@@ -48,7 +48,7 @@ def _cmd_data_behaviour(args) -> int:
 
     task = task_of(args.task)
     cfg = behaviour_config(task, args.preset, seed=args.seed, total_steps=args.steps)
-    out = args.out or str(cache.behaviour_dir(task, args.seed, cfg.total_steps, tag=args.preset))
+    out = args.out or str(cache.behaviour_dir(task, cfg.seed, cfg.total_steps, tag=args.preset))
     summary = train_online(cfg, out, progress=not args.no_progress)
     print(json.dumps({k: v for k, v in summary.items() if k != "checkpoints"}, indent=2))
     print(f"run directory: {out}")
@@ -209,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--retrain", action="store_true", help="use a behaviour run trained here instead of the shipped policies")
     build.add_argument("--behaviour-preset", default="d4rl", choices=list(BEHAVIOUR_PRESETS), help="with --retrain")
     build.add_argument("--behaviour-steps", type=int, default=None, help="with --retrain: SAC steps (default: the preset's)")
-    build.add_argument("--behaviour-seed", type=int, default=0, help="with --retrain")
+    build.add_argument("--behaviour-seed", type=int, default=None, help="with --retrain (default: the preset's seed)")
     build.add_argument("--no-train", action="store_true", help="fail instead of training anything")
     build.add_argument("--force", action="store_true", help="rebuild even if built with the same settings")
     build.add_argument("--no-progress", action="store_true")
@@ -218,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     beh.add_argument("task", choices=list(TASKS))
     beh.add_argument("--steps", type=int, default=None, help="environment steps (default: the preset's)")
-    beh.add_argument("--seed", type=int, default=0)
+    beh.add_argument("--seed", type=int, default=None, help="default: the d4rl preset's seed for the task, else 0")
     beh.add_argument("--preset", default="d4rl", choices=list(BEHAVIOUR_PRESETS),
                      help="d4rl: the per-task settings of the shipped policies")
     beh.add_argument("--out", default=None, help="run directory (default: the cache's behaviour/ folder)")

@@ -33,15 +33,21 @@ RUN_FILE = "run.json"
 # Per-task behaviour settings of the shipped runs (chosen for speed on a 2-core CPU; see
 # the README's dataset section for the runs that led to them).
 D4RL_BEHAVIOUR = {
-    "hopper": dict(total_steps=300_000, hidden_sizes=(128, 128), batch_size=128),
-    "walker2d": dict(total_steps=400_000, hidden_sizes=(128, 128), batch_size=128),
-    "halfcheetah": dict(total_steps=400_000, hidden_sizes=(256, 256), batch_size=256),
+    "hopper": dict(total_steps=300_000, hidden_sizes=(128, 128), batch_size=128, seed=1),
+    "walker2d": dict(total_steps=400_000, hidden_sizes=(128, 128), batch_size=128, seed=0),
+    "halfcheetah": dict(total_steps=400_000, hidden_sizes=(256, 256), batch_size=256, seed=0),
 }
 BEHAVIOUR_PRESETS = ("d4rl", "smoke", "cpu", "paper")
 
 
-def behaviour_config(task: str, preset: str = "d4rl", *, seed: int = 0, total_steps: int | None = None):
-    """The OnlineConfig of a behaviour run for ``task`` (``preset`` in BEHAVIOUR_PRESETS)."""
+def default_seed(task: str, preset: str = "d4rl") -> int:
+    """The seed of the shipped run for the d4rl preset, else 0."""
+    return int(D4RL_BEHAVIOUR[task]["seed"]) if preset == "d4rl" and task in D4RL_BEHAVIOUR else 0
+
+
+def behaviour_config(task: str, preset: str = "d4rl", *, seed: int | None = None, total_steps: int | None = None):
+    """The OnlineConfig of a behaviour run for ``task`` (``preset`` in BEHAVIOUR_PRESETS);
+    ``seed`` None means :func:`default_seed`."""
     from wme.agents.sac import SACConfig, online_preset
     from wme.eval.scores import GYM_IDS
 
@@ -49,7 +55,7 @@ def behaviour_config(task: str, preset: str = "d4rl", *, seed: int = 0, total_st
         raise ValueError(f"unknown task {task!r}; choose one of {list(TASKS)}")
     if preset not in BEHAVIOUR_PRESETS:
         raise ValueError(f"unknown behaviour preset {preset!r}; choose one of {list(BEHAVIOUR_PRESETS)}")
-    over: dict = {"seed": int(seed)}
+    over: dict = {"seed": default_seed(task, preset) if seed is None else int(seed)}
     if preset == "d4rl":
         s = D4RL_BEHAVIOUR[task]
         over.update(total_steps=s["total_steps"],
@@ -62,18 +68,18 @@ def behaviour_config(task: str, preset: str = "d4rl", *, seed: int = 0, total_st
     return online_preset(base, GYM_IDS[task], **over)
 
 
-def behaviour_command(task: str, preset: str, seed: int, total_steps: int | None) -> str:
+def behaviour_command(task: str, preset: str, seed: int | None, total_steps: int | None) -> str:
     cmd = f"wme data behaviour {task}"
     if preset != "d4rl":
         cmd += f" --preset {preset}"
     if total_steps is not None:
         cmd += f" --steps {int(total_steps)}"
-    if seed:
+    if seed is not None and int(seed) != default_seed(task, preset):
         cmd += f" --seed {int(seed)}"
     return cmd
 
 
-def ensure_behaviour_run(task: str, preset: str = "d4rl", seed: int = 0, total_steps: int | None = None, *,
+def ensure_behaviour_run(task: str, preset: str = "d4rl", seed: int | None = None, total_steps: int | None = None, *,
                          train_missing: bool = True, progress: bool = True, stop_at: int | None = None) -> Path:
     """Directory of a behaviour run for ``task`` in the cache, trained or resumed if allowed.
 
@@ -82,7 +88,7 @@ def ensure_behaviour_run(task: str, preset: str = "d4rl", seed: int = 0, total_s
     from wme.agents.sac import train_online
 
     cfg = behaviour_config(task, preset, seed=seed, total_steps=total_steps)
-    out = cache.behaviour_dir(task, seed, cfg.total_steps, tag=preset)
+    out = cache.behaviour_dir(task, cfg.seed, cfg.total_steps, tag=preset)
     if (out / "summary.json").is_file():
         return out
     if stop_at is not None and _resume_step(out) >= stop_at:

@@ -147,7 +147,7 @@ class _Behaviour:
         if source not in SOURCES:
             raise ValueError(f"unknown source {source!r}; choose one of {list(SOURCES)}")
         self.task, self.source, self.progress, self.train_missing = task, source, progress, train_missing
-        self.preset, self.seed, self.steps = preset, int(seed), steps
+        self.preset, self.seed, self.steps = preset, seed, steps
         if source == "shipped":
             self.run = B.shipped_run(task)
             self.settings = {"source": "shipped", "command": self.run.get("command"), "config": self.run["config"]}
@@ -191,7 +191,7 @@ def build_dataset(
     *,
     source: str = "shipped",
     behaviour_preset: str = "d4rl",
-    behaviour_seed: int = 0,
+    behaviour_seed: int | None = None,
     behaviour_steps: int | None = None,
     train_missing: bool = True,
     progress: bool = True,
@@ -223,7 +223,7 @@ def build_dataset(
     path, card_file = root / f"{name}.hdf5", root / f"{name}.card.json"
     settings = {"size": size, "seed": int(seed), "source": source}
     if source == "train":
-        settings.update(behaviour_preset=behaviour_preset, behaviour_seed=int(behaviour_seed),
+        settings.update(behaviour_preset=behaviour_preset, behaviour_seed=behaviour_seed,
                         behaviour_steps=behaviour_steps)
     if fmt == "hdf5" and not force and path.is_file() and card_file.is_file():
         card = json.loads(card_file.read_text())
