@@ -233,14 +233,20 @@ def build_dataset(
     beh = _Behaviour(task, source, behaviour_preset, behaviour_seed, behaviour_steps, train_missing, progress)
     extra: dict = {"behaviour": beh.settings}
     if kind == "medium-expert":
+        from wme.data.loaders import load
+
         parts = []
-        for sub in ("medium", "expert"):
-            sub_data, sub_extra = _single(beh, task, sub, size, seed, progress)
-            parts.append(sub_data)
-            extra[f"{sub}_checkpoint"] = sub_extra["behaviour_checkpoint"]
-            extra[f"{sub}_policy_sha256"] = sub_extra["policy_sha256"]
+        for sub in ("medium", "expert"):  # built (or found already built) beside it, then concatenated
+            sub_path, sub_card = build_dataset(
+                f"{task}-{sub}", size, seed, source=source, behaviour_preset=behaviour_preset,
+                behaviour_seed=behaviour_seed, behaviour_steps=behaviour_steps, train_missing=train_missing,
+                progress=progress, force=force, out_dir=out_dir)
+            parts.append(load(sub_path))
+            extra[f"{sub}_checkpoint"] = sub_card["behaviour_checkpoint"]
+            extra[f"{sub}_policy_sha256"] = sub_card["policy_sha256"]
+            extra[f"{sub}_card"] = {k: sub_card[k] for k in ("size", "episodes", "return_mean", "normalized_score_mean")}
             if sub == "medium":
-                extra["medium_rule_met"] = sub_extra["medium_rule_met"]
+                extra["medium_rule_met"] = sub_card["medium_rule_met"]
         data = Dataset.concatenate(parts)
     else:
         data, more = _single(beh, task, kind, size, seed, progress)
