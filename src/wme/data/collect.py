@@ -153,3 +153,90 @@ def collect_random(
     finally:
         env.close()
     return data.with_metadata(env_id=env_id, policy="uniform_random")
+
+
+# batch_policy_fn(obs (K, S) float32 numpy, step t) -> actions (K, A) numpy
+BatchPolicy = Callable[[np.ndarray, int], np.ndarray]
+
+
+def collect_parallel(make_env: Callable[[], object], batch_policy_fn: BatchPolicy, num_transitions: int,
+                     seed: int = 0, num_envs: int = 16, progress: bool = False) -> Dataset:
+    """``num_envs`` copies of the sequential protocol of :func:`collect`, stepped in lockstep.
+
+    Env i (seed ``seed + i`` for its first reset and its action space) records exactly
+    ``q_i`` consecutive transitions, q_i = N // K (+1 for the first N % K envs), resetting
+    between episodes and marking its last row as a time-out if its episode is cut there;
+    the K blocks are concatenated in env order. So the data are K independent runs of
+    the sequential protocol (K cut episodes instead of one) and the policy is called
+    once per lockstep for all envs: a batched, jitted policy makes this many times
+    faster than :func:`collect` for small networks.
+
+    Returns a :class:`Dataset` with N = num_transitions rows.
+    """
+    n, k = int(num_transitions), int(num_envs)
+    if n <= 0:
+        raise ValueError(f"num_transitions must be positive, got {num_transitions}")
+    if k <= 0:
+        raise ValueError(f"num_envs must be positive, got {num_envs}")
+    k = min(k, n)
+    quota = [n // k + (1 if i < n % k else 0) for i in range(k)]
+    envs = [make_env() for _ in range(k)]
+    try:
+        _check_spaces(envs[0])
+        obs_dim = int(np.prod(envs[0].observation_space.shape))
+        act_dim = int(np.prod(envs[0].action_space.shape))
+        blocks = [{"observations": np.empty((q, obs_dim), np.float32), "actions": np.empty((q, act_dim), np.float32),
+                   "rewards": np.empty(q, np.float32), "next_observations": np.empty((q, obs_dim), np.float32),
+                   "terminals": np.zeros(q, bool), "timeouts": np.zeros(q, bool)} for q in quota]
+        obs = np.empty((k, obs_dim), np.float32)
+        for i, env in enumerate(envs):
+            env.action_space.seed(seed + i)
+            obs[i] = np.asarray(env.reset(seed=seed + i)[0], np.float32).reshape(-1)
+        filled = [0] * k
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=n, desc="rollouts", unit="step", dynamic_ncols=True, mininterval=1.0)
+        t = 0
+        while any(f < q for f, q in zip(filled, quota)):
+            actions = np.asarray(batch_policy_fn(obs, t), np.float32).reshape(k, -1)
+            if actions.shape[1] != act_dim:
+                raise ValueError(f"batch_policy_fn returned actions of size {actions.shape[1]}, the env needs {act_dim}")
+            t += 1
+            for i, env in enumerate(envs):
+                m = filled[i]
+                if m >= quota[i]:
+                    continue
+                next_obs, reward, terminated, truncated, _ = env.step(actions[i])
+                b = blocks[i]
+                b["observations"][m] = obs[i]
+                b["actions"][m] = actions[i]
+                b["rewards"][m] = reward
+                b["next_observations"][m] = np.asarray(next_obs, np.float32).reshape(-1)
+                b["terminals"][m] = bool(terminated)
+                b["timeouts"][m] = bool(truncated)
+                filled[i] = m + 1
+                if terminated or truncated:
+                    obs[i] = np.asarray(env.reset()[0], np.float32).reshape(-1)
+                else:
+                    obs[i] = b["next_observations"][m]
+            if bar is not None and t % 200 == 0:
+                bar.n = sum(filled)
+                bar.refresh()
+        if bar is not None:
+            bar.n = n
+            bar.close()
+        for b in blocks:
+            if not b["terminals"][-1]:
+                b["timeouts"][-1] = True  # this env's run was cut by its quota
+        spec = getattr(envs[0], "spec", None)
+    finally:
+        for env in envs:
+            env.close()
+    metadata = {"collection_seed": int(seed), "num_transitions": n, "rollout_envs": k}
+    if spec is not None:
+        metadata["env_id"] = spec.id
+        metadata["max_episode_steps"] = spec.max_episode_steps
+    fields = {f: np.concatenate([b[f] for b in blocks]) for f in blocks[0]}
+    return Dataset(**fields, metadata=metadata)

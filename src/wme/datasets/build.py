@@ -20,9 +20,10 @@ step (minutes) and checks the prefix's sha256 against the one recorded when the 
 were shipped (the card says whether it matched). ``source="train"`` (``--retrain``)
 trains, or resumes, a behaviour run in the cache and applies the same rules to it.
 
-Rollouts sample actions from the stochastic policy; episodes end at termination or at
-1000 steps (``timeouts``); the final row of a dataset cut by the size budget is marked as
-a time-out. Each build writes ``<name>.hdf5`` (D4RL layout) and ``<name>.card.json`` into
+Rollouts sample actions from the stochastic policy in ``ROLLOUT_ENVS`` environments
+stepped in lockstep, each recording its share of the rows as consecutive episodes
+(:func:`wme.data.collect.collect_parallel`); episodes end at termination or at 1000 steps
+(``timeouts``); each environment's last episode, cut by its share, ends in a time-out. Each build writes ``<name>.hdf5`` (D4RL layout) and ``<name>.card.json`` into
 the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"`` writes a
 Minari dataset instead (:mod:`wme.datasets.minari_export`). A build is deterministic for
 a seed on a given machine and software stack.
@@ -46,13 +47,16 @@ from wme.datasets import behaviour as B
 DEFAULT_SIZE = 1_000_000
 MAX_EPISODE_STEPS = 1000
 SOURCES = ("shipped", "train")
+ROLLOUT_ENVS = 16
+"""environments stepped in lockstep by a rollout (wme.data.collect.collect_parallel)"""
 FORMATS = ("hdf5", "minari")
 
 __all__ = ["DEFAULT_SIZE", "FORMATS", "KINDS", "SOURCES", "TASKS", "build_dataset", "dataset_card", "parse_name"]
 
 
-def _stochastic_policy_fn(checkpoint_dir: Path, seed: int):
-    """numpy policy_fn for :func:`wme.data.collect` sampling from a saved SAC checkpoint."""
+def _batch_policy_fn(checkpoint_dir: Path, seed: int):
+    """``(obs (K, S), t) -> actions (K, A)``: the checkpoint's stochastic policy, one jitted call
+    per lockstep of the K rollout environments (key ``fold_in(PRNGKey(seed), t)``)."""
     import jax
 
     from wme.agents.sac import load_policy
@@ -64,27 +68,18 @@ def _stochastic_policy_fn(checkpoint_dir: Path, seed: int):
     def act(obs, t):
         return policy(obs, jax.random.fold_in(base, t))
 
-    counter = [0]
-
-    def policy_fn(obs, rng):
-        del rng
-        counter[0] += 1
-        return np.asarray(act(np.asarray(obs, np.float32), counter[0]))
-
-    return policy_fn
+    return lambda obs, t: np.asarray(act(obs, t))
 
 
 def _rollout_dataset(task: str, checkpoint_dir: Path, size: int, seed: int, progress: bool = False) -> Dataset:
     import gymnasium as gym
 
-    from wme.data.collect import collect
+    from wme.data.collect import collect_parallel
     from wme.eval.scores import GYM_IDS
 
-    env = gym.make(GYM_IDS[task], max_episode_steps=MAX_EPISODE_STEPS)
-    try:
-        return collect(env, _stochastic_policy_fn(checkpoint_dir, seed), size, seed=seed, progress=progress)
-    finally:
-        env.close()
+    return collect_parallel(lambda: gym.make(GYM_IDS[task], max_episode_steps=MAX_EPISODE_STEPS),
+                            _batch_policy_fn(checkpoint_dir, seed), size, seed=seed, num_envs=ROLLOUT_ENVS,
+                            progress=progress)
 
 
 def _replay_dataset(run_dir: Path, end_step: int, size: int) -> tuple[Dataset, str]:
