@@ -101,7 +101,7 @@ def _cmd_model_fit(args) -> int:
 
 
 def _cmd_evaluate_pendulum(args) -> int:
-    """The paper's pendulum policy-evaluation study (SPEC 4.1, Fig. 1)."""
+    """The paper's pendulum policy-evaluation study (experiments.md [E1], Fig. 1)."""
     from wme.bench.pendulum import pendulum_preset, run_pendulum_study
 
     cfg = pendulum_preset(args.preset)

@@ -12,7 +12,7 @@ Conventions (see :mod:`wme.types`):
 A step *diverges* when the action, the next state or the reward has a non-finite
 entry, when ``|next_obs| > max_abs_state`` in some coordinate, or (if given) when
 ``|reward| > max_abs_reward``. A diverged step ends the episode / forces a restart;
-its stored ``next_obs`` is set to the current ``obs`` and its reward to 0 (SPEC 4.0).
+its stored ``next_obs`` is set to the current ``obs`` and its reward to 0 (experiments.md [E0]).
 ``terminated`` and ``diverged`` are exclusive: a diverged step is never reported as
 terminated. A terminated step keeps its (finite) reached ``next_obs`` and reward.
 
@@ -54,7 +54,7 @@ def _flatten_leading(tree):
 class ChainSamples(NamedTuple):
     """Recorded steps of the restart chain; every field has leading axes (T, C).
 
-    Pairs for extended LSDG (SPEC 3.3): ``phi(obs)`` and ``phi(chain_next_obs)`` with
+    Pairs for extended LSDG (method.md [M9]): ``phi(obs)`` and ``phi(chain_next_obs)`` with
     ``delta = continued``; g(s, a, s') is evaluated on ``(obs, actions, next_obs)`` and
     only used where ``continued`` (there ``next_obs == chain_next_obs``).
     """

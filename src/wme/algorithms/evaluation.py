@@ -1,15 +1,15 @@
 """Model-based policy evaluation: ERM, Algorithm 1 (full) and Algorithm 2 (simplified)
-weighted model estimation (SPEC 3.4, 3.5; paper Sec. 4 and 6.1).
+weighted model estimation (method.md [M10], 3.5; paper Sec. 4 and 6.1).
 
 One routine, :func:`evaluate`, with a ``method`` switch:
 
 - ``"erm"``: fit P_theta by maximum likelihood; estimate eta_{P_theta}^pi by Monte Carlo.
 - ``"simplified"`` (Algorithm 2): from the ERM fit, repeat K times: simulate D_hat with
   (P_theta_i, pi) (restart chain, SPEC 1), fit the density ratio w_i = d_theta_i^pi / d^D on
-  the offline (s, a) (SPEC 3.2), take w_i^alpha normalised to mean 1, and re-fit theta
+  the offline (s, a) (method.md [M8]), take w_i^alpha normalised to mean 1, and re-fit theta
   (warm-started) on the weighted NLL -(1/N) sum_n w_i,n ln P_theta(s'_n | s_n, a_n) (Eq. 7).
 - ``"full"`` (Algorithm 1): as above, plus the extended-LSDG estimate z_i(s) of
-  grad_theta ln d_theta^pi(s) (SPEC 3.3) and the local surrogate of Eq. 5, whose extra term is
+  grad_theta ln d_theta^pi(s) (method.md [M9]) and the local surrogate of Eq. 5, whose extra term is
   linear in theta: the re-fit minimises  weighted NLL - <c_i, theta>,
   c_i = (alpha/N) sum_n w_i,n ln P_theta_i(s'_n|s_n,a_n) (z_i(s_n) - zbar_i), zbar_i = (1/N) sum_n w_i,n z_i(s_n)
   (:func:`lsdg_coefficient`; zbar is the derivative of the renormalisation of w^alpha to mean 1).
@@ -55,7 +55,7 @@ METHODS = ("erm", "simplified", "full")
 
 @dataclasses.dataclass(frozen=True)
 class EvaluationConfig:
-    """Settings of model-based policy evaluation. Defaults: the authors' pendulum study (SPEC 4.0)."""
+    """Settings of model-based policy evaluation. Defaults: the authors' pendulum study (experiments.md [E0])."""
 
     method: str = "simplified"
     """One of erm, simplified (Algorithm 2), full (Algorithm 1)."""
@@ -283,8 +283,8 @@ def lsdg_coefficient(w, log_p, z, alpha: float = 1.0):
     """Linear coefficient c (P,) of Algorithm 1's surrogate: the gradient of
     L_hat(theta) = -(1/N) sum_n w~_theta,n ln P_theta_i,n through the weights is -c.
 
-    The weights of L_hat are SELF-NORMALISED, w~_n = w_n^alpha / mean_m w_m^alpha (SPEC 3.2), and
-    grad w^alpha = alpha w^alpha z (SPEC 3.3), so
+    The weights of L_hat are SELF-NORMALISED, w~_n = w_n^alpha / mean_m w_m^alpha (method.md [M8]), and
+    grad w^alpha = alpha w^alpha z (method.md [M9]), so
       grad w~_n = alpha w~_n (z_n - zbar),   zbar = (1/N) sum_m w~_m z_m,
       c = (alpha/N) sum_n w~_n ln P_theta_i,n (z_n - zbar).
     (zbar -> E_d[z] = 0 for exact w and z, but not on the sample: without it c picks up

@@ -1,5 +1,5 @@
-"""Policy optimisation by weighted model estimation, EM style: Algorithm 3 (SPEC 3.6; paper Sec. 5.2,
-6.2), with the authors' D4RL settings (SPEC 4.0) as defaults.
+"""Policy optimisation by weighted model estimation, EM style: Algorithm 3 (method.md [M12]; paper Sec. 5.2,
+6.2), with the authors' D4RL settings (experiments.md [E0]) as defaults.
 
 The objective (paper Eq. 3) J(theta, pi) = -eta_{P_theta}^pi + B' sqrt(L^pi(theta) - h_min) is
 majorised at the current (theta_i, pi) by
@@ -87,14 +87,14 @@ _SAC_METRICS = ("critic_loss", "q_mean", "actor_loss", "entropy", "alpha")
 
 
 def _paper_sac() -> SACConfig:
-    """SAC of the authors' M-step (SPEC 4.0): 2 x 256, lr 1e-3, fixed temperature 0.2, tau 0.005, batch 512."""
+    """SAC of the authors' M-step (experiments.md [E0]): 2 x 256, lr 1e-3, fixed temperature 0.2, tau 0.005, batch 512."""
     return SACConfig(hidden_sizes=(256, 256), actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, gamma=0.995,
                      tau=0.005, batch_size=512, init_alpha=0.2, auto_alpha=False)
 
 
 @dataclasses.dataclass(frozen=True)
 class OptimizationConfig:
-    """Algorithm 3 (SPEC 3.6). Defaults: the authors' D4RL settings (SPEC 4.0 / 4.2); deviations
+    """Algorithm 3 (method.md [M12]). Defaults: the authors' D4RL settings (experiments.md [E0] / 4.2); deviations
     are marked. Step counts of the M-step count *iterations*: one iteration = one model step of
     every rollout env (episodes mode) followed by ``updates_per_iteration`` SAC updates; with the
     default ``num_envs = 1`` this is the authors' "one update per model step"."""
@@ -112,7 +112,7 @@ class OptimizationConfig:
     """If set, use this b instead of the formula b_hat = B' / (2 sqrt(L_hat - h_min)) (lets the
     authors' code variant, which computes b differently, be run with its value)."""
     penalty_one_minus_gamma: bool = True
-    """Multiply the penalty by (1-gamma) as in SPEC 3.6 (the authors' D4RL code omits it: False)."""
+    """Multiply the penalty by (1-gamma) as in method.md [M12] (the authors' D4RL code omits it: False)."""
     reward_clip_factor: float = 10.0
     """The penalised reward is clipped to +-factor * max|r| of the data; |r_hat| above it diverges."""
 
@@ -137,7 +137,7 @@ class OptimizationConfig:
     """Unrecorded burn-in steps of the chains (None: smallest n with gamma^n <= 1e-3, which makes the
     samples exact draws of d^pi up to TV 1e-3; deviation: the authors record from the first step)."""
     recompute_weights: bool = True
-    """Recompute the weights for (theta_{i+1}, pi_i) after the E-step for b_hat (SPEC 3.6); False
+    """Recompute the weights for (theta_{i+1}, pi_i) after the E-step for b_hat (method.md [M12]); False
     reuses the E-step weights (one simulation and ratio fit fewer)."""
     error_model: ErrorModelConfig = ErrorModelConfig()
     """c_hat regression (authors: MLP 4 x 256 tanh, lr 5e-3, on log(nll - h_min))."""
@@ -295,7 +295,7 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
       (the budget: 2 x 40,000 SAC steps of batch 256, i.e. 8% of the paper's 1M; 5 members
       (3 elites) of 4 x 200 SiLU with batch 512, ERM capped at 15 epochs and each E-step re-fit at
       4; 50,000 simulated samples per ratio fit; evaluation every 5,000 steps).
-    - ``paper``: the authors' D4RL settings (SPEC 4.0): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
+    - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
     """
     if name not in PRESETS:
@@ -304,17 +304,17 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
 
 
 # ----------------------------------------------------------------------------------------------
-# the penalised reward (SPEC 3.6)
+# the penalised reward (method.md [M12])
 # ----------------------------------------------------------------------------------------------
 
 
 def penalty_coefficient(b: float, gamma: float, one_minus_gamma: bool = True) -> float:
-    """The factor k of r_tilde = r_hat - k (c_hat - h_min): (1-gamma) b (SPEC 3.6) or b (authors' D4RL code)."""
+    """The factor k of r_tilde = r_hat - k (c_hat - h_min): (1-gamma) b (method.md [M12]) or b (authors' D4RL code)."""
     return float(b) * ((1.0 - float(gamma)) if one_minus_gamma else 1.0)
 
 
 def penalized_reward(r_hat, c_hat, *, b_hat, h_min, gamma, reward_clip, one_minus_gamma: bool = True):
-    """r_tilde = clip(r_hat - (1-gamma) b_hat (c_hat - h_min), -reward_clip, reward_clip) (SPEC 3.6).
+    """r_tilde = clip(r_hat - (1-gamma) b_hat (c_hat - h_min), -reward_clip, reward_clip) (method.md [M12]).
 
     r_hat, c_hat: (B,) predicted rewards and error estimates c_hat(s, a). Without
     ``one_minus_gamma`` the factor (1-gamma) is dropped. Works on numpy and JAX arrays.
@@ -371,7 +371,7 @@ def simulate_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpe
 def estimate_weights(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_obs,
                      config: OptimizationConfig, *, termination_fn=None, reward_clip: float = np.inf,
                      ratio_init=None) -> tuple[np.ndarray, Any, dict]:
-    """w^alpha on the offline rows for (theta, pi) (SPEC 3.2, 3.6): simulate D_hat(theta, pi), fit the
+    """w^alpha on the offline rows for (theta, pi) (method.md [M8], 3.6): simulate D_hat(theta, pi), fit the
     ratio d^pi_theta / d^D on (s, a), clip log w, power alpha, renormalise to mean 1.
 
     Returns (weights (N,), fitted ratio estimator, info). alpha = 0 gives exactly ones (same path).
@@ -411,7 +411,7 @@ class EStepResult:
 
 def e_step(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_obs, config: OptimizationConfig, *,
            termination_fn=None, reward_clip: float = np.inf, ratio_init=None) -> EStepResult:
-    """E-step of Algorithm 3 (SPEC 3.6, paper Eq. 9 with a learned reward = the weighted NLL of Eq. 7).
+    """E-step of Algorithm 3 (method.md [M12], paper Eq. 9 with a learned reward = the weighted NLL of Eq. 7).
 
     ``key`` is split into (weights key, fit key): weights = :func:`estimate_weights` of
     (model = theta_i, pi_i); theta_{i+1} = ``wmodels.fit(fit key, data, refit_model_config(config,
@@ -732,7 +732,7 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
            data, task: Optional[str], config: OptimizationConfig, *, termination_fn=None, reward_clip: float,
            eval_seed: int = 0, on_eval: Optional[Callable[[dict], None]] = None, progress: bool = False,
            desc: str = "M-step") -> MStepResult:
-    """M-step of Algorithm 3 (SPEC 3.6): ``config.mstep_steps`` iterations of model rollouts + SAC
+    """M-step of Algorithm 3 (method.md [M12]): ``config.mstep_steps`` iterations of model rollouts + SAC
     updates with r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip), run as jitted lax.scan
     chunks of ``eval_interval`` iterations. After each chunk the deterministic policy is evaluated
     in the real task (``task``; None skips it) and in the model; ``on_eval(point)`` is called with
@@ -906,7 +906,7 @@ def _key_and_seed(key, seed):
 
 def optimize(key, data, task: Optional[str] = None, config: Optional[OptimizationConfig] = None,
              out_dir: Optional[str] = None, progress: bool = True, *, seed: Optional[int] = None) -> OptimizationResult:
-    """Algorithm 3 (SPEC 3.6): weighted-model-estimation policy optimisation on offline ``data``.
+    """Algorithm 3 (method.md [M12]): weighted-model-estimation policy optimisation on offline ``data``.
 
     Args:
       key: PRNG key, or an int seed (then ``PRNGKey(seed)`` and summary["seed"] = seed).

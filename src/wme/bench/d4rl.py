@@ -1,4 +1,4 @@
-"""The D4RL-style policy-optimisation benchmark (SPEC 4.2, paper Table 1 and Fig. 2).
+"""The D4RL-style policy-optimisation benchmark (experiments.md [E2], paper Table 1 and Fig. 2).
 
 :func:`run_d4rl_grid` runs Algorithm 3 (:func:`wme.algorithms.optimization.optimize`) for every
 (dataset, alpha, seed) cell, locally one after another or as one Ray task per cell, and writes a

@@ -1,6 +1,6 @@
 """Model-based off-policy evaluation benchmark in the style of DOPE (Fu et al., ICLR 2021).
 
-Question (SPEC section 2): does weighting the model fit by the artificial weight make the
+Question (docs/method.md [M4]-[M6]): does weighting the model fit by the artificial weight make the
 model a better judge of policies? For each dataset (a local D4RL-protocol build), take K
 target policies of varied quality (SAC checkpoints of the dataset's behaviour run, spread
 evenly over the ranks of their evaluated returns), compute each one's true discounted

@@ -1,12 +1,12 @@
-"""The pendulum policy-evaluation study (SPEC 4.1, paper Sec. 6.1 and Fig. 1).
+"""The pendulum policy-evaluation study (experiments.md [E1], paper Sec. 6.1 and Fig. 1).
 
 :func:`run_pendulum_study` reproduces the paper's experiment end to end:
 
-1. the true discounted return of the target policy (a swing-up controller, SPEC 4.1) from
-   ``true_return_episodes`` real episodes (SPEC 4.0: 100 episodes of 200 steps, gamma 0.99);
+1. the true discounted return of the target policy (a swing-up controller, experiments.md [E1]) from
+   ``true_return_episodes`` real episodes (experiments.md [E0]: 100 episodes of 200 steps, gamma 0.99);
 2. per seed: the offline data (``generate_offline_dataset(seed)``: 5 random-torque episodes),
-   ONE ERM fit (``evaluate(method="erm")``), then Algorithm 2 ("simplified", SPEC 3.5) and
-   Algorithm 1 ("full", SPEC 3.4) both started from that same ERM model (``erm_model=``),
+   ONE ERM fit (``evaluate(method="erm")``), then Algorithm 2 ("simplified", method.md [M11]) and
+   Algorithm 1 ("full", method.md [M10]) both started from that same ERM model (``erm_model=``),
    as in Fig. 1(b);
 3. ``summary.json``, ``report.md`` (side by side with the paper's numbers) and the three
    Fig. 1 panels (:mod:`wme.bench.plots`) in ``out_dir``.
@@ -62,7 +62,7 @@ _FINGERPRINT_EXCLUDE = ("seeds", "methods")
 
 @dataclasses.dataclass(frozen=True)
 class PendulumStudyConfig:
-    """Settings of the pendulum policy-evaluation study (SPEC 4.0 "Pendulum", 4.1).
+    """Settings of the pendulum policy-evaluation study (experiments.md [E0] "Pendulum", 4.1).
 
     Defaults are the authors' settings (EvaluationConfig's defaults: 10 iterations, 1000
     simulated samples, MLP ratio, best-weighted-loss checkpoint) with 5 seeds.
@@ -76,7 +76,7 @@ class PendulumStudyConfig:
     noise_std: float = 0.0
     """Std of the Gaussian torque noise of the target swing-up policy (0 = deterministic)."""
     num_offline_episodes: int = 5
-    """Offline episodes of 200 random-torque steps per seed (SPEC 4.0: 5 -> N = 1000)."""
+    """Offline episodes of 200 random-torque steps per seed (experiments.md [E0]: 5 -> N = 1000)."""
     num_iterations: int = 10
     """K outer iterations of Algorithms 1 and 2 (checkpoints theta_0..theta_K)."""
     erm_max_epochs: int = 50_000
@@ -103,7 +103,7 @@ class PendulumStudyConfig:
     """Further (field, value) pairs for EvaluationConfig (e.g. (("alpha", 0.5),)); the
     fields above and ``method`` cannot be given here."""
     true_return_episodes: int = 100
-    """Real episodes (200 steps) for the true discounted return (SPEC 4.0: 100)."""
+    """Real episodes (200 steps) for the true discounted return (experiments.md [E0]: 100)."""
     true_return_seed: int = 0
     """Seed of the real episodes (true return and Fig. 1(a))."""
     plot_real_episodes: int = 20
@@ -162,12 +162,12 @@ class PendulumStudyConfig:
         )
 
     def model_config(self) -> wmodels.EnsembleConfig:
-        """The authors' pendulum model (SPEC 4.0) with ``erm_max_epochs``."""
+        """The authors' pendulum model (experiments.md [E0]) with ``erm_max_epochs``."""
         return wmodels.pendulum_model_config(max_epochs=int(self.erm_max_epochs),
                                              hidden_sizes=tuple(int(h) for h in self.model_hidden_sizes))
 
     def ratio_config(self) -> wratio.RatioConfig:
-        """The authors' pendulum ratio model (SPEC 4.0) with ``ratio_max_epochs``."""
+        """The authors' pendulum ratio model (experiments.md [E0]) with ``ratio_max_epochs``."""
         return wratio.pendulum_ratio_config(max_epochs=int(self.ratio_max_epochs))
 
 
@@ -179,14 +179,14 @@ _PRESETS = {
     # 5 seeds with the authors' loop settings; the epoch caps are safety bounds (the early
     # stopping with patience 20 ends the fits long before them on this data).
     "quick": dict(seeds=(0, 1, 2, 3, 4), erm_max_epochs=10_000, refit_max_epochs=2_000),
-    # The authors' full settings (SPEC 4.0), 10 seeds as their Fig. 1(b).
+    # The authors' full settings (experiments.md [E0]), 10 seeds as their Fig. 1(b).
     "paper": dict(seeds=tuple(range(10))),
 }
 
 
 def pendulum_preset(name: str, **overrides) -> PendulumStudyConfig:
     """Named study configurations: "smoke" (seconds, for tests), "quick" (5 seeds, the
-    authors' loop with capped epochs), "paper" (10 seeds, the authors' settings, SPEC 4.0).
+    authors' loop with capped epochs), "paper" (10 seeds, the authors' settings, experiments.md [E0]).
     ``**overrides`` replace fields of the preset."""
     if name not in _PRESETS:
         raise ValueError(f"unknown pendulum preset {name!r}; choose one of {sorted(_PRESETS)}")
@@ -198,7 +198,7 @@ def pendulum_preset(name: str, **overrides) -> PendulumStudyConfig:
 # --------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=4)
 def make_target_policy(noise_std: float = 0.0):
-    """The study's target policy (the swing-up controller, SPEC 4.1), built once per noise
+    """The study's target policy (the swing-up controller, experiments.md [E1]), built once per noise
     level (the same object is returned again, so jitted rollouts are reused across calls).
 
     The policy is called once eagerly after construction so that its value table is a
@@ -383,7 +383,7 @@ def _method_summary(records: list[dict], true_mean: float) -> dict:
 
 def run_pendulum_study(config: PendulumStudyConfig, out_dir: str, progress: bool = True, *,
                        command: Optional[str] = None, reference_path: Optional[str] = None) -> dict:
-    """Run the pendulum policy-evaluation study (SPEC 4.1) into ``out_dir``.
+    """Run the pendulum policy-evaluation study (experiments.md [E1]) into ``out_dir``.
 
     Args:
       config: :class:`PendulumStudyConfig` (see :func:`pendulum_preset`).
@@ -485,7 +485,7 @@ def _fmt(x, digits: int = 1) -> str:
 
 def format_report(summary: dict, records: Optional[dict] = None, *, reference_path: Optional[str] = None,
                   compute_seconds: Optional[float] = None) -> str:
-    """Markdown report of a study summary, side by side with the paper (SPEC 4.1)."""
+    """Markdown report of a study summary, side by side with the paper (experiments.md [E1])."""
     ref, ref_note = load_paper_reference(reference_path)
     study = summary["config"]["study"]
     seeds = study["seeds"]
@@ -495,7 +495,7 @@ def format_report(summary: dict, records: Optional[dict] = None, *, reference_pa
                   "simplified": None,
                   "full": ref.get("algorithm1_estimate") if ref else None}
     lines = [
-        "# Pendulum policy evaluation (SPEC 4.1; paper Sec. 6.1, Fig. 1)",
+        "# Pendulum policy evaluation (experiments.md [E1]; paper Sec. 6.1, Fig. 1)",
         "",
         f"Target policy: swing-up controller (torque noise std {study['noise_std']}); gamma "
         f"{summary['config']['evaluation']['erm']['gamma']}; {len(seeds)} seed(s) {seeds}; "

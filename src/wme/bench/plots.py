@@ -1,4 +1,4 @@
-"""Figures of the pendulum policy-evaluation study (SPEC 4.1, paper Fig. 1).
+"""Figures of the pendulum policy-evaluation study (experiments.md [E1], paper Fig. 1).
 
 Each function draws one PNG with matplotlib's object-oriented API on an Agg canvas (no
 pyplot, no global backend switch, nothing shown on screen) and returns the path written.

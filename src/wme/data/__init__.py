@@ -1,4 +1,4 @@
-"""Offline datasets (SPEC section 1, data D): container, loaders, validation, collection.
+"""Offline datasets (docs/method.md [M1]-[M3], data D): container, loaders, validation, collection.
 
 - :class:`Dataset`: frozen container of D4RL-named arrays with episode helpers.
 - :func:`load`: D4RL HDF5, our .npz, local Minari datasets (never downloads).

@@ -4,7 +4,7 @@
 ``env``, resetting between episodes; termination (``terminated``) and time-limit
 truncation (``truncated``) are stored apart as ``terminals`` and ``timeouts``.
 ``collect_random`` does it for a uniformly random policy (the D4RL "random"
-protocol, SPEC 4.1 / 4.2 offline data).
+protocol, experiments.md [E1] / 4.2 offline data).
 """
 
 from __future__ import annotations

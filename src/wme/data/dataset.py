@@ -1,4 +1,4 @@
-"""The offline transition dataset D = {(s_n, a_n, r_n, s'_n)} of SPEC section 1.
+"""The offline transition dataset D = {(s_n, a_n, r_n, s'_n)} of docs/method.md [M1]-[M3].
 
 ``Dataset`` is an immutable (frozen) container of aligned numpy arrays with N rows,
 named as in D4RL. Episodes are not stored explicitly: they are recovered from the

@@ -1,4 +1,4 @@
-"""D4RL-protocol dataset names: ``<task>-<kind>`` (SPEC 4.2), without any building logic."""
+"""D4RL-protocol dataset names: ``<task>-<kind>`` (experiments.md [E2]), without any building logic."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Validation and dtype coercion of offline transition arrays (SPEC section 1, data D).
+"""Validation and dtype coercion of offline transition arrays (docs/method.md [M1]-[M3], data D).
 
 A transition dataset is six aligned arrays with N rows:
 

@@ -1,4 +1,4 @@
-"""Building D4RL-protocol datasets (SPEC 4.2): behaviour policies (trained or shipped),
+"""Building D4RL-protocol datasets (experiments.md [E2]): behaviour policies (trained or shipped),
 rollouts, replay prefixes, dataset cards, Minari export. Sits above ``wme.agents`` and
 ``wme.data``; ``wme.data`` itself stays plain data (container, loaders, validation).
 

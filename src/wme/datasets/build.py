@@ -1,4 +1,4 @@
-"""D4RL-protocol datasets built locally (SPEC 4.2; Fu et al., 2020, "D4RL", Sec. 5).
+"""D4RL-protocol datasets built locally (experiments.md [E2]; Fu et al., 2020, "D4RL", Sec. 5).
 
 A dataset name is ``<task>-<kind>`` with task in {halfcheetah, hopper, walker2d} and
 kind one of (rules in :func:`wme.datasets.behaviour.select_checkpoint`):

@@ -1,4 +1,4 @@
-"""Environments: the paper's pendulum (SPEC 4.0, 4.1) and its target policy.
+"""Environments: the paper's pendulum (experiments.md [E0], 4.1) and its target policy.
 
 Importing this package registers the gymnasium id ``"wme/Pendulum-v0"``; nothing is
 compiled at import time.

@@ -1,4 +1,4 @@
-"""The paper's pendulum task (SPEC 4.0 "Pendulum", SPEC 4.1).
+"""The paper's pendulum task (experiments.md [E0] "Pendulum", experiments.md [E1]).
 
 Dynamics, reward and start distributions of the authors' reference code
 (numahha/wmopo, folder pendulum_experiments), written in pure JAX, plus a
@@ -25,7 +25,7 @@ import numpy as np
 from wme.types import Array, Policy, PRNGKey
 
 # --------------------------------------------------------------------------------------
-# Constants (SPEC 4.0)
+# Constants (experiments.md [E0])
 # --------------------------------------------------------------------------------------
 DT: float = 0.1
 """Integration step (s)."""
@@ -64,7 +64,7 @@ ENV_ID = "wme/Pendulum-v0"
 # Pure-JAX dynamics and reward
 # --------------------------------------------------------------------------------------
 def pendulum_step(state: Array, action: Array) -> Array:
-    """One deterministic pendulum step (SPEC 4.0).
+    """One deterministic pendulum step (experiments.md [E0]).
 
     With ``u = clip(action, -2.5, 2.5)``, ``g = 10``, ``l = 1``, ``dt = 0.1``::
 
@@ -72,7 +72,7 @@ def pendulum_step(state: Array, action: Array) -> Array:
         th'    = th + thdot' dt                       (semi-implicit Euler)
         if |th'| > 4 pi:  th' = clip(th', -4 pi, 4 pi),  thdot' = 0
 
-    The angular velocity is NOT clipped (SPEC 4.0 does not clip it; gym's
+    The angular velocity is NOT clipped (experiments.md [E0] does not clip it; gym's
     Pendulum would clip it to [-8, 8]). The angle is not wrapped.
 
     Args:
@@ -97,7 +97,7 @@ def pendulum_step(state: Array, action: Array) -> Array:
 
 
 def pendulum_reward(state: Array, action: Array) -> Array:
-    """Reward ``r(s, a) = -(1 - exp(-th^2))`` on the CURRENT state (SPEC 4.0).
+    """Reward ``r(s, a) = -(1 - exp(-th^2))`` on the CURRENT state (experiments.md [E0]).
 
     The cost is charged on the state before the step (as gym's Pendulum does), so
     the reward of a transition ``(s, a, s')`` depends on ``s`` only; the action is
@@ -134,7 +134,7 @@ def step_fn(obs: Array, action: Array, key: PRNGKey) -> tuple[Array, Array]:
 # Start distributions
 # --------------------------------------------------------------------------------------
 def evaluation_initial_states(key: PRNGKey, n: int, std: float = EVAL_INIT_STD) -> Array:
-    """Evaluation starts: ``(pi, 0) + N(0, std^2)`` per coordinate (SPEC 4.0).
+    """Evaluation starts: ``(pi, 0) + N(0, std^2)`` per coordinate (experiments.md [E0]).
 
     Returns ``(n, 2)`` float32. (One of the authors' scripts uses ``std = 1.0``.)
     """
@@ -143,7 +143,7 @@ def evaluation_initial_states(key: PRNGKey, n: int, std: float = EVAL_INIT_STD) 
 
 
 def offline_initial_states(key: PRNGKey, n: int) -> Array:
-    """Offline-episode starts: ``th ~ U[-2 pi, 4 pi]``, ``thdot ~ U[-15, 15]`` (SPEC 4.0).
+    """Offline-episode starts: ``th ~ U[-2 pi, 4 pi]``, ``thdot ~ U[-15, 15]`` (experiments.md [E0]).
 
     Returns ``(n, 2)`` float32.
     """
@@ -161,7 +161,7 @@ _jit_reward = jax.jit(pendulum_reward)
 
 
 class WMEPendulumEnv(gymnasium.Env):
-    """Gymnasium wrapper of the paper's pendulum (SPEC 4.0), id ``"wme/Pendulum-v0"``.
+    """Gymnasium wrapper of the paper's pendulum (experiments.md [E0]), id ``"wme/Pendulum-v0"``.
 
     * observation: ``(th, thdot)`` float32, ``Box([-4 pi, -inf], [4 pi, inf])`` (the
       angle clamp; the velocity is not clipped);
@@ -241,7 +241,7 @@ _register()
 
 
 # --------------------------------------------------------------------------------------
-# Offline dataset (SPEC 4.0: 5 episodes x 200 steps, uniform random torque)
+# Offline dataset (experiments.md [E0]: 5 episodes x 200 steps, uniform random torque)
 # --------------------------------------------------------------------------------------
 @functools.partial(jax.jit, static_argnames=("num_episodes", "episode_length"))
 def _rollout_random(key: PRNGKey, low: Array, high: Array, *, num_episodes: int,
@@ -263,7 +263,7 @@ def _rollout_random(key: PRNGKey, low: Array, high: Array, *, num_episodes: int,
 
 def generate_offline_dataset(seed: int = 0, num_episodes: int = 5, episode_length: int = EPISODE_LENGTH,
                              *, low_torque: float = -MAX_TORQUE, high_torque: float = MAX_TORQUE):
-    """The paper's offline pendulum data (SPEC 4.0): random-torque episodes.
+    """The paper's offline pendulum data (experiments.md [E0]): random-torque episodes.
 
     ``num_episodes`` episodes of ``episode_length`` steps, each started from
     :func:`offline_initial_states`, torque ``~ U[low_torque, high_torque]`` i.i.d.
@@ -307,7 +307,7 @@ def generate_offline_dataset(seed: int = 0, num_episodes: int = 5, episode_lengt
 
 
 # --------------------------------------------------------------------------------------
-# True value of a policy (SPEC 4.1)
+# True value of a policy (experiments.md [E1])
 # --------------------------------------------------------------------------------------
 def rollout(policy: Policy, key: PRNGKey, init_states: Array, horizon: int = EPISODE_LENGTH
             ) -> tuple[Array, Array, Array]:
@@ -342,7 +342,7 @@ def _discounted_returns(policy: Policy, key: PRNGKey, gamma: Array, init_std: Ar
 def true_return(policy: Policy, key: PRNGKey, *, num_episodes: int = 100, horizon: int = EPISODE_LENGTH,
                 gamma: float = GAMMA, init_std: float = EVAL_INIT_STD
                 ) -> tuple[float, float, np.ndarray]:
-    """The paper's "true value" of a policy (SPEC 4.1).
+    """The paper's "true value" of a policy (experiments.md [E1]).
 
     Mean of ``sum_{t<horizon} gamma^t r(s_t)`` over ``num_episodes`` real episodes
     started from :func:`evaluation_initial_states` (std ``init_std``).

@@ -1,7 +1,7 @@
-"""The target policy of the pendulum experiment (SPEC 4.1): a swing-up controller.
+"""The target policy of the pendulum experiment (experiments.md [E1]): a swing-up controller.
 
 The paper's target policy is a SAC policy trained in the real pendulum (true
-discounted return -15.7). We ship a hand-built controller instead (SPEC 4.1 allows
+discounted return -15.7). We ship a hand-built controller instead (experiments.md [E1] allows
 either). It has three parts, chosen per state:
 
 1. **Hold** (LQR): inside the catch zone ``|th| < catch_angle`` and
@@ -17,7 +17,7 @@ either). It has three parts, chosen per state:
 2. **Swing** (``method="value_iteration"``, the default): outside the catch zone the
    action is greedy with respect to a value function of the real pendulum computed
    once by value iteration on a grid (bilinear interpolation, discrete torque levels,
-   ``gamma = 0.99``, reward of SPEC 4.0):
+   ``gamma = 0.99``, reward of experiments.md [E0]):
    ``u = argmax_a V(pendulum_step(s, a))``. The dynamics and the reward are symmetric
    under ``(th, thdot, u) -> (-th, -thdot, -u)``, so the grid covers
    ``th in [vi_th_min, vi_th_max]`` only and states with ``th < 0`` are mirrored.
@@ -251,7 +251,7 @@ def _vi_action(obs: Array, values: Array, cfg: SwingUpConfig) -> tuple[Array, Ar
 # --------------------------------------------------------------------------------------
 def make_swing_up_policy(noise_std: float = 0.0, *, method: str = "value_iteration",
                          config: SwingUpConfig | None = None) -> Policy:
-    """Build the swing-up policy ``(obs (..., 2), key) -> action (..., 1)`` (SPEC 4.1).
+    """Build the swing-up policy ``(obs (..., 2), key) -> action (..., 1)`` (experiments.md [E1]).
 
     Args:
       noise_std: std of Gaussian torque noise (added, then clipped to [-2.5, 2.5]);

@@ -155,7 +155,7 @@ def expected_return(theta: Array, pi: Array, rho: Array, gamma: float, reward: A
 
 @jax.jit
 def grad_log_d(theta: Array, pi: Array, rho: Array, gamma: float) -> Array:
-    """(S, S*A*S) exact Jacobian z(s) = d ln d_theta(s) / d theta (SPEC 3.3, paper Eq. 6),
+    """(S, S*A*S) exact Jacobian z(s) = d ln d_theta(s) / d theta (method.md [M9], paper Eq. 6),
     by autodiff through the linear solve; column order is ``theta.reshape(-1)``."""
 
     def log_d(flat):

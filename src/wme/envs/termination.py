@@ -1,6 +1,6 @@
 """Termination rules of the benchmark tasks, as pure JAX functions on observations.
 
-Used by model rollouts (SPEC 3.6 / 4.0 "Simulated data", "M-step"): a simulated
+Used by model rollouts (method.md [M12] / 4.0 "Simulated data", "M-step"): a simulated
 episode ends when the task's termination rule fires on the predicted next state.
 Every rule has the :data:`wme.types.TerminationFn` signature
 ``termination_fn(obs (..., S), action (..., A), next_obs (..., S)) -> done (...) bool``

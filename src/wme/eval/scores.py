@@ -1,4 +1,4 @@
-"""D4RL normalised scores (SPEC 4.2).
+"""D4RL normalised scores (experiments.md [E2]).
 
 normalized_score = 100 * (return - random_ref) / (expert_ref - random_ref), with the
 reference returns of D4RL (Fu et al., 2020; ``REF_MIN_SCORE`` / ``REF_MAX_SCORE`` in

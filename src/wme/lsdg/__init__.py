@@ -1,4 +1,4 @@
-"""Extended LSDG (SPEC 3.3) and the Algorithm-1 local surrogate (SPEC 3.4 / 3.5)."""
+"""Extended LSDG (method.md [M9]) and the Algorithm-1 local surrogate (method.md [M10] / 3.5)."""
 
 from wme.lsdg.estimator import (
     ZEstimate,

@@ -1,5 +1,5 @@
 """Extended LSDG: a linear estimate of z_theta(s) = grad_theta ln d_{P_theta}^pi(s)
-(SPEC 3.3, paper Eq. 6; LSTD-style as in Morimura et al. 2010, extended from policy
+(method.md [M9], paper Eq. 6; LSTD-style as in Morimura et al. 2010, extended from policy
 to model parameters).
 
 Derivation. The discounted state distribution solves
@@ -27,7 +27,7 @@ next states so that E_d[z] = 0 holds on the sample.
 Limitation: with a termination rule the chain also restarts after terminations, whose
 rate depends on theta; the extra term rho(s') grad(restart rate) of the derivative is
 not modelled (the estimator is exact for tasks that do not terminate, e.g. the
-pendulum of SPEC 4.1; centring absorbs its constant part).
+pendulum of experiments.md [E1]; centring absorbs its constant part).
 
 Shapes: M = number of chain pairs, K = features, P = model parameters.
 """

@@ -1,4 +1,4 @@
-"""State features phi(s) for the linear LSDG approximation z(s) ~ Omega^T phi(s) (SPEC 3.3).
+"""State features phi(s) for the linear LSDG approximation z(s) ~ Omega^T phi(s) (method.md [M9]).
 
 Every constructor returns a :class:`FeatureMap`, a callable ``phi(obs (B, S)) -> (B, K)``
 with ``num_features = K``. The feature space should contain the constant function
@@ -97,7 +97,7 @@ def polynomial_features(
 ) -> FeatureMap:
     """Per-dimension powers with a constant: [1, x, x^2, ..., x^degree] with
     x = (s - shift) / scale; ordered [1, all x, all x^2, ...] (for degree 2 and the
-    pendulum: [1, th, thdot, th^2, thdot^2], the authors' features, SPEC 4.0).
+    pendulum: [1, th, thdot, th^2, thdot^2], the authors' features, experiments.md [E0]).
 
     ``num_features`` is 1 + degree * S; it is known when ``state_dim`` (or ``shift`` /
     ``scale``) is given, otherwise it is reported as -1 until called.

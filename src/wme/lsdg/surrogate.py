@@ -1,5 +1,5 @@
-"""Algorithm 1's local surrogate (SPEC 3.4, paper Eq. 5) and Algorithm 2's weighted NLL
-(SPEC 3.5, paper Eq. 7), written on a flat parameter vector theta (P,).
+"""Algorithm 1's local surrogate (method.md [M10], paper Eq. 5) and Algorithm 2's weighted NLL
+(method.md [M11], paper Eq. 7), written on a flat parameter vector theta (P,).
 
 ``log_prob_fn(theta (P,), batch) -> (N,)`` gives ln P_theta(s'_n|s_n,a_n) for every
 sample of ``batch`` (any pytree with leading axis N). :func:`flatten_log_prob_fn`
@@ -7,7 +7,7 @@ turns a pytree-parameter model into this form.
 
 Why the surrogate works. L_hat(theta) = -(1/N) sum_n w_theta(s_n,a_n) ln P_theta(s'_n|s_n,a_n)
 with w_theta = d_theta / d^D; since pi and d^D do not depend on theta,
-grad w_theta(s,a) = w_theta(s,a) z_theta(s) with z = grad ln d_theta (SPEC 3.3). Hence
+grad w_theta(s,a) = w_theta(s,a) z_theta(s) with z = grad ln d_theta (method.md [M9]). Hence
   grad L_hat(theta_i) = -(1/N) sum_n w_n [ grad ln P_theta_i,n + ln P_theta_i,n z_n ],
 which is the gradient at theta_i of
   L_i(theta) = -(1/N) sum_n w_n [ ln P_theta,n + (theta - theta_i) . (ln P_theta_i,n z_n) ].
@@ -88,7 +88,7 @@ def local_surrogate_loss_from_term(
 def local_surrogate_loss(
     log_prob_fn: FlatLogProbFn, theta: Array, theta_i: Array, batch: Any, weights: Array, z: Array
 ) -> Array:
-    """Scalar local surrogate of paper Eq. 5 (SPEC 3.4 step 4):
+    """Scalar local surrogate of paper Eq. 5 (method.md [M10] step 4):
     -(1/N) sum_n w_n [ ln P_theta(s'_n|s_n,a_n) + (theta - theta_i) . (ln P_theta_i(s'_n|s_n,a_n) z_n) ].
 
     Args:

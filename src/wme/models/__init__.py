@@ -1,4 +1,4 @@
-"""Probabilistic dynamics ensemble (SPEC 3.1): config, network, losses, fitting, sampling."""
+"""Probabilistic dynamics ensemble (method.md [M7]): config, network, losses, fitting, sampling."""
 
 from wme.models.config import (
     EnsembleConfig,

@@ -1,4 +1,4 @@
-"""Configuration of the probabilistic dynamics ensemble (SPEC 3.1) and its presets."""
+"""Configuration of the probabilistic dynamics ensemble (method.md [M7]) and its presets."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Optional
 class EnsembleConfig:
     """Gaussian MLP ensemble predicting (r, delta s) (or delta s alone when the reward is known).
 
-    Defaults are the paper's D4RL ensemble (SPEC 4.0: 7 members, 5 elites, 6 x 256 SiLU,
+    Defaults are the paper's D4RL ensemble (experiments.md [E0]: 7 members, 5 elites, 6 x 256 SiLU,
     Adam lr 1e-3, batch 512, 10% hold-out, patience 5).
     """
 
@@ -57,7 +57,7 @@ class EnsembleConfig:
 
 
 def pendulum_model_config(**overrides) -> EnsembleConfig:
-    """The authors' pendulum model (SPEC 4.0): ONE hidden layer of 8 tanh units predicting
+    """The authors' pendulum model (experiments.md [E0]): ONE hidden layer of 8 tanh units predicting
     delta s, state-independent learned log-variance, Adam lr 5e-4, batch 32, weight decay
     1e-4, early stop after 20 epochs without improvement, up to 50,000 epochs (ERM)."""
     base = EnsembleConfig(
@@ -83,7 +83,7 @@ def mopo_model_config(**overrides) -> EnsembleConfig:
 
 
 def paper_d4rl_model_config(**overrides) -> EnsembleConfig:
-    """The paper's D4RL ensemble (SPEC 4.0): 7 members (5 elites), 6 x 256 SiLU, batch 512."""
+    """The paper's D4RL ensemble (experiments.md [E0]): 7 members (5 elites), 6 x 256 SiLU, batch 512."""
     return dataclasses.replace(EnsembleConfig(), **overrides)
 
 

@@ -1,4 +1,4 @@
-"""The probabilistic dynamics ensemble: functional members stacked on a leading axis E (SPEC 3.1).
+"""The probabilistic dynamics ensemble: functional members stacked on a leading axis E (method.md [M7]).
 
 Shapes: E = members, B = batch, S = state dim, A = action dim, D = target dim
 (D = 1 + S when the reward is learned: target = (r, s' - s); D = S otherwise).
@@ -211,7 +211,7 @@ def make_step_fn(model: EnsembleModel, *, reward_fn=None, member=None, determini
 
 
 # ----------------------------------------------------------------------------------------------
-# flat parameters of one member and per-sample gradients (needed by extended LSDG, SPEC 3.3)
+# flat parameters of one member and per-sample gradients (needed by extended LSDG, method.md [M9])
 # ----------------------------------------------------------------------------------------------
 
 def member_log_prob_fn(model: EnsembleModel, member: int = 0):

@@ -1,4 +1,4 @@
-"""The model-error estimate of Algorithm 3 (SPEC 3.6; paper Sec. 5.2): c_hat, h_hat_min, b_hat.
+"""The model-error estimate of Algorithm 3 (method.md [M12]; paper Sec. 5.2): c_hat, h_hat_min, b_hat.
 
 Quantities (N offline rows, theta a fitted ensemble, w^alpha stabilised weights of mean 1):
 
@@ -6,11 +6,11 @@ Quantities (N offline rows, theta a fitted ensemble, w^alpha stabilised weights 
   of the per-member log-density (``wme.models.elite_mean_log_prob``; the same convention as the
   weighted loss of ``wme.algorithms.evaluation``). With a learned reward the density is the joint
   one of (r, s') (SPEC 1: the reward is learned jointly, as in MOPO).
-- h_hat_min        = min_n nll_n                                                    (SPEC 3.6)
+- h_hat_min        = min_n nll_n                                                    (method.md [M12])
 - L_hat(theta; pi) = (1/N) sum_n w^alpha_n nll_n                                    (paper Eq. 2 / 7)
-- b_hat            = B' / (2 sqrt(L_hat - h_hat_min))                               (SPEC 3.6)
+- b_hat            = B' / (2 sqrt(L_hat - h_hat_min))                               (method.md [M12])
 - c_hat(s, a)      : an L2 regression of nll on (s, a) by a small MLP (:func:`fit_error_model`).
-  ``target="log"`` (default; the authors' D4RL code, SPEC 4.0) regresses
+  ``target="log"`` (default; the authors' D4RL code, experiments.md [E0]) regresses
   log(nll - h_hat_min + log_eps) and predicts c_hat = h_hat_min + exp(f(s, a)) - log_eps, so the
   penalty c_hat - h_hat_min stays above -log_eps (~0); ``target="nll"`` regresses nll itself
   (c_hat = f(s, a)).
@@ -40,7 +40,7 @@ from wme.models.network import get_activation
 TARGETS = ("log", "nll")
 
 # ----------------------------------------------------------------------------------------------
-# SPEC 3.6 formulas
+# method.md [M12] formulas
 # ----------------------------------------------------------------------------------------------
 
 
@@ -82,7 +82,7 @@ def dataset_nll(model, data) -> np.ndarray:
 
 
 def h_hat_min(nll) -> float:
-    """h_hat_min = min_n nll_n (SPEC 3.6): the smallest per-sample NLL over the offline data."""
+    """h_hat_min = min_n nll_n (method.md [M12]): the smallest per-sample NLL over the offline data."""
     nll = np.asarray(nll, np.float64).reshape(-1)
     if nll.size == 0 or not np.all(np.isfinite(nll)):
         raise ValueError("h_hat_min needs a non-empty vector of finite per-sample NLLs")
@@ -101,7 +101,7 @@ def weighted_loss(nll, weights=None) -> float:
 
 
 def b_hat(bprime: float, loss: float, h_min: float, floor: float = 1e-8) -> float:
-    """b_hat = B' / (2 sqrt(L_hat - h_hat_min)) (SPEC 3.6, the majorisation constant of
+    """b_hat = B' / (2 sqrt(L_hat - h_hat_min)) (method.md [M12], the majorisation constant of
     B' sqrt(L - h_min) at the current (theta, pi)).
 
     L_hat >= h_hat_min holds for weights of mean 1 (a weighted mean of values >= their minimum);
@@ -124,7 +124,7 @@ def b_hat(bprime: float, loss: float, h_min: float, floor: float = 1e-8) -> floa
 
 @dataclasses.dataclass(frozen=True)
 class ErrorModelConfig:
-    """The regression c_hat(s, a) of the per-sample NLL. Defaults: the authors' D4RL code (SPEC 4.0):
+    """The regression c_hat(s, a) of the per-sample NLL. Defaults: the authors' D4RL code (experiments.md [E0]):
     MLP 4 x 256 tanh, Adam lr 5e-3, fitted on log(nll - h_min)."""
 
     hidden_sizes: tuple[int, ...] = (256, 256, 256, 256)
@@ -211,7 +211,7 @@ def predict_error(em: ErrorModel, obs, actions):
 
 
 def error_penalty(em: ErrorModel, obs, actions):
-    """c_hat(s, a) - h_hat_min: (B,), the error estimate entering the penalised reward (SPEC 3.6)."""
+    """c_hat(s, a) - h_hat_min: (B,), the error estimate entering the penalised reward (method.md [M12])."""
     return predict_error(em, obs, actions) - em.h_min
 
 
@@ -295,7 +295,7 @@ class ErrorFitInfo:
 
 
 def fit_error_model(key, inputs, nll, config: Optional[ErrorModelConfig] = None) -> tuple[ErrorModel, ErrorFitInfo]:
-    """Fit c_hat by L2 regression of the per-sample NLL on (s, a) (SPEC 3.6).
+    """Fit c_hat by L2 regression of the per-sample NLL on (s, a) (method.md [M12]).
 
     Args:
       key: PRNG key (split into hold-out split, initialisation, minibatch order).

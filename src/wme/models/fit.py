@@ -1,4 +1,4 @@
-"""Fitting the dynamics ensemble by (weighted) maximum likelihood with early stopping (SPEC 3.1).
+"""Fitting the dynamics ensemble by (weighted) maximum likelihood with early stopping (method.md [M7]).
 
 Minimises, for every member e independently (all at once with vmap),
     L_e(theta) = (1/B) sum_b w_b * NLL_e(y_b | x_b) + c * (sum max_logvar - sum min_logvar)
@@ -141,7 +141,7 @@ def fit(
     init: warm start from this model (its parameters AND its normalisers are kept, so a
       weighted re-fit starts exactly at the ERM solution, as in the authors' code).
     linear_coef: optional pytree like ``model.params`` (stacked over members): the loss gets
-      ``- <linear_coef_e, theta_e>`` (Algorithm 1's surrogate, SPEC 3.4).
+      ``- <linear_coef_e, theta_e>`` (Algorithm 1's surrogate, method.md [M10]).
     proximal: rho >= 0; with ``linear_coef`` the loss also gets (rho/2) ||theta_e - theta_init,e||^2
       (a trust region around the warm start that leaves the gradient there unchanged; it keeps
       the linear surrogate bounded below). Requires ``init``.

@@ -1,4 +1,4 @@
-"""Per-sample Gaussian negative log-likelihoods and the weighted model loss (SPEC 3.1, paper Eq. 2/7).
+"""Per-sample Gaussian negative log-likelihoods and the weighted model loss (method.md [M7], paper Eq. 2/7).
 
 Losses return per-sample values; weighting and reduction are explicit at the call site.
 """

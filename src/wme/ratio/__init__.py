@@ -1,4 +1,4 @@
-"""Density-ratio weights w(x) = p_target(x) / p_ref(x) (SPEC 3.2).
+"""Density-ratio weights w(x) = p_target(x) / p_ref(x) (method.md [M8]).
 
     est = wme.ratio.fit(x_ref, x_target, method="logistic")
     w = wme.ratio.compute_weights(est, x_ref, alpha=0.2)   # clipped, powered, mean 1
@@ -77,7 +77,7 @@ _ARCH_FIELDS = {
 def fit(x_ref, x_target, method: str = "logistic", *, key: Optional[PRNGKey] = None,
         seed: int = 0, config: Optional[RatioConfig] = None,
         init: Optional[RatioEstimator] = None, **overrides) -> RatioEstimator:
-    """Fit a density-ratio estimator of p_target / p_ref (SPEC 3.2).
+    """Fit a density-ratio estimator of p_target / p_ref (method.md [M8]).
 
     x_ref: (N_D, D) offline samples (label 0); x_target: (N_S, D) simulated samples (label 1);
     numpy or jax float arrays, both with N >= 2 finite rows.

@@ -1,6 +1,6 @@
 """Density-ratio interface: configuration, estimator object, input checks, weight helpers.
 
-SPEC 3.2. The estimators approximate the artificial weight
+method.md [M8]. The estimators approximate the artificial weight
     w(x) = p_target(x) / p_ref(x),   x = (s, a),
 with p_ref = d^D (offline samples, label 0) and p_target = d_{P_theta}^pi (simulated samples,
 label 1).
@@ -13,7 +13,7 @@ Class-prior convention (used by every classifier here; see ``classifier_loss``):
     N_D/N_S factor (log_offset = 0).
   * ``balance_classes=False``: the classes keep their natural proportions pi_r = N_D/(N_D+N_S),
     pi_t = N_S/(N_D+N_S); then logit = log(pi_t p_t / (pi_r p_r)) and
-    w = (N_D/N_S) exp(logit) (log_offset = log(N_D/N_S)), the formula written in SPEC 3.2.
+    w = (N_D/N_S) exp(logit) (log_offset = log(N_D/N_S)), the formula written in method.md [M8].
 Both give the same w up to estimation error; self-normalisation (``compute_weights``)
 removes any remaining constant factor anyway.
 """
@@ -42,7 +42,7 @@ METHODS = ("logistic", "rbf", "rff", "mlp", "ulsif")
 class RatioConfig:
     """Settings of every density-ratio estimator (each method reads the fields it needs).
 
-    Defaults follow the authors' pendulum code (SPEC 4.0): MLP 2 x 16 tanh, Adam lr 1e-3,
+    Defaults follow the authors' pendulum code (experiments.md [E0]): MLP 2 x 16 tanh, Adam lr 1e-3,
     weight decay 1e-4, batch 32, patience 20 epochs on a 10% hold-out. Their D4RL ratio model
     is 4 x 256 tanh, lr 1e-4, batch 512, patience 5: see ``d4rl_ratio_config``.
     """
@@ -129,13 +129,13 @@ class RatioConfig:
 
 
 def pendulum_ratio_config(**overrides) -> RatioConfig:
-    """The authors' pendulum ratio model (SPEC 4.0): MLP 2 x 16 tanh, Adam lr 1e-3, weight
+    """The authors' pendulum ratio model (experiments.md [E0]): MLP 2 x 16 tanh, Adam lr 1e-3, weight
     decay 1e-4, batch 32, patience 20 (these are also RatioConfig's defaults)."""
     return make_config(RatioConfig(), **overrides)
 
 
 def d4rl_ratio_config(**overrides) -> RatioConfig:
-    """The authors' D4RL ratio model (SPEC 4.0): MLP 4 x 256 tanh, Adam lr 1e-4, weight decay
+    """The authors' D4RL ratio model (experiments.md [E0]): MLP 4 x 256 tanh, Adam lr 1e-4, weight decay
     1e-4, batch 512, 10% hold-out, patience 5."""
     base = RatioConfig(
         hidden_sizes=(256, 256, 256, 256),
@@ -267,7 +267,7 @@ def prior_log_offset(n_ref: int, n_target: int, balanced: bool) -> float:
 
 def classifier_loss(logits_ref: Array, logits_target: Array, *, w_ref: float = 0.5,
                     w_target: float = 0.5) -> Array:
-    """Binary cross-entropy from logits, label 0 = ref, label 1 = target (SPEC 3.2).
+    """Binary cross-entropy from logits, label 0 = ref, label 1 = target (method.md [M8]).
 
     logits_ref (n_r,), logits_target (n_t,) ->
         w_ref * mean softplus(logit_ref) + w_target * mean softplus(-logit_target).
@@ -293,7 +293,7 @@ def _concrete(x) -> bool:
 
 
 def normalize_weights(w):
-    """w (n,) -> w / mean(w): mean exactly 1 up to rounding (SPEC 3.2 self-normalisation).
+    """w (n,) -> w / mean(w): mean exactly 1 up to rounding (method.md [M8] self-normalisation).
 
     Raises ValueError (for concrete inputs) when w is empty, non-finite, negative or all zero.
     """
@@ -316,7 +316,7 @@ def normalize_weights(w):
 
 
 def clip_log_weights(log_w, low: float = -10.0, high: float = 10.0):
-    """Clip log-weights (n,) to [low, high] (SPEC 3.2: clip log w to a configurable range)."""
+    """Clip log-weights (n,) to [low, high] (method.md [M8]: clip log w to a configurable range)."""
     if not low < high:
         raise ValueError(f"clip_log_weights needs low < high, got low={low}, high={high}")
     xp = _xp(log_w)
@@ -359,7 +359,7 @@ def effective_sample_size(w):
 
 def compute_weights(est: RatioEstimator, x, *, alpha: float = 1.0,
                     clip: Optional[tuple[float, float]] = (-10.0, 10.0)) -> Array:
-    """The full SPEC 3.2 weight pipeline on samples x (n, D) -> w (n,) with mean 1 over x.
+    """The full method.md [M8] weight pipeline on samples x (n, D) -> w (n,) with mean 1 over x.
 
     log w = est.log_weights(x) (from logits) -> clipped to ``clip`` (None: no clipping)
     -> times alpha -> exp -> self-normalised to mean 1. alpha = 0 gives exactly all ones.

@@ -1,4 +1,4 @@
-"""Fixed feature maps for the logistic-regression density ratio (SPEC 3.2).
+"""Fixed feature maps for the logistic-regression density ratio (method.md [M8]).
 
   "linear": phi(x) = x_norm                                  (F = D; the paper's choice)
   "rbf":    phi_k(x) = exp(-||x_norm - c_k||^2 / (2 sigma^2)) (F = K centres)

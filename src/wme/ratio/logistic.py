@@ -1,4 +1,4 @@
-"""Logistic-regression density ratio on fixed features (SPEC 3.2; the paper's choice).
+"""Logistic-regression density ratio on fixed features (method.md [M8]; the paper's choice).
 
 logit(x) = phi(x) . w + b, phi from ``features.py`` ("linear" = raw normalised inputs, "rbf",
 "rff"). The loss is convex: class-weighted binary cross-entropy from logits plus
@@ -42,7 +42,7 @@ def linear_logits(params: dict, phi: Array) -> Array:
 
 def logistic_loss(params: dict, phi_ref: Array, phi_target: Array, *, l2: float,
                   w_ref: float = 0.5, w_target: float = 0.5):
-    """Regularised logistic-regression loss (SPEC 3.2) -> (scalar, metrics).
+    """Regularised logistic-regression loss (method.md [M8]) -> (scalar, metrics).
 
     params {"w": (F,), "b": ()}; phi_ref (n_r, F) features of the offline samples (label 0);
     phi_target (n_t, F) features of the simulated samples (label 1).

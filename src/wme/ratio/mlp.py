@@ -1,4 +1,4 @@
-"""MLP classifier density ratio (SPEC 3.2; the authors' ratio model, SPEC 4.0).
+"""MLP classifier density ratio (method.md [M8]; the authors' ratio model, experiments.md [E0]).
 
 logit(x) = MLP(x_norm), hidden ``config.hidden_sizes`` with ``config.activation``, linear
 scalar output. (The authors' network ends in a softplus r(x) > 0 and trains

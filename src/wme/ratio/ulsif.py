@@ -1,6 +1,6 @@
 """Unconstrained least-squares importance fitting (uLSIF; Kanamori, Hido & Sugiyama 2009).
 
-A second density-ratio estimator behind the SPEC 3.2 interface. Model
+A second density-ratio estimator behind the method.md [M8] interface. Model
     r(x) = sum_l alpha_l K(x, c_l),  K(x, c) = exp(-||x - c||^2 / (2 sigma^2)),
 with centres c_l a random subset of the (normalised) target samples: numerator = target
 (simulated), denominator = ref (offline). With Phi_r (n_r, b) = K(x_ref, C) and

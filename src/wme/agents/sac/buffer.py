@@ -1,7 +1,7 @@
 """A host-side (numpy) replay buffer that never wraps: row n is the n-th environment step.
 
 Keeping every row in order makes the buffer itself a D4RL-layout dataset: the prefix
-up to a checkpoint is exactly D4RL's "medium-replay" data (SPEC 4.2).
+up to a checkpoint is exactly D4RL's "medium-replay" data (experiments.md [E2]).
 """
 
 from __future__ import annotations
