@@ -1,4 +1,4 @@
-"""The pendulum policy-evaluation study runner (SPEC 4.1): smoke run, outputs, resumption."""
+"""The pendulum policy-evaluation study runner (experiments.md [E1]): smoke run, outputs, resumption."""
 
 import json
 import math

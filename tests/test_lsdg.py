@@ -1,4 +1,4 @@
-"""Extended LSDG (SPEC 3.3) and the Algorithm-1 local surrogate (SPEC 3.4) against
+"""Extended LSDG (method.md [M9]) and the Algorithm-1 local surrogate (method.md [M10]) against
 exact tabular answers: P_theta = softmax(theta), d_theta by a linear solve,
 z = grad ln d_theta by autodiff through the solve."""
 

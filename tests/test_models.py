@@ -1,4 +1,4 @@
-"""Tests of the probabilistic dynamics ensemble (SPEC 3.1): exact densities, ERM invariants,
+"""Tests of the probabilistic dynamics ensemble (method.md [M7]): exact densities, ERM invariants,
 per-sample gradients, sampling, early stopping, persistence, and learning on Hopper data."""
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""Algorithm 3 (policy optimisation by weighted model estimation, SPEC 3.6) at smoke scale: the run
+"""Algorithm 3 (policy optimisation by weighted model estimation, method.md [M12]) at smoke scale: the run
 directory and summary, alpha = 0 vs alpha > 0, the b_hat / h_min / penalised-reward formulas, the
 termination rule in model episodes, resuming, the D4RL grid report and the CLI."""
 

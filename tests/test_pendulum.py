@@ -1,4 +1,4 @@
-"""Tests of the paper's pendulum task (SPEC 4.0 "Pendulum", SPEC 4.1)."""
+"""Tests of the paper's pendulum task (experiments.md [E0] "Pendulum", experiments.md [E1])."""
 
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ from wme.envs import pendulum_policy
 
 
 def _step_reference(th, thdot, u):
-    """The SPEC 4.0 formula in float64 Python, written independently of the library."""
+    """The experiments.md [E0] formula in float64 Python, written independently of the library."""
     u = min(max(u, -2.5), 2.5)
     thdot_new = thdot + (-(3 * 10.0 / 2.0) * math.sin(th + math.pi) - 0.03 * thdot + 3 * u) * 0.1
     th_new = th + thdot_new * 0.1

@@ -1,4 +1,4 @@
-"""Tests of wme.ratio (SPEC 3.2): closed-form Gaussian density ratios, helpers, warm start,
+"""Tests of wme.ratio (method.md [M8]): closed-form Gaussian density ratios, helpers, warm start,
 input validation, gradient and closed-form LOO checks."""
 
 from __future__ import annotations

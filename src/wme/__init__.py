@@ -1,7 +1,7 @@
 """wme: weighted model estimation for offline model-based reinforcement learning.
 
 Hishinuma & Senda, "Weighted model estimation for offline model-based
-reinforcement learning", NeurIPS 2021. See SPEC.md for the mathematics.
+reinforcement learning", NeurIPS 2021. See docs/method.md for the mathematics.
 
 ``wme.evaluate_policy`` (see :mod:`wme.api`) is imported lazily so that ``import wme``
 stays cheap.

@@ -1,5 +1,5 @@
 """Rollouts of a policy in a model: the restart chain of d_P^pi, Monte-Carlo returns,
-and MOPO-style branched rollouts (SPEC 1, 3.3, 3.4 step 1, 4.0 "Simulated data",
+and MOPO-style branched rollouts (method.md [M2], [M9], [M10] step 1; experiments.md [E0] "Simulated data",
 "Divergence").
 
 Conventions (see :mod:`wme.types`):
@@ -232,7 +232,7 @@ def restart_chain(
     max_abs_reward: float | None = None,
 ) -> ChainSamples:
     """Sample (s, a) from the discounted distribution d_P^pi by the restart chain
-    (SPEC 1 "Simulated data", 3.3).
+    (method.md [M2], [M9]).
 
     ``num_chains`` parallel chains start from rho. At every step each chain takes a
     step of (pi, P) and then, with probability gamma, moves to the reached state;

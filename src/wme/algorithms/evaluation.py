@@ -5,7 +5,7 @@ One routine, :func:`evaluate`, with a ``method`` switch:
 
 - ``"erm"``: fit P_theta by maximum likelihood; estimate eta_{P_theta}^pi by Monte Carlo.
 - ``"simplified"`` (Algorithm 2): from the ERM fit, repeat K times: simulate D_hat with
-  (P_theta_i, pi) (restart chain, SPEC 1), fit the density ratio w_i = d_theta_i^pi / d^D on
+  (P_theta_i, pi) (restart chain, method.md [M2]), fit the density ratio w_i = d_theta_i^pi / d^D on
   the offline (s, a) (method.md [M8]), take w_i^alpha normalised to mean 1, and re-fit theta
   (warm-started) on the weighted NLL -(1/N) sum_n w_i,n ln P_theta(s'_n | s_n, a_n) (Eq. 7).
 - ``"full"`` (Algorithm 1): as above, plus the extended-LSDG estimate z_i(s) of

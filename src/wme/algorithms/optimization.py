@@ -357,7 +357,7 @@ def _simulate(model, actor_params, init_obs, key, max_abs_state, max_abs_reward,
 def simulate_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpec, init_obs, config: OptimizationConfig,
                            *, num_samples: int, termination_fn=None, reward_clip: float = np.inf) -> np.ndarray:
     """(num_samples, S + A) samples of d^pi_theta: ``config.sim_num_chains`` restart chains of the
-    stochastic policy in the model from rows of ``init_obs`` (M, S) (SPEC 1 "Simulated data"), after
+    stochastic policy in the model from rows of ``init_obs`` (M, S) (method.md [M2]), after
     ``config.sim_burn_in`` steps, recorded until num_samples states are collected."""
     burn = wrollout.default_burn_in(config.gamma) if config.sim_burn_in is None else int(config.sim_burn_in)
     chains = int(min(config.sim_num_chains, num_samples))

@@ -130,7 +130,7 @@ class Dataset:
 
     @property
     def initial_observations(self) -> np.ndarray:
-        """(M, S) float32: observations at episode starts; our sample of rho (SPEC 1)."""
+        """(M, S) float32: observations at episode starts; our sample of rho (method.md [M1])."""
         return self.observations[self.episode_starts]
 
     def episode_lengths(self) -> np.ndarray:

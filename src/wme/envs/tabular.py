@@ -1,7 +1,7 @@
 """A small tabular MDP toolkit with exact answers (for tests and documentation).
 
 The transition model is a softmax over logits, ``P_theta(s'|s,a) = softmax(theta[s,a])[s']``
-with ``theta`` of shape ``(S, A, S)``, so every quantity of SPEC 1 and 3.3 has a
+with ``theta`` of shape ``(S, A, S)``, so every quantity of method.md [M1]-[M3] and [M9] has a
 closed form:
 
 - ``d = (1-gamma) rho^T (I - gamma P_pi)^{-1}``, the discounted state distribution;
@@ -132,7 +132,7 @@ def state_transition_under_pi(theta: Array, pi: Array) -> Array:
 
 @jax.jit
 def discounted_state_distribution(theta: Array, pi: Array, rho: Array, gamma: float) -> Array:
-    """(S,) exact d(s) = (1-gamma) [rho^T (I - gamma P_pi)^{-1}](s)  (SPEC 1)."""
+    """(S,) exact d(s) = (1-gamma) [rho^T (I - gamma P_pi)^{-1}](s)  (method.md [M1])."""
     p_pi = state_transition_under_pi(theta, pi)
     eye = jnp.eye(p_pi.shape[0], dtype=p_pi.dtype)
     return (1.0 - gamma) * jnp.linalg.solve((eye - gamma * p_pi).T, rho)
@@ -148,7 +148,7 @@ def discounted_state_action_distribution(
 
 @jax.jit
 def expected_return(theta: Array, pi: Array, rho: Array, gamma: float, reward: Array) -> Array:
-    """Scalar eta = E_{d(s,a)}[r(s,a)] / (1 - gamma)  (SPEC 1)."""
+    """Scalar eta = E_{d(s,a)}[r(s,a)] / (1 - gamma)  (method.md [M1])."""
     d_sa = discounted_state_action_distribution(theta, pi, rho, gamma)
     return jnp.sum(d_sa * reward) / (1.0 - gamma)
 

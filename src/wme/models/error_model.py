@@ -5,7 +5,7 @@ Quantities (N offline rows, theta a fitted ensemble, w^alpha stabilised weights 
 - per-sample NLL   nll_n = -ln P_theta(s'_n, r_n | s_n, a_n), taken as the MEAN OVER ELITE MEMBERS
   of the per-member log-density (``wme.models.elite_mean_log_prob``; the same convention as the
   weighted loss of ``wme.algorithms.evaluation``). With a learned reward the density is the joint
-  one of (r, s') (SPEC 1: the reward is learned jointly, as in MOPO).
+  one of (r, s') (method.md [M1]-[M3]: the reward is learned jointly, as in MOPO).
 - h_hat_min        = min_n nll_n                                                    (method.md [M12])
 - L_hat(theta; pi) = (1/N) sum_n w^alpha_n nll_n                                    (paper Eq. 2 / 7)
 - b_hat            = B' / (2 sqrt(L_hat - h_hat_min))                               (method.md [M12])
@@ -108,7 +108,7 @@ def b_hat(bprime: float, loss: float, h_min: float, floor: float = 1e-8) -> floa
     the difference is floored at ``floor`` to keep b_hat finite. bprime must be >= 0.
     """
     if not bprime >= 0:
-        raise ValueError(f"B' must be >= 0 (SPEC 2: B' in [0, B]), got {bprime}")
+        raise ValueError(f"B' must be >= 0 (method.md [M6]: B' in [0, B]), got {bprime}")
     gap = float(loss) - float(h_min)
     if gap < -1e-4 * max(1.0, abs(float(h_min))):
         raise ValueError(
