@@ -205,3 +205,21 @@ def test_out_dir_and_minari_export(fake_shipped, tmp_path, monkeypatch):
     back = load(mpath)
     np.testing.assert_array_equal(back.next_observations, ref.next_observations)
     np.testing.assert_array_equal(back.terminals, ref.terminals)
+
+
+def test_cli_data_build_out_and_errors(fake_shipped, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).with_name("wme"))
+    env = dict(os.environ, WME_SHIPPED_POLICIES=str(fake_shipped), WME_DATA_DIR=str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    res = subprocess.run([exe, "data", "build", "hopper-random", "--size", "300", "--out", str(out), "--no-train",
+                          "--no-progress"], capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    card = json.loads((out / "hopper-random.card.json").read_text())
+    assert card["size"] == 300 and card["behaviour"]["source"] == "shipped"
+    assert f"wrote {out / 'hopper-random.hdf5'}" in res.stdout
+    bad = subprocess.run([exe, "data", "build", "hopper-great", "--out", str(out)], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "unknown dataset name 'hopper-great'" in bad.stderr and "Traceback" not in bad.stderr
