@@ -17,10 +17,11 @@ from wme.cli_config import add_dataclass_arguments, dataclass_from_args
 
 
 def _cmd_data_info(args) -> int:
-    from wme.data import inspect_path
+    from wme.data.summary import inspect_path_status
 
-    print(inspect_path(args.path))
-    return 0
+    text, ok = inspect_path_status(args.path)
+    print(text, file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 2
 
 
 def _cmd_data_build(args) -> int:
@@ -181,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="wme", description="Weighted model estimation for offline model-based RL.")
     p.add_argument("--version", action="version", version=f"wme {__version__}")
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     from wme.cli_train import add_bench_d4rl_parser, add_train_parser
 
@@ -288,8 +290,14 @@ def main(argv=None) -> int:
         return 2
     try:
         return int(func(args) or 0)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"wme: error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("wme: interrupted (long runs resume where they stopped when re-run)", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line for the user; --debug shows the traceback
+        if args.debug:
+            raise
+        kind = "" if isinstance(e, (ValueError, FileNotFoundError)) else f"{type(e).__name__}: "
+        print(f"wme: error: {kind}{e} (run with --debug for the traceback)", file=sys.stderr)
         return 2
 
 

@@ -74,16 +74,21 @@ def inspect_path(path) -> str:
     Never raises for a bad dataset: validation errors are returned as a
     "validation problems" list, a missing dataset as "not found".
     """
+    return inspect_path_status(path)[0]
+
+
+def inspect_path_status(path) -> tuple[str, bool]:
+    """(:func:`inspect_path`'s text, whether the dataset loaded without problems)."""
     from wme.data.loaders import load
 
     try:
         data = load(path)
     except FileNotFoundError as exc:
-        return f"{path}: not found\n  {exc}"
+        return f"{path}: not found\n  {exc}", False
     except DatasetValidationError as exc:
         return f"{path}: validation problems ({len(exc.problems)}):\n" + "\n".join(
             f"  - {p}" for p in exc.problems
-        )
+        ), False
     except ValueError as exc:
-        return f"{path}: validation problems (1):\n  - {exc}"
-    return f"{path}\n" + format_summary(summarize(data))
+        return f"{path}: validation problems (1):\n  - {exc}", False
+    return f"{path}\n" + format_summary(summarize(data)), True

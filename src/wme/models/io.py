@@ -29,15 +29,20 @@ def read_model_meta(path: str, config_file: str, what: str, config_cls) -> tuple
     cfg_path = os.path.join(path, config_file)
     if not os.path.isfile(cfg_path):
         raise FileNotFoundError(f"no saved {what} at {path!r} (expected {cfg_path})")
-    with open(cfg_path) as f:
-        meta = json.load(f)
-    cfg = dict(meta["config"])
-    cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
-    return meta, config_cls(**cfg)
+    from wme.checked_io import CorruptFileError, read_json_file
+
+    meta = read_json_file(cfg_path, f"the config of a saved {what}")
+    try:
+        cfg = dict(meta["config"])
+        cfg["hidden_sizes"] = tuple(cfg["hidden_sizes"])
+        return meta, config_cls(**cfg)
+    except (KeyError, TypeError, ValueError) as e:
+        raise CorruptFileError(f"{cfg_path}: not the config of a saved {what} ({type(e).__name__}: {e})") from None
 
 
 def read_model_state(path: str, state_file: str, template_state) -> dict:
     """The msgpack state restored onto ``template_state``'s structure, leaves as jnp arrays."""
-    with open(os.path.join(path, state_file), "rb") as f:
-        state = flax.serialization.from_bytes(template_state, f.read())
+    from wme.checked_io import restore_msgpack
+
+    state = restore_msgpack(os.path.join(path, state_file), template_state, f"the state of the model in {path}")
     return jax.tree_util.tree_map(jnp.asarray, state)

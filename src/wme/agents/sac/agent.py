@@ -285,15 +285,20 @@ def save_policy(path: str, spec: SACSpec, actor_params, info: dict | None = None
 
 def load_policy(path: str, deterministic: bool = False):
     """(policy callable, spec, actor_params, info) from a directory written by :func:`save_policy`."""
+    from wme.checked_io import CorruptFileError, read_json_file, restore_msgpack
+
     spec_path = os.path.join(path, SPEC_FILE)
     if not os.path.isfile(spec_path):
         raise FileNotFoundError(f"no SAC policy at {path} (missing {SPEC_FILE})")
-    with open(spec_path) as f:
-        meta = json.load(f)
-    spec = SACSpec.from_dict(meta["spec"])
+    meta = read_json_file(spec_path, "a SAC policy spec")
+    try:
+        spec = SACSpec.from_dict(meta["spec"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CorruptFileError(f"{spec_path}: not a SAC policy spec ({type(e).__name__}: {e})") from None
     template = spec.actor.init(jax.random.PRNGKey(0), jnp.zeros((1, spec.obs_dim), jnp.float32))
-    with open(os.path.join(path, POLICY_FILE), "rb") as f:
-        actor_params = flax.serialization.from_bytes(template, f.read())
+    actor_params = restore_msgpack(os.path.join(path, POLICY_FILE), template,
+                                   f"the actor of {spec_path} ({spec.obs_dim} obs, {spec.action_dim} actions, "
+                                   f"hidden {list(spec.config.hidden_sizes)})")
     return make_policy(spec, actor_params, deterministic), spec, actor_params, meta.get("info", {})
 
 
@@ -304,6 +309,14 @@ def state_to_bytes(state: SACState) -> bytes:
 def state_from_bytes(spec: SACSpec, blob: bytes) -> SACState:
     template = init_state(jax.random.PRNGKey(0), spec)._asdict()
     return SACState(**flax.serialization.from_bytes(template, blob))
+
+
+def load_state(path: str, spec: SACSpec) -> SACState:
+    """A SAC state saved with :func:`state_to_bytes`, checked against ``spec`` (clear errors)."""
+    from wme.checked_io import restore_msgpack
+
+    template = init_state(jax.random.PRNGKey(0), spec)._asdict()
+    return SACState(**restore_msgpack(path, template, f"a SAC state of hidden {list(spec.config.hidden_sizes)}"))
 
 
 @functools.lru_cache(maxsize=None)

@@ -35,6 +35,7 @@ from wme.agents.sac.agent import (
     SACConfig,
     SACSpec,
     init_state,
+    load_state,
     make_policy,
     make_update,
     save_policy,
@@ -193,8 +194,7 @@ class _Loop:
 
     def restore(self, cfg: OnlineConfig, spec: SACSpec, env, found: dict) -> None:
         prog, path = found["progress"], found["path"]
-        with open(path / "state.msgpack", "rb") as f:
-            self.state = state_from_bytes(spec, f.read())
+        self.state = load_state(str(path / "state.msgpack"), spec)
         self.buffer = ReplayBuffer.load(str(path / "replay.npz"), capacity=cfg.total_steps)
         self.step = int(prog["step"])
         self.rng.bit_generator.state = prog["numpy_rng"]
