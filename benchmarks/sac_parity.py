@@ -156,6 +156,18 @@ def run_grid(args) -> None:
                 print(f"[{time.perf_counter() - t0:7.0f}s] {name} {status}", flush=True)
 
 
+def _cells(cells, impl, env_id, args) -> list[dict]:
+    """The finished cells of (impl, env) with at least ``args.steps`` steps, their curves cut at
+    ``args.steps``. Training up to step T does not depend on the run's total length (constant
+    learning rates, a replay buffer that has not wrapped), so the first T steps of a longer run
+    are the same computation as a run of T steps."""
+    out = []
+    for c in cells:
+        if c["impl"] == impl and c["env_id"] == env_id and c["seed"] in args.seeds and c["steps"] >= args.steps:
+            out.append(dict(c, curve=[p for p in c["curve"] if p["step"] <= args.steps]))
+    return out
+
+
 def _mean_std(xs):
     import numpy as np
 
@@ -171,7 +183,7 @@ def report(args) -> dict:
     rows = []
     for env_id in args.envs:
         for impl in args.impls:
-            cs = [c for c in cells if c["impl"] == impl and c["env_id"] == env_id and c["seed"] in args.seeds]
+            cs = _cells(cells, impl, env_id, args)
             if not cs:
                 continue
             final = [c["curve"][-1]["return"] for c in cs]
@@ -183,8 +195,7 @@ def report(args) -> dict:
     meta = {"command": " ".join([os.path.basename(sys.executable), *sys.argv]),
             "settings": {k: getattr(args, k) for k in ("steps", "hidden", "batch", "learning_starts",
                                                        "update_every", "eval_every", "eval_episodes")},
-            "machine": f"{platform.machine()} {os.cpu_count()}-core CPU, one thread per cell, "
-                       f"{args.workers} cells at a time",
+            "machine": f"{platform.machine()} {os.cpu_count()}-core CPU, one thread per cell",
             "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="minutes"),
             "finished_cells": [c.get("finished_at") for c in cells]}
     for c in cells:
@@ -193,7 +204,7 @@ def report(args) -> dict:
             break
     rep = {"meta": meta, "rows": rows}
     (out / "report.json").write_text(json.dumps(rep, indent=1))
-    lines = ["| env | impl | seeds | final return | best return | env steps/s (training) |",
+    lines = [f"| env | impl | seeds | final return at {args.steps:,} steps | best return | env steps/s (wall, training) |",
              "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['env_id']} | {r['impl']} | {len(r['seeds'])} | {r['final'][0]:.0f} +- {r['final'][1]:.0f} "
@@ -215,7 +226,7 @@ def _plot(cells, args, path: Path) -> None:
     fig, axes = plt.subplots(1, len(args.envs), figsize=(5 * len(args.envs), 3.6), squeeze=False)
     for ax, env_id in zip(axes[0], args.envs):
         for impl, colour in zip(args.impls, ("C0", "C1", "C2")):
-            cs = [c for c in cells if c["impl"] == impl and c["env_id"] == env_id and c["seed"] in args.seeds]
+            cs = _cells(cells, impl, env_id, args)
             if not cs:
                 continue
             n = min(len(c["curve"]) for c in cs)
@@ -230,6 +241,51 @@ def _plot(cells, args, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def throughput(args) -> list[dict]:
+    """Environment steps per second of training, both implementations in this one process, one
+    after the other: ``learning_starts`` random steps, 5,000 warm-up steps (compilation), then
+    5,000 timed steps (one update per step, evaluation excluded)."""
+    import gymnasium as gym
+
+    out = []
+    for env_id in args.envs:
+        # wme: evaluation points at the boundaries; time between the last two minus its evaluation
+        from wme.agents.sac import SACConfig
+        from wme.agents.sac.online import OnlineConfig, train_online
+
+        run = Path(args.out) / "throughput" / f"wme-{env_id}"
+        if run.exists():
+            import shutil
+
+            shutil.rmtree(run)
+        cfg = OnlineConfig(env_id=env_id, total_steps=args.learning_starts + 10_000, learning_starts=args.learning_starts,
+                           update_every=args.update_every, eval_every=5_000, eval_episodes=1, seed=0,
+                           sac=SACConfig(hidden_sizes=tuple(args.hidden), batch_size=args.batch))
+        train_online(cfg, str(run), progress=False)
+        rows = [json.loads(line) for line in open(run / "metrics.jsonl")]
+        dt = rows[-1]["time_s"] - rows[-2]["time_s"] - rows[-1]["eval_time_s"]
+        out.append({"impl": "wme", "env_id": env_id, "steps_per_s": 5_000 / dt})
+        # SB3
+        import torch
+        from stable_baselines3 import SAC
+
+        torch.set_num_threads(1)
+        env = gym.make(env_id, max_episode_steps=1000)
+        model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=args.learning_starts + 10_000,
+                    learning_starts=args.learning_starts, batch_size=args.batch, tau=0.005, gamma=0.99,
+                    train_freq=args.update_every, gradient_steps=args.update_every, ent_coef="auto_1.0",
+                    policy_kwargs=dict(net_arch=list(args.hidden)), seed=0, device="cpu", verbose=0)
+        model.learn(args.learning_starts + 5_000)
+        t = time.perf_counter()
+        model.learn(5_000, reset_num_timesteps=False)
+        out.append({"impl": "sb3", "env_id": env_id, "steps_per_s": 5_000 / (time.perf_counter() - t)})
+        print(out[-2], out[-1], flush=True)
+    path = Path(args.out) / "throughput.json"
+    path.write_text(json.dumps({"date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="minutes"),
+                                "rows": out}, indent=1))
+    return out
 
 
 def main(argv=None):
@@ -247,10 +303,15 @@ def main(argv=None):
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--workers", type=int, default=2, help="cells run at once (one CPU thread each)")
     p.add_argument("--report-only", action="store_true")
+    p.add_argument("--throughput", action="store_true",
+                   help="only measure training steps/s of both implementations in this process, one after the other")
     p.add_argument("--cell", nargs=3, metavar=("IMPL", "ENV", "SEED"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.cell:
         run_cell(args, args.cell[0], args.cell[1], int(args.cell[2]))
+        return
+    if args.throughput:
+        throughput(args)
         return
     if not args.report_only:
         run_grid(args)
