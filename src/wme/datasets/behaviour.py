@@ -213,6 +213,11 @@ def shipped_policy(task: str, kind: str) -> tuple[Path, dict, str]:
 
 def export_shipped(run_dir, task: str, dest_root=None, *, command: str | None = None) -> Path:
     """Write ``<dest_root>/<task>/`` (see the module docstring) from a finished behaviour run."""
+    import datetime
+    import platform
+
+    import jax
+
     from wme import __version__
 
     run_dir = Path(run_dir)
@@ -239,6 +244,9 @@ def export_shipped(run_dir, task: str, dest_root=None, *, command: str | None = 
         "task": task, "env_id": config["online"]["env_id"], "command": command,
         "config": config["online"], "spec": config["spec"], "wme_version": __version__,
         "wall_time_s": summary["wall_time_s"], "total_steps": summary["total_steps"],
+        "trained": {"machine": f"{platform.machine()} {os.cpu_count()}-core CPU, JAX {jax.__version__}",
+                    "finished": datetime.datetime.fromtimestamp((run_dir / "summary.json").stat().st_mtime,
+                                                                 datetime.timezone.utc).isoformat(timespec="minutes")},
         "medium_threshold": medium_threshold(task), "medium_rule": (
             f"first checkpoint with evaluated return >= {MEDIUM_FRACTION:.4f} x D4RL expert reference"),
         "selected": selected, "files": files,
