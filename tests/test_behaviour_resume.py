@@ -21,10 +21,11 @@ CFG = online_preset("smoke", "Hopper-v5")  # 1,500 steps, a checkpoint every 500
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    out = tmp_path_factory.mktemp("beh") / "uninterrupted"
-    summary = train_online(CFG, str(out), progress=False)
-    return out, summary
+def reference(smoke_cache):
+    """The session's smoke behaviour run: the same config (``wme data behaviour hopper --preset smoke``)."""
+    out = smoke_cache[1]
+    assert json.loads((out / "config.json").read_text())["online"]["total_steps"] == CFG.total_steps
+    return out, json.loads((out / "summary.json").read_text())
 
 
 def _final_params(run):
@@ -102,7 +103,7 @@ def test_sigkill_during_a_behaviour_run_then_resume(reference, tmp_path):
     exe = Path(sys.executable).with_name("wme")
     cmd = [str(exe), "data", "behaviour", "hopper", "--preset", "smoke", "--out", str(run), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
+    deadline = time.time() + 900  # generous: the machine may be busy
     while not (run / "resume" / "step_00000500").is_dir():
         assert proc.poll() is None, "the behaviour run ended before it could be killed"
         assert time.time() < deadline

@@ -17,18 +17,18 @@ SMOKE = dict(size=400, seed=0, source="train", behaviour_preset="smoke", progres
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    root = tmp_path_factory.mktemp("wme_cache")
+def built(smoke_cache):
     mp = pytest.MonkeyPatch()
-    mp.setenv("WME_DATA_DIR", str(root))
+    mp.setenv("WME_DATA_DIR", str(smoke_cache[0]))
     out = {kind: B.build_dataset(f"hopper-{kind}", **SMOKE) for kind in KINDS}
-    yield root, out
+    yield smoke_cache[0], out
     mp.undo()
 
 
 @pytest.fixture(scope="module")
-def smoke_run(built):
-    return cache.behaviour_dir("hopper", 0, 1500, tag="smoke")
+def smoke_run(smoke_cache):
+    assert smoke_cache[1] == cache.behaviour_dir("hopper", 0, 1500, tag="smoke")
+    return smoke_cache[1]
 
 
 def _episode_ends_consistent(f):
@@ -61,7 +61,7 @@ def _assert_valid_d4rl_file(path, obs_dim, act_dim):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-def test_build_writes_a_valid_d4rl_file(built, kind):
+def test_build_writes_a_valid_d4rl_file(built, kind, in_smoke_cache):
     root, out = built
     path, card = out[kind]
     assert path == root / f"hopper-{kind}.hdf5"
@@ -103,7 +103,7 @@ def test_checkpoint_rules(built, smoke_run):
         {"step": 10, "eval_return": thr - 1, "name": "x"}, False)
 
 
-def test_medium_replay_is_the_buffer_prefix_and_medium_expert_the_concatenation(built, smoke_run):
+def test_medium_replay_is_the_buffer_prefix_and_medium_expert_the_concatenation(built, smoke_run, in_smoke_cache):
     with np.load(smoke_run / "replay.npz") as z:
         buf_obs = z["observations"]
     mr = load("hopper-medium-replay")
@@ -113,7 +113,7 @@ def test_medium_replay_is_the_buffer_prefix_and_medium_expert_the_concatenation(
     np.testing.assert_array_equal(me.terminals, np.concatenate([m.terminals, e.terminals]))
 
 
-def test_rebuild_is_deterministic_and_cached(built):
+def test_rebuild_is_deterministic_and_cached(built, in_smoke_cache):
     root, out = built
     path, card = out["medium"]
     before = load(path).observations.copy()

@@ -101,8 +101,7 @@ def test_sac_checkpoints_share_one_compilation():
 
 
 @pytest.mark.slow
-def test_ope_smoke_benchmark(tmp_path, monkeypatch):
-    monkeypatch.setenv("WME_DATA_DIR", str(tmp_path / "cache"))
+def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
     cfg = ope.ope_preset("smoke")
     summary = ope.run_ope_benchmark(cfg, str(tmp_path / "out"), progress=False, command="test")
     d = summary["datasets"]["hopper-medium"]

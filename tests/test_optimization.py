@@ -28,9 +28,9 @@ ALPHAS = (0.0, 0.2)
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory):
+def grid(tmp_path_factory, smoke_cache):
     """A smoke hopper-medium dataset and the smoke grid {alpha 0, 0.2} x {seed 1} (both full runs)."""
-    root = tmp_path_factory.mktemp("wme_cache")
+    root = smoke_cache[0]
     mp = pytest.MonkeyPatch()
     mp.setenv("WME_DATA_DIR", str(root))
     build_dataset("hopper-medium", size=400, seed=0, source="train", behaviour_preset="smoke", progress=False)
