@@ -103,14 +103,16 @@ def test_sigkill_during_a_behaviour_run_then_resume(reference, tmp_path):
     exe = Path(sys.executable).with_name("wme")
     cmd = [str(exe), "data", "behaviour", "hopper", "--preset", "smoke", "--out", str(run), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 900  # generous: the machine may be busy
-    while not (run / "resume" / "step_00000500").is_dir():
-        assert proc.poll() is None, "the behaviour run ended before it could be killed"
-        assert time.time() < deadline
-        time.sleep(0.02)
-    time.sleep(0.3)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    try:
+        deadline = time.time() + 900  # generous: the machine may be busy
+        while not (run / "resume" / "step_00000500").is_dir():
+            assert proc.poll() is None, "the behaviour run ended before it could be killed"
+            assert time.time() < deadline, "the behaviour run did not reach its first trained checkpoint"
+            time.sleep(0.02)
+        time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
     assert not (run / "summary.json").exists()
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
