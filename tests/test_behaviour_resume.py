@@ -127,3 +127,20 @@ def test_run_directory_of_an_older_layout_is_refused(tmp_path):
     (run / "resume" / "progress.json").write_text("{}")
     with pytest.raises(CorruptRunError, match="older wme"):
         train_online(CFG, str(run), progress=False)
+
+
+def test_budget_change_equals_a_run_with_that_budget(reference, tmp_path):
+    """A run started with 1,000 steps and extended to 1,500 equals the 1,500-step run; a run
+    cannot be cut below the step it has reached."""
+    import dataclasses
+
+    run = tmp_path / "run"
+    short = dataclasses.replace(CFG, total_steps=1000)
+    assert train_online(short, str(run), progress=False)["total_steps"] == 1000
+    with pytest.raises(ValueError, match="has reached step 1000; its budget cannot be cut to 500"):
+        train_online(dataclasses.replace(CFG, total_steps=500), str(run), progress=False)
+    train_online(CFG, str(run), progress=False)
+    _assert_same_run(run, reference)
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["online"]["total_steps"] == 1500
+    assert meta["budget_changes"] == [{"from": 1000, "to": 1500, "at_step": 1000}]

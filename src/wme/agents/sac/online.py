@@ -153,13 +153,31 @@ def _open_run_dir(cfg: OnlineConfig, spec: SACSpec, out_dir: str) -> None:
         except (ValueError, KeyError) as e:
             raise CorruptRunError(f"{cfg_path}: unreadable run config ({e}); delete {out_dir} to start anew") from None
         new = _config_dict(cfg)
-        if old != new:
+        diff = {k: (old.get(k), v) for k, v in new.items() if old.get(k) != v}
+        if set(diff) == {"total_steps"}:
+            _change_budget(out_dir, cfg, spec, old, new)
+        elif diff:
             raise ValueError(
-                f"{out_dir} holds a run with another config; use a new --out or delete it. "
-                f"Differences: { {k: (old.get(k), v) for k, v in new.items() if old.get(k) != v} }"
-            )
+                f"{out_dir} holds a run with another config; use a new --out or delete it. Differences: {diff}")
     else:
         _write_json(cfg_path, {"online": _config_dict(cfg), "spec": spec.to_dict()})
+
+
+def _change_budget(out_dir: str, cfg: OnlineConfig, spec: SACSpec, old: dict, new: dict) -> None:
+    """Accept a new ``total_steps`` for an existing run (longer, or shorter but not below the step
+    it has reached). Training up to step T does not depend on the budget (constant learning rates,
+    a buffer that never wraps), so the result equals a run started with the new budget."""
+    run = Path(out_dir)
+    reached = max([s for s, _ in run_state._resume_dirs(run / "resume")], default=0)
+    if new["total_steps"] < reached:
+        raise ValueError(f"{out_dir} has reached step {reached}; its budget cannot be cut to {new['total_steps']}")
+    meta = json.loads((run / "config.json").read_text())
+    changes = meta.get("budget_changes", []) + [
+        {"from": old["total_steps"], "to": new["total_steps"], "at_step": reached}]
+    for name in ("summary.json", "replay.npz"):  # a finished run that is extended is no longer final
+        if (run / name).exists() and new["total_steps"] > old["total_steps"]:
+            (run / name).unlink()
+    _write_json(run / "config.json", {"online": new, "spec": spec.to_dict(), "budget_changes": changes})
 
 
 class _Loop:
