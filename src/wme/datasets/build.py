@@ -171,6 +171,10 @@ class _Behaviour:
 
         cfg = config_from_dict(self.run["config"])
         run_dir = cache.behaviour_dir(self.task, cfg.seed, cfg.total_steps, tag="shipped")
+        trained = cache.behaviour_dir(self.task, cfg.seed, cfg.total_steps, tag="d4rl")
+        if (trained / "config.json").is_file() and \
+                json.loads((trained / "config.json").read_text())["online"] == self.run["config"]:
+            run_dir = trained  # the same seeded run, already trained here (`wme data behaviour`)
         B.train_to(cfg, run_dir, medium_step, train_missing=self.train_missing, progress=self.progress,
                    command=f"wme data build {self.task}-medium-replay")
         data, digest = _replay_dataset(run_dir, medium_step, size)
