@@ -34,7 +34,7 @@ RUN_FILE = "run.json"
 # the README's dataset section for the runs that led to them).
 D4RL_BEHAVIOUR = {
     "hopper": dict(total_steps=500_000, hidden_sizes=(128, 128), batch_size=128, seed=1),
-    "walker2d": dict(total_steps=350_000, hidden_sizes=(256, 256), batch_size=256, seed=0),
+    "walker2d": dict(total_steps=450_000, hidden_sizes=(256, 256), batch_size=256, seed=0),
     "halfcheetah": dict(total_steps=400_000, hidden_sizes=(256, 256), batch_size=256, seed=0),
 }
 BEHAVIOUR_PRESETS = ("d4rl", "smoke", "cpu", "paper")
