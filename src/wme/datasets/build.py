@@ -146,6 +146,7 @@ class _Behaviour:
         if source == "shipped":
             self.run = B.shipped_run(task)
             self.settings = {"source": "shipped", "command": self.run.get("command"), "config": self.run["config"]}
+            self.identity = B._sha256(B.shipped_root() / task / B.RUN_FILE)
         else:
             self.run_dir = B.ensure_behaviour_run(task, preset, seed, steps, train_missing=train_missing,
                                                   progress=progress)
@@ -153,6 +154,7 @@ class _Behaviour:
             self.index = json.loads((self.run_dir / "checkpoints.json").read_text())
             self.settings = {"source": "train", "command": B.behaviour_command(task, preset, seed, steps),
                              "config": cfg["online"], "run_dir": str(self.run_dir)}
+            self.identity = B._sha256(self.run_dir / "checkpoints.json")
 
     def checkpoint(self, kind: str) -> tuple[Path, dict, bool, str | None]:
         """(checkpoint dir, entry, rule_met, policy sha256) for a single-checkpoint kind."""
@@ -224,12 +226,13 @@ def build_dataset(
     if source == "train":
         settings.update(behaviour_preset=behaviour_preset, behaviour_seed=behaviour_seed,
                         behaviour_steps=behaviour_steps)
+    t0 = time.perf_counter()
+    beh = _Behaviour(task, source, behaviour_preset, behaviour_seed, behaviour_steps, train_missing, progress)
+    settings["behaviour_sha256"] = beh.identity  # a new shipped policy or a retrained run rebuilds
     if fmt == "hdf5" and not force and path.is_file() and card_file.is_file():
         card = json.loads(card_file.read_text())
         if card.get("settings") == settings:
             return path, card
-    t0 = time.perf_counter()
-    beh = _Behaviour(task, source, behaviour_preset, behaviour_seed, behaviour_steps, train_missing, progress)
     extra: dict = {"behaviour": beh.settings}
     if kind == "medium-expert":
         from wme.data.loaders import load
