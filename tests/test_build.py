@@ -88,7 +88,8 @@ def test_checkpoint_rules(built, smoke_run):
     index = json.loads((smoke_run / "checkpoints.json").read_text())
     steps = [c["step"] for c in index]
     assert out["random"][1]["behaviour_checkpoint"]["step"] == 0
-    assert out["expert"][1]["behaviour_checkpoint"]["step"] == max(steps)
+    best = max(c["eval_return"] for c in index)
+    assert out["expert"][1]["behaviour_checkpoint"]["step"] == [c["step"] for c in index if c["eval_return"] == best][-1]
     med = out["medium"][1]
     # the smoke budget (1,500 steps) cannot reach 1078: the best checkpoint stands in, and the card says so
     assert max(c["eval_return"] for c in index) < BH.medium_threshold("hopper")
@@ -99,6 +100,8 @@ def test_checkpoint_rules(built, smoke_run):
     fake = [{"step": s, "eval_return": r, "name": f"s{s}"} for s, r in [(0, 1), (10, thr + 5), (20, thr + 50)]]
     assert BH.select_checkpoint(fake, "medium", "hopper") == (fake[1], True)
     assert BH.select_checkpoint(fake, "expert", "hopper")[0]["step"] == 20
+    dip = fake + [{"step": 30, "eval_return": thr, "name": "s30"}, {"step": 40, "eval_return": thr + 50, "name": "s40"}]
+    assert BH.select_checkpoint(dip, "expert", "hopper")[0]["step"] == 40  # best, ties: the later
     assert BH.select_checkpoint(fake[:1] + [{"step": 10, "eval_return": thr - 1, "name": "x"}], "medium", "hopper") == (
         {"step": 10, "eval_return": thr - 1, "name": "x"}, False)
 
@@ -153,7 +156,8 @@ def fake_shipped(built, smoke_run, tmp_path_factory):
 
 def test_export_records_files_selection_and_replay_hash(fake_shipped, smoke_run):
     run = json.loads((fake_shipped / "hopper" / "run.json").read_text())
-    assert run["selected"]["random"]["step"] == 0 and run["selected"]["expert"]["step"] == 1500
+    best = max(c["eval_return"] for c in run["checkpoints"])
+    assert run["selected"]["random"]["step"] == 0 and run["selected"]["expert"]["eval_return"] == best
     assert set(run["files"]) == {f"{k}/{f}" for k in BH.SHIPPED_KINDS for f in ("policy.msgpack", "sac_spec.json")}
     assert run["medium_replay"]["rows"] == run["selected"]["medium"]["step"]
     assert run["config"]["total_steps"] == 1500 and run["command"].startswith("wme data behaviour")

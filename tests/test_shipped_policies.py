@@ -25,7 +25,8 @@ def test_shipped_run_is_complete_and_small(task):
     steps = [c["step"] for c in run["checkpoints"]]
     assert steps == sorted(steps) and steps[0] == 0 and steps[-1] == run["config"]["total_steps"]
     sel = run["selected"]
-    assert sel["random"]["step"] == 0 and sel["expert"]["step"] == steps[-1]
+    best = max(c["eval_return"] for c in run["checkpoints"])
+    assert sel["random"]["step"] == 0 and sel["expert"]["eval_return"] == best
     # D4RL's medium rule: the first checkpoint at >= 1/3 of the expert reference return
     assert sel["medium"]["rule_met"] is True
     first = next(c for c in run["checkpoints"] if c["eval_return"] >= BH.medium_threshold(task))

@@ -133,9 +133,12 @@ def medium_threshold(task: str) -> float:
 def select_checkpoint(index: list[dict], kind: str, task: str) -> tuple[dict, bool]:
     """The behaviour checkpoint for ``kind`` from a run's checkpoint index (D4RL's rules).
 
-    random: step 0 (untrained); expert: the final checkpoint; medium / medium-replay: the
-    first checkpoint whose evaluated return reaches MEDIUM_FRACTION x D4RL's expert
-    reference, else the best one. Returns (entry, rule_met); rule_met is False only for
+    random: step 0 (untrained); expert: the best-evaluated checkpoint (ties: the later one),
+    which is the final one once training has converged (D4RL's "fully trained" policy; with our
+    short, unconverged runs the final evaluation can sit in a dip: hopper's 500k-step policy
+    gives data scoring 42, its best-evaluated 440k one 85); medium / medium-replay: the first
+    checkpoint whose evaluated return reaches MEDIUM_FRACTION x D4RL's expert reference, else
+    the best one. Returns (entry, rule_met); rule_met is False only for
     the medium rule when no checkpoint reached the threshold.
     """
     index = sorted(index, key=lambda c: c["step"])
@@ -146,7 +149,8 @@ def select_checkpoint(index: list[dict], kind: str, task: str) -> tuple[dict, bo
             raise ValueError("the behaviour run has no step-0 (untrained) checkpoint")
         return index[0], True
     if kind == "expert":
-        return index[-1], True
+        best = max(c["eval_return"] for c in index)
+        return [c for c in index if c["eval_return"] == best][-1], True
     if kind in ("medium", "medium-replay"):
         thr = medium_threshold(task)
         for c in index:

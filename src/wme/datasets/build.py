@@ -9,7 +9,8 @@ kind one of (rules in :func:`wme.datasets.behaviour.select_checkpoint`):
   halfcheetah 4045.0), else the best one (the card then says ``medium_rule_met: false``);
 - ``medium-replay``: the behaviour run's replay buffer (every environment step in order,
   warm-up included) up to the medium checkpoint;
-- ``expert``: the final checkpoint of the behaviour run;
+- ``expert``: the best-evaluated checkpoint of the behaviour run (D4RL: the final one; see
+  :func:`wme.datasets.behaviour.select_checkpoint`);
 - ``medium-expert``: the medium and expert datasets of the same size, concatenated.
 
 By default (``source="shipped"``) the policies are the ones shipped with wme
