@@ -75,7 +75,7 @@ def main(argv=None):
     head = (f"`{' '.join([os.path.basename(sys.executable), *sys.argv])}`\n\n"
             f"{platform.machine()} {os.cpu_count()}-core CPU, {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='minutes')}, "
             f"rollout seed {args.seed}\n\n")
-    runs_md = ("| task | hidden | batch | SAC steps | seed | training min | medium checkpoint | expert (final) "
+    runs_md = ("| task | hidden | batch | SAC steps | seed | training min | medium checkpoint | expert (best-evaluated) "
                "evaluated return (normalised) | command |\n|---|---|---|---|---|---|---|---|---|\n" + "\n".join(runs))
     data_md = ("| dataset | rows | episodes | data return mean (min / max) | data normalised score | D4RL's data score "
                "| behaviour checkpoint (step: evaluated return, normalised) | medium rule met | build time (s) |\n"
