@@ -67,8 +67,10 @@ def _cmd_data_list(args) -> int:
     for c in cards:
         with open(c) as f:
             card = json.load(f)
+        d4rl = card.get("d4rl_normalized_score")
         print(f"{card['name']:<26} {card['size']:>8} rows {card['episodes']:>5} episodes  "
-              f"return {card['return_mean']:9.1f}  normalized {card['normalized_score_mean']:6.1f}")
+              f"return {card['return_mean']:9.1f}  normalized {card['normalized_score_mean']:6.1f}"
+              + ("" if d4rl is None else f"  (D4RL's data ~{d4rl:g})"))
     return 0
 
 
