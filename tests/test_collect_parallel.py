@@ -38,3 +38,9 @@ def test_bad_arguments():
         collect_parallel(make, lambda o, t: _policy(o), 10, num_envs=0)
     with pytest.raises(ValueError, match="returned actions of size 2"):
         collect_parallel(make, lambda o, t: o[:, :2], 10, num_envs=2)
+
+
+def test_rollout_env_count_keeps_cut_episodes_rare():
+    from wme.datasets.build import rollout_envs
+
+    assert [rollout_envs(n) for n in (400, 20_000, 99_999, 200_000, 1_000_000, 10**7)] == [1, 1, 1, 4, 16, 16]

@@ -21,8 +21,9 @@ step (minutes) and checks the prefix's sha256 against the one recorded when the 
 were shipped (the card says whether it matched). ``source="train"`` (``--retrain``)
 trains, or resumes, a behaviour run in the cache and applies the same rules to it.
 
-Rollouts sample actions from the stochastic policy in ``ROLLOUT_ENVS`` environments
-stepped in lockstep, each recording its share of the rows as consecutive episodes
+Rollouts sample actions from the stochastic policy in :func:`rollout_envs` environments
+(one per 50,000 rows, 1 to 16) stepped in lockstep, each recording its share of the rows as
+consecutive episodes
 (:func:`wme.data.collect.collect_parallel`); episodes end at termination or at 1000 steps
 (``timeouts``); each environment's last episode, cut by its share, ends in a time-out. Each build writes ``<name>.hdf5`` (D4RL layout) and ``<name>.card.json`` into
 the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"`` writes a
@@ -49,7 +50,15 @@ DEFAULT_SIZE = 1_000_000
 MAX_EPISODE_STEPS = 1000
 SOURCES = ("shipped", "train")
 ROLLOUT_ENVS = 16
-"""environments stepped in lockstep by a rollout (wme.data.collect.collect_parallel)"""
+"""at most this many environments stepped in lockstep by a rollout (wme.data.collect.collect_parallel)"""
+ROWS_PER_ROLLOUT_ENV = 50_000
+"""one environment per this many rows (at least one): each environment's last episode is cut by its
+share of the rows, so few environments keep cut episodes rare (they lower the mean episode return)"""
+
+
+def rollout_envs(size: int) -> int:
+    """Environments for a rollout of ``size`` rows: size // 50,000, between 1 and 16."""
+    return max(1, min(ROLLOUT_ENVS, int(size) // ROWS_PER_ROLLOUT_ENV))
 FORMATS = ("hdf5", "minari")
 
 __all__ = ["DEFAULT_SIZE", "FORMATS", "KINDS", "SOURCES", "TASKS", "build_dataset", "dataset_card", "parse_name"]
@@ -79,7 +88,7 @@ def _rollout_dataset(task: str, checkpoint_dir: Path, size: int, seed: int, prog
     from wme.eval.scores import GYM_IDS
 
     return collect_parallel(lambda: gym.make(GYM_IDS[task], max_episode_steps=MAX_EPISODE_STEPS),
-                            _batch_policy_fn(checkpoint_dir, seed), size, seed=seed, num_envs=ROLLOUT_ENVS,
+                            _batch_policy_fn(checkpoint_dir, seed), size, seed=seed, num_envs=rollout_envs(size),
                             progress=progress)
 
 
@@ -223,7 +232,7 @@ def build_dataset(
         raise ValueError(f"unknown format {fmt!r}; choose one of {list(FORMATS)}")
     root = Path(out_dir) if out_dir is not None else cache.data_dir()
     path, card_file = root / f"{name}.hdf5", root / f"{name}.card.json"
-    settings = {"size": size, "seed": int(seed), "source": source}
+    settings = {"size": size, "seed": int(seed), "source": source, "rollout_envs": rollout_envs(size)}
     if source == "train":
         settings.update(behaviour_preset=behaviour_preset, behaviour_seed=behaviour_seed,
                         behaviour_steps=behaviour_steps)
