@@ -136,7 +136,7 @@ def select_checkpoint(index: list[dict], kind: str, task: str) -> tuple[dict, bo
     random: step 0 (untrained); expert: the best-evaluated checkpoint (ties: the later one),
     which is the final one once training has converged (D4RL's "fully trained" policy; with our
     short, unconverged runs the final evaluation can sit in a dip: hopper's 500k-step policy
-    gives data scoring 42, its best-evaluated 440k one 85); medium / medium-replay: the first
+    gives data scoring 42, its best-evaluated 440k one 92); medium / medium-replay: the first
     checkpoint whose evaluated return reaches MEDIUM_FRACTION x D4RL's expert reference, else
     the best one. Returns (entry, rule_met); rule_met is False only for
     the medium rule when no checkpoint reached the threshold.
