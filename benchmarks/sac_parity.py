@@ -54,15 +54,34 @@ def _evaluate(act, env_id: str, episodes: int, seed: int) -> dict:
         env.close()
 
 
-def run_wme(args, env_id: str, seed: int, out: Path) -> dict:
+def _wme_config(args, env_id: str, seed: int, **over):
+    """wme's OnlineConfig with the shared settings (``over`` replaces budget / evaluation fields)."""
     from wme.agents.sac import SACConfig
-    from wme.agents.sac.online import OnlineConfig, train_online
+    from wme.agents.sac.online import OnlineConfig
 
-    cfg = OnlineConfig(
-        env_id=env_id, total_steps=args.steps, learning_starts=args.learning_starts,
-        update_every=args.update_every, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-        seed=seed, sac=SACConfig(hidden_sizes=tuple(args.hidden), batch_size=args.batch),
-    )
+    kw = dict(env_id=env_id, total_steps=args.steps, learning_starts=args.learning_starts,
+              update_every=args.update_every, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+              seed=seed, sac=SACConfig(hidden_sizes=tuple(args.hidden), batch_size=args.batch))
+    kw.update(over)
+    return OnlineConfig(**kw)
+
+
+def _sb3_model(args, env, seed: int, buffer_size: int):
+    """Stable-Baselines3's SAC with the shared settings, on one CPU thread."""
+    import torch
+    from stable_baselines3 import SAC
+
+    torch.set_num_threads(1)
+    return SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=buffer_size, learning_starts=args.learning_starts,
+               batch_size=args.batch, tau=0.005, gamma=0.99, train_freq=args.update_every,
+               gradient_steps=args.update_every, ent_coef="auto_1.0", target_entropy="auto",
+               policy_kwargs=dict(net_arch=list(args.hidden)), seed=seed, device="cpu", verbose=0)
+
+
+def run_wme(args, env_id: str, seed: int, out: Path) -> dict:
+    from wme.agents.sac.online import train_online
+
+    cfg = _wme_config(args, env_id, seed)
     run_dir = out / "runs" / cell_name("wme", env_id, seed)
     summary = train_online(cfg, str(run_dir), progress=False)
     with open(run_dir / "metrics.jsonl") as f:
@@ -78,16 +97,9 @@ def run_sb3(args, env_id: str, seed: int, out: Path) -> dict:
     import numpy as np
     import stable_baselines3
     import torch
-    from stable_baselines3 import SAC
 
-    torch.set_num_threads(1)
     env = gym.make(env_id, max_episode_steps=1000)
-    model = SAC(
-        "MlpPolicy", env, learning_rate=3e-4, buffer_size=args.steps, learning_starts=args.learning_starts,
-        batch_size=args.batch, tau=0.005, gamma=0.99, train_freq=args.update_every,
-        gradient_steps=args.update_every, ent_coef="auto_1.0", target_entropy="auto",
-        policy_kwargs=dict(net_arch=list(args.hidden)), seed=seed, device="cpu", verbose=0,
-    )
+    model = _sb3_model(args, env, seed, args.steps)
 
     def act(obs):
         return model.predict(np.asarray(obs, np.float32), deterministic=True)[0]
@@ -252,31 +264,22 @@ def throughput(args) -> list[dict]:
     out = []
     for env_id in args.envs:
         # wme: evaluation points at the boundaries; time between the last two minus its evaluation
-        from wme.agents.sac import SACConfig
-        from wme.agents.sac.online import OnlineConfig, train_online
+        from wme.agents.sac.online import train_online
 
         run = Path(args.out) / "throughput" / f"wme-{env_id}"
         if run.exists():
             import shutil
 
             shutil.rmtree(run)
-        cfg = OnlineConfig(env_id=env_id, total_steps=args.learning_starts + 10_000, learning_starts=args.learning_starts,
-                           update_every=args.update_every, eval_every=5_000, eval_episodes=1, seed=0,
-                           sac=SACConfig(hidden_sizes=tuple(args.hidden), batch_size=args.batch))
+        cfg = _wme_config(args, env_id, 0, total_steps=args.learning_starts + 10_000, eval_every=5_000,
+                          eval_episodes=1)
         train_online(cfg, str(run), progress=False)
         rows = [json.loads(line) for line in open(run / "metrics.jsonl")]
         dt = rows[-1]["time_s"] - rows[-2]["time_s"] - rows[-1]["eval_time_s"]
         out.append({"impl": "wme", "env_id": env_id, "steps_per_s": 5_000 / dt})
         # SB3
-        import torch
-        from stable_baselines3 import SAC
-
-        torch.set_num_threads(1)
         env = gym.make(env_id, max_episode_steps=1000)
-        model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=args.learning_starts + 10_000,
-                    learning_starts=args.learning_starts, batch_size=args.batch, tau=0.005, gamma=0.99,
-                    train_freq=args.update_every, gradient_steps=args.update_every, ent_coef="auto_1.0",
-                    policy_kwargs=dict(net_arch=list(args.hidden)), seed=0, device="cpu", verbose=0)
+        model = _sb3_model(args, env, 0, args.learning_starts + 10_000)
         model.learn(args.learning_starts + 5_000)
         t = time.perf_counter()
         model.learn(5_000, reset_num_timesteps=False)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wme.agents.sac.run_state import sha256_file
 from wme.data import cache
 from wme.data.names import KINDS, TASKS
 
@@ -80,32 +81,28 @@ def behaviour_command(task: str, preset: str, seed: int | None, total_steps: int
 
 
 def ensure_behaviour_run(task: str, preset: str = "d4rl", seed: int | None = None, total_steps: int | None = None, *,
-                         train_missing: bool = True, progress: bool = True, stop_at: int | None = None) -> Path:
-    """Directory of a behaviour run for ``task`` in the cache, trained or resumed if allowed.
-
-    With ``stop_at`` the run is only brought to that step (enough for a replay prefix).
-    """
+                         train_missing: bool = True, progress: bool = True) -> Path:
+    """Directory of a finished behaviour run for ``task`` in the cache, trained or resumed if allowed."""
     from wme.agents.sac import train_online
 
     cfg = behaviour_config(task, preset, seed=seed, total_steps=total_steps)
     out = cache.behaviour_dir(task, cfg.seed, cfg.total_steps, tag=preset)
     if (out / "summary.json").is_file():
         return out
-    if stop_at is not None and _resume_step(out) >= stop_at:
-        return out
     if not train_missing:
         raise FileNotFoundError(
             f"no finished behaviour run at {out}; train it with "
             f"`{behaviour_command(task, preset, seed, total_steps)}` (resumable), or drop --no-train")
-    train_online(cfg, str(out), progress=progress, stop_at=stop_at)
+    train_online(cfg, str(out), progress=progress)
     return out
 
 
 def train_to(cfg, run_dir: Path, step: int, *, train_missing: bool, progress: bool, command: str) -> None:
     """Bring the behaviour run ``cfg`` in ``run_dir`` at least to ``step`` (resumably)."""
     from wme.agents.sac import train_online
+    from wme.agents.sac.run_state import reached_step
 
-    if (Path(run_dir) / "summary.json").is_file() or _resume_step(run_dir) >= step:
+    if (Path(run_dir) / "summary.json").is_file() or reached_step(run_dir) >= step:
         return
     if not train_missing:
         raise FileNotFoundError(
@@ -116,12 +113,6 @@ def train_to(cfg, run_dir: Path, step: int, *, train_missing: bool, progress: bo
 
         print(f"re-running the behaviour run to step {step} for its replay buffer ({run_dir})", file=sys.stderr)
     train_online(cfg, str(run_dir), progress=progress, stop_at=step)
-
-
-def _resume_step(run_dir: Path) -> int:
-    root = Path(run_dir) / "resume"
-    steps = [int(p.name[5:]) for p in root.glob("step_*") if p.name[5:].isdigit()] if root.is_dir() else []
-    return max(steps, default=-1)
 
 
 def medium_threshold(task: str) -> float:
@@ -179,10 +170,6 @@ def shipped_root() -> Path:
     return Path(env).expanduser() if env else Path(__file__).with_name("policies")
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def shipped_run(task: str) -> dict:
     """The shipped ``run.json`` of ``task`` (FileNotFoundError if none is shipped)."""
     path = shipped_root() / task / RUN_FILE
@@ -210,7 +197,7 @@ def shipped_policy(task: str, kind: str) -> tuple[Path, dict, str]:
         if not fp.is_file():
             raise FileNotFoundError(f"{fp}: the shipped {task}-{kind} policy is missing this file")
         want = run["files"][f"{kind}/{name}"]
-        if _sha256(fp) != want:
+        if sha256_file(fp) != want:
             raise ValueError(f"{fp}: sha256 does not match {shipped_root() / task / RUN_FILE} (corrupt or replaced)")
     return d, run["selected"][kind], run["files"][f"{kind}/policy.msgpack"]
 
@@ -240,7 +227,7 @@ def export_shipped(run_dir, task: str, dest_root=None, *, command: str | None = 
         shutil.copytree(run_dir / "checkpoints" / entry["name"], dest / kind)
         selected[kind] = dict(entry, rule_met=bool(rule_met))
         for name in ("policy.msgpack", "sac_spec.json"):
-            files[f"{kind}/{name}"] = _sha256(dest / kind / name)
+            files[f"{kind}/{name}"] = sha256_file(dest / kind / name)
     medium_step = selected["medium"]["step"]
     with np.load(run_dir / "replay.npz") as z:
         arrays = {k: z[k] for k in z.files if k not in ("size", "capacity")}

@@ -23,10 +23,10 @@ trains, or resumes, a behaviour run in the cache and applies the same rules to i
 
 Rollouts sample actions from the stochastic policy in :func:`rollout_envs` environments
 (one per 50,000 rows, 1 to 16) stepped in lockstep, each recording its share of the rows as
-consecutive episodes
-(:func:`wme.data.collect.collect_parallel`); episodes end at termination or at 1000 steps
-(``timeouts``); each environment's last episode, cut by its share, ends in a time-out. Each build writes ``<name>.hdf5`` (D4RL layout) and ``<name>.card.json`` into
-the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"`` writes a
+consecutive episodes (:func:`wme.data.collect.collect_parallel`); episodes end at
+termination or at 1000 steps (``timeouts``); each environment's last episode, cut by its
+share, ends in a time-out. Each build writes ``<name>.hdf5`` (D4RL layout) and
+``<name>.card.json`` into the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"`` writes a
 Minari dataset instead (:mod:`wme.datasets.minari_export`). A build is deterministic for
 a seed on a given machine and software stack.
 """
@@ -41,27 +41,29 @@ from pathlib import Path
 
 import numpy as np
 
+from wme.agents.sac.run_state import sha256_file
 from wme.data import cache
 from wme.data.dataset import Dataset
 from wme.data.names import KINDS, TASKS, build_command, parse_name
 from wme.datasets import behaviour as B
+from wme.jsonio import write_json_atomic
 
 DEFAULT_SIZE = 1_000_000
 MAX_EPISODE_STEPS = 1000
 SOURCES = ("shipped", "train")
+FORMATS = ("hdf5", "minari")
 ROLLOUT_ENVS = 16
 """at most this many environments stepped in lockstep by a rollout (wme.data.collect.collect_parallel)"""
 ROWS_PER_ROLLOUT_ENV = 50_000
 """one environment per this many rows (at least one): each environment's last episode is cut by its
 share of the rows, so few environments keep cut episodes rare (they lower the mean episode return)"""
 
+__all__ = ["DEFAULT_SIZE", "FORMATS", "KINDS", "SOURCES", "TASKS", "build_dataset", "dataset_card", "parse_name"]
+
 
 def rollout_envs(size: int) -> int:
     """Environments for a rollout of ``size`` rows: size // 50,000, between 1 and 16."""
     return max(1, min(ROLLOUT_ENVS, int(size) // ROWS_PER_ROLLOUT_ENV))
-FORMATS = ("hdf5", "minari")
-
-__all__ = ["DEFAULT_SIZE", "FORMATS", "KINDS", "SOURCES", "TASKS", "build_dataset", "dataset_card", "parse_name"]
 
 
 def _batch_policy_fn(checkpoint_dir: Path, seed: int):
@@ -117,16 +119,9 @@ def _replay_dataset(run_dir: Path, end_step: int, size: int) -> tuple[Dataset, s
     return Dataset(**arrays), digest
 
 
-def d4rl_data_score(name: str) -> float | None:
-    """D4RL's own dataset score for ``name`` where one is recorded (wme/eval/reference)."""
-    from wme.eval.scores import d4rl_dataset_scores
-
-    return d4rl_dataset_scores().get(name)
-
-
 def dataset_card(name: str, data: Dataset, **extra) -> dict:
     from wme import __version__
-    from wme.eval.scores import normalized_score
+    from wme.eval.scores import d4rl_dataset_scores, normalized_score
 
     task, kind = parse_name(name)
     returns = data.episode_returns()
@@ -135,7 +130,7 @@ def dataset_card(name: str, data: Dataset, **extra) -> dict:
         "return_mean": float(np.mean(returns)), "return_min": float(np.min(returns)),
         "return_max": float(np.max(returns)),
         "normalized_score_mean": normalized_score(task, float(np.mean(returns))),
-        "d4rl_normalized_score": d4rl_data_score(name),
+        "d4rl_normalized_score": d4rl_dataset_scores().get(name),
         "terminals": int(data.terminals.sum()), "timeouts": int(data.timeouts.sum()),
         "wme_version": __version__,
         "medium_rule": f"first checkpoint with evaluated return >= {B.MEDIUM_FRACTION:.4f} x D4RL expert "
@@ -152,11 +147,10 @@ class _Behaviour:
         if source not in SOURCES:
             raise ValueError(f"unknown source {source!r}; choose one of {list(SOURCES)}")
         self.task, self.source, self.progress, self.train_missing = task, source, progress, train_missing
-        self.preset, self.seed, self.steps = preset, seed, steps
         if source == "shipped":
             self.run = B.shipped_run(task)
             self.settings = {"source": "shipped", "command": self.run.get("command"), "config": self.run["config"]}
-            self.identity = B._sha256(B.shipped_root() / task / B.RUN_FILE)
+            self.identity = sha256_file(B.shipped_root() / task / B.RUN_FILE)
         else:
             self.run_dir = B.ensure_behaviour_run(task, preset, seed, steps, train_missing=train_missing,
                                                   progress=progress)
@@ -164,7 +158,7 @@ class _Behaviour:
             self.index = json.loads((self.run_dir / "checkpoints.json").read_text())
             self.settings = {"source": "train", "command": B.behaviour_command(task, preset, seed, steps),
                              "config": cfg["online"], "run_dir": str(self.run_dir)}
-            self.identity = B._sha256(self.run_dir / "checkpoints.json")
+            self.identity = sha256_file(self.run_dir / "checkpoints.json")
 
     def checkpoint(self, kind: str) -> tuple[Path, dict, bool, str | None]:
         """(checkpoint dir, entry, rule_met, policy sha256) for a single-checkpoint kind."""
@@ -173,7 +167,7 @@ class _Behaviour:
             return d, entry, bool(entry.get("rule_met", True)), digest
         entry, rule_met = B.select_checkpoint(self.index, kind, self.task)
         d = self.run_dir / "checkpoints" / entry["name"]
-        return d, entry, rule_met, B._sha256(d / "policy.msgpack")
+        return d, entry, rule_met, sha256_file(d / "policy.msgpack")
 
     def replay(self, medium_step: int, size: int) -> tuple[Dataset, dict]:
         if self.source == "train":
@@ -275,19 +269,13 @@ def build_dataset(
 
         target = write_minari(data, name, card, root if out_dir is not None else None)
         card["minari_dataset"] = str(target)
-        _write_card(root / f"{name}.minari.card.json", card)
+        write_json_atomic(root / f"{name}.minari.card.json", card)
         return target, card
     tmp = path.with_suffix(".tmp.hdf5")
     data.save(tmp)
     os.replace(tmp, path)
-    _write_card(card_file, card)
+    write_json_atomic(card_file, card)
     return path, card
-
-
-def _write_card(path: Path, card: dict) -> None:
-    from wme.jsonio import write_json_atomic
-
-    write_json_atomic(path, card)
 
 
 def _single(beh: _Behaviour, task: str, kind: str, size: int, seed: int, progress: bool) -> tuple[Dataset, dict]:

@@ -40,7 +40,6 @@ from wme.agents.sac.agent import (
     make_update,
     save_policy,
     spec_for_env,
-    state_from_bytes,
     state_to_bytes,
 )
 from wme.agents.sac import run_state
@@ -168,7 +167,7 @@ def _change_budget(out_dir: str, cfg: OnlineConfig, spec: SACSpec, old: dict, ne
     it has reached). Training up to step T does not depend on the budget (constant learning rates,
     a buffer that never wraps), so the result equals a run started with the new budget."""
     run = Path(out_dir)
-    reached = max([s for s, _ in run_state._resume_dirs(run / "resume")], default=0)
+    reached = max(run_state.reached_step(run), 0)
     if new["total_steps"] < reached:
         raise ValueError(f"{out_dir} has reached step {reached}; its budget cannot be cut to {new['total_steps']}")
     meta = json.loads((run / "config.json").read_text())

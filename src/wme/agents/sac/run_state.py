@@ -93,6 +93,11 @@ def _resume_dirs(root: Path) -> list[tuple[int, Path]]:
     return sorted(out)
 
 
+def reached_step(run_dir) -> int:
+    """The newest step with a resume directory in ``run_dir`` (complete or not), or -1."""
+    return max((s for s, _ in _resume_dirs(Path(run_dir) / "resume")), default=-1)
+
+
 def validate_resume(path: Path) -> dict:
     """The manifest and progress of a resume directory, or CorruptRunError naming the bad file."""
     path = Path(path)
