@@ -271,12 +271,13 @@ def throughput(args) -> list[dict]:
             import shutil
 
             shutil.rmtree(run)
-        cfg = _wme_config(args, env_id, 0, total_steps=args.learning_starts + 10_000, eval_every=5_000,
-                          eval_episodes=1)
+        # evaluation points at learning_starts + 5,000 and + 10,000: the last 5,000 steps are timed
+        cfg = _wme_config(args, env_id, 0, total_steps=args.learning_starts + 10_000,
+                          eval_every=args.learning_starts + 5_000, eval_episodes=1)
         train_online(cfg, str(run), progress=False)
         rows = [json.loads(line) for line in open(run / "metrics.jsonl")]
         dt = rows[-1]["time_s"] - rows[-2]["time_s"] - rows[-1]["eval_time_s"]
-        out.append({"impl": "wme", "env_id": env_id, "steps_per_s": 5_000 / dt})
+        out.append({"impl": "wme", "env_id": env_id, "steps_per_s": (rows[-1]["step"] - rows[-2]["step"]) / dt})
         # SB3
         env = gym.make(env_id, max_episode_steps=1000)
         model = _sb3_model(args, env, 0, args.learning_starts + 10_000)
