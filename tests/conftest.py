@@ -1,19 +1,65 @@
-"""Session-wide fixtures: one smoke Hopper behaviour run (and its datasets) in one cache,
-shared by every test module that needs trained-here data, instead of one run per module."""
+"""Session-wide set-up: one smoke Hopper behaviour run (and its datasets) in one cache, shared by
+every test module that needs trained-here data, instead of one run per module; and one JAX
+persistent compilation cache for the session, so the many ``wme`` subprocesses the CLI and
+kill-and-resume tests start load the programs an earlier process compiled instead of compiling
+them again (the same XLA executables: results are unchanged, only start-up is shorter)."""
+
+import os
+import shutil
+import sys
+import tempfile
 
 import pytest
+
+_OWN_CACHE = None
+
+
+def pytest_configure(config):
+    global _OWN_CACHE
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        _OWN_CACHE = tempfile.mkdtemp(prefix="wme-test-jax-cache-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+    if "jax" in sys.modules:  # imported before this hook: set the flags directly
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
+
+
+SMOKE_BUILD = dict(size=400, seed=0, source="train", behaviour_preset="smoke", progress=False)
+"""The smoke datasets every user of :func:`smoke_cache` finds built: hopper-<kind> for each kind."""
 
 
 @pytest.fixture(scope="session")
 def smoke_cache(tmp_path_factory):
     """(cache root, smoke behaviour run dir): ``WME_DATA_DIR`` points at the root for the session's
-    users of this fixture; the smoke run (1,500 SAC steps on Hopper-v5) is trained once."""
+    users of this fixture; the smoke run (1,500 SAC steps on Hopper-v5) and the smoke hopper
+    datasets of :data:`SMOKE_BUILD` are built once per session. Under pytest-xdist the workers share
+    one cache: the first to take the file lock builds it, the others find it built."""
+    from filelock import FileLock
+
+    from wme.data.names import KINDS
+    from wme.datasets import build_dataset
     from wme.datasets.behaviour import ensure_behaviour_run
 
-    root = tmp_path_factory.mktemp("wme_cache")
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    root = shared / "wme_cache"
     mp = pytest.MonkeyPatch()
     mp.setenv("WME_DATA_DIR", str(root))
-    run = ensure_behaviour_run("hopper", "smoke", progress=False)
+    with FileLock(str(shared / "wme_cache.lock")):
+        root.mkdir(exist_ok=True)
+        run = ensure_behaviour_run("hopper", "smoke", progress=False)
+        for kind in KINDS:
+            build_dataset(f"hopper-{kind}", **SMOKE_BUILD)
     yield root, run
     mp.undo()
 

@@ -2,21 +2,25 @@
 
 import json
 import math
-import time
 
+import jax
 import numpy as np
 import pytest
 
+from wme import envs
+from wme import models as wmodels
+from wme.bench import pendulum as bench_pendulum
 from wme.bench.pendulum import (
     PendulumStudyConfig,
     format_report,
     load_paper_reference,
+    make_target_policy,
     pendulum_preset,
     run_pendulum_study,
 )
 
 TOP_KEYS = {"true_return", "true_return_se", "methods", "config", "seconds", "machine", "date", "command"}
-METHOD_KEYS = {"estimates", "mean", "std", "abs_error_mean", "abs_errors", "histories"}
+METHOD_KEYS = {"estimates", "mean", "std", "abs_error_mean", "abs_errors", "diverged_fractions", "histories"}
 PNGS = ("fig1a_states.png", "fig1b_weighted_loss.png", "fig1c_simulated_states.png")
 
 
@@ -24,9 +28,28 @@ PNGS = ("fig1a_states.png", "fig1b_weighted_loss.png", "fig1c_simulated_states.p
 def smoke_run(tmp_path_factory):
     """One smoke study (1 seed x erm/simplified/full, 2 iterations), shared by the tests."""
     out = tmp_path_factory.mktemp("pendulum_smoke")
-    t0 = time.perf_counter()
     summary = run_pendulum_study(pendulum_preset("smoke"), str(out), progress=False, command="pytest smoke")
-    return out, summary, time.perf_counter() - t0
+    return out, summary
+
+
+def _direct_return(policy, key, n, step):
+    """Mean and standard error of sum_{t<200} 0.99^t r(s_t) over n episodes from the evaluation start
+    states, by a plain Python loop: s_{t+1} = step(s_t, a_t, key_t), r = pendulum_reward (charged on s_t)."""
+
+    @jax.jit
+    def one_step(s, key):  # jitted for speed only; the loop and the discounting stay in Python
+        k_pol, k_step = jax.random.split(key)
+        a = policy(s, k_pol)
+        return step(s, a, k_step), envs.pendulum_reward(s, a)
+
+    k0, key = jax.random.split(key)
+    s = envs.evaluation_initial_states(k0, n)
+    total, disc = np.zeros(n), 1.0
+    for k in jax.random.split(key, envs.EPISODE_LENGTH):
+        s, r = one_step(s, k)
+        total += disc * np.asarray(r, np.float64)
+        disc *= envs.GAMMA
+    return float(total.mean()), float(total.std(ddof=1) / np.sqrt(n))
 
 
 def _finite(x) -> bool:
@@ -34,15 +57,18 @@ def _finite(x) -> bool:
 
 
 def test_smoke_outputs(smoke_run):
-    out, summary, _ = smoke_run
+    out, summary = smoke_run
     cfg = pendulum_preset("smoke")
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk == summary
     assert set(summary) == TOP_KEYS
     assert _finite(summary["true_return"]) and _finite(summary["true_return_se"])
     assert summary["true_return_se"] > 0
-    # the swing-up controller's discounted return lies in (-1/(1-gamma), 0]; it reaches the top
-    assert -100.0 < summary["true_return"] < -5.0
+    # the true return is the target policy's: an independent loop over the real dynamics (other keys)
+    # agrees within the Monte-Carlo error of both
+    policy = make_target_policy(cfg.noise_std)
+    mean, se = _direct_return(policy, jax.random.PRNGKey(99), 200, lambda s, a, k: envs.pendulum_step(s, a))
+    assert abs(summary["true_return"] - mean) < 4 * np.hypot(summary["true_return_se"], se), (summary["true_return"], mean)
     assert summary["command"] == "pytest smoke"
     assert _finite(summary["seconds"]) and summary["seconds"] > 0
     assert summary["machine"]["cpu_count"] >= 1 and summary["date"]
@@ -52,12 +78,15 @@ def test_smoke_outputs(smoke_run):
     for m, s in summary["methods"].items():
         assert set(s) == METHOD_KEYS, m
         assert len(s["estimates"]) == len(cfg.seeds) and all(_finite(e) for e in s["estimates"])
-        assert all(-100.0 <= e <= 0.0 for e in s["estimates"])  # rewards lie in (-1, 0]
         np.testing.assert_allclose(s["mean"], np.mean(s["estimates"]), rtol=1e-12)
         assert s["std"] == 0.0  # one seed
         np.testing.assert_allclose(s["abs_errors"], np.abs(np.array(s["estimates"]) - true), rtol=1e-12)
         np.testing.assert_allclose(s["abs_error_mean"], np.mean(s["abs_errors"]), rtol=1e-12)
         assert len(s["histories"]) == len(cfg.seeds)
+        # per seed: the fraction of diverged model episodes of the selected checkpoint
+        assert len(s["diverged_fractions"]) == len(cfg.seeds)
+        assert s["diverged_fractions"][0] in [h["diverged_fraction"] for h in s["histories"][0]]
+        assert all(0.0 <= f <= 1.0 for f in s["diverged_fractions"])
         n_ckpt = 1 if m == "erm" else cfg.num_iterations + 1
         hist = s["histories"][0]
         assert [h["iteration"] for h in hist] == list(range(n_ckpt))
@@ -68,6 +97,13 @@ def test_smoke_outputs(smoke_run):
     assert h_s["estimate"] == h_f["estimate"] and h_s["weighted_loss"] == h_f["weighted_loss"]
     # ... and its unweighted NLL is the ERM model's
     np.testing.assert_allclose(h_s["nll"], summary["methods"]["erm"]["histories"][0][0]["nll"], rtol=1e-6)
+    # the ERM estimate is its saved model's return: the same loop with the model's steps agrees
+    h_erm = summary["methods"]["erm"]["histories"][0][0]
+    assert h_erm.get("diverged_fraction", 0.0) == 0.0  # no model episode was cut (the loop cuts none)
+    erm_model = wmodels.load_model(str(out / "partial" / "seed0_erm_model"))
+    step = lambda s, a, k: wmodels.step(erm_model, s, a, k, reward_fn=envs.pendulum_reward)[0]  # noqa: E731
+    mean, se = _direct_return(policy, jax.random.PRNGKey(7), 200, step)
+    assert abs(summary["methods"]["erm"]["estimates"][0] - mean) < 4 * np.hypot(h_erm["standard_error"], se)
     # the reported estimate is the selected (lowest weighted loss) checkpoint's
     for m in ("simplified", "full"):
         hist = summary["methods"][m]["histories"][0]
@@ -79,25 +115,37 @@ def test_smoke_outputs(smoke_run):
         assert len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n", name
     report = (out / "report.md").read_text()
     assert "pytest smoke" in report and "| Alg. 1 (full) estimate |" in report
-    if load_paper_reference()[0] is not None:
-        assert "-15.7" in report and "-80.7" in report and "-17.8" in report
+    # the package's copy of the paper's numbers always exists (cross-check with the project's shared
+    # copy: tests/test_eval_scores.py), and the report quotes them
+    ref, note = load_paper_reference()
+    assert ref is not None, note
+    assert (ref["true_return"], ref["erm_estimate"], ref["algorithm1_estimate"]) == (-15.7, -80.7, -17.8)
+    assert "-15.7" in report and "-80.7" in report and "-17.8" in report
     for m in ("erm", "simplified", "full"):
         assert (out / "partial" / f"seed0_{m}.json").exists()
         assert (out / "partial" / f"seed0_{m}_model" / "state.msgpack").exists()
 
 
-def test_rerun_resumes(smoke_run):
-    out, summary, first_seconds = smoke_run
-    t0 = time.perf_counter()
+def test_rerun_resumes(smoke_run, monkeypatch):
+    """A finished study re-run recomputes nothing: no evaluation, true return or figure simulation
+    runs (each would raise here) and no partial file is rewritten."""
+    out, summary = smoke_run
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "partial").rglob("*") if p.is_file()}
+
+    def boom(*args, **kwargs):
+        raise AssertionError("a finished study recomputed something")
+
+    for name in ("evaluate", "simulate_state_actions"):
+        monkeypatch.setattr(bench_pendulum, name, boom)
+    monkeypatch.setattr(bench_pendulum.envs, "true_return", boom)
     again = run_pendulum_study(pendulum_preset("smoke"), str(out), progress=False, command="pytest smoke")
-    elapsed = time.perf_counter() - t0
-    assert elapsed < max(0.25 * first_seconds, 5.0), (elapsed, first_seconds)
+    assert {p: p.stat().st_mtime_ns for p in (out / "partial").rglob("*") if p.is_file()} == stamps
     assert again["methods"] == summary["methods"]
     assert again["true_return"] == summary["true_return"]
 
 
 def test_partial_rerun_recomputes_only_missing_and_is_deterministic(smoke_run):
-    out, summary, _ = smoke_run
+    out, summary = smoke_run
     (out / "partial" / "seed0_full.json").unlink()
     again = run_pendulum_study(pendulum_preset("smoke"), str(out), progress=False, command="pytest smoke")
     # full was recomputed from the ERM model saved on disk: the same numbers as the first run
@@ -109,7 +157,7 @@ def test_partial_rerun_recomputes_only_missing_and_is_deterministic(smoke_run):
 
 
 def test_changed_config_in_same_dir_is_refused(smoke_run):
-    out, _, _ = smoke_run
+    out, _ = smoke_run
     with pytest.raises(ValueError, match="different study configuration"):
         run_pendulum_study(pendulum_preset("smoke", eval_episodes=51), str(out), progress=False)
 
@@ -138,7 +186,7 @@ def test_presets():
 
 
 def test_report_without_reference_file(smoke_run, tmp_path):
-    _, summary, _ = smoke_run
+    _, summary = smoke_run
     text = format_report(summary, reference_path=str(tmp_path / "missing.json"))
     assert "not found" in text and "| ERM estimate |" in text
     ref, note = load_paper_reference(str(tmp_path / "missing.json"))

@@ -479,6 +479,21 @@ def test_collect_time_limit_and_generic_policy():
 
 
 def test_package_exports():
-    for name in ("Dataset", "load", "Normalizer", "collect", "collect_random", "summarize",
-                 "format_summary", "inspect_path"):
-        assert hasattr(wd, name), name
+    """The public names are exactly __all__, each the object of its defining module (a star import
+    fails on a name in __all__ that the package does not define)."""
+    import importlib
+
+    # the submodules by name (wme.data.collect the attribute is the function, not the module)
+    collect, dataset, loaders, normalizer, summary, validation = (
+        importlib.import_module(f"wme.data.{m}") for m in ("collect", "dataset", "loaders", "normalizer", "summary",
+                                                           "validation"))
+    expected = {"Dataset": dataset.Dataset, "DataWarning": dataset.DataWarning,
+                "DatasetValidationError": validation.DatasetValidationError, "Normalizer": normalizer.Normalizer,
+                "collect": collect.collect, "collect_random": collect.collect_random,
+                "derive_next_observations": loaders.derive_next_observations, "format_summary": summary.format_summary,
+                "inspect_path": summary.inspect_path, "load": loaders.load, "summarize": summary.summarize}
+    assert sorted(wd.__all__) == sorted(expected)
+    ns = {}
+    exec("from wme.data import *", ns)
+    assert {k: v for k, v in ns.items() if not k.startswith("__")} == expected
+    assert issubclass(wd.DatasetValidationError, ValueError) and issubclass(wd.DataWarning, Warning)

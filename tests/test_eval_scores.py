@@ -18,16 +18,19 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "reference"
 
 def test_reference_returns_match_the_packaged_data_files():
     ref = json.loads((IN_REPO / "d4rl_reference_scores.json").read_text())
-    assert set(REFERENCE_RETURNS) == {k for k in ref if not k.startswith("_")}
+    assert set(REFERENCE_RETURNS) == {k for k in ref if not k.startswith("_")} == {"halfcheetah", "hopper", "walker2d"}
     for task, r in REFERENCE_RETURNS.items():
         assert r["random"] == ref[task]["min"] and r["expert"] == ref[task]["max"]
-    # the project's shared copy, where it exists beside the repository, holds the same numbers
-    checked = []
-    for name in ("d4rl_reference_scores.json", "paper_table1.json"):
-        if (SHARED / name).is_file():
-            assert json.loads((SHARED / name).read_text()) == json.loads((IN_REPO / name).read_text())
-            checked.append(name)
-    print(f"cross-checked with {SHARED}: {checked or 'not present'}")
+        assert r["random"] < r["expert"]
+
+
+@pytest.mark.parametrize("name", ["d4rl_reference_scores.json", "paper_table1.json"])
+def test_packaged_reference_files_equal_the_shared_copy(name):
+    """Cross-check only: the project's shared copy beside the repository, where there is one."""
+    assert (IN_REPO / name).is_file()  # the package's copy is always there (the tests above read it)
+    if not (SHARED / name).is_file():
+        pytest.skip(f"no shared copy {SHARED / name} beside the repository; the package's copy is used")
+    assert json.loads((SHARED / name).read_text()) == json.loads((IN_REPO / name).read_text())
 
 
 @pytest.mark.parametrize("task", sorted(REFERENCE_RETURNS))

@@ -23,39 +23,66 @@ def _reward(s, a):
 
 @pytest.fixture(scope="module")
 def setup():
+    """The ERM model is fitted by a direct call of models.fit (not through evaluate), with the key
+    evaluate(PRNGKey(0)) uses for its own ERM fit (the first half of split(key))."""
     policy = make_swing_up_policy(0.0)
     data = generate_offline_dataset(seed=0)
+    erm_model, _ = models.fit(jax.random.split(jax.random.PRNGKey(0))[0], data, MODEL)
     erm = evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE,
-                   model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="erm")
+                   model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="erm", erm_model=erm_model)
     return policy, data, erm
+
+
+@pytest.fixture(scope="module")
+def simplified(setup):
+    policy, data, erm = setup
+    return evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=SMOKE,
+                    model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="simplified",
+                    erm_model=erm.model)
 
 
 def _leaves(m):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(m.params)]
 
 
+def _direct_loss(model, data, w):
+    """-(1/N) sum_n w_n ln P_theta(s'_n | s_n, a_n) of the one-member model, straight from log_prob."""
+    lp = np.asarray(models.log_prob(model, data.observations, data.actions, data.next_observations), np.float64)[0]
+    return float(-np.mean(np.asarray(w, np.float64) * lp))
+
+
 @pytest.mark.parametrize("method", ["simplified", "full"])
-def test_alpha_zero_returns_exactly_the_erm_model(setup, method):
+def test_alpha_zero_returns_exactly_an_independent_erm_fit(setup, method):
+    """evaluate fits its own ERM model here (no erm_model): with alpha = 0 the weights are exactly
+    ones, no re-fit happens, and the returned model is bit-identical to the separately fitted one."""
     policy, data, erm = setup
     res = evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE,
                    model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method=method, alpha=0.0)
+    assert res.history[0]["erm_epochs"] > 0  # evaluate fitted the ERM model itself
     for a, b in zip(_leaves(res.model), _leaves(erm.model)):
         np.testing.assert_array_equal(a, b)
-    assert res.estimate == erm.estimate
-    assert all(h["ess"] == 1.0 for h in res.history)
-
-
-def test_simplified_history_and_weights(setup):
-    policy, data, erm = setup
-    res = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=SMOKE,
-                   model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="simplified",
-                   erm_model=erm.model)
-    assert len(res.history) == SMOKE.num_iterations + 1
+    assert res.weights.shape == (data.size,) and np.all(res.weights == 1.0)
+    assert res.selected_iteration == 0 and res.estimate == erm.estimate
+    assert [h["refit_epochs"] for h in res.history[:-1]] == [0] * SMOKE.num_iterations
     for h in res.history:
-        for k in ("estimate", "standard_error", "weighted_loss", "nll", "ess", "max_weight"):
-            assert np.isfinite(h[k]), (k, h)
-        assert 0 < h["ess"] <= 1
+        assert h["ess"] == 1.0 and h["max_weight"] == 1.0
+        assert h["weighted_loss"] == h["nll"] == res.history[0]["nll"]
+    assert res.history[0]["nll"] == pytest.approx(_direct_loss(erm.model, data, np.ones(data.size)), rel=1e-5)
+
+
+def test_simplified_history_and_weights(setup, simplified):
+    policy, data, erm = setup
+    res = simplified
+    assert len(res.history) == SMOKE.num_iterations + 1
+    assert all(0 < h["ess"] <= 1 for h in res.history)
     np.testing.assert_allclose(np.mean(res.weights), 1.0, rtol=1e-5)
+    # the selected checkpoint's diagnostics, recomputed from its model and weights by hand
+    w = np.asarray(res.weights, np.float64)
+    h = res.history[res.selected_iteration]
+    assert h["ess"] == pytest.approx(w.sum() ** 2 / (w.size * np.sum(w**2)), rel=1e-5)
+    assert h["max_weight"] == pytest.approx(w.max(), rel=1e-6)
+    assert h["weighted_loss"] == pytest.approx(_direct_loss(res.model, data, w), rel=1e-4)
+    assert h["nll"] == pytest.approx(_direct_loss(res.model, data, np.ones_like(w)), rel=1e-4)
     assert res.history[0]["estimate"] == pytest.approx(
         evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=SMOKE, model_config=MODEL,
                  reward_fn=_reward, method="erm", erm_model=erm.model).estimate)
@@ -65,15 +92,28 @@ def test_simplified_history_and_weights(setup):
     assert res.selected_iteration == sel
 
 
-def test_full_runs_and_refuses_large_models(setup):
+def test_full_runs_and_refuses_large_models(setup, simplified):
     policy, data, erm = setup
-    res = evaluate(jax.random.PRNGKey(2), data, policy, evaluation_initial_states, config=SMOKE,
+    res = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=SMOKE,
                    model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="full", erm_model=erm.model)
-    assert all(np.isfinite(h["lsdg_coef_norm"]) for h in res.history[:-1])
+    # same key and ERM start as Algorithm 2's run: checkpoint 0 (ERM model, first ratio fit) is identical
+    for k in ("estimate", "standard_error", "weighted_loss", "nll", "ess", "max_weight"):
+        assert res.history[0][k] == simplified.history[0][k], k
+    # ... and the re-fits differ: the z-term (non-zero c) moved Algorithm 1 away from Algorithm 2
+    assert all(h["lsdg_coef_norm"] > 0 for h in res.history[:-1])
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(res.checkpoint_models[1]),
+                                                         _leaves(simplified.checkpoint_models[1])))
     for h in res.history[:-1]:  # the per-iteration trust region (weight space) is what was used
         assert h["full_proximal"] == pytest.approx(
             full_proximal_coefficient(SMOKE.full_proximal, h["lsdg_dlogw"], SMOKE.full_max_log_weight_change))
         assert h["full_proximal"] >= SMOKE.full_proximal and h["wfit_epochs"] >= 1
+        # the linearised z-step c / rho changes log w by at most full_max_log_weight_change
+        assert h["lsdg_dlogw"] / h["full_proximal"] <= SMOKE.full_max_log_weight_change * (1 + 1e-6)
+    # the returned checkpoint has the lowest weighted loss, and that loss is its own (model, weights)'s
+    assert res.selected_iteration == int(np.argmin([h["weighted_loss"] for h in res.history]))
+    assert res.model is res.checkpoint_models[res.selected_iteration]
+    assert res.history[res.selected_iteration]["weighted_loss"] == pytest.approx(
+        _direct_loss(res.model, data, res.weights), rel=1e-4)
     with pytest.raises(ValueError, match="full_proximal_centre"):
         evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE, model_config=MODEL,
                  reward_fn=_reward, method="full", erm_model=erm.model, full_proximal_centre="nope")

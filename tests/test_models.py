@@ -82,12 +82,41 @@ def test_weights_change_the_fit():
     m_w, _ = models.fit(key, data, SMALL, weights=w)
     diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree_util.tree_leaves(m_erm.params), jax.tree_util.tree_leaves(m_w.params)))
     assert diff > 1e-3
-    with pytest.raises(ValueError, match="entries"):
+
+
+def test_bad_weights_are_refused_with_one_message():
+    data = _toy(n=100)
+    key = jax.random.PRNGKey(3)
+    w = np.ones(100, np.float32)
+    with pytest.raises(ValueError, match="weights has 99 rows but the dataset has 100"):
         models.fit(key, data, SMALL, weights=w[:-1])
-    with pytest.raises(ValueError, match="non-finite"):
-        models.fit(key, data, SMALL, weights=np.full_like(w, np.nan))
-    with pytest.raises(ValueError, match="non-negative"):
-        models.fit(key, data, SMALL, weights=-w)
+    with pytest.raises(ValueError, match=r"weights must have shape \(N,\) \(one weight per row\), got shape \(100, 2\)"):
+        models.fit(key, data, SMALL, weights=np.ones((100, 2)))
+    with pytest.raises(ValueError, match=r"weights contain 2 non-finite values \(first at row 7\)"):
+        models.fit(key, data, SMALL, weights=np.where(np.isin(np.arange(100), [7, 50]), np.inf, w))
+    with pytest.raises(ValueError, match=r"weights must be non-negative \(min -0.5 at row 3\)"):
+        models.fit(key, data, SMALL, weights=np.where(np.arange(100) == 3, -0.5, w))
+    with pytest.raises(ValueError, match=r"weights are all zero: the weighted loss would be identically 0"):
+        models.fit(key, data, SMALL, weights=np.zeros(100))
+    with pytest.raises(ValueError, match="holdout_weights are all zero"):
+        models.fit(key, data, SMALL, weights=w, holdout=_toy(n=20, seed=1), holdout_weights=np.zeros(20))
+    with pytest.raises(ValueError, match="weights has 99 rows but the dataset has 100"):
+        models.evaluate_nll(models.init_ensemble(key, 2, 1, SMALL), data, w[:-1])
+    # one non-zero weight: whichever side of the random hold-out split it falls on, the other side
+    # is all zero, so every placement is refused; exactly n_holdout = 10 placements are held-out rows
+    msgs = []
+    for row in range(100):
+        with pytest.raises(ValueError, match="weights are zero on all") as e:
+            models.fit(key, data, SMALL, weights=(np.arange(100) == row).astype(np.float32))
+        msgs.append(str(e.value))
+    assert sum("on all 90 training rows (the other 10 rows are held out)" in m for m in msgs) == 10
+    assert sum("on all 10 held-out rows (holdout_fraction=0.1)" in m for m in msgs) == 90
+    # a (N, 1) column of weights is one weight per row (the shapes of test_weights_change_the_fit)
+    big = _toy()
+    m_col, _ = models.fit(key, big, SMALL, weights=np.full((400, 1), 2.0))
+    m_vec, _ = models.fit(key, big, SMALL, weights=np.full(400, 2.0))
+    for a, b in zip(jax.tree_util.tree_leaves(m_col.params), jax.tree_util.tree_leaves(m_vec.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_weighted_nll_equals_weighted_mean_of_log_prob():

@@ -2,11 +2,13 @@
 wme.evaluate_policy API, one compilation per policy architecture, and a smoke run."""
 
 import json
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.stats
 
 import wme
 from wme.bench import ope
@@ -76,28 +78,78 @@ def test_evaluate_policy_api_errors_and_erm_result():
     out = wme.evaluate_policy(data, pol, "erm", horizon=20, eval_episodes=16,
                               model_config=models.mopo_model_config(num_members=2, num_elites=1, hidden_sizes=(16,),
                                                                     max_epochs=3))
-    assert np.isfinite(out.estimate) and out.standard_error >= 0
-    assert out.diagnostics["ess"] == pytest.approx(1.0)  # ERM: all weights one
+    assert out.diagnostics["ess"] == 1.0 and out.diagnostics["max_weight"] == 1.0  # ERM: all weights one
+    # the estimate is the model's discounted return: a plain Python loop over models.step (other keys,
+    # the same start states) agrees within the Monte-Carlo error of both. Same model, no fit; without
+    # the data-relative box (divergence_factor=None) no episode is cut, as in the loop.
+    many = wme.evaluate_policy(data, pol, "erm", gamma=0.9, horizon=20, eval_episodes=512, divergence_factor=None,
+                               erm_model=out.result.erm_model)
+    assert many.diagnostics["diverged_fraction"] == 0.0
+    mean, se = _direct_model_return(out.result.model, data, pol, gamma=0.9, horizon=20, episodes=512)
+    assert many.standard_error > 0 and se > 0
+    assert abs(many.estimate - mean) < 4 * np.hypot(many.standard_error, se), (many.estimate, mean, se)
+    # ... and a loop with another discount (undiscounted, or the default 0.99) does not
+    for other in (1.0, 0.99):
+        m2, _ = _direct_model_return(out.result.model, data, pol, gamma=other, horizon=20, episodes=512)
+        assert abs(many.estimate - m2) > 4 * np.hypot(many.standard_error, se), (other, many.estimate, m2)
+    assert 0.0 <= out.diagnostics["diverged_fraction"] <= 1.0 and out.diagnostics["divergence_factor"] == 1.0
     assert json.dumps(out.to_dict())
+
+
+def _direct_model_return(model, data, policy, *, gamma, horizon, episodes, seed=12345):
+    """Mean and standard error of sum_{t<horizon} gamma^t r_t in the model, by a Python loop over
+    wme.models.step from uniformly drawn episode starts of ``data`` (no termination, no divergence cut)."""
+    from wme import models
+
+    starts = np.asarray(data.initial_observations)
+    s = jnp.asarray(starts[np.random.default_rng(seed).integers(0, len(starts), episodes)])
+    key = jax.random.PRNGKey(seed)
+    total = np.zeros(episodes)
+    for t in range(horizon):
+        key, k_pol, k_step = jax.random.split(key, 3)
+        s, r = models.step(model, s, policy(s, k_pol), k_step)
+        total += gamma**t * np.asarray(r, np.float64)
+    return float(total.mean()), float(total.std(ddof=1) / np.sqrt(episodes))
 
 
 def test_sac_checkpoints_share_one_compilation():
     from wme import models
+    from wme import rollout as wrollout
     from wme.agents.sac import SACConfig, init_state, make_policy, make_spec
+    from wme.agents.sac.agent import policy_apply_fn
     from wme.algorithms import evaluation as ev
+    from wme.api import initial_state_sampler
+    from wme.types import ParametricPolicy
 
     data = _toy_dataset()
     spec = make_spec(data.obs_dim, [-2.5], [2.5], SACConfig(hidden_sizes=(8,)))
     cfg = models.mopo_model_config(num_members=1, num_elites=1, hidden_sizes=(8,), max_epochs=2)
     model, _ = models.fit(jax.random.PRNGKey(0), data, cfg)
-    init_fn = wme.api.initial_state_sampler(data)
+    init_fn = initial_state_sampler(data)
     kw = dict(gamma=0.9, horizon=7, num_episodes=5)
     pols = [make_policy(spec, init_state(jax.random.PRNGKey(i), spec).actor_params) for i in range(3)]
+    # checkpoints of one architecture share one cached apply function: the static part of the jit key
+    assert pols[1].apply is pols[0].apply is policy_apply_fn(spec, False)
+    # count traces: a Python side effect in the policy runs only while jax traces (= compiles) anew
+    traces = []
+    sac_apply = pols[0].apply
+
+    def counting_apply(params, obs, key):
+        traces.append(obs.shape)
+        return sac_apply(params, obs, key)
+
+    pols = [ParametricPolicy(counting_apply, p.params) for p in pols]
     ev.model_return(model, jax.random.PRNGKey(0), pols[0], init_fn, **kw)
-    size = ev._mc_returns_jit._cache_size()
+    first = len(traces)
+    assert first >= 1  # the policy was traced (were it called eagerly, every call would add to traces)
     vals = [ev.model_return(model, jax.random.PRNGKey(0), p, init_fn, **kw)[0] for p in pols[1:]]
-    assert ev._mc_returns_jit._cache_size() == size  # no new compilation for new parameters
+    assert len(traces) == first  # no new trace for new parameters
     assert vals[0] != vals[1]  # but the parameters do reach the rollout
+    # nor for another dataset's divergence box or another max_abs_state (traced, not static)
+    for f in (1.0, 3.0):
+        box = wrollout.divergence_bounds(data.observations[: 50 * int(f)], f)
+        ev.model_return(model, jax.random.PRNGKey(0), pols[0], init_fn, state_bounds=box, max_abs_state=1e3 * f, **kw)
+    assert len(traces) == first
 
 
 @pytest.mark.slow
@@ -107,12 +159,22 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
     d = summary["datasets"]["hopper-medium"]
     assert len(d["true_returns"]) == cfg.num_policies
     assert set(d["methods"]) == {"erm", "simplified_alpha0.2", "simplified_alpha1"}
+    tru = np.asarray(d["true_returns"], np.float64)
+    span = tru.max() - tru.min()
+    assert span > 0
     for m in d["methods"].values():
-        for k in ("abs_error", "abs_error_normalized", "spearman", "regret_at_1"):
-            assert k in m
-        assert np.asarray(m["estimates"]).shape == (len(cfg.seeds), cfg.num_policies)
-        again = ope.ope_metrics(m["estimates"][0], d["true_returns"])["abs_error"]
-        assert m["abs_error"]["mean"] == pytest.approx(again)
+        est = np.asarray(m["estimates"], np.float64)
+        assert est.shape == (len(cfg.seeds), cfg.num_policies)
+        # the DOPE metrics recomputed here with numpy / scipy (not ope_metrics): per seed, then mean / std
+        abs_err = np.abs(est - tru[None]).mean(axis=1)
+        regret = (tru.max() - tru[np.argmax(est, axis=1)]) / span
+        rho = np.array([scipy.stats.spearmanr(e, tru)[0] for e in est])
+        for k, v in (("abs_error", abs_err), ("abs_error_normalized", abs_err / span), ("regret_at_1", regret),
+                     ("spearman", rho)):
+            assert m[k]["n"] == len(cfg.seeds), k
+            assert m[k]["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12), k
+            assert m[k]["std"] == pytest.approx(v.std(), rel=1e-9, abs=1e-12), k
+        assert 0.0 <= m["diverged_fraction"]["mean"] <= 1.0 and "diverged_fraction" in m["per_seed"][0]
     for f in ("summary.json", "report.md", "scatter.png"):
         assert (tmp_path / "out" / f).is_file()
     # resumable: a second run reads the partial results and gives the same summary
@@ -123,16 +185,50 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
 
 
 def test_divergence_bound_ends_model_episodes():
-    """A state bound (OPEConfig.divergence_factor -> EvaluationConfig.max_abs_state) ends model
-    episodes without further reward: with a bound below every state the estimate is exactly 0."""
+    """The default data-relative rule (divergence_factor 1.0, OPEConfig -> EvaluationConfig) ends
+    model episodes without further reward. A model that moves every state by +100 per step leaves
+    the data's box (theta in [-12.6, 12.6] -> [-37.7, 37.7]; omega about [-15, 14] -> [-44, 43]) on
+    its first step: every episode diverges, nothing is counted (estimate exactly 0), the diverged
+    fraction 1.0 is in the diagnostics and a warning names it. Under the old rule (factor None:
+    |s| > 1e10) or a factor of 1000 (a box of +-2.5e4, beyond the |s| < 6e3 these 20 steps reach) the
+    same episodes run to the end."""
     from wme import models
+    from wme.data.normalizer import Normalizer
 
     data = _toy_dataset()
     pol = lambda obs, key: jnp.zeros(obs.shape[:-1] + (1,))  # noqa: E731
     cfg = models.mopo_model_config(num_members=2, num_elites=1, hidden_sizes=(16,), max_epochs=3)
-    free = wme.evaluate_policy(data, pol, "erm", horizon=20, eval_episodes=8, model_config=cfg)
-    bounded = wme.evaluate_policy(data, pol, "erm", horizon=20, eval_episodes=8, model_config=cfg,
-                                  erm_model=free.result.erm_model, max_abs_state=1e-6)
-    assert free.estimate != 0.0
-    assert bounded.estimate == 0.0
+    kw = dict(horizon=20, eval_episodes=8, model_config=cfg)
+    free = wme.evaluate_policy(data, pol, "erm", **kw)
+    tn = free.result.erm_model.target_norm  # targets (r, s' - s): shift the predicted delta by +100
+    blown = free.result.erm_model.replace(target_norm=Normalizer(mean=tn.mean.at[1:].add(100.0), std=tn.std))
+    with pytest.warns(RuntimeWarning, match=r"100\.0% of the 8 model episodes of the erm estimate diverged.*"
+                                            r"factor=1 .*EvaluationConfig\.divergence_factor"):
+        bounded = wme.evaluate_policy(data, pol, "erm", erm_model=blown, **kw)
+    assert bounded.estimate == 0.0 and bounded.standard_error == 0.0
+    assert bounded.diagnostics["diverged_fraction"] == 1.0
+    assert bounded.diagnostics["history"][0]["diverged_fraction"] == 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # nothing diverges: no warning
+        old = wme.evaluate_policy(data, pol, "erm", erm_model=blown, divergence_factor=None, **kw)
+        wide = wme.evaluate_policy(data, pol, "erm", erm_model=blown, divergence_factor=1e3, **kw)
+    assert old.diagnostics["diverged_fraction"] == wide.diagnostics["diverged_fraction"] == 0.0
+    assert old.estimate != 0.0 and wide.estimate == old.estimate  # same episodes, none cut
+    # the hard |s| bound still applies on top of the box
+    with pytest.warns(RuntimeWarning, match="100.0% of the 8 model episodes"):
+        tiny = wme.evaluate_policy(data, pol, "erm", erm_model=free.result.erm_model, max_abs_state=1e-6, **kw)
+    assert tiny.estimate == 0.0 and tiny.diagnostics["diverged_fraction"] == 1.0
+    assert ope.OPEConfig().divergence_factor == 1.0
     assert ope.ope_preset("cpu", divergence_factor=10.0).divergence_factor == 10.0
+
+
+def test_ope_summary_diverged_fraction_and_factor_check(tmp_path):
+    rec = {"diagnostics": {"erm": [{"diverged_fraction": 0.0}, {"diverged_fraction": 0.5}],
+                           "simplified_alpha1": [{"standard_error": 1.0}]}}  # a record from before the count
+    assert ope._diverged_mean(rec, "erm") == 0.25
+    assert ope._diverged_mean(rec, "simplified_alpha1") is None
+    with pytest.raises(ValueError, match="divergence_factor must be a finite number >= 0 or None"):
+        ope.run_ope_benchmark(ope.ope_preset("smoke", divergence_factor=-1.0), str(tmp_path), progress=False)
+    from wme.cli import main
+
+    assert main(["bench", "ope", "--divergence-factor", "abc", "--out", str(tmp_path)]) == 2

@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 from pathlib import Path
 
 import jax
@@ -16,6 +17,7 @@ import pytest
 from wme import models as wmodels
 from wme.agents.sac import init_state, load_policy
 from wme.algorithms import optimization as O
+from wme.algorithms import optimization_run as OR
 from wme.bench import d4rl as D
 from wme.data import load
 from wme.datasets import build_dataset
@@ -82,6 +84,10 @@ def test_smoke_run_writes_a_complete_run_directory(grid, alpha):
             curve = json.load(f)["curve"]
         assert sum(p["updates"] for p in curve) == cfg.mstep_steps - cfg.learning_starts
         assert 0 < sum(p["transitions"] for p in curve) <= cfg.mstep_steps * cfg.num_envs
+        # diverged counts of the simulated-return evaluations (episodes mode: also of the training episodes)
+        assert all(0.0 <= p["simulated_diverged_fraction"] <= 1.0 for p in curve)
+        assert all(p["episode_diverged_fraction"] is None or 0.0 <= p["episode_diverged_fraction"] <= 1.0
+                   for p in curve)
     # files: config, metrics, checkpoints, plot
     with open(d / "config.json") as f:
         assert json.load(f)["config"] == cfg.to_dict()
@@ -89,8 +95,9 @@ def test_smoke_run_writes_a_complete_run_directory(grid, alpha):
     assert [(r["stage"], r["iteration"]) for r in lines if r["stage"] == "model"] == [("model", 0), ("model", 1)]
     assert len([r for r in lines if r["stage"] == "mstep"]) == cfg.num_iterations * len(s["curves"][0]["steps"])
     for i in range(cfg.num_iterations):
-        wmodels.load_model(str(d / f"iter{i}" / "model"))
-        E.load_error_model(str(d / f"iter{i}" / "error_model"))
+        wmodels.load_model(str(d / f"iter{i}" / "stage" / "model"))
+        E.load_error_model(str(d / f"iter{i}" / "stage" / "error_model"))
+        assert (d / f"iter{i}" / "stage" / "ratio.msgpack").is_file() == (i > 0)
         _, spec, _, info = load_policy(str(d / f"iter{i}" / "mstep" / "policy"))
         assert info["iteration"] == i and spec.config.gamma == cfg.gamma
     policy, _, _, info = load_policy(str(d / "policy"))
@@ -101,19 +108,19 @@ def test_smoke_run_writes_a_complete_run_directory(grid, alpha):
 def test_alpha_only_changes_the_estep_weights(grid):
     s0, s2 = _summary(grid, 0.0), _summary(grid, 0.2)
     # iteration 0 (ERM, unit weights, first M-step) does not depend on alpha: identical
-    m0 = wmodels.load_model(str(_cell(grid, 0.0) / "iter0" / "model"))
-    m2 = wmodels.load_model(str(_cell(grid, 0.2) / "iter0" / "model"))
+    m0 = wmodels.load_model(str(_cell(grid, 0.0) / "iter0" / "stage" / "model"))
+    m2 = wmodels.load_model(str(_cell(grid, 0.2) / "iter0" / "stage" / "model"))
     for a, b in zip(_leaves(m0), _leaves(m2)):
         np.testing.assert_array_equal(a, b)
     assert s0["b_hat_per_iteration"][0] == s2["b_hat_per_iteration"][0]
     assert s0["curves"][0] == s2["curves"][0]
     # the E-step weights: exactly ones for alpha = 0, not for alpha = 0.2 (both of mean 1)
-    w0 = np.load(_cell(grid, 0.0) / "iter1" / "weights.npy")
-    w2 = np.load(_cell(grid, 0.2) / "iter1" / "weights.npy")
+    w0 = np.load(_cell(grid, 0.0) / "iter1" / "stage" / "weights.npy")
+    w2 = np.load(_cell(grid, 0.2) / "iter1" / "stage" / "weights.npy")
     assert w0.shape == w2.shape == (grid["data"].size,)
     assert np.all(w0 == 1.0)
     assert not np.all(w2 == 1.0) and np.isclose(w2.mean(), 1.0, atol=1e-4) and np.all(w2 > 0)
-    assert np.all(np.load(_cell(grid, 0.0) / "iter1" / "bhat_weights.npy") == 1.0)
+    assert np.all(np.load(_cell(grid, 0.0) / "iter1" / "stage" / "bhat_weights.npy") == 1.0)
 
 
 def test_alpha_zero_estep_is_the_warm_started_erm_refit(grid):
@@ -121,7 +128,7 @@ def test_alpha_zero_estep_is_the_warm_started_erm_refit(grid):
     with weights exactly one, i.e. bit-exactly fit(weights=None) warm-started from theta_i."""
     data = grid["data"]
     d = _cell(grid, 0.0)
-    model = wmodels.load_model(str(d / "iter0" / "model"))
+    model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
     _, spec, actor, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
     key = jax.random.PRNGKey(7)
     term = get_termination_fn("hopper")
@@ -148,9 +155,9 @@ def test_bhat_and_hmin_match_a_hand_computation(grid):
     for alpha in ALPHAS:
         d = _cell(grid, alpha)
         for i in range(2):
-            with open(d / f"iter{i}" / "stage.json") as f:
+            with open(d / f"iter{i}" / "stage" / "stage.json") as f:
                 stage = json.load(f)
-            model = wmodels.load_model(str(d / f"iter{i}" / "model"))
+            model = wmodels.load_model(str(d / f"iter{i}" / "stage" / "model"))
             # Gaussian log-density of (r, s' - s) by hand from the predicted mean / variance, elite mean
             mean, var = (np.asarray(x, np.float64) for x in wmodels.predict(model, jnp.asarray(data.observations),
                                                                               jnp.asarray(data.actions)))
@@ -159,14 +166,14 @@ def test_bhat_and_hmin_match_a_hand_computation(grid):
             nll = -lp[np.asarray(model.elites)].mean(axis=0)
             np.testing.assert_allclose(E.dataset_nll(model, data), nll, rtol=1e-4, atol=1e-3)
             h_min = nll.min()
-            w = np.ones(data.size) if i == 0 else np.load(d / f"iter{i}" / "bhat_weights.npy")
+            w = np.ones(data.size) if i == 0 else np.load(d / f"iter{i}" / "stage" / "bhat_weights.npy")
             loss = np.mean(w * nll)
             b = 0.01 / (2 * np.sqrt(loss - h_min))
             assert np.isclose(stage["h_min"], h_min, rtol=1e-4, atol=1e-3)
             assert np.isclose(stage["weighted_loss"], loss, rtol=1e-4, atol=1e-3)
             assert np.isclose(stage["b_hat"], b, rtol=1e-3)
             assert np.isclose(stage["penalty_coef"], (1 - 0.995) * stage["b_hat"], rtol=1e-6)
-            em = E.load_error_model(str(d / f"iter{i}" / "error_model"))
+            em = E.load_error_model(str(d / f"iter{i}" / "stage" / "error_model"))
             assert np.isclose(float(em.h_min), stage["h_min"], rtol=1e-6)
 
 
@@ -241,13 +248,26 @@ def test_model_episodes_end_by_termination_divergence_and_time_limit():
     np.testing.assert_allclose(np.asarray(new_obs)[1], healthy)
     for p in (0, 2, 3, 4):
         assert tuple(np.asarray(new_obs)[p]) in init_rows
+    # a data box with z <= 1.0: every target but the fallen one (z = 0.5) leaves it and diverges
+    # (the tilted one too: divergence wins over termination); only the fallen step is stored
+    high = np.full(s, np.inf, np.float32)
+    high[0] = 1.0
+    trans, valid, new_obs, new_t, ev = O.model_env_step(
+        jax.random.PRNGKey(0), jnp.asarray(obs), env_t, step_fn=_dummy_step(targets, rewards), policy=policy,
+        penalty_fn=penalty, coef=jnp.float32(0.5), reward_clip=jnp.float32(100.0),
+        init_fn=O._uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
+        state_bounds=(-np.inf * np.ones(s, np.float32), high))
+    np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False, True, True, True, True])
+    np.testing.assert_array_equal(np.asarray(ev["terminated"]), [True, False, False, False, False])
+    np.testing.assert_array_equal(np.asarray(ev["truncated"]), [False] * 5)
+    np.testing.assert_array_equal(np.asarray(valid), [True, False, False, False, False])
 
 
 def test_branched_mstep_runs_mopo_style_rollouts(grid):
     data = grid["data"]
     d = _cell(grid, 0.0)
-    model = wmodels.load_model(str(d / "iter0" / "model"))
-    em = E.load_error_model(str(d / "iter0" / "error_model"))
+    model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
+    em = E.load_error_model(str(d / "iter0" / "stage" / "error_model"))
     _, spec, _, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
     cfg = O.optimization_preset("smoke", rollout_mode="branched", branch_batch_size=50, branch_every=10,
                                 mstep_steps=20, eval_interval=20, learning_starts=5)
@@ -256,6 +276,9 @@ def test_branched_mstep_runs_mopo_style_rollouts(grid):
                    termination_fn=get_termination_fn("hopper"), reward_clip=10 * float(np.abs(data.rewards).max()))
     (point,) = res.curve
     assert point["step"] == 20 and point["real_return"] is None and np.isfinite(point["simulated_return"])
+    # diverged counts: a fraction of the 5 simulated-return episodes; no ended episodes in branched mode
+    assert point["simulated_diverged_fraction"] in [k / cfg.sim_eval_episodes for k in range(cfg.sim_eval_episodes + 1)]
+    assert point["episode_diverged_fraction"] is None
     assert point["updates"] == 15
     assert 0 < point["transitions"] <= 2 * 50 * cfg.branch_horizon  # two rollout rounds (iterations 0, 10)
     assert int(res.sac_state.steps) == 15
@@ -276,8 +299,15 @@ def test_config_validation():
         O.OptimizationConfig(rollout_mode="mbpo")
     with pytest.raises(ValueError, match="buffer_size"):
         O.optimization_preset("smoke", rollout_mode="branched", branch_batch_size=1000)
-    with pytest.raises(ValueError, match="alpha"):
-        O.OptimizationConfig(alpha=-0.1)
+    for alpha in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"alpha must be finite and >= 0 \(0 = ERM, 1 = full weighting\), got "):
+            O.OptimizationConfig(alpha=alpha)
+        with pytest.raises(ValueError, match="alpha must be finite"):
+            O.optimization_preset("smoke", alpha=alpha)
+    for gamma in (0.0, 1.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match=r"gamma must be in \(0, 1\), got "):
+            O.OptimizationConfig(gamma=gamma)
+    assert O.OptimizationConfig(alpha=0.0, gamma=0.5).gamma == 0.5
     with pytest.raises(ValueError, match="unknown optimization preset"):
         O.optimization_preset("huge")
     assert O.optimization_preset("smoke", rollout_mode="branched", branch_batch_size=50, buffer_size=2000
@@ -295,24 +325,51 @@ def test_resume_skips_finished_stages_and_redoes_only_missing_work(grid):
     cfg = O.optimization_preset("smoke", alpha=0.2)
     before = _summary(grid, 0.2)
     stamps = {p: p.stat().st_mtime_ns for p in d.rglob("*") if p.is_file()}
-    res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
     for k in ("normalized_score", "return_mean", "b_hat", "h_min", "curves"):
         assert res.summary[k] == before[k]
     for p, t in stamps.items():
         if p.name not in ("summary.json", "fig2.png") and "policy" not in p.parts[-2:]:
             assert p.stat().st_mtime_ns == t, f"{p} was rewritten by a resumed run"
     # drop the second M-step: only it (and the final evaluation) is redone, with the same result
-    os.remove(d / "iter1" / "mstep" / "mstep.json")
+    shutil.rmtree(d / "iter1" / "mstep")
     os.remove(d / "final_eval.json")
-    res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
-    for p in ("iter0/model/state.msgpack", "iter0/mstep/mstep.json", "iter1/model/state.msgpack", "iter1/stage.json"):
+    res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    for p in ("iter0/stage/model/state.msgpack", "iter0/mstep/mstep.json", "iter1/stage/model/state.msgpack",
+              "iter1/stage/stage.json"):
         assert (d / p).stat().st_mtime_ns == stamps[d / p]
-    np.testing.assert_allclose(res.summary["curves"][1]["simulated_return"], before["curves"][1]["simulated_return"],
-                               rtol=1e-5)
+    assert res.summary["curves"] == before["curves"]
     lines = [json.loads(x) for x in open(d / "metrics.jsonl") if x.strip()]
     assert len([r for r in lines if r["stage"] == "mstep" and r["iteration"] == 1]) == len(before["curves"][1]["steps"])
+    assert not (d / "iter1" / "mstep_resume").exists()  # chunk checkpoints go once the M-step is published
     with pytest.raises(ValueError, match="other settings"):
-        O.optimize(SEED, "hopper-medium", None, dataclasses.replace(cfg, bprime=0.5), out_dir=str(d), progress=False)
+        OR.optimize(SEED, "hopper-medium", None, dataclasses.replace(cfg, bprime=0.5), out_dir=str(d), progress=False)
+
+
+def test_resume_refuses_bad_or_foreign_stages_naming_the_file(grid, tmp_path):
+    """A stage of another run (here: the alpha = 0 cell's, same dataset and seed) or a stage file
+    changed after publication is refused with the file's name and how to recover."""
+    from wme.rundir import CorruptRunError
+
+    cfg = O.optimization_preset("smoke", alpha=0.2)
+    d = tmp_path / "cell"
+    shutil.copytree(_cell(grid, 0.2), d)
+    shutil.rmtree(d / "iter1" / "stage")
+    shutil.copytree(_cell(grid, 0.0) / "iter1" / "stage", d / "iter1" / "stage")
+    with pytest.raises(CorruptRunError, match=r"iter1/stage/manifest.json: run is .*from another run.*delete "):
+        OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    shutil.rmtree(d / "iter1" / "stage")
+    shutil.copytree(_cell(grid, 0.2) / "iter1" / "stage", d / "iter1" / "stage")
+    w = d / "iter1" / "stage" / "weights.npy"
+    w.write_bytes(w.read_bytes()[:-8])
+    with pytest.raises(CorruptRunError, match=r"iter1/stage/weights.npy: \d+ bytes, the manifest says"):
+        OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    # another dataset under the same name is refused before anything is read
+    data = load("hopper-medium")
+    other = data.subset(np.arange(data.size - 1))
+    other.metadata.update(name="hopper-medium")
+    with pytest.raises(ValueError, match="other settings.*dataset_size.*dataset_sha256"):
+        OR.optimize(SEED, other, None, cfg, out_dir=str(d), progress=False)
 
 
 # ------------------------------------------------------------------------------ report and CLI

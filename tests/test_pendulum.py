@@ -297,8 +297,21 @@ def test_energy_policy_and_stochastic_policy():
 
 
 def test_exports():
-    for name in ["pendulum_step", "pendulum_reward", "step_fn", "WMEPendulumEnv", "swing_up_policy",
-                 "make_swing_up_policy", "generate_offline_dataset", "true_return", "GAMMA",
-                 "EPISODE_LENGTH", "MAX_TORQUE", "evaluation_initial_states", "offline_initial_states"]:
-        assert hasattr(envs, name), name
+    """The public names are exactly __all__ and each is its defining module's object."""
+    from wme.envs import pendulum
+
+    ns = {}
+    exec("from wme.envs import *", ns)  # fails on a name in __all__ that the package does not define
+    public = {k: v for k, v in ns.items() if not k.startswith("__")}
+    assert sorted(public) == sorted(envs.__all__)
+    for name, obj in public.items():
+        home = pendulum_policy if name in ("SwingUpConfig", "lqr_gain", "make_swing_up_policy", "swing_up_policy") \
+            else pendulum
+        assert getattr(home, name) is obj, name
+    assert {"pendulum_step", "pendulum_reward", "step_fn", "WMEPendulumEnv", "swing_up_policy", "make_swing_up_policy",
+            "generate_offline_dataset", "true_return", "evaluation_initial_states", "offline_initial_states"} <= set(public)
+    # and the exported functions work together: one step from (th, thdot) = (0, 0) at zero torque stays put
+    s0 = jnp.zeros((1, envs.STATE_DIM))
+    np.testing.assert_allclose(np.asarray(envs.pendulum_step(s0, jnp.zeros((1, envs.ACTION_DIM)))), s0, atol=1e-6)
+    assert float(envs.pendulum_reward(s0, jnp.zeros((1, 1)))[0]) == 0.0
     assert envs.GAMMA == 0.99 and envs.EPISODE_LENGTH == 200 and envs.MAX_TORQUE == 2.5

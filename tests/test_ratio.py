@@ -302,3 +302,28 @@ def test_ulsif_repeated_fits_return(tmp_path):
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("method", ["logistic", "rff", "mlp", "ulsif"])
+def test_saved_estimator_scores_and_warm_starts_exactly_like_the_original(method, tmp_path):
+    """Algorithm 3's resume reads the density ratio back from disk: the loaded estimator must
+    give the same log-weights and the same warm-started fit (bit for bit)."""
+    from wme.checked_io import CorruptFileError
+
+    rng = np.random.default_rng(0)
+    xr, xt = rng.normal(size=(300, 3)), rng.normal(size=(200, 3)) + 0.5
+    kw = dict(hidden_sizes=(8,), max_epochs=3) if method == "mlp" else {}
+    est = R.fit(xr, xt, method, key=jax.random.PRNGKey(0), **kw)
+    path = R.save_estimator(est, tmp_path / "r.msgpack")
+    back = R.load_estimator(path)
+    assert (back.method, back.dim, back.n_ref, back.n_target, back.config) == (
+        est.method, est.dim, est.n_ref, est.n_target, est.config)
+    np.testing.assert_array_equal(np.asarray(back.log_weights(xr)), np.asarray(est.log_weights(xr)))
+    if method != "ulsif":  # uLSIF is closed form: no warm start
+        a = R.fit(xr, xt, method, key=jax.random.PRNGKey(1), init=est, **kw)
+        b = R.fit(xr, xt, method, key=jax.random.PRNGKey(1), init=back, **kw)
+        np.testing.assert_array_equal(np.asarray(a.log_weights(xt)), np.asarray(b.log_weights(xt)))
+    cut = tmp_path / "cut.msgpack"
+    cut.write_bytes(open(path, "rb").read()[:60])
+    with pytest.raises(CorruptFileError, match=r"cut.msgpack: cannot be read as a density-ratio estimator"):
+        R.load_estimator(cut)

@@ -299,6 +299,69 @@ def test_discounted_returns_stop_at_termination_and_divergence():
     )
     np.testing.assert_allclose(np.asarray(rets), 1.0 + g + g**2, rtol=1e-6)
 
+    # the state box: the counter visits 1, 2, 3, 4, ...; with high = 3 the states 1, 2, 3 are inside
+    # (their rewards count) and the step reaching 4 diverges (its reward does not count)
+    box = (jnp.asarray([-1.0]), jnp.asarray([3.0]))
+    rets, info = ro.discounted_returns(
+        jax.random.PRNGKey(0), _counter_step, _zero_policy, _zero_init, gamma=g, horizon=20,
+        num_episodes=3, state_bounds=box,
+    )
+    np.testing.assert_allclose(np.asarray(rets), 1.0 + g + g**2, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(info["lengths"]), 3)
+    assert np.asarray(info["diverged"]).all() and not np.asarray(info["terminated"]).any()
+    # max_abs_state still applies inside a wider box: |s| > 2.5 diverges at the state 3
+    rets, info = ro.discounted_returns(
+        jax.random.PRNGKey(0), _counter_step, _zero_policy, _zero_init, gamma=g, horizon=20,
+        num_episodes=3, state_bounds=(jnp.asarray([-10.0]), jnp.asarray([10.0])), max_abs_state=2.5,
+    )
+    np.testing.assert_allclose(np.asarray(rets), 1.0 + g, rtol=1e-6)
+    # the lower end: a counter going down from 0 leaves [-2, 5] on the step reaching -3
+    down = lambda obs, action, key: (obs - 1.0, jnp.ones(obs.shape[:1], obs.dtype))  # noqa: E731
+    rets, info = ro.discounted_returns(
+        jax.random.PRNGKey(0), down, _zero_policy, _zero_init, gamma=g, horizon=20,
+        num_episodes=2, state_bounds=(np.array([-2.0], np.float32), np.array([5.0], np.float32)),
+    )
+    np.testing.assert_allclose(np.asarray(rets), 1.0 + g, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(info["lengths"]), 2)
+    with pytest.raises(ValueError, match="state_bounds have 2 dimensions but the states have 1"):
+        ro.discounted_returns(jax.random.PRNGKey(0), _counter_step, _zero_policy, _zero_init, gamma=g,
+                              horizon=5, num_episodes=2, state_bounds=(jnp.zeros(2), jnp.ones(2)))
+
+
+def test_divergence_bounds_on_a_hand_made_array():
+    obs = np.array([[0.0, 5.0, 1.0], [2.0, 5.0, 3.0]], np.float32)
+    nxt = np.array([[1.0, 5.0, -1.0]], np.float32)
+    # ranges over obs and next_obs: [0, 2] (2), [5, 5] (0 -> floor 1), [-1, 3] (4)
+    low, high = ro.divergence_bounds(obs, 0.5, next_observations=nxt)
+    assert low.dtype == high.dtype == np.float32 and low.shape == high.shape == (3,)
+    np.testing.assert_array_equal(low, [0.0 - 0.5 * 2, 5.0 - 0.5 * 1, -1.0 - 0.5 * 4])
+    np.testing.assert_array_equal(high, [2.0 + 0.5 * 2, 5.0 + 0.5 * 1, 3.0 + 0.5 * 4])
+    # the default factor 1.0 and width floor 1.0, observations only
+    assert ro.DEFAULT_DIVERGENCE_FACTOR == 1.0 and ro.DIVERGENCE_MIN_WIDTH == 1.0
+    low, high = ro.divergence_bounds(obs)
+    np.testing.assert_array_equal(low, [-2.0, 4.0, -1.0])
+    np.testing.assert_array_equal(high, [4.0, 6.0, 5.0])
+    low, high = ro.divergence_bounds(obs, 1.0, min_width=4.0)  # the floor also lifts dimension 0
+    np.testing.assert_array_equal(low, [-4.0, 1.0, -3.0])
+    low, high = ro.divergence_bounds(obs, None)  # the old rule: no box
+    assert np.isneginf(low).all() and np.isposinf(high).all() and low.shape == (3,)
+    with pytest.raises(ValueError, match="factor must be a finite number >= 0"):
+        ro.divergence_bounds(obs, -1.0)
+    with pytest.raises(ValueError, match="shape \\(N, S\\)"):
+        ro.divergence_bounds(obs[0])
+    with pytest.raises(ValueError, match="next_observations must have shape"):
+        ro.divergence_bounds(obs, 1.0, next_observations=nxt[:, :2])
+    with pytest.raises(ValueError, match="non-finite"):
+        ro.divergence_bounds(np.array([[0.0], [np.inf]]))
+
+
+def test_warn_if_diverged_threshold():
+    assert ro.DIVERGED_WARN_FRACTION == 0.05
+    assert not ro.warn_if_diverged(0.05, "the episodes", 1.0, "factor=")  # not above 5 %
+    with pytest.warns(RuntimeWarning, match=r"6\.0% of the episodes diverged .*factor=1 .*Change the rule with X"):
+        assert ro.warn_if_diverged(0.06, "the episodes", 1.0, "X")
+    assert ro.diverged_fraction(np.array([True, False, False, False])) == 0.25
+
 
 # ----------------------------------------------------------------------------------
 # branched rollouts
@@ -339,31 +402,114 @@ def test_branched_rollout_shapes_and_valid_masks():
     )
     assert np.isfinite(np.asarray(r.next_obs)).all()
 
+    # a box [-1, 4.5] x ...: start b reaches 5 (outside) on step 4 - b; that step diverges
+    r = ro.branched_rollout(jax.random.PRNGKey(0), _counter_step, _zero_policy, start, horizon=h,
+                            state_bounds=(jnp.asarray([-1.0]), jnp.asarray([4.5])))
+    out_step = np.maximum(4 - b, 0)
+    np.testing.assert_array_equal(np.asarray(r.diverged), steps == out_step)
+    np.testing.assert_array_equal(np.asarray(r.valid), steps < out_step)
+    np.testing.assert_array_equal(np.asarray(r.rewards)[np.asarray(r.diverged)], 0.0)
+
 
 # ----------------------------------------------------------------------------------
 # termination rules
 
 
+def _rule(env_id, next_obs):
+    """wme's termination rule on a stack of next observations (K, S) -> (K,) bool."""
+    n = jnp.asarray(np.stack(next_obs), jnp.float32)
+    return np.asarray(get_termination_fn(env_id)(n, None, n))
+
+
+def _healthy_with_clipped_velocities(u, qpos, qvel):
+    """gymnasium's is_healthy for the state whose velocities are clipped to [-10, 10], i.e. the state
+    as far as the observation shows it (restores the original state afterwards)."""
+    u.set_state(qpos, np.clip(qvel, -10.0, 10.0))
+    healthy = bool(u.is_healthy)
+    u.set_state(qpos, qvel)
+    return healthy
+
+
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5"])
 def test_termination_rules_agree_with_gymnasium(env_id):
+    """Random rollouts from several seeds, states with forced large velocities (set_state) and
+    states with NaN / inf entries: wme's rule against gymnasium's own terminated flag / is_healthy.
+    The two documented deviations are asserted exactly: Hopper's state range applies to the
+    unclipped velocities in gymnasium (the rule sees the observation's [-10, 10] clip, so it
+    disagrees exactly when some |qvel| >= 100), and the rule also ends on any non-finite entry
+    of the observation (Walker2d's gymnasium check reads only z and the angle)."""
     env = gym.make(env_id)
-    env.action_space.seed(0)
-    obs, _ = env.reset(seed=0)
-    rows, flags = [], []
-    for _ in range(400):
-        action = env.action_space.sample()
-        next_obs, _, terminated, truncated, _ = env.step(action)
-        rows.append((obs, action, next_obs))
-        flags.append(terminated)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
-    env.close()
-    o, a, n = (jnp.asarray(np.stack(x), jnp.float32) for x in zip(*rows))
-    done = np.asarray(get_termination_fn(env_id)(o, a, n))
+    u = env.unwrapped
+    hopper = env_id.startswith("Hopper")
+    # 1. random rollouts from five seeds: the terminated flag, exactly
+    nxt, flags = [], []
+    for seed in range(5):
+        env.action_space.seed(seed)
+        env.reset(seed=seed)
+        for _ in range(100):
+            next_obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            nxt.append(next_obs)
+            flags.append(terminated)
+            if terminated or truncated:
+                env.reset()
     flags = np.asarray(flags)
-    assert 5 < flags.sum() < len(flags) - 5  # both outcomes occur
-    np.testing.assert_array_equal(done, flags)
+    assert 10 < flags.sum() < len(flags) - 10  # both outcomes occur
+    np.testing.assert_array_equal(_rule(env_id, nxt), flags)
+
+    # 2. forced velocities from 0 to 1e6 on one or all joints, checked at the state and after one step
+    rng = np.random.default_rng(0)
+    at_state, after_step = [], []  # (next_obs, gym unhealthy, unhealthy with clipped qvel, max |qvel|)
+    for seed in range(4):
+        env.reset(seed=100 + seed)
+        qpos0, qvel0 = u.data.qpos.copy(), u.data.qvel.copy()
+        for scale in (0.0, 5.0, 50.0, 99.0, 150.0, 1e3, 1e6):
+            for joints in (rng.integers(u.model.nv, size=1), np.arange(u.model.nv)):
+                qvel = qvel0.copy()
+                qvel[joints] = scale * rng.choice([-1.0, 1.0], size=joints.size)
+                u.set_state(qpos0, qvel)
+                at_state.append((u._get_obs(), not u.is_healthy, not _healthy_with_clipped_velocities(u, qpos0, qvel),
+                                 np.abs(qvel).max()))
+                next_obs, _, terminated, _, _ = env.step(env.action_space.sample())
+                qp, qv = u.data.qpos.copy(), u.data.qvel.copy()
+                assert terminated == (not u.is_healthy)
+                after_step.append((next_obs, terminated, not _healthy_with_clipped_velocities(u, qp, qv),
+                                   np.abs(qv).max()))
+    for rows in (at_state, after_step):
+        obs, gym_done, clipped_done, vmax = (np.asarray(x) for x in zip(*rows))
+        done = _rule(env_id, list(obs))
+        np.testing.assert_array_equal(done, clipped_done)  # the rule is gymnasium's on what obs shows
+        small = vmax < 100.0
+        np.testing.assert_array_equal(done[small], gym_done[small])  # and gymnasium's own, below |qvel| 100
+        if hopper:  # the documented deviation, and only it: |qvel| >= 100 is unhealthy in gymnasium
+            assert np.all(gym_done[~small])
+        else:
+            np.testing.assert_array_equal(done, gym_done)
+    assert any(r[3] >= 100 and not r[2] for r in at_state)  # the deviation case was exercised
+    assert 0 < sum(r[1] for r in at_state) < len(at_state)
+
+    # 3. NaN or inf in each coordinate of qpos and qvel (no step: MuJoCo would reset such a state)
+    env.reset(seed=7)
+    qpos0, qvel0 = u.data.qpos.copy(), u.data.qvel.copy()
+    rows = []
+    for bad in (np.nan, np.inf, -np.inf):
+        for part, j in [("qpos", j) for j in range(u.model.nq)] + [("qvel", j) for j in range(u.model.nv)]:
+            qpos, qvel = qpos0.copy(), qvel0.copy()
+            (qpos if part == "qpos" else qvel)[j] = bad
+            u.set_state(qpos, qvel)
+            rows.append((u._get_obs(), not u.is_healthy, (part, j, bad)))
+    obs, gym_done, where = zip(*rows)
+    gym_done = np.asarray(gym_done)
+    done = _rule(env_id, list(obs))
+    finite = np.array([np.all(np.isfinite(o)) for o in obs])
+    # qpos[0] (the x position) is not in the observation: healthy for both, everything else ends
+    np.testing.assert_array_equal(finite, [w[:2] == ("qpos", 0) for w in where])
+    assert not done[finite].any() and done[~finite].all()
+    if hopper:
+        np.testing.assert_array_equal(done, gym_done)  # gymnasium checks every observed coordinate
+    else:  # gymnasium reads only z = qpos[1] and the angle qpos[2]
+        np.testing.assert_array_equal(gym_done, [w[:2] in (("qpos", 1), ("qpos", 2)) for w in where])
+        np.testing.assert_array_equal(done, gym_done | ~finite)
+    env.close()
 
 
 def test_non_terminating_tasks_and_non_finite_states():

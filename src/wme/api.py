@@ -25,6 +25,7 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme.algorithms.evaluation import METHODS, EvaluationConfig, EvaluationResult, evaluate
 from wme.data import Dataset, load
+from wme.policy_checks import check_alpha_gamma, task_action_bounds
 
 MUJOCO_TASKS = ("halfcheetah", "hopper", "walker2d")
 
@@ -36,8 +37,10 @@ class PolicyEvaluation:
     estimate / standard_error: the model's Monte-Carlo estimate of eta^pi = E[sum_t gamma^t r_t]
       (start states drawn from the dataset's episode starts) and its standard error.
     diagnostics: ``ess`` (effective sample size / N of the selected weights), ``max_weight``,
-      ``selected_iteration``, ``history`` (per iteration: estimate, weighted loss, NLL, ESS,
-      epochs), ``num_params_per_member``.
+      ``selected_iteration``, ``diverged_fraction`` (fraction of the estimate's model episodes
+      ended by the divergence rule; a RuntimeWarning is raised above 5 %), ``divergence_factor``
+      (the rule's factor, EvaluationConfig.divergence_factor), ``history`` (per iteration:
+      estimate, diverged fraction, weighted loss, NLL, ESS, epochs), ``num_params_per_member``.
     result: the full :class:`~wme.algorithms.evaluation.EvaluationResult` (models, weights).
     """
 
@@ -137,25 +140,34 @@ def evaluate_policy(
         by :func:`wme.agents.sac.save_policy` (loaded ``deterministic`` by default).
       method: "erm", "simplified" (Algorithm 2) or "full" (Algorithm 1; one-member models with a
         known reward and at most ``max_full_params`` parameters, refused otherwise).
-      alpha: power of the artificial weight w^alpha (0 = ERM). gamma: discount.
+      alpha: power of the artificial weight w^alpha (finite, >= 0; 0 = ERM). gamma: discount in (0, 1).
       task: "hopper" | "walker2d" | "halfcheetah" selects the termination rule of model rollouts
         (default: read from the dataset's metadata or name; None = never terminate).
       horizon: steps per Monte-Carlo episode in the model (default 1000 for the MuJoCo tasks,
         i.e. D4RL's episode length; else EvaluationConfig.eval_horizon).
       model_config: the ensemble (default: MOPO's 7 x 4 x 200).
       erm_model: reuse a fitted ERM model (several policies / alphas on one dataset).
-      **config_overrides: fields of :class:`EvaluationConfig` (num_iterations, refit_max_epochs, ...).
+      **config_overrides: fields of :class:`EvaluationConfig` (num_iterations, refit_max_epochs,
+        divergence_factor (default 1.0: a model episode ends once a state leaves the data's
+        per-dimension range widened by that multiple of the range; None: only non-finite / |s| > 1e10), ...).
+
+    Before any fit, ``policy`` is called once on a few dataset states: actions of the wrong
+    shape, non-finite actions, or (for the MuJoCo tasks) actions outside the task's action
+    bounds raise ValueError (refused, not clipped).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    alpha, gamma = check_alpha_gamma(alpha, gamma)
     data = load(dataset)
     pol = resolve_policy(policy, deterministic=deterministic)
     task = task or _task_from(data, dataset)
-    termination_fn = None
+    termination_fn = action_bounds = None
     if task is not None:
         from wme.envs.termination import get_termination_fn
 
         termination_fn = get_termination_fn(task)
+        if task in MUJOCO_TASKS:
+            action_bounds = task_action_bounds(task)
     if horizon is None and task in MUJOCO_TASKS:
         horizon = 1000
     over = dict(config_overrides)
@@ -166,11 +178,13 @@ def evaluate_policy(
     res = evaluate(
         jax.random.PRNGKey(seed), data, pol, initial_state_sampler(data), config=cfg,
         model_config=model_config, ratio_config=ratio_config or wratio.d4rl_ratio_config(),
-        termination_fn=termination_fn, erm_model=erm_model, progress=progress,
+        termination_fn=termination_fn, erm_model=erm_model, action_bounds=action_bounds, task=task,
+        progress=progress,
     )
     sel = res.history[res.selected_iteration]
     diagnostics = {
         "ess": sel["ess"], "max_weight": sel["max_weight"], "selected_iteration": res.selected_iteration,
+        "diverged_fraction": sel["diverged_fraction"], "divergence_factor": res.config.divergence_factor,
         "history": res.history, "num_params_per_member": res.model.num_params_per_member(),
         "task": task,
     }

@@ -48,6 +48,8 @@ def _cmd_data_behaviour(args) -> int:
     from wme.eval.scores import task_of
 
     task = task_of(args.task)
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be a positive number of environment steps, got {args.steps}")
     cfg = behaviour_config(task, args.preset, seed=args.seed, total_steps=args.steps)
     out = args.out or str(cache.behaviour_dir(task, cfg.seed, cfg.total_steps, tag=args.preset))
     summary = train_online(cfg, out, progress=not args.no_progress)
@@ -57,6 +59,7 @@ def _cmd_data_behaviour(args) -> int:
 
 
 def _cmd_data_list(args) -> int:
+    from wme.checked_io import read_json_file
     from wme.data import cache
 
     root = cache.data_dir()
@@ -65,8 +68,7 @@ def _cmd_data_list(args) -> int:
     if not cards:
         print("(no built datasets; build one with `wme data build hopper-medium --size 200000`)")
     for c in cards:
-        with open(c) as f:
-            card = json.load(f)
+        card = read_json_file(c, "dataset card")
         d4rl = card.get("d4rl_normalized_score")
         print(f"{card['name']:<26} {card['size']:>8} rows {card['episodes']:>5} episodes  "
               f"return {card['return_mean']:9.1f}  normalized {card['normalized_score_mean']:6.1f}"
@@ -135,9 +137,16 @@ def _cmd_bench_ope(args) -> int:
     if args.alphas:
         over["alphas"] = tuple(args.alphas)
     if args.seeds is not None:
+        if args.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1 (the number of seeds 0..N-1), got {args.seeds}")
         over["seeds"] = tuple(range(args.seeds))
-    if args.divergence_factor is not None:
-        over["divergence_factor"] = args.divergence_factor
+    if args.divergence_factor is not None:  # "none": only non-finite states or |s| > 1e10 diverge
+        f = args.divergence_factor.strip().lower()
+        try:
+            over["divergence_factor"] = None if f == "none" else float(f)
+        except ValueError:
+            raise ValueError(f"--divergence-factor must be a number >= 0 or 'none', "
+                             f"got {args.divergence_factor!r}") from None
     cfg = ope_preset(args.preset, **over)
     out = args.out or os.path.join("runs", f"ope-{args.preset}")
     command = "wme " + " ".join(sys.argv[1:]) if argv_is_cli() else f"wme bench ope --preset {args.preset}"
@@ -164,6 +173,8 @@ def _cmd_demo(args) -> int:
     from wme import models
     from wme.envs import generate_offline_dataset
 
+    if args.max_epochs < 1:
+        raise ValueError(f"--max-epochs must be >= 1, got {args.max_epochs}")
     t0 = time.perf_counter()
     ds = generate_offline_dataset(seed=args.seed, num_episodes=10)
     train, test = ds.split_by_episodes(holdout_fraction=0.2, seed=args.seed)
@@ -266,8 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
     ope.add_argument("--methods", nargs="*", default=None, choices=["erm", "simplified"])
     ope.add_argument("--alphas", type=float, nargs="*", default=None, help="alphas of the simplified method")
     ope.add_argument("--seeds", type=int, default=None, help="number of seeds (0..N-1)")
-    ope.add_argument("--divergence-factor", type=float, default=None,
-                     help="end a model episode once a state exceeds this factor x the data's max |s| (None: 1e10)")
+    ope.add_argument("--divergence-factor", default=None, metavar="F|none",
+                     help="end a model episode (no further reward) once a state leaves the data's per-dimension "
+                          "range [min_j, max_j] widened by F x (max_j - min_j) on each side; 'none': only non-finite "
+                          "states or |s| > 1e10; not given (%(default)s): the preset's F = 1.0")
     ope.add_argument("--backend", default="local", choices=["local", "ray"])
     ope.add_argument("--ray-address", default=None, help="Ray cluster address (default: $RAY_ADDRESS or a local instance)")
     ope.add_argument("--out", default=None, help="output directory (default runs/ope-PRESET); re-running resumes")

@@ -48,6 +48,7 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
 from wme.models.ensemble import EnsembleModel
+from wme.policy_checks import check_alpha_gamma, check_policy_actions, probe_states
 from wme.types import InitialStateFn, ParametricPolicy, Policy, TerminationFn
 
 METHODS = ("erm", "simplified", "full")
@@ -121,8 +122,16 @@ class EvaluationConfig:
     full_proximal_centre="weighted_fit" the preceding weighted-NLL re-fit uses refit_max_epochs."""
     max_full_params: int = 20_000
     """Algorithm 1 is refused for members with more parameters than this (LSDG is K x P)."""
+    divergence_factor: Optional[float] = wrollout.DEFAULT_DIVERGENCE_FACTOR
+    """Data-relative divergence rule of model rollouts (:func:`wme.rollout.divergence_bounds`): a
+    model episode ends, without that step's reward, once a state leaves the data's per-dimension
+    range [min_j, max_j] (observations and next_observations) widened by factor x (max_j - min_j)
+    on each side (width floor 1.0). None: only non-finite states or |s| > max_abs_state."""
     max_abs_state: float = 1e10
-    """Divergence threshold of simulated states."""
+    """Hard divergence threshold on |s| of simulated states (applies together with divergence_factor)."""
+
+    def __post_init__(self):
+        check_alpha_gamma(self.alpha, self.gamma)
 
 
 @dataclasses.dataclass
@@ -131,6 +140,7 @@ class EvaluationResult:
 
     estimate / standard_error: eta_{P_theta}^pi of the returned model (Monte Carlo).
     history: one dict per checkpoint i = 0..K with keys iteration, estimate, standard_error,
+      diverged_fraction (fraction of the eval_episodes model episodes that diverged),
       weighted_loss (L_hat(theta_i) with its own weights), nll (unweighted), ess (effective
       sample size of w_i^alpha / N), max_weight, fit_epochs, seconds.
     """
@@ -174,56 +184,89 @@ def split_policy(policy):
     return _closed_apply(policy), None
 
 
+def _box_args(model, state_bounds, max_abs_state):
+    """(low (S,), high (S,), max_abs_state ()) float32 arrays of the divergence rule, passed to the
+    jitted rollouts as traced values (a new dataset's bounds do not recompile); None: (-inf, inf)."""
+    if state_bounds is None:
+        inf = np.full((model.obs_dim,), np.inf, np.float32)
+        state_bounds = (-inf, inf)
+    low, high = (jnp.asarray(b, jnp.float32) for b in state_bounds)
+    if low.shape != (model.obs_dim,) or high.shape != (model.obs_dim,):
+        raise ValueError(f"state_bounds must be two arrays of shape ({model.obs_dim},), "
+                         f"got {low.shape} and {high.shape}")
+    return low, high, jnp.float32(max_abs_state)
+
+
 @functools.partial(
-    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in", "max_abs_state")
+    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in")
 )
-def _simulate_jit(model, key, policy_params, *, policy_apply, init_fn, reward_fn, termination_fn, gamma, num_chains,
-                  num_steps, burn_in, max_abs_state):
+def _simulate_jit(model, key, policy_params, low, high, max_abs_state, *, policy_apply, init_fn, reward_fn,
+                  termination_fn, gamma, num_chains, num_steps, burn_in):
     step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
     return wrollout.restart_chain(
         key, step_fn, ParametricPolicy(policy_apply, policy_params), init_fn, gamma=gamma, num_chains=num_chains,
         num_steps=num_steps, burn_in=burn_in, termination_fn=termination_fn, max_abs_state=max_abs_state,
+        state_bounds=(low, high),
     )
 
 
-def _simulate(model, key, *, policy, **kw):
+def _simulate(model, key, *, policy, state_bounds=None, max_abs_state=1e10, **kw):
     apply, params = split_policy(policy)
-    return _simulate_jit(model, key, params, policy_apply=apply, **kw)
+    return _simulate_jit(model, key, params, *_box_args(model, state_bounds, max_abs_state), policy_apply=apply, **kw)
 
 
 @functools.partial(
-    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "horizon", "num_episodes", "max_abs_state")
+    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "horizon", "num_episodes")
 )
-def _mc_returns_jit(model, key, policy_params, *, policy_apply, init_fn, reward_fn, termination_fn, gamma, horizon,
-                    num_episodes, max_abs_state):
+def _mc_returns_jit(model, key, policy_params, low, high, max_abs_state, *, policy_apply, init_fn, reward_fn,
+                    termination_fn, gamma, horizon, num_episodes):
+    """(discounted returns (n,), diverged (n,) bool) of n model episodes."""
     step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
-    returns, _ = wrollout.discounted_returns(
+    returns, info = wrollout.discounted_returns(
         key, step_fn, ParametricPolicy(policy_apply, policy_params), init_fn, gamma=gamma, horizon=horizon,
         num_episodes=num_episodes, termination_fn=termination_fn, max_abs_state=max_abs_state,
+        state_bounds=(low, high),
     )
-    return returns
+    return returns, info["diverged"]
 
 
-def _mc_returns(model, key, *, policy, **kw):
+def _mc_returns(model, key, *, policy, state_bounds=None, max_abs_state=1e10, **kw):
     apply, params = split_policy(policy)
-    return _mc_returns_jit(model, key, params, policy_apply=apply, **kw)
+    return _mc_returns_jit(model, key, params, *_box_args(model, state_bounds, max_abs_state), policy_apply=apply,
+                           **kw)
+
+
+def model_return_stats(model, key, policy, init_fn, *, gamma, horizon, num_episodes, reward_fn=None,
+                       termination_fn=None, max_abs_state=1e10, state_bounds=None) -> dict:
+    """Monte-Carlo eta_{P_theta}^pi of ``num_episodes`` model episodes: dict with estimate (mean of the
+    discounted returns), standard_error and diverged_fraction (fraction of episodes ended by the
+    divergence rule: ``state_bounds`` = (low (S,), high (S,)), e.g. :func:`wme.rollout.divergence_bounds`
+    of the data, and |s| > max_abs_state; None: only the latter)."""
+    r, div = _mc_returns(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn,
+                         termination_fn=termination_fn, gamma=gamma, horizon=horizon,
+                         num_episodes=num_episodes, max_abs_state=max_abs_state, state_bounds=state_bounds)
+    r = np.asarray(r)
+    return {"estimate": float(r.mean()), "standard_error": float(r.std(ddof=1) / np.sqrt(len(r))),
+            "diverged_fraction": wrollout.diverged_fraction(div)}
 
 
 def model_return(model, key, policy, init_fn, *, gamma, horizon, num_episodes, reward_fn=None,
-                 termination_fn=None, max_abs_state=1e10) -> tuple[float, float]:
-    """Monte-Carlo eta_{P_theta}^pi: mean and standard error of discounted returns in the model."""
-    r = np.asarray(_mc_returns(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn,
-                               termination_fn=termination_fn, gamma=gamma, horizon=horizon,
-                               num_episodes=num_episodes, max_abs_state=max_abs_state))
-    return float(r.mean()), float(r.std(ddof=1) / np.sqrt(len(r)))
+                 termination_fn=None, max_abs_state=1e10, state_bounds=None) -> tuple[float, float]:
+    """Monte-Carlo eta_{P_theta}^pi: (mean, standard error) of :func:`model_return_stats`."""
+    st = model_return_stats(model, key, policy, init_fn, gamma=gamma, horizon=horizon, num_episodes=num_episodes,
+                            reward_fn=reward_fn, termination_fn=termination_fn, max_abs_state=max_abs_state,
+                            state_bounds=state_bounds)
+    return st["estimate"], st["standard_error"]
 
 
 def simulate_state_actions(model, key, policy, init_fn, *, gamma, num_samples, burn_in=None,
-                           reward_fn=None, termination_fn=None, max_abs_state=1e10) -> np.ndarray:
-    """num_samples (s, a) pairs ~ d_{P_theta}^pi, one per restart chain after burn-in: (n, S+A)."""
+                           reward_fn=None, termination_fn=None, max_abs_state=1e10, state_bounds=None) -> np.ndarray:
+    """num_samples (s, a) pairs ~ d_{P_theta}^pi, one per restart chain after burn-in: (n, S+A).
+    A diverged step (``state_bounds`` (low (S,), high (S,)) or |s| > max_abs_state) restarts its chain."""
     burn = wrollout.default_burn_in(gamma) if burn_in is None else int(burn_in)
     cs = _simulate(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn,
-                   gamma=gamma, num_chains=int(num_samples), num_steps=1, burn_in=burn, max_abs_state=max_abs_state)
+                   gamma=gamma, num_chains=int(num_samples), num_steps=1, burn_in=burn, max_abs_state=max_abs_state,
+                   state_bounds=state_bounds)
     return np.concatenate([np.asarray(cs.obs[0]), np.asarray(cs.actions[0])], axis=1)
 
 
@@ -235,14 +278,14 @@ def _weighted_loss(model, data, w) -> tuple[float, float]:
     return float(lw), float(l1)
 
 
-def _lsdg_linear_coef(model, key, data, w, policy, init_fn, cfg, reward_fn, termination_fn):
+def _lsdg_linear_coef(model, key, data, w, policy, init_fn, cfg, reward_fn, termination_fn, state_bounds=None):
     """Algorithm 1 step 3: z_i at the offline states by extended LSDG; returns the surrogate's
     linear coefficient c_i (stacked like model.params, E = 1) and z diagnostics."""
     theta, unravel, fn = wmodels.member_log_prob_fn(model, 0)
     cs = _simulate(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn,
                    gamma=cfg.gamma, num_chains=cfg.lsdg_num_chains, num_steps=cfg.lsdg_num_steps,
                    burn_in=wrollout.default_burn_in(cfg.gamma) if cfg.sim_burn_in is None else cfg.sim_burn_in,
-                   max_abs_state=cfg.max_abs_state)
+                   max_abs_state=cfg.max_abs_state, state_bounds=state_bounds)
     flat = cs.flatten()
     states = np.asarray(flat.obs)
     if cfg.lsdg_features == "rbf":
@@ -311,6 +354,8 @@ def evaluate(
     reward_fn: Optional[Callable] = None,
     termination_fn: Optional[TerminationFn] = None,
     erm_model: Optional[EnsembleModel] = None,
+    action_bounds: Optional[tuple] = None,
+    task: Optional[str] = None,
     progress: bool = False,
     **overrides,
 ) -> EvaluationResult:
@@ -325,6 +370,10 @@ def evaluate(
       reward_fn: known reward ``(obs, actions) -> (B,)`` (then the model predicts delta s only).
       erm_model: a previously fitted ERM model to start from (skips the ERM fit; lets several
         methods share one ERM start, as in Fig. 1(b)).
+      action_bounds: optional (low, high) of the action space (scalars or (A,) arrays); ``task``
+        only names them in messages. Before any fit the policy is called once on a few dataset states:
+        actions of the wrong shape, non-finite actions and (with bounds) actions outside them
+        raise ValueError.
     Returns:
       :class:`EvaluationResult`.
     """
@@ -335,14 +384,17 @@ def evaluate(
         raise ValueError(f"select must be best_loss or last, got {cfg.select!r}")
     if cfg.full_proximal_centre not in ("weighted_fit", "previous"):
         raise ValueError(f"full_proximal_centre must be weighted_fit or previous, got {cfg.full_proximal_centre!r}")
-    if not 0.0 <= cfg.gamma < 1.0:
-        raise ValueError(f"gamma must be in [0, 1), got {cfg.gamma}")
+    check_policy_actions(policy, probe_states(data.observations), np.asarray(data.actions).shape[-1],
+                         action_bounds, name=task)
     if model_config is None:
         model_config = (wmodels.pendulum_model_config() if reward_fn is not None
                         else wmodels.paper_d4rl_model_config())
     if model_config.learn_reward == (reward_fn is not None):
         raise ValueError("pass reward_fn exactly when the model does not learn the reward (learn_reward=False)")
     ratio_config = ratio_config or wratio.RatioConfig()
+    # the data-relative divergence rule of every model rollout below (None factor: (-inf, inf))
+    bounds = wrollout.divergence_bounds(data.observations, cfg.divergence_factor,
+                                        next_observations=data.next_observations)
     t_start = time.perf_counter()
     k_erm, k_loop = jax.random.split(key)
 
@@ -382,10 +434,12 @@ def evaluate(
     for i in range(iters + 1):
         t0 = time.perf_counter()
         k_eval, k_sim, k_ratio, k_lsdg, k_fit = jax.random.split(keys[i], 5)
-        est, se = model_return(model, k_eval, policy, init_fn, gamma=cfg.gamma, horizon=cfg.eval_horizon,
-                               num_episodes=cfg.eval_episodes, reward_fn=reward_fn,
-                               termination_fn=termination_fn, max_abs_state=cfg.max_abs_state)
-        row = {"iteration": i, "estimate": est, "standard_error": se}
+        mc = model_return_stats(model, k_eval, policy, init_fn, gamma=cfg.gamma, horizon=cfg.eval_horizon,
+                                num_episodes=cfg.eval_episodes, reward_fn=reward_fn, termination_fn=termination_fn,
+                                max_abs_state=cfg.max_abs_state, state_bounds=bounds)
+        est = mc["estimate"]
+        row = {"iteration": i, "estimate": est, "standard_error": mc["standard_error"],
+               "diverged_fraction": mc["diverged_fraction"]}
         if cfg.method == "erm" or cfg.alpha == 0.0:
             # w^0 = 1 exactly: the weighted loss is the ERM loss (no ratio needed)
             w = np.ones((n,), np.float32)
@@ -393,7 +447,7 @@ def evaluate(
             x_sim = simulate_state_actions(model, k_sim, policy, init_fn, gamma=cfg.gamma,
                                            num_samples=cfg.num_sim_samples, burn_in=cfg.sim_burn_in,
                                            reward_fn=reward_fn, termination_fn=termination_fn,
-                                           max_abs_state=cfg.max_abs_state)
+                                           max_abs_state=cfg.max_abs_state, state_bounds=bounds)
             ratio_est = wratio.fit(x_off, x_sim, cfg.ratio_method, key=k_ratio, config=ratio_config,
                                    init=ratio_est if cfg.ratio_warm_start else None)
             w = np.asarray(wratio.compute_weights(ratio_est, x_off, alpha=cfg.alpha,
@@ -412,7 +466,7 @@ def evaluate(
             coef = None
             if cfg.method == "full":
                 coef, c_norm, dlogw = _lsdg_linear_coef(model, k_lsdg, data, w, policy, init_fn, cfg, reward_fn,
-                                                        termination_fn)
+                                                        termination_fn, state_bounds=bounds)
                 rho = full_proximal_coefficient(cfg.full_proximal, dlogw, cfg.full_max_log_weight_change)
                 row.update(lsdg_coef_norm=c_norm, lsdg_dlogw=dlogw, full_proximal=rho)
             full = cfg.method == "full"
@@ -436,6 +490,10 @@ def evaluate(
     else:
         sel = len(history) - 1
     chosen, w_sel = checkpoints[sel]
+    wrollout.warn_if_diverged(
+        history[sel]["diverged_fraction"], f"the {cfg.eval_episodes} model episodes of the {cfg.method} estimate",
+        cfg.divergence_factor, "EvaluationConfig.divergence_factor (a larger factor widens the box; None keeps only "
+        "non-finite states and |s| > max_abs_state)")
     return EvaluationResult(
         method=cfg.method,
         model=chosen,

@@ -5,7 +5,7 @@ The objective (paper Eq. 3) J(theta, pi) = -eta_{P_theta}^pi + B' sqrt(L^pi(thet
 majorised at the current (theta_i, pi) by
     J_surr = -E_{d_{P_theta}^pi}[ r/(1-gamma) - b_hat (c_theta(s,a) - h_min) ] + const,
     b_hat  = B' / (2 sqrt(L_hat(theta_i; pi) - h_hat_min)),   h_hat_min = min_n -ln P_theta_i(s'_n|s_n,a_n),
-and minimised alternately in theta (E-step) and pi (M-step). :func:`optimize` runs, for
+and minimised alternately in theta (E-step) and pi (M-step). ``optimize`` runs, for
 i = 0 .. num_iterations-1 (the paper: twice):
 
 1. model: i = 0: theta_1 = ERM fit.  i >= 1: E-step (:func:`e_step`): simulate D_hat(theta_i, pi_i)
@@ -33,17 +33,8 @@ ended by the termination rule, divergence or ``max_episode_steps``; "branched" (
 states. Divergence (non-finite, |s| > max_abs_state, |r_hat| > reward_clip) ends an episode; the
 diverged step is not stored.
 
-Run directory (``out_dir``)::
-
-  config.json             the resolved OptimizationConfig, dataset, task, seed / key
-  metrics.jsonl           one line per stage (model, mstep evaluations)
-  iter{i}/model/          theta_{i+1} (save_model)   iter{i}/error_model/  c_hat
-  iter{i}/weights.npy     E-step weights (i >= 1)    iter{i}/bhat_weights.npy  weights of b_hat (i >= 1)
-  iter{i}/stage.json      b_hat, h_min, losses, fit info
-  iter{i}/mstep/          policy/ (save_policy), sac_state.msgpack, mstep.json (curve; marks it finished)
-  policy/                 the final policy           summary.json, fig2.png
-Re-running with the same ``out_dir`` skips finished stages (model stages and whole M-steps); an
-interrupted M-step restarts from its beginning. A different configuration raises ValueError.
+The driver, :func:`wme.algorithms.optimization_run.optimize`, runs this loop over a crash-safe,
+resumable run directory (its layout is in that module's docstring).
 """
 
 from __future__ import annotations
@@ -52,7 +43,6 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import time
 from typing import Any, Callable, NamedTuple, Optional
 
@@ -61,26 +51,14 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from wme.jsonio import json_default as _json_default
-from wme.jsonio import read_json as _read_json
-from wme.jsonio import write_json_atomic
 from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
-from wme.agents.sac import (
-    SACConfig,
-    SACSpec,
-    SACState,
-    init_state,
-    make_policy,
-    make_spec,
-    make_update,
-    save_policy,
-)
-from wme.agents.sac.agent import state_from_bytes, state_to_bytes
+from wme.agents.sac import SACConfig, SACSpec, SACState, make_policy, make_update
 from wme.models import error_model as werr
 from wme.models.ensemble import EnsembleModel
 from wme.models.error_model import ErrorModel, ErrorModelConfig
+from wme.rundir import fault_point
 
 ROLLOUT_MODES = ("episodes", "branched")
 _SAC_METRICS = ("critic_loss", "q_mean", "actor_loss", "entropy", "alpha")
@@ -173,8 +151,14 @@ class OptimizationConfig:
     """M-steps i >= 1 continue from the previous SAC state (actor, critics, optimisers)."""
     use_termination: bool = True
     """End simulated episodes by the task's termination rule (wme.envs.termination)."""
+    divergence_factor: Optional[float] = wrollout.DEFAULT_DIVERGENCE_FACTOR
+    """Data-relative divergence rule of every model rollout (E-step simulation, M-step episodes and
+    branched rollouts, simulated-return evaluations; wme.rollout.divergence_bounds): a simulated state
+    outside the data's per-dimension range [min_j, max_j] (observations and next_observations)
+    widened by factor x (max_j - min_j) on each side diverges: the episode ends and the step is not
+    stored / counted. None: only non-finite states, |s| > max_abs_state and |r_hat| > reward_clip."""
     max_abs_state: float = 1e10
-    """A simulated state with a coordinate beyond this diverges (ends the episode)."""
+    """A simulated state with a coordinate beyond this diverges (ends the episode), with divergence_factor too."""
 
     # ---- evaluation -----------------------------------------------------------------------
     eval_interval: int = 10_000
@@ -199,10 +183,9 @@ class OptimizationConfig:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"OptimizationConfig.{name} must be a positive integer, got {v!r}")
-        if not self.alpha >= 0:
-            raise ValueError(f"alpha must be >= 0 (0 = ERM, 1 = full weighting), got {self.alpha}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
+        from wme.policy_checks import check_alpha_gamma
+
+        check_alpha_gamma(self.alpha, self.gamma)
         if not self.bprime >= 0:
             raise ValueError(f"bprime must be >= 0, got {self.bprime}")
         if self.penalty_coef is not None and not self.penalty_coef >= 0:
@@ -343,26 +326,53 @@ def _uniform_rows(init_obs):
     return init_fn
 
 
+def data_state_bounds(data, config: OptimizationConfig) -> tuple[jax.Array, jax.Array]:
+    """(low (S,), high (S,)) float32 of the data-relative divergence rule of ``data``'s model rollouts:
+    ``wme.rollout.divergence_bounds(observations, config.divergence_factor, next_observations=...)``
+    ((-inf, inf) when the factor is None); passed to the jitted rollouts as traced arrays."""
+    low, high = wrollout.divergence_bounds(data.observations, config.divergence_factor,
+                                           next_observations=data.next_observations)
+    return jnp.asarray(low), jnp.asarray(high)
+
+
+def _bounds_or_unbounded(state_bounds, obs_dim: int) -> tuple[jax.Array, jax.Array]:
+    """``state_bounds`` as two float32 (S,) arrays; None: (-inf, inf)."""
+    if state_bounds is None:
+        inf = jnp.full((obs_dim,), jnp.inf, jnp.float32)
+        return -inf, inf
+    low, high = (jnp.asarray(b, jnp.float32) for b in state_bounds)
+    if low.shape != (obs_dim,) or high.shape != (obs_dim,):
+        raise ValueError(f"state_bounds must be two arrays of shape ({obs_dim},), got {low.shape} and {high.shape}")
+    return low, high
+
+
 @functools.partial(jax.jit, static_argnames=("spec", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in"))
-def _simulate(model, actor_params, init_obs, key, max_abs_state, max_abs_reward, *, spec, termination_fn, gamma,
-              num_chains, num_steps, burn_in):
+def _simulate(model, actor_params, init_obs, key, low, high, max_abs_state, max_abs_reward, *, spec, termination_fn,
+              gamma, num_chains, num_steps, burn_in):
     cs = wrollout.restart_chain(
         key, wmodels.make_step_fn(model), make_policy(spec, actor_params), _uniform_rows(init_obs), gamma=gamma,
         num_chains=num_chains, num_steps=num_steps, burn_in=burn_in, termination_fn=termination_fn,
-        max_abs_state=max_abs_state, max_abs_reward=max_abs_reward)
+        max_abs_state=max_abs_state, max_abs_reward=max_abs_reward, state_bounds=(low, high))
     flat = cs.flatten()
     return jnp.concatenate([flat.obs, flat.actions], axis=1)
 
 
 def simulate_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpec, init_obs, config: OptimizationConfig,
-                           *, num_samples: int, termination_fn=None, reward_clip: float = np.inf) -> np.ndarray:
+                           *, num_samples: int, termination_fn=None, reward_clip: float = np.inf,
+                           state_bounds=None) -> np.ndarray:
     """(num_samples, S + A) samples of d^pi_theta: ``config.sim_num_chains`` restart chains of the
     stochastic policy in the model from rows of ``init_obs`` (M, S) (method.md [M2]), after
-    ``config.sim_burn_in`` steps, recorded until num_samples states are collected."""
+    ``config.sim_burn_in`` steps, recorded until num_samples states are collected.
+
+    A diverged step restarts its chain: ``state_bounds`` = (low (S,), high (S,)) of the divergence
+    rule (:func:`estimate_weights` passes :func:`data_state_bounds` of the data; None: only
+    non-finite states, |s| > config.max_abs_state and |r_hat| > reward_clip)."""
     burn = wrollout.default_burn_in(config.gamma) if config.sim_burn_in is None else int(config.sim_burn_in)
     chains = int(min(config.sim_num_chains, num_samples))
     steps = int(math.ceil(num_samples / chains))
-    x = _simulate(model, actor_params, jnp.asarray(init_obs, jnp.float32), key, jnp.float32(config.max_abs_state),
+    init_obs = jnp.asarray(init_obs, jnp.float32)
+    low, high = _bounds_or_unbounded(state_bounds, init_obs.shape[1])
+    x = _simulate(model, actor_params, init_obs, key, low, high, jnp.float32(config.max_abs_state),
                   jnp.float32(reward_clip), spec=spec, termination_fn=termination_fn, gamma=float(config.gamma),
                   num_chains=chains, num_steps=steps, burn_in=burn)
     return np.asarray(x)[:num_samples]
@@ -381,7 +391,8 @@ def estimate_weights(key, model: EnsembleModel, actor_params, spec: SACSpec, dat
     x_off = data.inputs()
     n_sim = int(config.num_sim_samples or data.size)
     x_sim = simulate_state_actions(k_sim, model, actor_params, spec, init_obs, config, num_samples=n_sim,
-                                   termination_fn=termination_fn, reward_clip=reward_clip)
+                                   termination_fn=termination_fn, reward_clip=reward_clip,
+                                   state_bounds=data_state_bounds(data, config))
     est = wratio.fit(x_off, x_sim, config.ratio_method, key=k_ratio, config=config.ratio, init=ratio_init)
     w = np.asarray(wratio.compute_weights(est, x_off, alpha=config.alpha,
                                           clip=(-config.log_weight_clip, config.log_weight_clip)), np.float32)
@@ -421,6 +432,7 @@ def e_step(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_ob
     k_w, k_fit = jax.random.split(key)
     w, est, info = estimate_weights(k_w, model, actor_params, spec, data, init_obs, config,
                                     termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_init)
+    fault_point("estep")  # between the weights and the weighted re-fit
     new_model, hist = wmodels.fit(k_fit, data, refit_model_config(config, model.config), weights=w, init=model,
                                   max_epochs=config.refit_max_epochs)
     return EStepResult(new_model, w, est, hist, info)
@@ -462,6 +474,11 @@ class MStepInputs(NamedTuple):
     reward_clip: jax.Array
     """() clip of r_tilde and divergence threshold of |r_hat|."""
     max_abs_state: jax.Array
+    """() divergence threshold of |s|."""
+    state_low: jax.Array
+    """(S,) lower end of the data-relative divergence box (:func:`data_state_bounds`; -inf: none)."""
+    state_high: jax.Array
+    """(S,) upper end of that box (+inf: none)."""
     data: dict
     """offline observations (N, S), actions, rewards (N,), next_observations, dones (N,)."""
     init_obs: jax.Array
@@ -497,7 +514,7 @@ def _insert(buffer, ptr, size, trans: dict, valid):
 
 
 def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, reward_clip, init_fn,
-                   max_episode_steps, termination_fn=None, max_abs_state=1e10):
+                   max_episode_steps, termination_fn=None, max_abs_state=1e10, state_bounds=None):
     """One step of P model episodes with the penalised reward, termination, divergence and resets.
 
     Args:
@@ -505,6 +522,8 @@ def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, re
       step_fn / policy: the model and the (stochastic) policy; penalty_fn(obs, act) -> (P,) c_hat - h_min.
       coef, reward_clip: r_tilde = clip(r_hat - coef * penalty, +-reward_clip); |r_hat| > reward_clip diverges.
       init_fn(key, n): fresh start states for ended episodes.
+      max_abs_state, state_bounds: the divergence rule (wme.rollout.branched_rollout): a next state with
+        |s| > max_abs_state or outside state_bounds = (low (S,), high (S,)) diverges (None: no box).
     Returns (transition dict with observations, actions, rewards (r_tilde), next_observations, dones
     (terminated), raw_rewards (r_hat); valid (P,) = not diverged; next env_obs; next env_t; events dict
     of (P,) bools terminated / diverged / truncated / ended and step lengths).
@@ -513,7 +532,7 @@ def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, re
     """
     k_step, k_reset = jax.random.split(key)
     ro = wrollout.branched_rollout(k_step, step_fn, policy, env_obs, horizon=1, termination_fn=termination_fn,
-                                   max_abs_state=max_abs_state, max_abs_reward=reward_clip)
+                                   max_abs_state=max_abs_state, max_abs_reward=reward_clip, state_bounds=state_bounds)
     obs, act, r_hat, nxt = ro.obs[0], ro.actions[0], ro.rewards[0], ro.next_obs[0]
     term, div, valid = ro.terminals[0], ro.diverged[0], ro.valid[0]
     pen = _clipped_penalty(r_hat, penalty_fn(obs, act), coef, reward_clip)
@@ -562,7 +581,7 @@ def _chunk_fn(static: _Static, length: int):
                 k_roll, carry.env_obs, carry.env_t, step_fn=step_fn, policy=policy, penalty_fn=penalty_fn,
                 coef=inp.coef, reward_clip=inp.reward_clip, init_fn=_uniform_rows(inp.init_obs),
                 max_episode_steps=static.max_episode_steps, termination_fn=static.termination_fn,
-                max_abs_state=inp.max_abs_state)
+                max_abs_state=inp.max_abs_state, state_bounds=(inp.state_low, inp.state_high))
             raw = trans.pop("raw_rewards")
             ret = carry.env_return + jnp.where(valid, raw, 0.0)
             pret = carry.env_penalized + jnp.where(valid, trans["rewards"], 0.0)
@@ -589,7 +608,8 @@ def _chunk_fn(static: _Static, length: int):
                     jax.random.randint(k_start, (static.branch_batch_size,), 0, inp.data["rewards"].shape[0])]
                 ro = wrollout.branched_rollout(k_ro, step_fn, policy, starts, horizon=static.branch_horizon,
                                                termination_fn=static.termination_fn,
-                                               max_abs_state=inp.max_abs_state, max_abs_reward=inp.reward_clip)
+                                               max_abs_state=inp.max_abs_state, max_abs_reward=inp.reward_clip,
+                                               state_bounds=(inp.state_low, inp.state_high))
                 flat = ro.flatten()
                 pen = _clipped_penalty(flat.rewards, penalty_fn(flat.obs, flat.actions), inp.coef, inp.reward_clip)
                 trans = {"observations": flat.obs, "actions": flat.actions, "rewards": pen,
@@ -668,25 +688,31 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn) -> _S
 @functools.lru_cache(maxsize=16)
 def _sim_eval_fn(spec: SACSpec, num_episodes: int, horizon: int, gamma: float, termination_fn, deterministic: bool):
     @jax.jit
-    def run(model, actor_params, init_obs, key, max_abs_state, reward_clip):
+    def run(model, actor_params, init_obs, key, low, high, max_abs_state, reward_clip):
         _, info = wrollout.discounted_returns(
             key, wmodels.make_step_fn(model), make_policy(spec, actor_params, deterministic=deterministic),
             _uniform_rows(init_obs), gamma=gamma, horizon=horizon, num_episodes=num_episodes,
-            termination_fn=termination_fn, max_abs_state=max_abs_state, max_abs_reward=reward_clip)
-        return info["undiscounted_returns"], info["lengths"]
+            termination_fn=termination_fn, max_abs_state=max_abs_state, max_abs_reward=reward_clip,
+            state_bounds=(low, high))
+        return info["undiscounted_returns"], info["lengths"], info["diverged"]
 
     return run
 
 
 def simulated_returns(key, model, actor_params, spec, init_obs, config: OptimizationConfig, *, termination_fn=None,
-                      reward_clip=np.inf) -> np.ndarray:
+                      reward_clip=np.inf, state_bounds=None, return_diverged: bool = False):
     """Undiscounted predicted-reward returns of ``config.sim_eval_episodes`` model episodes from
-    init_obs rows (at most eval_max_episode_steps steps): (n,) numpy."""
+    init_obs rows (at most eval_max_episode_steps steps): (n,) numpy; with ``return_diverged`` the pair
+    (returns (n,), diverged (n,) bool). An episode ends, without that step's reward, when it diverges:
+    ``state_bounds`` = (low (S,), high (S,)) (:func:`m_step` passes :func:`data_state_bounds`; None:
+    no box), |s| > config.max_abs_state or |r_hat| > reward_clip."""
     fn = _sim_eval_fn(spec, int(config.sim_eval_episodes), int(config.eval_max_episode_steps), float(config.gamma),
                       termination_fn, bool(config.deterministic_eval))
-    r, _ = fn(model, actor_params, jnp.asarray(init_obs, jnp.float32), key, jnp.float32(config.max_abs_state),
-              jnp.float32(reward_clip))
-    return np.asarray(r)
+    init_obs = jnp.asarray(init_obs, jnp.float32)
+    low, high = _bounds_or_unbounded(state_bounds, init_obs.shape[1])
+    r, _, div = fn(model, actor_params, init_obs, key, low, high, jnp.float32(config.max_abs_state),
+                   jnp.float32(reward_clip))
+    return (np.asarray(r), np.asarray(div)) if return_diverged else np.asarray(r)
 
 
 def real_returns(task: str, actor_params, spec: SACSpec, config: OptimizationConfig, episodes: int, seed: int) -> dict:
@@ -701,7 +727,8 @@ def real_returns(task: str, actor_params, spec: SACSpec, config: OptimizationCon
 @dataclasses.dataclass
 class MStepResult:
     """Output of :func:`m_step`: final SAC state, the evaluation curve (one dict per evaluation point
-    with step, real_return, real_return_std, real_normalized, simulated_return, chunk statistics)."""
+    with step, real_return, real_return_std, real_normalized, simulated_return,
+    simulated_diverged_fraction, episode_diverged_fraction, chunk statistics)."""
 
     sac_state: SACState
     curve: list
@@ -731,12 +758,24 @@ def _summarize_chunk(ys) -> dict:
 def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_model: ErrorModel, coef: float,
            data, task: Optional[str], config: OptimizationConfig, *, termination_fn=None, reward_clip: float,
            eval_seed: int = 0, on_eval: Optional[Callable[[dict], None]] = None, progress: bool = False,
-           desc: str = "M-step") -> MStepResult:
+           desc: str = "M-step", resume_from: Optional[tuple] = None,
+           on_chunk: Optional[Callable[[MStepCarry, list], None]] = None) -> MStepResult:
     """M-step of Algorithm 3 (method.md [M12]): ``config.mstep_steps`` iterations of model rollouts + SAC
     updates with r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip), run as jitted lax.scan
     chunks of ``eval_interval`` iterations. After each chunk the deterministic policy is evaluated
     in the real task (``task``; None skips it) and in the model; ``on_eval(point)`` is called with
     each evaluation point. ``key`` is split into (loop key, evaluation key).
+
+    Checkpoints: ``on_chunk(carry, curve)`` is called after each chunk and its evaluation (the
+    driver publishes them); ``resume_from=(carry, curve)`` continues after such a checkpoint
+    (the carry restored into the structure of :func:`init_mstep_carry`), which gives exactly the
+    result of the uninterrupted M-step: the carry holds every random key, the evaluations' keys
+    are ``fold_in(k_eval, n)`` with n = len(curve) and the real-task evaluations use ``eval_seed``.
+
+    Divergence: every model rollout uses :func:`data_state_bounds` of ``data`` (config.divergence_factor).
+    Each evaluation point records ``simulated_diverged_fraction`` (of its sim_eval_episodes model
+    episodes) and, in episodes mode, ``episode_diverged_fraction`` (diverged / ended training episodes
+    of the chunk; None without ended episodes). Above 5 % over the whole M-step a RuntimeWarning is raised.
     """
     k_loop, k_eval = jax.random.split(key)
     static = _static_for(spec, config, termination_fn)
@@ -745,26 +784,34 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
          "rewards": jnp.asarray(data.rewards), "next_observations": jnp.asarray(data.next_observations),
          "dones": jnp.asarray(data.terminals.astype(np.float32))}
     init_obs = jnp.asarray(data.initial_observations, jnp.float32)
+    low, high = data_state_bounds(data, config)
     inp = MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
-                      reward_clip=jnp.float32(reward_clip),
-                      max_abs_state=jnp.float32(config.max_abs_state), data=d, init_obs=init_obs)
+                      reward_clip=jnp.float32(reward_clip), max_abs_state=jnp.float32(config.max_abs_state),
+                      state_low=low, state_high=high, data=d, init_obs=init_obs)
     total = int(config.mstep_steps)
     done, curve, n_eval = 0, [], 0
+    if resume_from is not None:
+        carry, curve = resume_from
+        curve = list(curve)
+        done, n_eval = (int(curve[-1]["step"]), len(curve)) if curve else (0, 0)
     t0 = time.perf_counter()
-    bar = tqdm(total=total, desc=desc, disable=not progress, leave=False)
+    bar = tqdm(total=total, initial=done, desc=desc, disable=not progress, leave=False)
     while done < total:
         length = min(int(config.eval_interval), total - done)
         tc = time.perf_counter()
         carry, ys = _chunk_fn(static, length)(carry, inp)
+        fault_point("mstep_chunk")  # a kill here loses this chunk: the resume redoes it
         stats = _summarize_chunk(jax.device_get(ys))
         chunk_s = time.perf_counter() - tc
         done += length
         bar.update(length)
         te = time.perf_counter()
         params = carry.sac.actor_params
-        sim = simulated_returns(jax.random.fold_in(k_eval, n_eval), model, params, spec, init_obs, config,
-                                termination_fn=termination_fn, reward_clip=reward_clip)
-        point = {"step": done, "simulated_return": float(sim.mean()), "simulated_return_std": float(sim.std())}
+        sim, sim_div = simulated_returns(jax.random.fold_in(k_eval, n_eval), model, params, spec, init_obs, config,
+                                         termination_fn=termination_fn, reward_clip=reward_clip,
+                                         state_bounds=(low, high), return_diverged=True)
+        point = {"step": done, "simulated_return": float(sim.mean()), "simulated_return_std": float(sim.std()),
+                 "simulated_diverged_fraction": wrollout.diverged_fraction(sim_div)}
         if task is not None:
             real = real_returns(task, params, spec, config, config.eval_episodes, eval_seed)
             point.update(real_return=real["mean"], real_return_std=real["std"],
@@ -772,339 +819,31 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
         else:
             point.update(real_return=None, real_return_std=None, real_normalized=None)
         point.update(stats, chunk_seconds=chunk_s, eval_seconds=time.perf_counter() - te,
-                     iterations_per_second=length / max(chunk_s, 1e-9))
+                     iterations_per_second=length / max(chunk_s, 1e-9),
+                     episode_diverged_fraction=stats["diverged"] / stats["episodes"] if stats["episodes"] else None)
         n_eval += 1
         curve.append(point)
         if on_eval is not None:
             on_eval(point)
+        if on_chunk is not None:
+            on_chunk(carry, curve)
         bar.set_postfix(real=f"{point['real_return'] or float('nan'):.1f}", sim=f"{point['simulated_return']:.1f}")
     bar.close()
+    how = "OptimizationConfig.divergence_factor (larger widens the box; None: only non-finite / |s| > max_abs_state)"
+    sim_fr = [p["simulated_diverged_fraction"] for p in curve if p.get("simulated_diverged_fraction") is not None]
+    if sim_fr:
+        wrollout.warn_if_diverged(float(np.mean(sim_fr)), f"{desc}'s simulated-return evaluation episodes",
+                                  config.divergence_factor, how)
+    n_ep = sum(p.get("episodes") or 0.0 for p in curve)
+    if config.rollout_mode == "episodes" and n_ep:
+        wrollout.warn_if_diverged(sum(p.get("diverged") or 0.0 for p in curve) / n_ep,
+                                  f"{desc}'s ended model training episodes", config.divergence_factor, how)
     return MStepResult(sac_state=carry.sac, curve=curve, seconds=time.perf_counter() - t0)
 
 
-# ----------------------------------------------------------------------------------------------
-# run directory helpers
-# ----------------------------------------------------------------------------------------------
-
-
-def _write_json(path: str, obj) -> None:
-    write_json_atomic(path, obj)
-
-
-class _Metrics:
-    """metrics.jsonl: appends one JSON line per record; ``drop`` removes a stage's lines (a re-run)."""
-
-    def __init__(self, path: Optional[str]):
-        self.path = path
-
-    def drop(self, stage: str, iteration: int) -> None:
-        if self.path is None or not os.path.isfile(self.path):
-            return
-        with open(self.path) as f:
-            lines = [ln for ln in f if ln.strip()]
-        def same(ln):
-            rec = json.loads(ln)
-            return rec.get("stage") == stage and rec.get("iteration") == iteration
-
-        keep = [ln for ln in lines if not same(ln)]
-        with open(self.path + ".tmp", "w") as f:
-            f.writelines(keep)
-        os.replace(self.path + ".tmp", self.path)
-
-    def add(self, record: dict) -> None:
-        if self.path is None:
-            return
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record, default=_json_default) + "\n")
-
-
-def plot_curves(curve: list, path: str, title: str = "") -> str:
-    """Fig. 2: real and simulated return against M-step steps (one M-step's ``curve``) as a PNG."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(5.5, 3.6))
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    steps = [p["step"] for p in curve]
-    sim = [p["simulated_return"] for p in curve]
-    real = [np.nan if p.get("real_return") is None else p["real_return"] for p in curve]
-    ax.plot(steps, real, "o-", color="tab:blue", label="real return")
-    ax.plot(steps, sim, "s--", color="tab:orange", label="simulated return (model)")
-    ax.set_xlabel("SAC steps in the M-step")
-    ax.set_ylabel("undiscounted return")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    return path
-
-
-# ----------------------------------------------------------------------------------------------
-# Algorithm 3
-# ----------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class OptimizationResult:
-    """Output of :func:`optimize`: the summary dict (as summary.json), the final policy (spec and
-    actor parameters), the last model theta and error model c_hat, and the per-iteration history."""
-
-    summary: dict
-    spec: SACSpec
-    actor_params: Any
-    model: EnsembleModel
-    error_model: ErrorModel
-    history: list
-    out_dir: Optional[str] = None
-
-    def policy(self, deterministic: bool = True):
-        return make_policy(self.spec, self.actor_params, deterministic=deterministic)
-
-
-def _resolve_data(data):
-    from wme.data import Dataset, load
-
-    if isinstance(data, Dataset):
-        return data, str(data.metadata.get("name") or data.metadata.get("source") or "dataset")
-    if isinstance(data, (str, os.PathLike)):
-        ds = load(data)
-        name = os.fspath(data)
-        return ds, str(ds.metadata.get("name") or name)
-    raise ValueError(f"data must be a wme.data.Dataset or a dataset name / path, got {type(data).__name__}")
-
-
-def _resolve_task(task, data, name) -> str:
-    from wme.eval.scores import task_of
-
-    cand = task or data.metadata.get("task") or name
-    try:
-        return task_of(os.path.basename(str(cand)))
-    except ValueError:
-        raise ValueError(
-            f"cannot tell the task of dataset {name!r}; pass task='hopper' / 'walker2d' / 'halfcheetah'") from None
-
-
-def _action_bounds(task: str):
-    import gymnasium as gym
-
-    from wme.eval import GYM_IDS
-
-    env = gym.make(GYM_IDS[task])
-    try:
-        return np.asarray(env.action_space.low), np.asarray(env.action_space.high)
-    finally:
-        env.close()
-
-
-def _key_and_seed(key, seed):
-    if isinstance(key, (int, np.integer)):
-        return jax.random.PRNGKey(int(key)), int(key) if seed is None else int(seed)
-    return key, seed
-
-
-def optimize(key, data, task: Optional[str] = None, config: Optional[OptimizationConfig] = None,
-             out_dir: Optional[str] = None, progress: bool = True, *, seed: Optional[int] = None) -> OptimizationResult:
-    """Algorithm 3 (method.md [M12]): weighted-model-estimation policy optimisation on offline ``data``.
-
-    Args:
-      key: PRNG key, or an int seed (then ``PRNGKey(seed)`` and summary["seed"] = seed).
-      data: a :class:`wme.data.Dataset` or a dataset name / path for :func:`wme.data.load`.
-      task: hopper / walker2d / halfcheetah (None: from the dataset's metadata or name); the real
-        evaluation env is ``wme.eval.GYM_IDS[task]``, the termination rule that task's.
-      config: :class:`OptimizationConfig` (default: the paper preset).
-      out_dir: run directory (see the module docstring); re-running resumes. None: nothing written.
-      seed: recorded in the summary when ``key`` is a key.
-    Returns:
-      :class:`OptimizationResult`; ``summary`` has dataset, task, alpha, seed, normalized_score
-      (final real evaluation), return_mean, return_std, b_hat, h_min, curves (one per M-step:
-      steps, real_return, simulated_return, real_normalized) and the per-iteration history.
-
-    Randomness: ``key`` is split into num_iterations + 1 keys; iteration i splits its key into
-    (model, weights, c_hat, SAC init, M-step) keys; the last key drives the final evaluation.
-    Iteration 0 does not depend on alpha (ERM, unit weights), so runs that differ only in alpha share it.
-    """
-    cfg = config or optimization_preset("paper")
-    key, seed = _key_and_seed(key, seed)
-    data, name = _resolve_data(data)
-    task = _resolve_task(task, data, name)
-    from wme.envs.termination import get_termination_fn
-    from wme.eval.scores import normalized_score
-
-    termination_fn = get_termination_fn(task) if cfg.use_termination else None
-    low, high = _action_bounds(task)
-    if data.act_dim != low.shape[0]:
-        raise ValueError(f"dataset has actions of dim {data.act_dim} but {task} has {low.shape[0]}")
-    spec = make_spec(data.obs_dim, low, high, dataclasses.replace(cfg.sac, gamma=float(cfg.gamma)))
-    max_abs_r = float(np.max(np.abs(data.rewards)))
-    reward_clip = cfg.reward_clip_factor * max(max_abs_r, 1e-6)
-    init_obs = data.initial_observations
-    header = {"config": cfg.to_dict(), "dataset": name, "task": task, "seed": seed,
-              "key": np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-                                else key).tolist(), "dataset_size": data.size}
-    metrics = _Metrics(None)
-    if out_dir is not None:
-        os.makedirs(out_dir, exist_ok=True)
-        cfg_path = os.path.join(out_dir, "config.json")
-        if os.path.isfile(cfg_path):
-            old = _read_json(cfg_path)
-            old_cmp = {k: old.get(k) for k in header}
-            if old_cmp != json.loads(json.dumps(header, default=_json_default)):
-                diff = [k for k in header if old.get(k) != json.loads(json.dumps(header[k], default=_json_default))]
-                if "config" in diff:
-                    new_c = cfg.to_dict()
-                    diff += [f"config.{k}" for k in new_c if old["config"].get(k) != new_c[k]]
-                raise ValueError(f"{out_dir} holds a run with other settings ({', '.join(diff)}); "
-                                 "use a new out_dir or delete it")
-        else:
-            _write_json(cfg_path, header)
-        metrics = _Metrics(os.path.join(out_dir, "metrics.jsonl"))
-    log = (lambda msg: tqdm.write(msg)) if progress else (lambda msg: None)
-
-    iter_keys = jax.random.split(key, cfg.num_iterations + 1)
-    k_final = iter_keys[-1]
-    model: Optional[EnsembleModel] = None
-    em: Optional[ErrorModel] = None
-    sac_state: Optional[SACState] = None
-    ratio_est = None
-    history, curves = [], []
-    t_run = time.perf_counter()
-    for i in range(cfg.num_iterations):
-        k_model, k_w, k_c, k_init, k_m = jax.random.split(iter_keys[i], 5)
-        idir = None if out_dir is None else os.path.join(out_dir, f"iter{i}")
-        stage_path = None if idir is None else os.path.join(idir, "stage.json")
-        # ---------------------------------------------------------------- model stage
-        if stage_path is not None and os.path.isfile(stage_path):
-            stage = _read_json(stage_path)
-            model = wmodels.load_model(os.path.join(idir, "model"))
-            em = werr.load_error_model(os.path.join(idir, "error_model"))
-            log(f"[iter {i}] loaded model stage from {idir}")
-        else:
-            t0 = time.perf_counter()
-            stage = {"iteration": i}
-            if i == 0:
-                model, hist = wmodels.fit(k_model, data, cfg.model, progress=progress, desc="ERM fit")
-                weights = None
-                stage["fit"] = hist.to_dict()
-            else:
-                prev_nll = werr.dataset_nll(model, data)
-                es = e_step(k_model, model, sac_state.actor_params, spec, data, init_obs, cfg,
-                            termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_est)
-                ratio_est = es.ratio
-                loss_before = werr.weighted_loss(prev_nll, es.weights)
-                stage["b_hat_before_estep"] = werr.b_hat(cfg.bprime, loss_before, werr.h_hat_min(prev_nll))
-                stage["weighted_loss_before_estep"] = loss_before
-                stage["estep_weights"] = es.info
-                stage["fit"] = es.history.to_dict()
-                model = es.model
-                weights = es.weights
-                if idir is not None:
-                    os.makedirs(idir, exist_ok=True)
-                    np.save(os.path.join(idir, "weights.npy"), weights)
-            nll = werr.dataset_nll(model, data)
-            h_min = werr.h_hat_min(nll)
-            if i == 0:
-                w_b = None
-            elif cfg.recompute_weights:
-                w_b, ratio_est, winfo = estimate_weights(k_w, model, sac_state.actor_params, spec, data, init_obs, cfg,
-                                                         termination_fn=termination_fn, reward_clip=reward_clip,
-                                                         ratio_init=ratio_est)
-                stage["bhat_weights"] = winfo
-            else:
-                w_b = weights
-            if w_b is not None and idir is not None:
-                os.makedirs(idir, exist_ok=True)
-                np.save(os.path.join(idir, "bhat_weights.npy"), w_b)
-            loss = werr.weighted_loss(nll, w_b)
-            b = werr.b_hat(cfg.bprime, loss, h_min)
-            em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
-            b_used = b if cfg.penalty_coef is None else float(cfg.penalty_coef)
-            stage.update(h_min=h_min, weighted_loss=loss, nll_mean=float(nll.mean()), b_hat=b, b_used=b_used,
-                         penalty_coef=penalty_coefficient(b_used, cfg.gamma, cfg.penalty_one_minus_gamma),
-                         reward_clip=reward_clip, error_model=einfo.to_dict(), seconds=time.perf_counter() - t0)
-            if idir is not None:
-                os.makedirs(idir, exist_ok=True)
-                wmodels.save_model(model, os.path.join(idir, "model"))
-                werr.save_error_model(em, os.path.join(idir, "error_model"))
-                metrics.drop("model", i)
-                metrics.add({"stage": "model", **stage})
-                _write_json(stage_path, stage)
-            log(f"[iter {i}] model stage: h_min {h_min:.3f}  L_hat {loss:.3f}  b_hat {b:.4g}  "
-                f"c_hat R^2 {einfo.r2:.3f}")
-        # ---------------------------------------------------------------- M-step
-        mdir = None if idir is None else os.path.join(idir, "mstep")
-        done_path = None if mdir is None else os.path.join(mdir, "mstep.json")
-        if done_path is not None and os.path.isfile(done_path):
-            mres = _read_json(done_path)
-            with open(os.path.join(mdir, "sac_state.msgpack"), "rb") as f:
-                sac_state = state_from_bytes(spec, f.read())
-            curve = mres["curve"]
-            log(f"[iter {i}] loaded finished M-step from {mdir}")
-        else:
-            if sac_state is None or not cfg.warm_start_policy:
-                sac_state = init_state(k_init, spec)
-            metrics.drop("mstep", i)
-
-            def on_eval(point, i=i):
-                metrics.add({"stage": "mstep", "iteration": i, **point})
-
-            mr = m_step(k_m, sac_state, spec, model, em, stage["penalty_coef"], data, task, cfg,
-                        termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
-                        on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}")
-            sac_state, curve = mr.sac_state, mr.curve
-            if mdir is not None:
-                os.makedirs(mdir, exist_ok=True)
-                save_policy(os.path.join(mdir, "policy"), spec, sac_state.actor_params,
-                            {"iteration": i, "dataset": name, "alpha": cfg.alpha})
-                with open(os.path.join(mdir, "sac_state.msgpack"), "wb") as f:
-                    f.write(state_to_bytes(sac_state))
-                _write_json(done_path, {"iteration": i, "curve": curve, "seconds": mr.seconds})
-            last = curve[-1]
-            log(f"[iter {i}] M-step done: real {last['real_return']}  simulated {last['simulated_return']:.1f}")
-        history.append({k: v for k, v in stage.items()})
-        curves.append({"iteration": i, "steps": [p["step"] for p in curve],
-                       "real_return": [p["real_return"] for p in curve],
-                       "real_normalized": [p["real_normalized"] for p in curve],
-                       "simulated_return": [p["simulated_return"] for p in curve]})
-
-    # -------------------------------------------------------------------- final evaluation
-    final_path = None if out_dir is None else os.path.join(out_dir, "final_eval.json")
-    if final_path is not None and os.path.isfile(final_path):
-        final = _read_json(final_path)
-    else:
-        final = real_returns(task, sac_state.actor_params, spec, cfg, cfg.final_eval_episodes, 20_000 + (seed or 0))
-        if final_path is not None:
-            _write_json(final_path, final)
-    last_stage = history[-1]
-    summary = {
-        "dataset": name, "task": task, "alpha": float(cfg.alpha), "seed": seed, "bprime": float(cfg.bprime),
-        "normalized_score": float(normalized_score(task, final["mean"])),
-        "return_mean": float(final["mean"]), "return_std": float(final["std"]),
-        "final_eval_episodes": int(cfg.final_eval_episodes),
-        "last_curve_normalized": curves[-1]["real_normalized"][-1],
-        "b_hat": float(last_stage["b_hat"]), "h_min": float(last_stage["h_min"]),
-        "b_hat_per_iteration": [float(h["b_hat"]) for h in history],
-        "h_min_per_iteration": [float(h["h_min"]) for h in history],
-        "curves": curves, "history": history, "dataset_size": data.size,
-        "seconds": time.perf_counter() - t_run,
-    }
-    if out_dir is not None:
-        save_policy(os.path.join(out_dir, "policy"), spec, sac_state.actor_params,
-                    {"dataset": name, "alpha": cfg.alpha, "seed": seed,
-                     "normalized_score": summary["normalized_score"]})
-        plot_curves(_read_json(os.path.join(out_dir, f"iter{cfg.num_iterations - 1}", "mstep", "mstep.json"))["curve"],
-                    os.path.join(out_dir, "fig2.png"),
-                    title=f"{name}, alpha={cfg.alpha}: M-step {cfg.num_iterations} (real vs simulated return)")
-        _write_json(os.path.join(out_dir, "summary.json"), summary)
-    return OptimizationResult(summary=summary, spec=spec, actor_params=sac_state.actor_params, model=model,
-                              error_model=em, history=history, out_dir=out_dir)
-
-
 __all__ = [
-    "EStepResult", "MStepCarry", "MStepInputs", "MStepResult", "OptimizationConfig", "OptimizationResult", "PRESETS",
+    "EStepResult", "MStepCarry", "MStepInputs", "MStepResult", "OptimizationConfig", "PRESETS",
     "ROLLOUT_MODES", "e_step", "estimate_weights", "init_mstep_carry", "m_step", "model_env_step",
-    "optimization_preset",
-    "optimize", "penalized_reward", "penalty_coefficient", "plot_curves", "real_returns", "refit_model_config",
+    "optimization_preset", "penalized_reward", "penalty_coefficient", "real_returns", "refit_model_config",
     "simulate_state_actions", "simulated_returns",
 ]

@@ -10,7 +10,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from wme.jsonio import read_json as _read_json
+from wme.checked_io import read_json_file
 from wme.jsonio import write_json_atomic
 
 
@@ -30,6 +30,11 @@ def _clean(x):
         x = float(x)
         return x if math.isfinite(x) else None
     return x
+
+
+def _read_json(path):
+    """A benchmark record; a truncated or garbled file raises CorruptFileError naming it."""
+    return read_json_file(path, "a benchmark record")
 
 
 def _write_json(path: Path, obj) -> None:

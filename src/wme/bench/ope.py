@@ -17,8 +17,12 @@ estimates) / (max - min). Each is computed per seed; the report gives mean and s
 
 Returns are discounted: eta^pi = E[sum_{t<H} gamma^t r_t], gamma = 0.99, H = 1000 (D4RL's
 episode length) in both the real environment and the model; the model's start states are
-the dataset's episode starts. Resumable: every (dataset, seed) and every true return is
-cached under ``out_dir/partial``.
+the dataset's episode starts. A model episode ends, without further reward, once it diverges:
+by default once a state leaves the data's per-dimension range widened by ``divergence_factor``
+(1.0) times that range on each side (:func:`wme.rollout.divergence_bounds`). The fraction of
+model episodes that diverged is recorded per (policy, method, seed) and summarised per method
+(``diverged_fraction``); above 5 % a RuntimeWarning is raised. Resumable: every (dataset, seed)
+and every true return is cached under ``out_dir/partial``.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from tqdm.auto import tqdm
 
 from wme import models as wmodels
 from wme import ratio as wratio
+from wme import rollout as wrollout
 from wme.bench.common import _clean, _read_json, _write_json, machine_info
 
 
@@ -85,10 +90,12 @@ class OPEConfig:
     """maximum epochs of the ERM fit (early stopping on a 10% hold-out)"""
     ratio_hidden: tuple[int, ...] = (64, 64)
     """hidden widths of the density-ratio MLP classifier"""
-    divergence_factor: Optional[float] = None
-    """a model episode ends (no further reward) once |s_j| > factor x max_{n,j} |s_n,j| of the
-    dataset for some dimension j; None: only non-finite values or |s| > 1e10 end it. Needed for tasks
-    without a termination rule (HalfCheetah), whose 1000-step model rollouts otherwise explode."""
+    divergence_factor: Optional[float] = wrollout.DEFAULT_DIVERGENCE_FACTOR
+    """a model episode ends (the diverged step's reward and all later ones not counted) once a state
+    leaves the data's per-dimension range [min_j, max_j] widened by factor x (max_j - min_j) on each
+    side (wme.rollout.divergence_bounds, default 1.0); None: only non-finite values or |s| > 1e10 end
+    it. Needed for tasks without a termination rule (HalfCheetah), whose 1000-step model rollouts
+    otherwise explode (estimates of -3e8 under the 1e10 rule)."""
     dataset_size: int = 200_000
     """size used when a missing dataset is built"""
     behaviour_steps: Optional[int] = None
@@ -248,10 +255,8 @@ class _Runner:
         common = dict(gamma=cfg.gamma, task=task, horizon=cfg.horizon, model_config=cfg.model_config(),
                       ratio_config=cfg.ratio_config(), eval_episodes=cfg.model_episodes,
                       num_iterations=cfg.num_iterations, refit_max_epochs=cfg.refit_max_epochs,
-                      num_sim_samples=cfg.num_sim_samples, sim_burn_in=cfg.sim_burn_in)
-        if cfg.divergence_factor is not None:
-            # one bound for all dimensions: factor x the largest |s| seen in the data
-            common["max_abs_state"] = float(cfg.divergence_factor * np.max(np.abs(sub.observations)))
+                      num_sim_samples=cfg.num_sim_samples, sim_burn_in=cfg.sim_burn_in,
+                      divergence_factor=cfg.divergence_factor)  # the box of the seed's subsample
         policies = [load_policy(p["path"], deterministic=True)[0] for p in pols]
         erm_model = None
         rows = {m: [] for m in cfg.method_names()}
@@ -262,13 +267,15 @@ class _Runner:
             erm_model = erm.result.erm_model
             if "erm" in rows:
                 rows["erm"].append(erm.estimate)
-                diag["erm"].append({"standard_error": erm.standard_error})
+                diag["erm"].append({"standard_error": erm.standard_error,
+                                    "diverged_fraction": erm.diagnostics["diverged_fraction"]})
             if "simplified" in cfg.methods:
                 for a in cfg.alphas:
                     r = evaluate_policy(sub, pol, "simplified", alpha=a, seed=key_seed, erm_model=erm_model, **common)
                     m = f"simplified_alpha{a:g}"
                     rows[m].append(r.estimate)
                     diag[m].append({"standard_error": r.standard_error, "ess": r.diagnostics["ess"],
+                                    "diverged_fraction": r.diagnostics["diverged_fraction"],
                                     "selected_iteration": r.diagnostics["selected_iteration"],
                                     "weighted_loss": [h["weighted_loss"] for h in r.diagnostics["history"]],
                                     "estimates": [h["estimate"] for h in r.diagnostics["history"]]})
@@ -276,6 +283,13 @@ class _Runner:
                "estimates": rows, "diagnostics": diag, "seconds": time.perf_counter() - t0}
         _write_json(path, rec)
         return rec
+
+
+def _diverged_mean(record: dict, method: str) -> Optional[float]:
+    """Mean over the target policies of the diverged fraction of ``method``'s model episodes in one
+    seed record (None for records written before the count existed)."""
+    vals = [d.get("diverged_fraction") for d in record["diagnostics"][method]]
+    return None if any(v is None for v in vals) or not vals else float(np.mean(vals))
 
 
 def _mean_std(values):
@@ -293,6 +307,9 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
     for m in cfg.methods:
         if m not in ("erm", "simplified"):
             raise ValueError(f"OPE methods are erm and simplified (Algorithm 1 is limited to tiny models), got {m!r}")
+    f = cfg.divergence_factor
+    if f is not None and not (isinstance(f, (int, float)) and np.isfinite(f) and f >= 0):
+        raise ValueError(f"divergence_factor must be a finite number >= 0 or None, got {f!r}")
     from wme.data import load
     from wme.data.names import parse_name
 
@@ -326,12 +343,17 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
             for s in cfg.seeds:
                 e = seed_records[(name, s)]["estimates"][m]
                 ests.append(e)
-                per_seed.append(ope_metrics(e, true_vals))
+                per_seed.append(dict(ope_metrics(e, true_vals),
+                                     diverged_fraction=_diverged_mean(seed_records[(name, s)], m)))
             methods[m] = {
                 **{k: _mean_std([p[k] for p in per_seed]) for k in ("abs_error", "abs_error_normalized", "spearman",
-                                                                  "regret_at_1")},
+                                                                  "regret_at_1", "diverged_fraction")},
                 "estimates": ests, "per_seed": per_seed,
             }
+            wrollout.warn_if_diverged(methods[m]["diverged_fraction"]["mean"],
+                                      f"the {name} {m} model episodes (mean over seeds and policies)",
+                                      cfg.divergence_factor, "OPEConfig.divergence_factor / wme bench ope "
+                                      "--divergence-factor (larger widens the box; none: only non-finite / |s| > 1e10)")
         summary["datasets"][name] = {
             "task": task, "card": {k: card.get(k) for k in ("size", "episodes", "return_mean", "normalized_score_mean")},
             "policies": [{"name": p["name"], "step": p["step"], "eval_return": p["eval_return"], **t}
@@ -388,7 +410,9 @@ def format_report(summary: dict) -> str:
         f"{cfg['refit_max_epochs']} epochs per re-fit",
         f"- wall time: {summary['wall_time_s']:.0f} s", "",
         "Metrics are mean ± std over seeds. |err|/range divides by max - min of the true returns; "
-        "regret@1 is normalised the same way (0 = the best policy is ranked first).", "",
+        "regret@1 is normalised the same way (0 = the best policy is ranked first). diverged: fraction of "
+        "the model episodes ended by the divergence rule (a state outside the data's per-dimension range "
+        f"widened by {cfg.get('divergence_factor')} x that range; None: only non-finite / |s| > 1e10).", "",
     ]
     for name, d in summary["datasets"].items():
         lines += [f"## {name}", "",
@@ -400,10 +424,12 @@ def format_report(summary: dict) -> str:
                 vals = [e[j] for e in md["estimates"]]
                 cells.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}")
             lines.append(f"| {p['name']} | {p['step']} | {p['true_return']:.1f} | " + " | ".join(cells) + " |")
-        lines += ["", "| method | abs error | abs error / range | Spearman | regret@1 |", "|---|---|---|---|---|"]
+        lines += ["", "| method | abs error | abs error / range | Spearman | regret@1 | diverged |",
+                  "|---|---|---|---|---|---|"]
         for m, md in d["methods"].items():
+            div = md.get("diverged_fraction", {"mean": None})
             lines.append(f"| {m} | {_fmt(md['abs_error'], 1)} | {_fmt(md['abs_error_normalized'])} | "
-                         f"{_fmt(md['spearman'])} | {_fmt(md['regret_at_1'])} |")
+                         f"{_fmt(md['spearman'])} | {_fmt(md['regret_at_1'])} | {_fmt(div, 3)} |")
         lines.append("")
     return "\n".join(lines) + "\n"
 

@@ -11,8 +11,9 @@
 3. ``summary.json``, ``report.md`` (side by side with the paper's numbers) and the three
    Fig. 1 panels (:mod:`wme.bench.plots`) in ``out_dir``.
 
-Resumable: every finished (seed, method) writes ``out_dir/partial/seed{S}_{method}.json`` and
-its selected model ``out_dir/partial/seed{S}_{method}_model`` (the ERM model of a seed is
+Resumable: every finished (seed, method) publishes its selected model
+``out_dir/partial/seed{S}_{method}_model`` (one directory renamed into place), then writes
+``out_dir/partial/seed{S}_{method}.json`` (atomically; it marks the pair complete) (the ERM model of a seed is
 ``seed{S}_erm_model``); a re-run with the same ``out_dir`` loads them instead of recomputing.
 The true return (``partial/true_return.json``) and the data of the figures
 (``partial/plot_data_seed{S}.npz``) are cached the same way. ``partial/study_config.json``
@@ -30,7 +31,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import functools
-import json
 import math
 import os
 import shlex
@@ -46,9 +46,11 @@ from tqdm.auto import tqdm
 from wme import envs
 from wme import models as wmodels
 from wme import ratio as wratio
+from wme import rollout as wrollout
 from wme.algorithms.evaluation import METHODS, EvaluationConfig, evaluate, simulate_state_actions
 from wme.bench import plots
 from wme.bench.common import _clean, _read_json, _write_json, machine_info
+from wme.rundir import publish_dir
 
 _STUDY_SALT = 2021
 """Folded into PRNGKey(seed) to derive the study key of a seed (keeps it apart from the data key)."""
@@ -254,7 +256,7 @@ def load_paper_reference(path: Optional[str] = None) -> tuple[Optional[dict], st
         return None, f"paper reference file {p} not found; paper columns left empty"
     try:
         ref = _read_json(p)[_PAPER_KEY]
-    except (KeyError, json.JSONDecodeError, TypeError) as e:
+    except (KeyError, ValueError, TypeError) as e:
         return None, f"paper reference file {p} has no usable {_PAPER_KEY!r} entry ({e!r}); paper columns left empty"
     return ref, f"paper numbers from {p}"
 
@@ -325,7 +327,8 @@ class _Study:
             "seconds": time.perf_counter() - t0,
         }
         js, md = self._paths(seed, method)
-        wmodels.save_model(res.model, str(md))  # the model first: the JSON marks completion
+        # the model directory is published atomically first; the JSON record (atomic) marks completion
+        publish_dir(md, lambda tmp: wmodels.save_model(res.model, str(tmp)))
         _write_json(js, rec)
         return _read_json(js), res.model
 
@@ -348,8 +351,10 @@ class _Study:
         real_states = np.asarray(states[:-1]).reshape(-1, envs.STATE_DIM)
         # Fig. 1(c): d^pi in the ERM model and in the selected weighted model.
         get = lambda m: models[m] if models.get(m) is not None else self.load_model(seed, m)
+        bounds = wrollout.divergence_bounds(data.observations, cfg.divergence_factor,
+                                            next_observations=data.next_observations)  # as evaluate()
         sim_kw = dict(gamma=cfg.gamma, num_samples=self.config.num_sim_samples, burn_in=cfg.sim_burn_in,
-                      reward_fn=envs.pendulum_reward, max_abs_state=cfg.max_abs_state)
+                      reward_fn=envs.pendulum_reward, max_abs_state=cfg.max_abs_state, state_bounds=bounds)
         x_off = _offline_x(data)
         erm_sim = simulate_state_actions(get("erm"), k_sim_erm, self.policy, envs.evaluation_initial_states, **sim_kw)
         # the ERM model's own weights w_theta_0 (its density ratio; not stored by evaluate)
@@ -364,15 +369,21 @@ class _Study:
             out["alg_sim"] = alg_sim[:, :envs.STATE_DIM]
             out["alg_w"] = np.array([np.nan if v is None else v for v in records[alg_method]["weights"]], np.float64)
             out["alg_selected"] = np.array(int(records[alg_method]["selected_iteration"]))
-        np.savez(path, **out)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:  # written whole or not at all
+            np.savez(f, **out)
+        os.replace(tmp, path)
         return out
 
 
 def _method_summary(records: list[dict], true_mean: float) -> dict:
     est = np.array([np.nan if r["estimate"] is None else float(r["estimate"]) for r in records])
     err = np.abs(est - true_mean)
+    # fraction of the selected checkpoint's model episodes that diverged (None: older records)
+    div = [r["history"][int(r["selected_iteration"])].get("diverged_fraction") for r in records]
     return {
         "estimates": est.tolist(),
+        "diverged_fractions": div,
         "mean": float(np.mean(est)),
         "std": float(np.std(est, ddof=1)) if len(est) > 1 else 0.0,
         "abs_error_mean": float(np.mean(err)),
@@ -395,7 +406,8 @@ def run_pendulum_study(config: PendulumStudyConfig, out_dir: str, progress: bool
     Returns:
       the summary dict written to ``summary.json``: true_return, true_return_se, methods
       (erm / simplified / full as run -> estimates (per seed), mean, std (ddof 1; 0 for one
-      seed), abs_error_mean, abs_errors, histories (per seed the checkpoint dicts)), config,
+      seed), abs_error_mean, abs_errors, diverged_fractions (per seed: fraction of the selected
+      checkpoint's model episodes that diverged), histories (per seed the checkpoint dicts)), config,
       seconds (wall time of this call), machine, date, command. Non-finite numbers become null.
     """
     if not isinstance(config, PendulumStudyConfig):

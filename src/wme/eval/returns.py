@@ -44,6 +44,25 @@ def run_episodes(env, act, episodes: int, seed: int, gamma: float = 0.99) -> dic
     }
 
 
+PROBE_EPISODES = 3
+"""First states of this many episodes on which evaluate_policy_returns checks the policy's actions."""
+
+
+def _probe(env, act_jit, episodes: int, seed: int, env_id: str) -> None:
+    """check_policy_actions on the reset states of episodes 0..episodes-1 (their own keys)."""
+    from gymnasium.spaces import Box
+
+    from wme.policy_checks import check_policy_actions
+
+    space = env.action_space
+    if not (isinstance(space, Box) and len(space.shape) == 1):
+        return
+    for i in range(int(episodes)):
+        obs, _ = env.reset(seed=int(seed) + i)
+        check_policy_actions(lambda o, _key: act_jit(o, i, 0), np.asarray(obs, np.float32), space.shape[0],
+                             (space.low, space.high), name=env_id)
+
+
 def evaluate_policy_returns(
     env_id_or_env,
     policy,
@@ -58,6 +77,11 @@ def evaluate_policy_returns(
     The policy is jitted once; episode i uses env seed ``seed + i`` and the key
     ``fold_in(PRNGKey(seed), i)`` split per step. Adds ``normalized_mean`` when the
     env is one of the D4RL tasks.
+
+    Before the episodes, the policy is called on the first states of the first few episodes:
+    for a Box action space, actions of a shape other than the space's, non-finite actions and
+    actions outside its bounds raise ValueError (refused: MuJoCo would clamp the control but
+    charge the control cost of the unclipped action).
     """
     import gymnasium as gym
 
@@ -78,12 +102,13 @@ def evaluate_policy_returns(
     def act(obs, episode, t):
         return np.asarray(act_jit(np.asarray(obs, np.float32), episode, t))
 
+    env_id = env.spec.id if getattr(env, "spec", None) is not None else str(env_id_or_env)
     try:
+        _probe(env, act_jit, min(int(episodes), PROBE_EPISODES), seed, env_id)
         out = run_episodes(env, act, episodes, seed, gamma)
     finally:
         if own:
             env.close()
-    env_id = env.spec.id if getattr(env, "spec", None) is not None else str(env_id_or_env)
     task = env_id.lower().split("-")[0]
     out["env_id"] = env_id
     if task in REFERENCE_RETURNS:

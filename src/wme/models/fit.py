@@ -29,6 +29,7 @@ from wme.data.normalizer import Normalizer
 from wme.models.config import EnsembleConfig
 from wme.models.ensemble import EnsembleModel, _member_forward, init_ensemble, make_network
 from wme.models.losses import gaussian_nll, logvar_bound_penalty
+from wme.rundir import fault_point
 
 
 @dataclasses.dataclass
@@ -88,15 +89,24 @@ def _targets(config: EnsembleConfig, obs, nxt, rew):
 
 
 def _check_weights(weights, n, name="weights"):
+    """(N,) float32 per-row weights: None -> ones; refuses wrong shapes or row counts, non-finite or
+    negative entries, and weights that are all zero (the weighted loss would be identically 0)."""
     if weights is None:
         return np.ones((n,), np.float32)
-    w = np.asarray(weights, np.float32).reshape(-1)
+    w = np.asarray(weights, np.float32)
+    if w.ndim == 2 and w.shape[1] == 1:
+        w = w[:, 0]
+    if w.ndim != 1:
+        raise ValueError(f"{name} must have shape (N,) (one weight per row), got shape {w.shape}")
     if w.shape[0] != n:
-        raise ValueError(f"{name} has {w.shape[0]} entries but the data has {n} rows")
+        raise ValueError(f"{name} has {w.shape[0]} rows but the dataset has {n}")
     if not np.all(np.isfinite(w)):
-        raise ValueError(f"{name} contain {int(np.sum(~np.isfinite(w)))} non-finite values")
+        bad = np.nonzero(~np.isfinite(w))[0]
+        raise ValueError(f"{name} contain {bad.size} non-finite values (first at row {bad[0]})")
     if np.any(w < 0):
-        raise ValueError(f"{name} must be non-negative (min {w.min():.3g})")
+        raise ValueError(f"{name} must be non-negative (min {w.min():.3g} at row {int(np.argmin(w))})")
+    if not np.any(w > 0):
+        raise ValueError(f"{name} are all zero: the weighted loss would be identically 0 (nothing to fit)")
     return w
 
 
@@ -183,6 +193,13 @@ def fit(
         x_tr, y_tr, w_tr = x_all[tr], y_all[tr], w[tr]
         if n_ho > 0:
             x_ho, y_ho, w_ho = x_all[ho], y_all[ho], w[ho]
+            if weights is not None and not np.any(w_tr > 0):
+                raise ValueError(f"weights are zero on all {tr.size} training rows (the other {n_ho} rows "
+                                 f"are held out); the weighted loss would be identically 0")
+            if weights is not None and not np.any(w_ho > 0):
+                raise ValueError(f"weights are zero on all {n_ho} held-out rows (holdout_fraction="
+                                 f"{config.holdout_fraction}): early stopping would see a constant loss; pass "
+                                 f"holdout= or config.holdout_fraction=0")
         else:  # no hold-out: select on the training rows
             x_ho, y_ho, w_ho = x_tr, y_tr, w_tr
 
@@ -241,6 +258,7 @@ def fit(
         length = min(chunk, max_epochs - epochs_done)
         run_chunk = _chunk_runner(config, in_dim, model.target_dim, has_linear, n_tr, batch, steps_per_epoch, length)
         carry, (tr_l, ho_l, active) = run_chunk(carry, (xs_tr, ys_tr, w_tr_j, xs_ho, ys_ho, w_ho_j, lin_arg))
+        fault_point("model_fit")
         active = np.asarray(active)
         k = int(active.sum())
         tr_hist.append(np.asarray(tr_l)[:k])

@@ -32,6 +32,7 @@ from wme.ratio.base import (
     power_weights,
     prior_log_offset,
 )
+from wme.ratio.io import load_estimator, save_estimator
 from wme.ratio.features import FeatureMap, apply_features, make_feature_map, median_distance
 from wme.ratio.logistic import fit_logistic, logistic_loss
 from wme.ratio.mlp import MLPClassifier, fit_mlp
@@ -52,6 +53,7 @@ __all__ = [
     "d4rl_ratio_config",
     "effective_sample_size",
     "fit",
+    "load_estimator",
     "logistic_loss",
     "make_config",
     "make_feature_map",
@@ -61,6 +63,7 @@ __all__ = [
     "power_weights",
     "prior_log_offset",
     "ulsif_loo_score",
+    "save_estimator",
     "ulsif_solve",
 ]
 

@@ -18,50 +18,21 @@ and falls back to the previous complete one, saying which file was bad.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
 import warnings
 from pathlib import Path
 
+from wme.rundir import CorruptRunError, publish_dir, publish_stage, sha256_file, step_dirs, validate_stage  # noqa: F401 (re-exported)
+
 KEEP_RESUME = 2
 MANIFEST = "manifest.json"
 RESUME_FILES = ("state.msgpack", "replay.npz", "progress.json")
 
 
-class CorruptRunError(ValueError):
-    """A run directory's resume state is incomplete or inconsistent."""
-
-
 def step_name(step: int) -> str:
     return f"step_{int(step):08d}"
-
-
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def publish_dir(final: Path, write) -> Path:
-    """Create ``final`` atomically: ``write(tmp_dir)`` fills a temporary sibling, then rename.
-
-    An existing ``final`` (left by a run that crashed after publishing it but before its
-    resume state) is replaced.
-    """
-    final = Path(final)
-    tmp = final.parent / f".tmp-{final.name}-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    write(tmp)
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    return final
 
 
 def write_resume(run_dir: Path, step: int, *, state_bytes: bytes, buffer, progress: dict) -> Path:
@@ -73,24 +44,15 @@ def write_resume(run_dir: Path, step: int, *, state_bytes: bytes, buffer, progre
         buffer.save(str(tmp / "replay.npz"))
         with open(tmp / "progress.json", "w") as f:
             json.dump(progress, f)
-        files = {n: {"bytes": (tmp / n).stat().st_size, "sha256": sha256_file(tmp / n)} for n in RESUME_FILES}
-        with open(tmp / MANIFEST, "w") as f:
-            json.dump({"step": int(step), "buffer_rows": int(buffer.size), "files": files}, f, indent=1)
 
-    out = publish_dir(root / step_name(step), write)
+    out = publish_stage(root / step_name(step), write, step=int(step), buffer_rows=int(buffer.size))
     for old in sorted(_resume_dirs(root))[:-KEEP_RESUME]:
         shutil.rmtree(old[1], ignore_errors=True)
     return out
 
 
 def _resume_dirs(root: Path) -> list[tuple[int, Path]]:
-    if not root.is_dir():
-        return []
-    out = []
-    for p in root.iterdir():
-        if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit():
-            out.append((int(p.name[5:]), p))
-    return sorted(out)
+    return step_dirs(root)
 
 
 def reached_step(run_dir) -> int:
@@ -101,25 +63,11 @@ def reached_step(run_dir) -> int:
 def validate_resume(path: Path) -> dict:
     """The manifest and progress of a resume directory, or CorruptRunError naming the bad file."""
     path = Path(path)
-    man_path = path / MANIFEST
-    try:
-        with open(man_path) as f:
-            man = json.load(f)
-        files = man["files"]
-        step = int(man["step"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise CorruptRunError(f"{man_path}: missing or unreadable manifest ({e})") from None
+    man = validate_stage(path)
+    step = int(man.get("step", -1))
     for name in RESUME_FILES:
-        fp = path / name
-        if name not in files:
-            raise CorruptRunError(f"{man_path} does not list {name}")
-        if not fp.is_file():
-            raise CorruptRunError(f"{fp}: missing")
-        size = fp.stat().st_size
-        if size != files[name]["bytes"]:
-            raise CorruptRunError(f"{fp}: {size} bytes, the manifest says {files[name]['bytes']} (truncated or replaced)")
-        if sha256_file(fp) != files[name]["sha256"]:
-            raise CorruptRunError(f"{fp}: content does not match the manifest's sha256 (garbled or from another step)")
+        if name not in man["files"]:
+            raise CorruptRunError(f"{path / MANIFEST} does not list {name}")
     with open(path / "progress.json") as f:
         progress = json.load(f)
     if int(progress.get("step", -1)) != step or path.name != step_name(step):
