@@ -2,6 +2,9 @@
 
 import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -142,6 +145,30 @@ def test_rerun_resumes(smoke_run, monkeypatch):
     assert {p: p.stat().st_mtime_ns for p in (out / "partial").rglob("*") if p.is_file()} == stamps
     assert again["methods"] == summary["methods"]
     assert again["true_return"] == summary["true_return"]
+
+
+def test_cli_on_the_finished_study(smoke_run):
+    """``wme evaluate pendulum``, the installed console script in a subprocess (its bad input:
+    tests/test_cli_commands.py), on the finished smoke study: it resumes it (no partial result is
+    rewritten), prints summary.json's table and writes summary.json and report.md with its command."""
+    out, summary = smoke_run
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "partial").rglob("*") if p.is_file()}
+    exe = str(Path(sys.executable).with_name("wme"))
+    res = subprocess.run([exe, "evaluate", "pendulum", "--preset", "smoke", "--out", str(out), "--no-progress"],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert {p: p.stat().st_mtime_ns for p in (out / "partial").rglob("*") if p.is_file()} == stamps
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["methods"] == summary["methods"] and on_disk["true_return"] == summary["true_return"]
+    assert on_disk["command"] == f"wme evaluate pendulum --preset smoke --out {out} --no-progress"
+    assert on_disk["command"] in (out / "report.md").read_text()
+    lines = res.stdout.splitlines()
+    assert lines[0] == f"true return {summary['true_return']:.2f}"
+    for name, m in summary["methods"].items():
+        assert f"{name:>10}: estimate {m['mean']:8.2f} +- {m['std']:.2f}   |error| {m['abs_error_mean']:.2f}" in lines
+    assert lines[-1] == f"wrote {out / 'summary.json'}, report.md and figures"
+    for name in PNGS:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 
 
 def test_partial_rerun_recomputes_only_missing_and_is_deterministic(smoke_run):

@@ -13,7 +13,7 @@ import wme
 from wme import models
 from wme.algorithms import EvaluationConfig, evaluate
 from wme.data import Dataset
-from wme.envs import evaluation_initial_states, generate_offline_dataset, make_swing_up_policy, pendulum_reward
+from wme.envs import evaluation_initial_states, generate_offline_dataset, pendulum_reward
 from wme.eval import evaluate_policy_returns
 from wme.policy_checks import BOUNDS_RTOL, check_policy_actions, probe_states
 
@@ -66,7 +66,7 @@ def test_bad_gamma_is_refused_before_loading_the_data(gamma):
 
 def test_evaluate_checks_overrides_and_policy_before_any_fit(no_fit):
     data = generate_offline_dataset(seed=0, num_episodes=2)
-    policy = make_swing_up_policy(0.0)
+    policy = _actions(0.5, 1)
     kw = dict(model_config=models.pendulum_model_config(max_epochs=1), reward_fn=pendulum_reward)
     with pytest.raises(ValueError, match=GAMMA + "1.0"):
         evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, gamma=1.0, **kw)

@@ -372,6 +372,45 @@ def test_resume_refuses_bad_or_foreign_stages_naming_the_file(grid, tmp_path):
         OR.optimize(SEED, other, None, cfg, out_dir=str(d), progress=False)
 
 
+def test_interrupted_mstep_resumes_from_its_chunk_checkpoint_or_skips_a_bad_one(grid, tmp_path, monkeypatch):
+    """An M-step stopped after its first chunk resumes from that checkpoint; a garbled checkpoint
+    is skipped with a warning naming the file (the M-step then restarts). Both equal the
+    uninterrupted run."""
+    cfg = O.optimization_preset("smoke", alpha=0.2)
+    before = _summary(grid, 0.2)
+    d = tmp_path / "cell"
+    shutil.copytree(_cell(grid, 0.2), d)
+    shutil.rmtree(d / "iter1" / "mstep")
+    for name in ("final_eval.json", "summary.json"):
+        os.remove(d / name)
+    save = OR._RunDir.save_chunk
+
+    class Stop(Exception):
+        pass
+
+    def save_then_stop(self, i, carry, curve):
+        save(self, i, carry, curve)
+        raise Stop
+
+    monkeypatch.setattr(OR._RunDir, "save_chunk", save_then_stop)
+    with pytest.raises(Stop):
+        OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    monkeypatch.setattr(OR._RunDir, "save_chunk", save)
+    chunk = d / "iter1" / "mstep_resume" / f"chunk_{cfg.eval_interval:08d}"
+    assert chunk.is_dir()
+    work = tmp_path / "garbled"
+    shutil.copytree(d, work)
+    res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    assert res.summary["curves"] == before["curves"] and res.summary["return_mean"] == before["return_mean"]
+    carry = work / "iter1" / "mstep_resume" / chunk.name / "carry.msgpack"
+    blob = bytearray(carry.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    carry.write_bytes(bytes(blob))
+    with pytest.warns(UserWarning, match=r"carry.msgpack: content does not match the manifest's sha256"):
+        res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(work), progress=False)
+    assert res.summary["curves"] == before["curves"]
+
+
 # ------------------------------------------------------------------------------ report and CLI
 
 
@@ -397,7 +436,13 @@ def test_grid_report_beside_the_paper(grid):
     assert D.paper_row("hopper-medium-v2") == D.PAPER_TABLE1["hopper-medium"]
 
 
-def test_cli_train_and_bench_resume_finished_cells(grid, capsys):
+def test_cli_train_and_bench_resume_finished_cells(grid):
+    """``wme train`` and ``wme bench d4rl``, the installed console script in subprocesses (their bad
+    inputs: tests/test_cli_commands.py), on the finished smoke cells: train resumes its cell and
+    prints its summary; bench d4rl reads the cells back and writes the same report."""
+    import subprocess
+    import sys
+
     from wme.cli_train import add_bench_d4rl_parser, add_train_parser, config_from_args
 
     p = argparse.ArgumentParser(prog="wme")
@@ -405,19 +450,28 @@ def test_cli_train_and_bench_resume_finished_cells(grid, capsys):
     add_train_parser(sub)
     bsub = sub.add_parser("bench").add_subparsers(dest="bench_command")
     add_bench_d4rl_parser(bsub)
-    a = p.parse_args(["train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "smoke", "--seed", str(SEED),
-                      "--out", str(_cell(grid, 0.2)), "--no-progress"])
+    train = ["train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "smoke", "--seed", str(SEED),
+             "--out", str(_cell(grid, 0.2)), "--no-progress"]
+    a = p.parse_args(train)
     assert config_from_args(a, "smoke", alpha=0.2, bprime=None) == O.optimization_preset("smoke", alpha=0.2)
-    assert a.func(a) == 0
-    assert json.loads(capsys.readouterr().out.split("run directory")[0])["alpha"] == 0.2
     a = p.parse_args(["train", "--dataset", "x", "--alpha", "0", "--mstep_steps", "30", "--model.hidden_sizes", "8",
                       "8", "--real_ratio", "none", "--bprime", "0.5"])
     c = config_from_args(a, "smoke", alpha=a.alpha, bprime=a.bprime)
     assert (c.mstep_steps, c.model.hidden_sizes, c.real_ratio, c.bprime) == (30, (8, 8), None, 0.5)
-    a = p.parse_args(["bench", "d4rl", "--datasets", "hopper-medium", "--seeds", "1", "--preset", "smoke",
-                      "--out", str(grid["out"]), "--no-progress"])
-    assert a.func(a) == 0
-    assert "| hopper-medium |" in capsys.readouterr().out
+    exe = str(Path(sys.executable).with_name("wme"))  # WME_DATA_DIR: the grid's cache, set by the fixture
+    before = _summary(grid, 0.2)
+    res = subprocess.run([exe, *train], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    printed = json.loads(res.stdout.split("run directory")[0])
+    assert printed == {k: before[k] for k in printed} and printed["alpha"] == 0.2 and "normalized_score" in printed
+    assert f"run directory: {_cell(grid, 0.2)} (summary.json" in res.stdout
+    assert _summary(grid, 0.2)["normalized_score"] == before["normalized_score"]
+    res = subprocess.run([exe, "bench", "d4rl", "--datasets", "hopper-medium", "--seeds", "1", "--preset", "smoke",
+                          "--out", str(grid["out"]), "--no-progress"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "| hopper-medium |" in res.stdout and f"wrote {grid['out'] / 'report.md'} and report.json" in res.stdout
+    assert json.loads((grid["out"] / "report.json").read_text())["rows"] == grid["report"]["rows"]
+    assert (grid["out"] / "report.md").read_text() in res.stdout
 
 
 class _FakeRay:

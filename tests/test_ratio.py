@@ -102,8 +102,16 @@ def test_mlp_early_stopping_and_chunk_invariance():
     assert a.history["val_loss"] == b.history["val_loss"]
     for la, lb in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(la), np.asarray(lb))
-    n_ep, best = len(a.history["val_loss"]), a.history["best_epoch"][0]
-    assert n_ep == 40 or n_ep - best == 3
+    # replay the patience rule on the recorded losses: the run stops at the first epoch 3 epochs past
+    # the best one (the start counts as epoch 0), else after max_epochs; the best epoch is the argmin
+    best_val, best_ep, stop = a.history["init_val_loss"][0], 0, kw["max_epochs"]
+    for epoch, v in enumerate(a.history["val_loss"], start=1):
+        if v < best_val:
+            best_val, best_ep = v, epoch
+        if epoch - best_ep >= kw["patience"]:
+            stop = epoch
+            break
+    assert len(a.history["val_loss"]) == stop and a.history["best_epoch"][0] == best_ep
     assert a.history["best_val_loss"][0] == pytest.approx(
         min([a.history["init_val_loss"][0]] + a.history["val_loss"]))
 

@@ -484,10 +484,11 @@ def test_termination_rules_agree_with_gymnasium(env_id):
             assert np.all(gym_done[~small])
         else:
             np.testing.assert_array_equal(done, gym_done)
-    assert any(r[3] >= 100 and not r[2] for r in at_state)  # the deviation case was exercised
-    assert 0 < sum(r[1] for r in at_state) < len(at_state)
+    if hopper:  # the deviation case was exercised: unhealthy in gymnasium, healthy as observed
+        assert any(r[1] and not r[2] for r in at_state)
+    assert 0 < sum(r[1] for r in after_step) < len(after_step)  # both outcomes after the step
 
-    # 3. NaN or inf in each coordinate of qpos and qvel (no step: MuJoCo would reset such a state)
+    # 3. NaN or +-inf in each coordinate of qpos and qvel (no step: MuJoCo would reset such a state)
     env.reset(seed=7)
     qpos0, qvel0 = u.data.qpos.copy(), u.data.qvel.copy()
     rows = []
@@ -496,18 +497,20 @@ def test_termination_rules_agree_with_gymnasium(env_id):
             qpos, qvel = qpos0.copy(), qvel0.copy()
             (qpos if part == "qpos" else qvel)[j] = bad
             u.set_state(qpos, qvel)
-            rows.append((u._get_obs(), not u.is_healthy, (part, j, bad)))
-    obs, gym_done, where = zip(*rows)
-    gym_done = np.asarray(gym_done)
+            rows.append((u._get_obs(), not u.is_healthy, not _healthy_with_clipped_velocities(u, qpos, qvel),
+                         part == "qpos" and j == 0, part == "qvel" and np.isinf(bad), part == "qpos" and j in (1, 2)))
+    obs, gym_done, clipped_done, x_pos, inf_vel, z_or_angle = (np.asarray(x) for x in zip(*rows))
     done = _rule(env_id, list(obs))
     finite = np.array([np.all(np.isfinite(o)) for o in obs])
-    # qpos[0] (the x position) is not in the observation: healthy for both, everything else ends
-    np.testing.assert_array_equal(finite, [w[:2] == ("qpos", 0) for w in where])
-    assert not done[finite].any() and done[~finite].all()
-    if hopper:
-        np.testing.assert_array_equal(done, gym_done)  # gymnasium checks every observed coordinate
-    else:  # gymnasium reads only z = qpos[1] and the angle qpos[2]
-        np.testing.assert_array_equal(gym_done, [w[:2] in (("qpos", 1), ("qpos", 2)) for w in where])
+    # the observation holds every coordinate but the x position, and clips an infinite velocity to +-10
+    np.testing.assert_array_equal(finite, x_pos | inf_vel)
+    assert done[~finite].all()  # any NaN / inf in the observation ends the episode
+    np.testing.assert_array_equal(done, clipped_done | ~finite)
+    if hopper:  # gymnasium checks every coordinate: they agree but on the infinite velocities (|qvel| >= 100)
+        np.testing.assert_array_equal(gym_done, ~x_pos)
+        np.testing.assert_array_equal(done != gym_done, inf_vel)
+    else:  # gymnasium reads only z = qpos[1] and the angle qpos[2]; the rule ends on any non-finite entry
+        np.testing.assert_array_equal(gym_done, z_or_angle)
         np.testing.assert_array_equal(done, gym_done | ~finite)
     env.close()
 

@@ -30,8 +30,9 @@ i = 0 .. num_iterations-1 (the paper: twice):
 Rollouts (``rollout_mode``): "episodes" (authors): ``num_envs`` model episodes from real initial states,
 ended by the termination rule, divergence or ``max_episode_steps``; "branched" (MOPO): every
 ``branch_every`` iterations, ``branch_batch_size`` rollouts of ``branch_horizon`` steps from offline
-states. Divergence (non-finite, |s| > max_abs_state, |r_hat| > reward_clip) ends an episode; the
-diverged step is not stored.
+states. Divergence (non-finite, a state outside the data's box of ``divergence_factor``
+(``wme.rollout.divergence_bounds``), |s| > max_abs_state, |r_hat| > reward_clip) ends an episode;
+the diverged step is not stored.
 
 The driver, :func:`wme.algorithms.optimization_run.optimize`, runs this loop over a crash-safe,
 resumable run directory (its layout is in that module's docstring).
@@ -843,7 +844,7 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
 
 __all__ = [
     "EStepResult", "MStepCarry", "MStepInputs", "MStepResult", "OptimizationConfig", "PRESETS",
-    "ROLLOUT_MODES", "e_step", "estimate_weights", "init_mstep_carry", "m_step", "model_env_step",
+    "ROLLOUT_MODES", "data_state_bounds", "e_step", "estimate_weights", "init_mstep_carry", "m_step", "model_env_step",
     "optimization_preset", "penalized_reward", "penalty_coefficient", "real_returns", "refit_model_config",
     "simulate_state_actions", "simulated_returns",
 ]

@@ -123,7 +123,7 @@ def ope_preset(name: str, **overrides) -> OPEConfig:
         "smoke": dict(datasets=("hopper-medium",), num_policies=3, seeds=(0,), horizon=100, true_episodes=3,
                       model_episodes=20, max_transitions=None, num_iterations=1, refit_max_epochs=3,
                       num_sim_samples=200, sim_burn_in=50, members=2, elites=1, hidden=(32, 32), model_max_epochs=10,
-                      ratio_hidden=(16,), dataset_size=400, behaviour_steps=1500, behaviour_preset="smoke"),
+                      ratio_hidden=(16,), dataset_size=400, behaviour_steps=None, behaviour_preset="smoke"),
         "cpu": dict(),
         "paper": dict(max_transitions=None, members=7, elites=5,
                       model_max_epochs=1000, num_iterations=5, num_sim_samples=2000, sim_burn_in=None, refit_max_epochs=100, true_episodes=100,
