@@ -199,11 +199,11 @@ def empty_cache(tmp_path, monkeypatch):
 
 
 def test_data_info_refuses_a_missing_file(empty_cache, capsys):
-    # data info reports the problems of a dataset (one per line) instead of one "wme: error:" line
+    # a missing dataset is one line naming it (a dataset that loads with problems lists them, one per line)
     missing = empty_cache / "nowhere.hdf5"
     assert cli.main(["data", "info", str(missing)]) == 2
-    err = capsys.readouterr().err
-    assert err.splitlines()[0] == f"{missing}: not found" and "Traceback" not in err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"{missing}: not found (no dataset found for ")
 
 
 BAD = {
@@ -229,6 +229,10 @@ BAD = {
     "bench d4rl": (["bench", "d4rl", "--datasets", "hopper-medium", "--preset", "smoke", "--seeds", 0,
                     "--out", "{tmp}/d"], "seeds must be >= 1, got 0"),
     "bench d4rl preset": (["bench", "d4rl", "--preset", "huge"], "argument --preset: invalid choice: 'huge'"),
+    "bench d4rl dataset": (["bench", "d4rl", "--datasets", "hopper-great", "--preset", "smoke", "--out", "{tmp}/d"],
+                           "no dataset found for 'hopper-great'"),
+    "bench d4rl alpha": (["bench", "d4rl", "--datasets", "{tmp}/cut.hdf5", "--alphas", -0.5, "--preset", "smoke",
+                          "--out", "{tmp}/d"], "alpha must be finite and >= 0", "got -0.5"),
     "demo": (["demo", "--max-epochs", 0], "--max-epochs must be >= 1, got 0"),
 }
 

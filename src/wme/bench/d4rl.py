@@ -123,7 +123,7 @@ def _run_local(cells, preset, overrides, progress, workers: int = 1):
         for i, (ds, a, s, out) in enumerate(cells):
             t0 = time.perf_counter()
             results[(ds, a, s)] = _cell_or_error(ds, a, s, preset, out, overrides, progress)
-            if progress:
+            if progress or "error" in results[(ds, a, s)]:  # a failure is always said
                 _report_cell(i + 1, len(cells), ds, a, s, results[(ds, a, s)], time.perf_counter() - t0)
         return results
     import concurrent.futures as cf
@@ -192,6 +192,8 @@ def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float]
             st = _stats([c["normalized_score"] for c in ok])
             st["returns"] = [c["return_mean"] for c in ok]
             st["failed"] = [s for s, c in zip(seeds, cells) if "normalized_score" not in c]
+            st["errors"] = {str(s): c.get("error", "not run") for s, c in zip(seeds, cells)
+                            if "normalized_score" not in c}
             st["b_hat"] = [c.get("b_hat") for c in ok]
             st["last_curve_normalized"] = _stats([c["last_curve_normalized"] for c in ok
                                                   if c.get("last_curve_normalized") is not None])
@@ -277,6 +279,13 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
     datasets, alphas = tuple(datasets), tuple(float(a) for a in alphas)
     if not datasets or not alphas or not seeds:
         raise ValueError("datasets, alphas and seeds must each be non-empty")
+    from wme.data.loaders import locate
+    from wme.policy_checks import check_alpha_gamma
+
+    for ds in datasets:  # refuse a missing dataset or a bad alpha before any cell starts
+        locate(ds)
+    for a in alphas:
+        check_alpha_gamma(a, 0.5)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "grid.json", {"datasets": list(datasets), "alphas": list(alphas), "seeds": list(seeds),

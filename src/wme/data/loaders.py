@@ -58,27 +58,33 @@ def load(path_or_name, *, drop_invalid: bool = False) -> Dataset:
     """
     if isinstance(path_or_name, Dataset):
         return path_or_name
-    raw = os.fspath(path_or_name)
-    path = Path(raw).expanduser()
+    path = locate(path_or_name)
     if path.is_file():
         return _load_file(path, drop_invalid=drop_invalid)
-    if path.is_dir():
-        data_dir = _minari_data_dir(path)
-        if data_dir is None:
-            raise ValueError(
-                f"{path} is a directory but not a Minari dataset (no data/metadata.json inside). "
-                f"Supported: {SUPPORTED_FORMATS}"
-            )
-        return _load_minari(data_dir, drop_invalid=drop_invalid)
+    data_dir = _minari_data_dir(path)
+    if data_dir is None:
+        raise ValueError(
+            f"{path} is a directory but not a Minari dataset (no data/metadata.json inside). "
+            f"Supported: {SUPPORTED_FORMATS}"
+        )
+    return _load_minari(data_dir, drop_invalid=drop_invalid)
+
+
+def locate(path_or_name) -> Path:
+    """The file or directory :func:`load` reads for ``path_or_name``, found without reading it:
+    an existing path, a local Minari dataset id, or a name in the cache (:func:`_resolve_name`).
+    FileNotFoundError lists what was looked for (so a grid can check its inputs before it starts)."""
+    raw = os.fspath(path_or_name)
+    path = Path(raw).expanduser()
+    if path.exists():
+        return path
     looked: list[str] = [f"a file or directory at {path.resolve()}"]
     if not path.is_absolute():
         candidate = _minari_root() / raw
         looked.append(f"a Minari dataset at {candidate}")
-        data_dir = _minari_data_dir(candidate) if candidate.is_dir() else None
-        if data_dir is not None:
-            return _load_minari(data_dir, drop_invalid=drop_invalid)
-    resolved = _resolve_name(raw, looked_for=looked)
-    return load(resolved, drop_invalid=drop_invalid)
+        if candidate.is_dir() and _minari_data_dir(candidate) is not None:
+            return candidate
+    return _resolve_name(raw, looked_for=looked)
 
 
 def _resolve_name(name: str, looked_for: list[str] | None = None) -> Path:

@@ -84,7 +84,7 @@ def inspect_path_status(path) -> tuple[str, bool]:
     try:
         data = load(path)
     except FileNotFoundError as exc:
-        return f"{path}: not found\n  {exc}", False
+        return f"{path}: not found ({exc})", False
     except DatasetValidationError as exc:
         return f"{path}: validation problems ({len(exc.problems)}):\n" + "\n".join(
             f"  - {p}" for p in exc.problems
