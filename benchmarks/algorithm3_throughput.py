@@ -43,6 +43,9 @@ import numpy as np
 from wme import models as wmodels
 from wme.agents.sac import init_state, make_spec
 from wme.algorithms import optimization as opt
+from wme.algorithms.optimization import estep as opt_estep
+from wme.algorithms.optimization import loop as opt_loop
+from wme.eval.scores import task_action_bounds
 from wme.data import load
 from wme.envs.termination import get_termination_fn
 from wme.models import error_model as werr
@@ -71,7 +74,7 @@ def _block(out):
 
 
 class _TimedModule:
-    """Stands in for a module inside wme.algorithms.optimization: every attribute is the module's,
+    """Stands in for a module inside wme.algorithms.optimization.estep: every attribute is the module's,
     except ``name``, which is wrapped to add its wall time (until its outputs are ready) to ``times``."""
 
     def __init__(self, module, name, times, label):
@@ -95,17 +98,17 @@ def _timed(fn, times, label):
 def timed_e_step(*args, **kwargs):
     """``opt.e_step(*args, **kwargs)`` with its wall time and the time of its three parts."""
     times: dict = {}
-    saved = (opt.simulate_state_actions, opt.wratio, opt.wmodels)
-    opt.simulate_state_actions = _timed(saved[0], times, "simulation")
-    opt.wratio = _TimedModule(saved[1], "fit", times, "ratio_fit")
-    opt.wmodels = _TimedModule(saved[2], "fit", times, "weighted_refit")
+    saved = (opt_estep.simulate_state_actions, opt_estep.wratio, opt_estep.wmodels)
+    opt_estep.simulate_state_actions = _timed(saved[0], times, "simulation")
+    opt_estep.wratio = _TimedModule(saved[1], "fit", times, "ratio_fit")
+    opt_estep.wmodels = _TimedModule(saved[2], "fit", times, "weighted_refit")
     try:
         t0 = time.perf_counter()
         res = opt.e_step(*args, **kwargs)
         _block(res.model)
         times["total"] = time.perf_counter() - t0
     finally:
-        opt.simulate_state_actions, opt.wratio, opt.wmodels = saved
+        opt_estep.simulate_state_actions, opt_estep.wratio, opt_estep.wmodels = saved
     times["other"] = times["total"] - sum(times.get(k, 0.0) for k in ("simulation", "ratio_fit", "weighted_refit"))
     return res, times
 
@@ -137,11 +140,11 @@ def main():
 
     over = {} if args.alpha is None else {"alpha": args.alpha}
     base = opt.optimization_preset(args.preset, **over)
-    full, name = opt._resolve_data(args.dataset)
+    full, name = opt_loop._resolve_data(args.dataset)
     data = subsample_episodes(full, args.max_rows, args.seed)
-    task = opt._resolve_task(None, data, name)
+    task = opt_loop._resolve_task(None, data, name)
     termination_fn = get_termination_fn(task) if base.use_termination else None
-    low, high = opt._action_bounds(task)
+    low, high = task_action_bounds(task)
     spec = make_spec(data.obs_dim, low, high, dataclasses.replace(base.sac, gamma=float(base.gamma)))
     reward_clip = base.reward_clip_factor * max(float(np.max(np.abs(data.rewards))), 1e-6)
     init_obs = data.initial_observations

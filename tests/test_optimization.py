@@ -17,7 +17,9 @@ import pytest
 from wme import models as wmodels
 from wme.agents.sac import init_state, load_policy
 from wme.algorithms import optimization as O
-from wme.algorithms import optimization_run as OR
+from wme.algorithms.optimization import mstep as OM
+from wme.algorithms.optimization import run_directory as ORD
+from wme.algorithms.optimization.simulation import _uniform_rows
 from wme.bench import d4rl as D
 from wme.data import load
 from wme.datasets import build_dataset
@@ -233,7 +235,7 @@ def test_model_episodes_end_by_termination_divergence_and_time_limit():
     trans, valid, new_obs, new_t, ev = O.model_env_step(
         jax.random.PRNGKey(0), jnp.asarray(obs), env_t, step_fn=_dummy_step(targets, rewards), policy=policy,
         penalty_fn=penalty, coef=jnp.float32(0.5), reward_clip=jnp.float32(100.0),
-        init_fn=O._uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
+        init_fn=_uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
         max_abs_state=1e10)
     np.testing.assert_array_equal(np.asarray(ev["terminated"]), [True, False, False, False, True])
     np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False, False, True, False, False])
@@ -255,7 +257,7 @@ def test_model_episodes_end_by_termination_divergence_and_time_limit():
     trans, valid, new_obs, new_t, ev = O.model_env_step(
         jax.random.PRNGKey(0), jnp.asarray(obs), env_t, step_fn=_dummy_step(targets, rewards), policy=policy,
         penalty_fn=penalty, coef=jnp.float32(0.5), reward_clip=jnp.float32(100.0),
-        init_fn=O._uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
+        init_fn=_uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
         state_bounds=(-np.inf * np.ones(s, np.float32), high))
     np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False, True, True, True, True])
     np.testing.assert_array_equal(np.asarray(ev["terminated"]), [True, False, False, False, False])
@@ -288,7 +290,7 @@ def test_buffer_insert_drops_invalid_rows_and_wraps():
     buf = {"rewards": jnp.zeros((4,)), "observations": jnp.zeros((4, 1))}
     trans = {"rewards": jnp.asarray([1.0, 2.0, 3.0]), "observations": jnp.asarray([[1.0], [2.0], [3.0]])}
     # two valid rows written contiguously from ptr = 3 (the second wraps to row 0), the invalid one dropped
-    buf, ptr, size = O._insert(buf, jnp.int32(3), jnp.int32(2), trans, jnp.asarray([True, False, True]))
+    buf, ptr, size = OM._insert(buf, jnp.int32(3), jnp.int32(2), trans, jnp.asarray([True, False, True]))
     np.testing.assert_array_equal(np.asarray(buf["rewards"]), [3.0, 0.0, 0.0, 1.0])
     np.testing.assert_array_equal(np.asarray(buf["observations"])[:, 0], [3.0, 0.0, 0.0, 1.0])
     assert int(ptr) == 1 and int(size) == 4
@@ -325,7 +327,7 @@ def test_resume_skips_finished_stages_and_redoes_only_missing_work(grid):
     cfg = O.optimization_preset("smoke", alpha=0.2)
     before = _summary(grid, 0.2)
     stamps = {p: p.stat().st_mtime_ns for p in d.rglob("*") if p.is_file()}
-    res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
     for k in ("normalized_score", "return_mean", "b_hat", "h_min", "curves"):
         assert res.summary[k] == before[k]
     for p, t in stamps.items():
@@ -334,7 +336,7 @@ def test_resume_skips_finished_stages_and_redoes_only_missing_work(grid):
     # drop the second M-step: only it (and the final evaluation) is redone, with the same result
     shutil.rmtree(d / "iter1" / "mstep")
     os.remove(d / "final_eval.json")
-    res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
     for p in ("iter0/stage/model/state.msgpack", "iter0/mstep/mstep.json", "iter1/stage/model/state.msgpack",
               "iter1/stage/stage.json"):
         assert (d / p).stat().st_mtime_ns == stamps[d / p]
@@ -343,7 +345,7 @@ def test_resume_skips_finished_stages_and_redoes_only_missing_work(grid):
     assert len([r for r in lines if r["stage"] == "mstep" and r["iteration"] == 1]) == len(before["curves"][1]["steps"])
     assert not (d / "iter1" / "mstep_resume").exists()  # chunk checkpoints go once the M-step is published
     with pytest.raises(ValueError, match="other settings"):
-        OR.optimize(SEED, "hopper-medium", None, dataclasses.replace(cfg, bprime=0.5), out_dir=str(d), progress=False)
+        O.optimize(SEED, "hopper-medium", None, dataclasses.replace(cfg, bprime=0.5), out_dir=str(d), progress=False)
 
 
 def test_resume_refuses_bad_or_foreign_stages_naming_the_file(grid, tmp_path):
@@ -357,19 +359,19 @@ def test_resume_refuses_bad_or_foreign_stages_naming_the_file(grid, tmp_path):
     shutil.rmtree(d / "iter1" / "stage")
     shutil.copytree(_cell(grid, 0.0) / "iter1" / "stage", d / "iter1" / "stage")
     with pytest.raises(CorruptRunError, match=r"iter1/stage/manifest.json: run is .*from another run.*delete "):
-        OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+        O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
     shutil.rmtree(d / "iter1" / "stage")
     shutil.copytree(_cell(grid, 0.2) / "iter1" / "stage", d / "iter1" / "stage")
     w = d / "iter1" / "stage" / "weights.npy"
     w.write_bytes(w.read_bytes()[:-8])
     with pytest.raises(CorruptRunError, match=r"iter1/stage/weights.npy: \d+ bytes, the manifest says"):
-        OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+        O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
     # another dataset under the same name is refused before anything is read
     data = load("hopper-medium")
     other = data.subset(np.arange(data.size - 1))
     other.metadata.update(name="hopper-medium")
     with pytest.raises(ValueError, match="other settings.*dataset_size.*dataset_sha256"):
-        OR.optimize(SEED, other, None, cfg, out_dir=str(d), progress=False)
+        O.optimize(SEED, other, None, cfg, out_dir=str(d), progress=False)
 
 
 def test_interrupted_mstep_resumes_from_its_chunk_checkpoint_or_skips_a_bad_one(grid, tmp_path, monkeypatch):
@@ -383,7 +385,7 @@ def test_interrupted_mstep_resumes_from_its_chunk_checkpoint_or_skips_a_bad_one(
     shutil.rmtree(d / "iter1" / "mstep")
     for name in ("final_eval.json", "summary.json"):
         os.remove(d / name)
-    save = OR._RunDir.save_chunk
+    save = ORD._RunDir.save_chunk
 
     class Stop(Exception):
         pass
@@ -392,22 +394,22 @@ def test_interrupted_mstep_resumes_from_its_chunk_checkpoint_or_skips_a_bad_one(
         save(self, i, carry, curve)
         raise Stop
 
-    monkeypatch.setattr(OR._RunDir, "save_chunk", save_then_stop)
+    monkeypatch.setattr(ORD._RunDir, "save_chunk", save_then_stop)
     with pytest.raises(Stop):
-        OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
-    monkeypatch.setattr(OR._RunDir, "save_chunk", save)
+        O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    monkeypatch.setattr(ORD._RunDir, "save_chunk", save)
     chunk = d / "iter1" / "mstep_resume" / f"chunk_{cfg.eval_interval:08d}"
     assert chunk.is_dir()
     work = tmp_path / "garbled"
     shutil.copytree(d, work)
-    res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
+    res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(d), progress=False)
     assert res.summary["curves"] == before["curves"] and res.summary["return_mean"] == before["return_mean"]
     carry = work / "iter1" / "mstep_resume" / chunk.name / "carry.msgpack"
     blob = bytearray(carry.read_bytes())
     blob[len(blob) // 2] ^= 0xFF
     carry.write_bytes(bytes(blob))
     with pytest.warns(UserWarning, match=r"carry.msgpack: content does not match the manifest's sha256"):
-        res = OR.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(work), progress=False)
+        res = O.optimize(SEED, "hopper-medium", None, cfg, out_dir=str(work), progress=False)
     assert res.summary["curves"] == before["curves"]
 
 

@@ -3,15 +3,15 @@
 Hishinuma & Senda, "Weighted model estimation for offline model-based
 reinforcement learning", NeurIPS 2021. See docs/method.md for the mathematics.
 
-``wme.evaluate_policy`` (see :mod:`wme.api`) is imported lazily so that ``import wme``
-stays cheap.
+``wme.evaluate_policy`` and ``wme.train`` (see :mod:`wme.api`) are imported lazily so that
+``import wme`` stays cheap.
 """
 
 __version__ = "0.1.0"
 
 
 def __getattr__(name):
-    if name in ("evaluate_policy", "PolicyEvaluation"):
+    if name in ("evaluate_policy", "PolicyEvaluation", "train"):
         from wme import api
 
         return getattr(api, name)

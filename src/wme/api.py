@@ -1,13 +1,17 @@
-"""The user-facing policy-evaluation entry point: :func:`evaluate_policy`.
+"""The user-facing entry points: :func:`evaluate_policy` (policy evaluation) and :func:`train`
+(policy optimisation, Algorithm 3).
 
     import wme
     out = wme.evaluate_policy("hopper-medium", "path/to/sac/checkpoint", method="simplified", alpha=0.2)
     out.estimate, out.standard_error, out.diagnostics["ess"]
+    res = wme.train("hopper-medium", alpha=0.2, preset="cpu", out="runs/hopper-medium-a0.2")
+    res.summary["normalized_score"], res.policy()
 
-It wraps :func:`wme.algorithms.evaluation.evaluate` (ERM, Algorithm 2, Algorithm 1; SPEC
+``evaluate_policy`` wraps :func:`wme.algorithms.evaluation.evaluate` (ERM, Algorithm 2, Algorithm 1; SPEC
 3.4, 3.5) with the choices a logged-data user would otherwise have to make: the start
 states (the dataset's episode starts, our sample of rho), the task's termination rule in
-model rollouts (from the dataset name or ``task=``), and a model size.
+model rollouts (from the dataset name or ``task=``), and a model size. ``train`` is ``wme train``
+from Python: :func:`wme.algorithms.optimization.optimize` with a named preset and field overrides.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme.algorithms.evaluation import METHODS, EvaluationConfig, EvaluationResult, evaluate
 from wme.data import Dataset, load
-from wme.policy_checks import check_alpha_gamma, task_action_bounds
+from wme.eval.scores import task_action_bounds
+from wme.policy_checks import check_alpha_gamma
 
 MUJOCO_TASKS = ("halfcheetah", "hopper", "walker2d")
 
@@ -189,3 +194,79 @@ def evaluate_policy(
         "task": task,
     }
     return PolicyEvaluation(method, float(alpha), float(gamma), res.estimate, res.standard_error, diagnostics, res)
+
+
+def _train_config(preset: str, alpha: float, overrides: dict):
+    """The OptimizationConfig of ``preset`` with ``alpha`` and ``overrides`` (checked: names, nested dicts)."""
+    from wme.algorithms.optimization import PRESETS, OptimizationConfig, optimization_preset
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    fields = [f.name for f in dataclasses.fields(OptimizationConfig) if f.name != "alpha"]
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown OptimizationConfig field(s) {unknown}; valid fields: {sorted(fields)}")
+    alpha, _ = check_alpha_gamma(alpha, overrides.get("gamma", OptimizationConfig.gamma))
+    over = dict(overrides)
+    base = None
+    for name, value in overrides.items():
+        if isinstance(value, dict):  # a nested config's fields, over the preset's
+            base = base or optimization_preset(preset)
+            sub = getattr(base, name)
+            if not dataclasses.is_dataclass(sub):
+                raise ValueError(f"OptimizationConfig.{name} is not a nested config; got a dict {value!r}")
+            sub_fields = [f.name for f in dataclasses.fields(sub)]
+            bad = sorted(set(value) - set(sub_fields))
+            if bad:
+                raise ValueError(f"unknown {type(sub).__name__} field(s) {bad} in {name}=...; valid fields: "
+                                 f"{sorted(sub_fields)}")
+            over[name] = dataclasses.replace(sub, **value)
+    return optimization_preset(preset, alpha=alpha, **over)
+
+
+def train(
+    dataset: Union[Dataset, str, os.PathLike],
+    alpha: float = 0.2,
+    *,
+    preset: str = "cpu",
+    seed: int = 0,
+    task: Optional[str] = None,
+    out: Optional[Union[str, os.PathLike]] = None,
+    progress: bool = True,
+    **overrides,
+):
+    """Policy optimisation by weighted model estimation (Algorithm 3) on logged ``dataset``: ``wme train``
+    from Python.
+
+    Args:
+      dataset: a :class:`Dataset`, a path (D4RL HDF5, Minari dir, .npz) or a cached name ("hopper-medium").
+      alpha: power of the weight w^alpha in the E-step (finite, >= 0; 0 = ERM re-fit, the MOPO-like
+        baseline; the paper's 0.2).
+      preset: "smoke" (seconds, tests), "cpu" (about 15 minutes on 2 cores for 200k rows) or "paper"
+        (the authors' settings; GPU scale): :func:`wme.algorithms.optimization.optimization_preset`.
+      seed: integer PRNG seed of the run (recorded in the summary).
+      task: "hopper" | "walker2d" | "halfcheetah" (default: from the dataset's metadata or name).
+      out: run directory, as ``wme train --out`` writes it (config.json, metrics.jsonl, summary.json,
+        fig2.png, policy/); re-running with the same ``out`` resumes. None: nothing is written.
+      **overrides: fields of :class:`~wme.algorithms.optimization.OptimizationConfig` over the preset
+        (``bprime=0.05``, ``mstep_steps=10_000``, ...); a nested config (model, ratio, error_model, sac)
+        is a config object, or a dict of its fields over the preset's (``sac={"batch_size": 128}``).
+
+    Returns the :class:`~wme.algorithms.optimization.OptimizationResult` of ``wme train``: ``.summary``
+    (the dict of summary.json: normalized_score, return_mean, b_hat, h_min, curves, history, ...),
+    ``.policy()`` (the final policy, ``(obs, key) -> action``), ``.model``, ``.error_model``, ``.history``.
+
+    alpha, the preset, the override names and the configuration are checked before any data is read
+    (ValueError naming the valid choices).
+    """
+    from wme.algorithms.optimization import optimize
+
+    config = _train_config(preset, alpha, overrides)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if task is not None and str(task).lower().split("-")[0] not in MUJOCO_TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of {list(MUJOCO_TASKS)} (or None: from the dataset)")
+    if not isinstance(dataset, (Dataset, str, os.PathLike)):
+        raise ValueError(f"dataset must be a wme.data.Dataset, a dataset name or a path, got {type(dataset).__name__}")
+    return optimize(int(seed), dataset, task, config, out_dir=None if out is None else os.fspath(out),
+                    progress=progress)

@@ -1,6 +1,6 @@
 """``wme train`` (Algorithm 3 on one dataset) and ``wme bench d4rl`` (the Table 1 grid).
 
-Only argument parsing: the work is done by :func:`wme.algorithms.optimization_run.optimize` and
+Only argument parsing: the work is done by :func:`wme.algorithms.optimization.optimize` and
 :func:`wme.bench.d4rl.run_d4rl_grid`. Wire into ``wme.cli.build_parser``::
 
     from wme.cli_train import add_bench_d4rl_parser, add_train_parser
@@ -99,7 +99,7 @@ def _default_out(dataset: str, alpha: float, seed: int, preset: str) -> str:
 
 
 def _cmd_train(args) -> int:
-    from wme.algorithms.optimization_run import optimize
+    from wme.algorithms.optimization import optimize
 
     cfg = config_from_args(args, args.preset, alpha=args.alpha, bprime=args.bprime)
     out = args.out or _default_out(args.dataset, args.alpha, args.seed, args.preset)

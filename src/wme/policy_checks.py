@@ -6,12 +6,11 @@
   float tolerance). Out-of-bound actions are refused, not clipped: a model fitted on in-bound
   data would be queried outside its data, and a real MuJoCo env clamps the control but charges
   the control cost of the unclipped action, so either estimate would be of another policy.
-- :func:`task_action_bounds`: (low, high) of a D4RL task's gymnasium action space.
+  A D4RL task's bounds are :func:`wme.eval.scores.task_action_bounds`.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Optional
 
@@ -85,22 +84,3 @@ def check_policy_actions(policy, obs, action_dim: int, bounds=None, *, name: Opt
             raise ValueError(f"policy actions leave the action bounds [{_fmt(low)}, {_fmt(high)}]{of} "
                              f"(max |a| = {np.max(np.abs(a)):.4g} on {where})")
     return a
-
-
-@functools.lru_cache(maxsize=None)
-def _gym_bounds(env_id: str) -> tuple[tuple, tuple]:
-    import gymnasium as gym
-
-    env = gym.make(env_id)
-    try:
-        return tuple(np.asarray(env.action_space.low).tolist()), tuple(np.asarray(env.action_space.high).tolist())
-    finally:
-        env.close()
-
-
-def task_action_bounds(task: str) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) of the gymnasium action space of a D4RL task ("hopper", "walker2d", "halfcheetah")."""
-    from wme.eval.scores import GYM_IDS
-
-    low, high = _gym_bounds(GYM_IDS[task])
-    return np.asarray(low, np.float32), np.asarray(high, np.float32)

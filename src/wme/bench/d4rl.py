@@ -1,6 +1,6 @@
 """The D4RL-style policy-optimisation benchmark (experiments.md [E2], paper Table 1 and Fig. 2).
 
-:func:`run_d4rl_grid` runs Algorithm 3 (:func:`wme.algorithms.optimization_run.optimize`) for every
+:func:`run_d4rl_grid` runs Algorithm 3 (:func:`wme.algorithms.optimization.optimize`) for every
 (dataset, alpha, seed) cell, locally one after another or as one Ray task per cell, and writes a
 Table-1-style report (``report.md`` + ``report.json``): our D4RL-normalised score (mean +- std over
 seeds of each cell's final real-environment evaluation) beside the paper's CQL, MOPO, alpha = 0 and
@@ -89,8 +89,7 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
              progress: bool = False) -> dict:
     """One (dataset, alpha, seed) cell: :func:`optimize` with ``optimization_preset(preset, alpha=alpha,
     **overrides)`` and ``key = PRNGKey(seed)``; returns its summary (finished cells are read back)."""
-    from wme.algorithms.optimization import optimization_preset
-    from wme.algorithms.optimization_run import optimize
+    from wme.algorithms.optimization import optimization_preset, optimize
 
     summary_path = Path(out) / "summary.json"
     cfg = optimization_preset(preset, alpha=float(alpha), **(overrides or {}))

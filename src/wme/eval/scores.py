@@ -7,6 +7,8 @@ d4rl/infos.py, the same for the v0, v1 and v2 MuJoCo datasets).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 REFERENCE_RETURNS: dict[str, dict[str, float]] = {
@@ -16,6 +18,23 @@ REFERENCE_RETURNS: dict[str, dict[str, float]] = {
 }
 
 GYM_IDS = {"halfcheetah": "HalfCheetah-v5", "hopper": "Hopper-v5", "walker2d": "Walker2d-v5"}
+
+
+@functools.lru_cache(maxsize=None)
+def _gym_bounds(env_id: str) -> tuple[tuple, tuple]:
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    try:
+        return tuple(np.asarray(env.action_space.low).tolist()), tuple(np.asarray(env.action_space.high).tolist())
+    finally:
+        env.close()
+
+
+def task_action_bounds(task: str) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of the gymnasium action space of a D4RL task ("hopper", "walker2d", "halfcheetah")."""
+    low, high = _gym_bounds(GYM_IDS[task])
+    return np.asarray(low, np.float32), np.asarray(high, np.float32)
 
 
 def task_of(name: str) -> str:

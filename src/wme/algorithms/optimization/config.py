@@ -1,0 +1,238 @@
+"""Algorithm 3's settings: :class:`OptimizationConfig` (defaults = the authors' D4RL settings,
+experiments.md [E0]) and the named presets smoke / cpu / paper."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Callable, Optional
+
+from wme import models as wmodels
+from wme import ratio as wratio
+from wme import rollout as wrollout
+from wme.agents.sac import SACConfig
+from wme.models.error_model import ErrorModelConfig
+
+ROLLOUT_MODES = ("episodes", "branched")
+
+
+def _paper_sac() -> SACConfig:
+    """SAC of the authors' M-step (experiments.md [E0]): 2 x 256, lr 1e-3, fixed temperature 0.2, tau 0.005, batch 512."""
+    return SACConfig(hidden_sizes=(256, 256), actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, gamma=0.995,
+                     tau=0.005, batch_size=512, init_alpha=0.2, auto_alpha=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizationConfig:
+    """Algorithm 3 (method.md [M12]). Defaults: the authors' D4RL settings (experiments.md [E0] / 4.2); deviations
+    are marked. Step counts of the M-step count *iterations*: one iteration = one model step of
+    every rollout env (episodes mode) followed by ``updates_per_iteration`` SAC updates; with the
+    default ``num_envs = 1`` this is the authors' "one update per model step"."""
+
+    # ---- EM loop -------------------------------------------------------------------------
+    num_iterations: int = 2
+    """Iterations of the main loop (the paper runs it twice: ERM + M-step, E-step + M-step)."""
+    alpha: float = 0.0
+    """Power of the weight w^alpha in the E-step (0 = ERM re-fit, MOPO-like baseline; paper: 0.2)."""
+    gamma: float = 0.995
+    """Discount factor of d^pi, of the penalty factor (1-gamma) and of SAC (overrides sac.gamma)."""
+    bprime: float = 0.01
+    """B', scale of the penalty B' sqrt(L - h_min) (paper Eq. 3; authors: 0.01 for every dataset)."""
+    penalty_coef: Optional[float] = None
+    """If set, use this b instead of the formula b_hat = B' / (2 sqrt(L_hat - h_min)) (lets the
+    authors' code variant, which computes b differently, be run with its value)."""
+    penalty_one_minus_gamma: bool = True
+    """Multiply the penalty by (1-gamma) as in method.md [M12] (the authors' D4RL code omits it: False)."""
+    reward_clip_factor: float = 10.0
+    """The penalised reward is clipped to +-factor * max|r| of the data; |r_hat| above it diverges."""
+
+    # ---- dynamics model and E-step ------------------------------------------------------
+    model: wmodels.EnsembleConfig = wmodels.EnsembleConfig()
+    """Ensemble (authors: 7 members, 5 elites, 6 x 256 SiLU, lr 1e-3, batch 512, patience 5)."""
+    refit_max_epochs: Optional[int] = None
+    """Epoch cap of the warm-started E-step re-fit (None: model.max_epochs)."""
+    refit_holdout_fraction: Optional[float] = None
+    """Held-out fraction of the E-step re-fit (None: model.holdout_fraction; weights travel with rows)."""
+    ratio_method: str = "mlp"
+    """Density-ratio estimator of wme.ratio (authors: MLP classifier)."""
+    ratio: wratio.RatioConfig = wratio.d4rl_ratio_config()
+    """Ratio model (authors: MLP 4 x 256 tanh, lr 1e-4, weight decay 1e-4, batch 512, patience 5)."""
+    log_weight_clip: float = 10.0
+    """log w is clipped to [-clip, clip] before the power alpha and the renormalisation."""
+    num_sim_samples: Optional[int] = None
+    """Simulated (s, a) ~ d^pi_theta per ratio fit (None: N, the dataset size, as the authors)."""
+    sim_num_chains: int = 200
+    """Parallel restart chains of the simulation (authors: 200 episodes in parallel)."""
+    sim_burn_in: Optional[int] = None
+    """Unrecorded burn-in steps of the chains (None: smallest n with gamma^n <= 1e-3, which makes the
+    samples exact draws of d^pi up to TV 1e-3; deviation: the authors record from the first step)."""
+    recompute_weights: bool = True
+    """Recompute the weights for (theta_{i+1}, pi_i) after the E-step for b_hat (method.md [M12]); False
+    reuses the E-step weights (one simulation and ratio fit fewer)."""
+    error_model: ErrorModelConfig = ErrorModelConfig()
+    """c_hat regression (authors: MLP 4 x 256 tanh, lr 5e-3, on log(nll - h_min))."""
+
+    # ---- M-step ---------------------------------------------------------------------------
+    sac: SACConfig = _paper_sac()
+    """SAC (authors: 2 x 256, lr 1e-3, fixed temperature 0.2, tau 0.005, batch 512); gamma is overridden."""
+    rollout_mode: str = "episodes"
+    """episodes: full model episodes from real initial states (authors); branched: MOPO-style."""
+    num_envs: int = 1
+    """episodes mode: model episodes run in parallel (one step each per iteration)."""
+    max_episode_steps: int = 1000
+    """episodes mode: time limit of a model episode (a truncation, not a terminal)."""
+    branch_horizon: int = 5
+    """branched mode: rollout length h (MOPO: 5)."""
+    branch_batch_size: int = 50_000
+    """branched mode: rollouts started per rollout round from offline states (MOPO: 50,000)."""
+    branch_every: int = 1000
+    """branched mode: iterations between rollout rounds (MOPO: 1000)."""
+    real_ratio: Optional[float] = None
+    """Fraction of each SAC minibatch from the offline data (None: 0.5 in episodes mode, the
+    authors' half; 0.05 in branched mode, MOPO's). Offline rows keep their recorded reward (not
+    penalised, as in MOPO) and terminal flags."""
+    mstep_steps: int = 500_000
+    """Iterations per M-step (authors: 500,000 model steps, one update each)."""
+    learning_starts: int = 10_000
+    """SAC updates start after this many iterations of each M-step (authors: 10,000)."""
+    updates_per_iteration: int = 1
+    """SAC gradient steps per iteration."""
+    buffer_size: int = 1_000_000
+    """Capacity of the model-rollout replay buffer (circular; fresh for each M-step; authors: 1M)."""
+    warm_start_policy: bool = True
+    """M-steps i >= 1 continue from the previous SAC state (actor, critics, optimisers)."""
+    use_termination: bool = True
+    """End simulated episodes by the task's termination rule (wme.envs.termination)."""
+    divergence_factor: Optional[float] = wrollout.DEFAULT_DIVERGENCE_FACTOR
+    """Data-relative divergence rule of every model rollout (E-step simulation, M-step episodes and
+    branched rollouts, simulated-return evaluations; wme.rollout.divergence_bounds): a simulated state
+    outside the data's per-dimension range [min_j, max_j] (observations and next_observations)
+    widened by factor x (max_j - min_j) on each side diverges: the episode ends and the step is not
+    stored / counted. None: only non-finite states, |s| > max_abs_state and |r_hat| > reward_clip."""
+    max_abs_state: float = 1e10
+    """A simulated state with a coordinate beyond this diverges (ends the episode), with divergence_factor too."""
+
+    # ---- evaluation -----------------------------------------------------------------------
+    eval_interval: int = 10_000
+    """Iterations between evaluations; also the length of one jitted chunk (authors: 10,000)."""
+    eval_episodes: int = 5
+    """Real episodes per evaluation (authors: 5)."""
+    sim_eval_episodes: int = 5
+    """Model episodes per evaluation (authors: 5; undiscounted predicted reward r_hat)."""
+    final_eval_episodes: int = 10
+    """Real episodes of the final evaluation (summary's normalized_score)."""
+    eval_max_episode_steps: int = 1000
+    """Time limit of real and simulated evaluation episodes (D4RL: 1000)."""
+    deterministic_eval: bool = True
+    """Evaluate the mean action (tanh of the Gaussian mean) instead of sampling."""
+
+    def __post_init__(self):
+        pos = ("num_iterations", "sim_num_chains", "num_envs", "max_episode_steps", "branch_horizon",
+               "branch_batch_size", "branch_every", "mstep_steps", "updates_per_iteration", "buffer_size",
+               "eval_interval", "eval_episodes", "sim_eval_episodes", "final_eval_episodes",
+               "eval_max_episode_steps")
+        for name in pos:
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"OptimizationConfig.{name} must be a positive integer, got {v!r}")
+        from wme.policy_checks import check_alpha_gamma
+
+        check_alpha_gamma(self.alpha, self.gamma)
+        if not self.bprime >= 0:
+            raise ValueError(f"bprime must be >= 0, got {self.bprime}")
+        if self.penalty_coef is not None and not self.penalty_coef >= 0:
+            raise ValueError(f"penalty_coef must be >= 0 or None, got {self.penalty_coef}")
+        if not self.reward_clip_factor > 0:
+            raise ValueError(f"reward_clip_factor must be > 0, got {self.reward_clip_factor}")
+        if self.rollout_mode not in ROLLOUT_MODES:
+            raise ValueError(f"rollout_mode must be one of {ROLLOUT_MODES}, got {self.rollout_mode!r}")
+        if self.ratio_method not in wratio.METHODS:
+            raise ValueError(f"ratio_method must be one of {wratio.METHODS}, got {self.ratio_method!r}")
+        if self.real_ratio is not None and not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1] or None, got {self.real_ratio}")
+        if self.learning_starts < 0:
+            raise ValueError(f"learning_starts must be >= 0, got {self.learning_starts}")
+        if self.num_sim_samples is not None and self.num_sim_samples < 2:
+            raise ValueError(f"num_sim_samples must be >= 2 or None, got {self.num_sim_samples}")
+        if self.sim_burn_in is not None and self.sim_burn_in < 0:
+            raise ValueError(f"sim_burn_in must be >= 0 or None, got {self.sim_burn_in}")
+        if self.refit_max_epochs is not None and self.refit_max_epochs < 1:
+            raise ValueError(f"refit_max_epochs must be >= 1 or None, got {self.refit_max_epochs}")
+        per_round = self.num_envs if self.rollout_mode == "episodes" else self.branch_batch_size * self.branch_horizon
+        if self.buffer_size < per_round:
+            raise ValueError(
+                f"buffer_size ({self.buffer_size}) must hold one rollout round ({per_round} transitions); "
+                "raise buffer_size or lower num_envs / branch_batch_size")
+        if not self.model.learn_reward:
+            raise ValueError("Algorithm 3 on D4RL data needs a model that learns the reward (model.learn_reward=True)")
+
+    @property
+    def resolved_real_ratio(self) -> float:
+        """real_ratio with its mode-dependent default."""
+        if self.real_ratio is not None:
+            return float(self.real_ratio)
+        return 0.5 if self.rollout_mode == "episodes" else 0.05
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+# ----------------------------------------------------------------------------------------------
+# presets
+# ----------------------------------------------------------------------------------------------
+
+
+def _smoke(**kw) -> OptimizationConfig:
+    base = dict(
+        model=wmodels.EnsembleConfig(num_members=2, num_elites=2, hidden_sizes=(32, 32), batch_size=128,
+                                     max_epochs=6, patience=2, epochs_per_chunk=3),
+        refit_max_epochs=3,
+        ratio=wratio.RatioConfig(hidden_sizes=(16, 16), batch_size=64, max_epochs=3, patience=2, epochs_per_chunk=3),
+        num_sim_samples=400, sim_num_chains=40, sim_burn_in=10,
+        error_model=ErrorModelConfig(hidden_sizes=(32, 32), learning_rate=1e-3, batch_size=128, max_epochs=6,
+                                     patience=2, epochs_per_chunk=3),
+        sac=SACConfig(hidden_sizes=(32, 32), actor_lr=1e-3, critic_lr=1e-3, gamma=0.995, batch_size=64,
+                      init_alpha=0.2, auto_alpha=False),
+        num_envs=4, max_episode_steps=100, mstep_steps=120, learning_starts=20, eval_interval=60,
+        buffer_size=2000, eval_episodes=1, sim_eval_episodes=2, final_eval_episodes=2, eval_max_episode_steps=100,
+    )
+    base.update(kw)
+    return OptimizationConfig(**base)
+
+
+def _cpu(**kw) -> OptimizationConfig:
+    base = dict(
+        model=wmodels.EnsembleConfig(num_members=5, num_elites=3, hidden_sizes=(200, 200, 200, 200),
+                                     batch_size=512, max_epochs=15),
+        refit_max_epochs=4,
+        ratio=wratio.d4rl_ratio_config(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=20),
+        num_sim_samples=50_000,
+        error_model=ErrorModelConfig(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=30),
+        sac=dataclasses.replace(_paper_sac(), batch_size=256),
+        mstep_steps=40_000, learning_starts=2_000, eval_interval=5_000, buffer_size=200_000,
+    )
+    base.update(kw)
+    return OptimizationConfig(**base)
+
+
+def _paper(**kw) -> OptimizationConfig:
+    return OptimizationConfig(**kw)
+
+
+PRESETS: dict[str, Callable[..., OptimizationConfig]] = {"smoke": _smoke, "cpu": _cpu, "paper": _paper}
+
+
+def optimization_preset(name: str, **overrides) -> OptimizationConfig:
+    """Named settings of Algorithm 3.
+
+    - ``smoke``: seconds (tests): 2 x (32, 32) members, a 120-iteration M-step with 4 envs.
+    - ``cpu``: one run in about 15 minutes on 2 CPU cores for a 200k-transition dataset
+      (the budget: 2 x 40,000 SAC steps of batch 256, i.e. 8% of the paper's 1M; 5 members
+      (3 elites) of 4 x 200 SiLU with batch 512, ERM capped at 15 epochs and each E-step re-fit at
+      4; 50,000 simulated samples per ratio fit; evaluation every 5,000 steps).
+    - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
+      steps of batch 512, evaluation every 10,000 steps (GPU scale).
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown optimization preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name](**overrides)

@@ -1,0 +1,78 @@
+"""The E-step of Algorithm 3 (method.md [M12], paper Eq. 9): the density-ratio weights
+w^alpha of the offline (s, a) under (theta_i, pi_i), and the weighted re-fit of theta warm-started from theta_i."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import numpy as np
+
+from wme import models as wmodels
+from wme import ratio as wratio
+from wme.agents.sac import SACSpec
+from wme.algorithms.optimization.config import OptimizationConfig
+from wme.algorithms.optimization.simulation import data_state_bounds, simulate_state_actions
+from wme.models.ensemble import EnsembleModel
+from wme.rundir import fault_point
+
+
+def estimate_weights(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_obs,
+                     config: OptimizationConfig, *, termination_fn=None, reward_clip: float = np.inf,
+                     ratio_init=None) -> tuple[np.ndarray, Any, dict]:
+    """w^alpha on the offline rows for (theta, pi) (method.md [M8], 3.6): simulate D_hat(theta, pi), fit the
+    ratio d^pi_theta / d^D on (s, a), clip log w, power alpha, renormalise to mean 1.
+
+    Returns (weights (N,), fitted ratio estimator, info). alpha = 0 gives exactly ones (same path).
+    ``key`` is split into (simulation key, ratio key).
+    """
+    k_sim, k_ratio = jax.random.split(key)
+    x_off = data.inputs()
+    n_sim = int(config.num_sim_samples or data.size)
+    x_sim = simulate_state_actions(k_sim, model, actor_params, spec, init_obs, config, num_samples=n_sim,
+                                   termination_fn=termination_fn, reward_clip=reward_clip,
+                                   state_bounds=data_state_bounds(data, config))
+    est = wratio.fit(x_off, x_sim, config.ratio_method, key=k_ratio, config=config.ratio, init=ratio_init)
+    w = np.asarray(wratio.compute_weights(est, x_off, alpha=config.alpha,
+                                          clip=(-config.log_weight_clip, config.log_weight_clip)), np.float32)
+    info = {"ess_fraction": float(wratio.effective_sample_size(w)) / len(w), "max_weight": float(w.max()),
+            "min_weight": float(w.min()), "num_sim_samples": n_sim}
+    return w, est, info
+
+
+def refit_model_config(config: OptimizationConfig, model_config: wmodels.EnsembleConfig) -> wmodels.EnsembleConfig:
+    """The ensemble config of the E-step re-fit: ``model_config`` with ``refit_holdout_fraction``."""
+    if config.refit_holdout_fraction is None:
+        return model_config
+    return dataclasses.replace(model_config, holdout_fraction=config.refit_holdout_fraction)
+
+
+@dataclasses.dataclass
+class EStepResult:
+    """Output of :func:`e_step`: the re-fitted model theta_{i+1}, the weights w^alpha (N,) of
+    (theta_i, pi_i), the ratio estimator, the fit history and diagnostics."""
+
+    model: EnsembleModel
+    weights: np.ndarray
+    ratio: Any
+    history: wmodels.FitHistory
+    info: dict
+
+
+def e_step(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_obs, config: OptimizationConfig, *,
+           termination_fn=None, reward_clip: float = np.inf, ratio_init=None) -> EStepResult:
+    """E-step of Algorithm 3 (method.md [M12], paper Eq. 9 with a learned reward = the weighted NLL of Eq. 7).
+
+    ``key`` is split into (weights key, fit key): weights = :func:`estimate_weights` of
+    (model = theta_i, pi_i); theta_{i+1} = ``wmodels.fit(fit key, data, refit_model_config(config,
+    model.config), weights=w, init=model, max_epochs=config.refit_max_epochs)``. With alpha = 0
+    the weights are exactly ones, so theta_{i+1} is bit-exactly the ERM re-fit warm-started from theta_i.
+    """
+    k_w, k_fit = jax.random.split(key)
+    w, est, info = estimate_weights(k_w, model, actor_params, spec, data, init_obs, config,
+                                    termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_init)
+    fault_point("estep")  # between the weights and the weighted re-fit
+    new_model, hist = wmodels.fit(k_fit, data, refit_model_config(config, model.config), weights=w, init=model,
+                                  max_epochs=config.refit_max_epochs)
+    return EStepResult(new_model, w, est, hist, info)

@@ -1,0 +1,247 @@
+"""Algorithm 3's EM loop (method.md [M12]): :func:`optimize` alternates the model stage (ERM fit or
+E-step, c_hat, b_hat) and the M-step for ``num_iterations`` iterations over the crash-safe run
+directory of :mod:`wme.algorithms.optimization.run_directory`, then evaluates the final policy."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from wme import models as wmodels
+from wme.agents.sac import SACSpec, init_state, make_policy, make_spec, save_policy
+from wme.algorithms.optimization.config import OptimizationConfig, optimization_preset
+from wme.algorithms.optimization.estep import e_step, estimate_weights
+from wme.algorithms.optimization.mstep import init_mstep_carry, m_step
+from wme.algorithms.optimization.penalty import penalty_coefficient
+from wme.algorithms.optimization.returns import plot_curves, real_returns
+from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256
+from wme.checked_io import read_json_file
+from wme.eval.scores import task_action_bounds
+from wme.jsonio import write_json_atomic
+from wme.models import error_model as werr
+from wme.models.ensemble import EnsembleModel
+from wme.models.error_model import ErrorModel
+from wme.rundir import publish_dir
+
+
+@dataclasses.dataclass
+class OptimizationResult:
+    """Output of :func:`optimize`: the summary dict (as summary.json), the final policy (spec and
+    actor parameters), the last model theta and error model c_hat, and the per-iteration history."""
+
+    summary: dict
+    spec: SACSpec
+    actor_params: Any
+    model: EnsembleModel
+    error_model: ErrorModel
+    history: list
+    out_dir: Optional[str] = None
+
+    def policy(self, deterministic: bool = True):
+        return make_policy(self.spec, self.actor_params, deterministic=deterministic)
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+
+
+def _resolve_data(data):
+    from wme.data import Dataset, load
+
+    if isinstance(data, Dataset):
+        return data, str(data.metadata.get("name") or data.metadata.get("source") or "dataset")
+    if isinstance(data, (str, os.PathLike)):
+        ds = load(data)
+        name = os.fspath(data)
+        return ds, str(ds.metadata.get("name") or name)
+    raise ValueError(f"data must be a wme.data.Dataset or a dataset name / path, got {type(data).__name__}")
+
+
+def _resolve_task(task, data, name) -> str:
+    from wme.eval.scores import task_of
+
+    cand = task or data.metadata.get("task") or name
+    try:
+        return task_of(os.path.basename(str(cand)))
+    except ValueError:
+        raise ValueError(
+            f"cannot tell the task of dataset {name!r}; pass task='hopper' / 'walker2d' / 'halfcheetah'") from None
+
+
+def _key_and_seed(key, seed):
+    if isinstance(key, (int, np.integer)):
+        return jax.random.PRNGKey(int(key)), int(key) if seed is None else int(seed)
+    return key, seed
+
+
+# ---------------------------------------------------------------------------------------------- Algorithm 3
+
+
+def optimize(key, data, task: Optional[str] = None, config: Optional[OptimizationConfig] = None,
+             out_dir: Optional[str] = None, progress: bool = True, *, seed: Optional[int] = None) -> OptimizationResult:
+    """Algorithm 3 (method.md [M12]): weighted-model-estimation policy optimisation on offline ``data``.
+
+    Args:
+      key: PRNG key, or an int seed (then ``PRNGKey(seed)`` and summary["seed"] = seed).
+      data: a :class:`wme.data.Dataset` or a dataset name / path for :func:`wme.data.load`.
+      task: hopper / walker2d / halfcheetah (None: from the dataset's metadata or name); the real
+        evaluation env is ``wme.eval.GYM_IDS[task]``, the termination rule that task's.
+      config: :class:`~wme.algorithms.optimization.OptimizationConfig` (default: the paper preset).
+      out_dir: run directory (see the module docstring); re-running resumes. None: nothing written.
+      seed: recorded in the summary when ``key`` is a key.
+    Returns:
+      :class:`OptimizationResult`; ``summary`` has dataset, task, alpha, seed, normalized_score
+      (final real evaluation), return_mean, return_std, b_hat, h_min, curves (one per M-step:
+      steps, real_return, simulated_return, real_normalized) and the per-iteration history.
+
+    Randomness: ``key`` is split into num_iterations + 1 keys; iteration i splits its key into
+    (model, weights, c_hat, SAC init, M-step) keys; the last key drives the final evaluation.
+    Iteration 0 does not depend on alpha (ERM, unit weights), so runs that differ only in alpha share it.
+    """
+    cfg = config or optimization_preset("paper")
+    key, seed = _key_and_seed(key, seed)
+    data, name = _resolve_data(data)
+    task = _resolve_task(task, data, name)
+    from wme.envs.termination import get_termination_fn
+    from wme.eval.scores import normalized_score
+
+    termination_fn = get_termination_fn(task) if cfg.use_termination else None
+    low, high = task_action_bounds(task)
+    if data.act_dim != low.shape[0]:
+        raise ValueError(f"dataset has actions of dim {data.act_dim} but {task} has {low.shape[0]}")
+    spec = make_spec(data.obs_dim, low, high, dataclasses.replace(cfg.sac, gamma=float(cfg.gamma)))
+    max_abs_r = float(np.max(np.abs(data.rewards)))
+    reward_clip = cfg.reward_clip_factor * max(max_abs_r, 1e-6)
+    init_obs = data.initial_observations
+    key_data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    header = {"config": cfg.to_dict(), "dataset": name, "task": task, "seed": seed,
+              "key": np.asarray(key_data).tolist(), "dataset_size": data.size,
+              "dataset_sha256": dataset_sha256(data)}
+    run = _RunDir(out_dir, header)
+    log = (lambda msg: tqdm.write(msg)) if progress else (lambda msg: None)
+
+    iter_keys = jax.random.split(key, cfg.num_iterations + 1)
+    model: Optional[EnsembleModel] = None
+    em: Optional[ErrorModel] = None
+    sac_state = None
+    ratio_est = None
+    history, curves = [], []
+    t_run = time.perf_counter()
+    for i in range(cfg.num_iterations):
+        k_model, k_w, k_c, k_init, k_m = jax.random.split(iter_keys[i], 5)
+        # ---------------------------------------------------------------- model stage
+        loaded = run.load_stage(i)
+        if loaded is not None:
+            stage, model, em, ratio_loaded = loaded
+            ratio_est = ratio_loaded if ratio_loaded is not None else ratio_est
+            log(f"[iter {i}] loaded model stage from {run.path(f'iter{i}', 'stage')}")
+        else:
+            run.begin_stage(i)
+            t0 = time.perf_counter()
+            stage = {"iteration": i}
+            if i == 0:
+                model, hist = wmodels.fit(k_model, data, cfg.model, progress=progress, desc="ERM fit")
+                weights = None
+                stage["fit"] = hist.to_dict()
+            else:
+                prev_nll = werr.dataset_nll(model, data)
+                es = e_step(k_model, model, sac_state.actor_params, spec, data, init_obs, cfg,
+                              termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_est)
+                ratio_est = es.ratio
+                loss_before = werr.weighted_loss(prev_nll, es.weights)
+                stage["b_hat_before_estep"] = werr.b_hat(cfg.bprime, loss_before, werr.h_hat_min(prev_nll))
+                stage["weighted_loss_before_estep"] = loss_before
+                stage["estep_weights"] = es.info
+                stage["fit"] = es.history.to_dict()
+                model = es.model
+                weights = es.weights
+            nll = werr.dataset_nll(model, data)
+            h_min = werr.h_hat_min(nll)
+            if i == 0:
+                w_b = None
+            elif cfg.recompute_weights:
+                w_b, ratio_est, winfo = estimate_weights(k_w, model, sac_state.actor_params, spec, data, init_obs,
+                                                           cfg, termination_fn=termination_fn,
+                                                           reward_clip=reward_clip, ratio_init=ratio_est)
+                stage["bhat_weights"] = winfo
+            else:
+                w_b = weights
+            loss = werr.weighted_loss(nll, w_b)
+            b = werr.b_hat(cfg.bprime, loss, h_min)
+            em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
+            b_used = b if cfg.penalty_coef is None else float(cfg.penalty_coef)
+            stage.update(h_min=h_min, weighted_loss=loss, nll_mean=float(nll.mean()), b_hat=b, b_used=b_used,
+                         penalty_coef=penalty_coefficient(b_used, cfg.gamma, cfg.penalty_one_minus_gamma),
+                         reward_clip=reward_clip, error_model=einfo.to_dict(), seconds=time.perf_counter() - t0)
+            stage = _as_json(stage)
+            run.publish_stage(i, stage, model, em, ratio_est, weights, w_b)
+            log(f"[iter {i}] model stage: h_min {h_min:.3f}  L_hat {loss:.3f}  b_hat {b:.4g}  "
+                f"c_hat R^2 {einfo.r2:.3f}")
+        # ---------------------------------------------------------------- M-step
+        finished = run.load_mstep(i, spec)
+        if finished is not None:
+            sac_state, curve = finished
+            log(f"[iter {i}] loaded finished M-step from {run.path(f'iter{i}', 'mstep')}")
+        else:
+            if sac_state is None or not cfg.warm_start_policy:
+                sac_state = init_state(k_init, spec)
+            template = init_mstep_carry(jax.random.PRNGKey(0), sac_state, spec, init_obs, cfg)
+            resume = run.latest_chunk(i, template) if run.root is not None else None
+            if resume is not None:
+                log(f"[iter {i}] M-step resumes after step {resume[1][-1]['step']}")
+
+            def on_eval(point, i=i):
+                run.metrics.add(_as_json({"stage": "mstep", "iteration": i, **point}))
+
+            mr = m_step(k_m, sac_state, spec, model, em, stage["penalty_coef"], data, task, cfg,
+                          termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
+                          on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
+                          resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve))
+            sac_state, curve = mr.sac_state, _as_json(mr.curve)
+            run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,
+                                                                       "alpha": cfg.alpha})
+            last = curve[-1]
+            log(f"[iter {i}] M-step done: real {last['real_return']}  simulated {last['simulated_return']:.1f}")
+        history.append(dict(stage))
+        curves.append({"iteration": i, "steps": [p["step"] for p in curve],
+                       "real_return": [p["real_return"] for p in curve],
+                       "real_normalized": [p["real_normalized"] for p in curve],
+                       "simulated_return": [p["simulated_return"] for p in curve]})
+
+    # -------------------------------------------------------------------- final evaluation
+    final_path = run.path("final_eval.json")
+    if final_path is not None and final_path.is_file():
+        final = read_json_file(final_path, "the final evaluation")
+    else:
+        final = real_returns(task, sac_state.actor_params, spec, cfg, cfg.final_eval_episodes,
+                               20_000 + (seed or 0))
+        if final_path is not None:
+            write_json_atomic(final_path, _as_json(final))
+    last_stage = history[-1]
+    summary = {
+        "dataset": name, "task": task, "alpha": float(cfg.alpha), "seed": seed, "bprime": float(cfg.bprime),
+        "normalized_score": float(normalized_score(task, final["mean"])),
+        "return_mean": float(final["mean"]), "return_std": float(final["std"]),
+        "final_eval_episodes": int(cfg.final_eval_episodes),
+        "last_curve_normalized": curves[-1]["real_normalized"][-1],
+        "b_hat": float(last_stage["b_hat"]), "h_min": float(last_stage["h_min"]),
+        "b_hat_per_iteration": [float(h["b_hat"]) for h in history],
+        "h_min_per_iteration": [float(h["h_min"]) for h in history],
+        "curves": curves, "history": history, "dataset_size": data.size,
+        "seconds": time.perf_counter() - t_run,
+    }
+    if run.root is not None:
+        meta = {"dataset": name, "alpha": cfg.alpha, "seed": seed, "normalized_score": summary["normalized_score"]}
+        publish_dir(run.root / "policy", lambda tmp: save_policy(str(tmp), spec, sac_state.actor_params, meta))
+        plot_curves(read_json_file(run.path(f"iter{cfg.num_iterations - 1}", "mstep", "mstep.json"),
+                                   "a finished M-step record")["curve"], str(run.path("fig2.png")),
+                    title=f"{name}, alpha={cfg.alpha}: M-step {cfg.num_iterations} (real vs simulated return)")
+        write_json_atomic(run.path("summary.json"), _as_json(summary))
+    return OptimizationResult(summary=summary, spec=spec, actor_params=sac_state.actor_params, model=model,
+                              error_model=em, history=history, out_dir=out_dir)

@@ -1,0 +1,387 @@
+"""The M-step of Algorithm 3 (method.md [M12]): SAC in the penalised model MDP, model rollouts and
+SAC updates fused in one jitted ``lax.scan`` per evaluation chunk, with checkpoints between chunks."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from wme import models as wmodels
+from wme import rollout as wrollout
+from wme.agents.sac import SACSpec, SACState, make_policy, make_update
+from wme.algorithms.optimization.config import OptimizationConfig
+from wme.algorithms.optimization.penalty import _clipped_penalty
+from wme.algorithms.optimization.returns import real_returns, simulated_returns
+from wme.algorithms.optimization.simulation import _uniform_rows, data_state_bounds
+from wme.models import error_model as werr
+from wme.models.ensemble import EnsembleModel
+from wme.models.error_model import ErrorModel
+from wme.rundir import fault_point
+
+_SAC_METRICS = ("critic_loss", "q_mean", "actor_loss", "entropy", "alpha")
+
+
+class MStepCarry(NamedTuple):
+    """State of the jitted M-step loop (P = num_envs, C = buffer_size)."""
+
+    sac: SACState
+    buffer: dict
+    """observations (C, S), actions (C, A), rewards (C,) penalised, next_observations (C, S), dones (C,)."""
+    ptr: jax.Array
+    size: jax.Array
+    env_obs: jax.Array
+    """(P, S) current states of the model episodes."""
+    env_t: jax.Array
+    """(P,) steps taken in the current episodes."""
+    env_return: jax.Array
+    """(P,) running sum of r_hat of the current episodes."""
+    env_penalized: jax.Array
+    """(P,) running sum of r_tilde of the current episodes."""
+    it: jax.Array
+    """() iterations done in this M-step."""
+    key: jax.Array
+
+
+class MStepInputs(NamedTuple):
+    """Arrays the M-step loop reads (passed as arguments, so a new model does not recompile)."""
+
+    model: EnsembleModel
+    error_model: ErrorModel
+    coef: jax.Array
+    """() k of r_tilde = r_hat - k (c_hat - h_min)."""
+    reward_clip: jax.Array
+    """() clip of r_tilde and divergence threshold of |r_hat|."""
+    max_abs_state: jax.Array
+    """() divergence threshold of |s|."""
+    state_low: jax.Array
+    """(S,) lower end of the data-relative divergence box (:func:`data_state_bounds`; -inf: none)."""
+    state_high: jax.Array
+    """(S,) upper end of that box (+inf: none)."""
+    data: dict
+    """offline observations (N, S), actions, rewards (N,), next_observations, dones (N,)."""
+    init_obs: jax.Array
+    """(M, S) episode starts of the data (the empirical rho)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _Static:
+    spec: SACSpec
+    mode: str
+    num_envs: int
+    max_episode_steps: int
+    branch_horizon: int
+    branch_batch_size: int
+    branch_every: int
+    learning_starts: int
+    updates_per_iteration: int
+    n_real: int
+    n_model: int
+    termination_fn: Optional[Callable]
+
+
+def _insert(buffer, ptr, size, trans: dict, valid):
+    """Write the valid rows of ``trans`` (M, ...) contiguously at ptr (circular); invalid rows are dropped
+    (scattered to the out-of-range index C with mode="drop")."""
+    cap = buffer["rewards"].shape[0]
+    v = valid.astype(jnp.int32)
+    pos = (ptr + jnp.cumsum(v) - 1) % cap
+    idx = jnp.where(valid, pos, cap)
+    buffer = {k: buffer[k].at[idx].set(trans[k].astype(buffer[k].dtype), mode="drop") for k in buffer}
+    n = jnp.sum(v)
+    return buffer, (ptr + n) % cap, jnp.minimum(size + n, cap)
+
+
+def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, reward_clip, init_fn,
+                   max_episode_steps, termination_fn=None, max_abs_state=1e10, state_bounds=None):
+    """One step of P model episodes with the penalised reward, termination, divergence and resets.
+
+    Args:
+      env_obs (P, S), env_t (P,) int: current states and episode step counts.
+      step_fn / policy: the model and the (stochastic) policy; penalty_fn(obs, act) -> (P,) c_hat - h_min.
+      coef, reward_clip: r_tilde = clip(r_hat - coef * penalty, +-reward_clip); |r_hat| > reward_clip diverges.
+      init_fn(key, n): fresh start states for ended episodes.
+      max_abs_state, state_bounds: the divergence rule (wme.rollout.branched_rollout): a next state with
+        |s| > max_abs_state or outside state_bounds = (low (S,), high (S,)) diverges (None: no box).
+    Returns (transition dict with observations, actions, rewards (r_tilde), next_observations, dones
+    (terminated), raw_rewards (r_hat); valid (P,) = not diverged; next env_obs; next env_t; events dict
+    of (P,) bools terminated / diverged / truncated / ended and step lengths).
+    A terminated step is stored with done = 1; a truncated one (max_episode_steps) with done = 0; a
+    diverged one is not stored (valid False). Ended episodes restart from init_fn.
+    """
+    k_step, k_reset = jax.random.split(key)
+    ro = wrollout.branched_rollout(k_step, step_fn, policy, env_obs, horizon=1, termination_fn=termination_fn,
+                                   max_abs_state=max_abs_state, max_abs_reward=reward_clip, state_bounds=state_bounds)
+    obs, act, r_hat, nxt = ro.obs[0], ro.actions[0], ro.rewards[0], ro.next_obs[0]
+    term, div, valid = ro.terminals[0], ro.diverged[0], ro.valid[0]
+    pen = _clipped_penalty(r_hat, penalty_fn(obs, act), coef, reward_clip)
+    t1 = env_t + 1
+    trunc = (t1 >= max_episode_steps) & ~term & ~div
+    ended = term | div | trunc
+    fresh = init_fn(k_reset, env_obs.shape[0]).astype(env_obs.dtype)
+    new_obs = jnp.where(ended[:, None], fresh, nxt)
+    new_t = jnp.where(ended, 0, t1)
+    trans = {"observations": obs, "actions": act, "rewards": pen, "next_observations": nxt,
+             "dones": term.astype(jnp.float32), "raw_rewards": r_hat}
+    events = {"terminated": term, "diverged": div, "truncated": trunc, "ended": ended,
+              "length": jnp.where(div, env_t, t1)}
+    return trans, valid, new_obs, new_t, events
+
+
+def _zero_metrics():
+    return {k: jnp.zeros((), jnp.float32) for k in _SAC_METRICS}
+
+
+@functools.lru_cache(maxsize=16)
+def _chunk_fn(static: _Static, length: int):
+    """Jitted ``run(carry, inputs) -> (carry, per-iteration stats)`` of ``length`` M-step iterations."""
+    spec = static.spec
+    update = make_update(spec)
+
+    def sample(key, data, buffer, size):
+        k_r, k_m = jax.random.split(key)
+        parts = []
+        if static.n_real:
+            ir = jax.random.randint(k_r, (static.n_real,), 0, data["rewards"].shape[0])
+            parts.append({k: data[k][ir] for k in data})
+        if static.n_model:
+            im = jax.random.randint(k_m, (static.n_model,), 0, jnp.maximum(size, 1))
+            parts.append({k: buffer[k][im] for k in buffer})
+        return {k: jnp.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
+
+    def iteration(carry: MStepCarry, inp: MStepInputs):
+        key, k_roll, k_upd = jax.random.split(carry.key, 3)
+        policy = make_policy(spec, carry.sac.actor_params)
+        step_fn = wmodels.make_step_fn(inp.model)
+        penalty_fn = functools.partial(werr.error_penalty, inp.error_model)
+        zero = jnp.zeros((), jnp.float32)
+        if static.mode == "episodes":
+            trans, valid, env_obs, env_t, ev = model_env_step(
+                k_roll, carry.env_obs, carry.env_t, step_fn=step_fn, policy=policy, penalty_fn=penalty_fn,
+                coef=inp.coef, reward_clip=inp.reward_clip, init_fn=_uniform_rows(inp.init_obs),
+                max_episode_steps=static.max_episode_steps, termination_fn=static.termination_fn,
+                max_abs_state=inp.max_abs_state, state_bounds=(inp.state_low, inp.state_high))
+            raw = trans.pop("raw_rewards")
+            ret = carry.env_return + jnp.where(valid, raw, 0.0)
+            pret = carry.env_penalized + jnp.where(valid, trans["rewards"], 0.0)
+            ended = ev["ended"]
+            buffer, ptr, size = _insert(carry.buffer, carry.ptr, carry.size, trans, valid)
+            stats = {
+                "transitions": jnp.sum(valid.astype(jnp.float32)),
+                "reward_sum": jnp.sum(jnp.where(valid, trans["rewards"], 0.0)),
+                "raw_reward_sum": jnp.sum(jnp.where(valid, raw, 0.0)),
+                "episodes": jnp.sum(ended.astype(jnp.float32)),
+                "episode_return_sum": jnp.sum(jnp.where(ended, ret, 0.0)),
+                "episode_penalized_sum": jnp.sum(jnp.where(ended, pret, 0.0)),
+                "episode_length_sum": jnp.sum(jnp.where(ended, ev["length"], 0).astype(jnp.float32)),
+                "terminated": jnp.sum(ev["terminated"].astype(jnp.float32)),
+                "diverged": jnp.sum(ev["diverged"].astype(jnp.float32)),
+            }
+            env = dict(env_obs=env_obs, env_t=env_t, env_return=jnp.where(ended, 0.0, ret),
+                       env_penalized=jnp.where(ended, 0.0, pret))
+        else:
+            def rollout(args):
+                buffer, ptr, size, k = args
+                k_start, k_ro = jax.random.split(k)
+                starts = inp.data["observations"][
+                    jax.random.randint(k_start, (static.branch_batch_size,), 0, inp.data["rewards"].shape[0])]
+                ro = wrollout.branched_rollout(k_ro, step_fn, policy, starts, horizon=static.branch_horizon,
+                                               termination_fn=static.termination_fn,
+                                               max_abs_state=inp.max_abs_state, max_abs_reward=inp.reward_clip,
+                                               state_bounds=(inp.state_low, inp.state_high))
+                flat = ro.flatten()
+                pen = _clipped_penalty(flat.rewards, penalty_fn(flat.obs, flat.actions), inp.coef, inp.reward_clip)
+                trans = {"observations": flat.obs, "actions": flat.actions, "rewards": pen,
+                         "next_observations": flat.next_obs, "dones": flat.terminals.astype(jnp.float32)}
+                buffer, ptr, size = _insert(buffer, ptr, size, trans, flat.valid)
+                v = flat.valid
+                st = {"transitions": jnp.sum(v.astype(jnp.float32)), "reward_sum": jnp.sum(jnp.where(v, pen, 0.0)),
+                      "raw_reward_sum": jnp.sum(jnp.where(v, flat.rewards, 0.0)),
+                      "terminated": jnp.sum(flat.terminals.astype(jnp.float32)),
+                      "diverged": jnp.sum(flat.diverged.astype(jnp.float32))}
+                return buffer, ptr, size, st
+
+            def no_rollout(args):
+                buffer, ptr, size, _ = args
+                return buffer, ptr, size, {k: zero for k in ("transitions", "reward_sum", "raw_reward_sum",
+                                                             "terminated", "diverged")}
+
+            buffer, ptr, size, st = jax.lax.cond(carry.it % static.branch_every == 0, rollout, no_rollout,
+                                                 (carry.buffer, carry.ptr, carry.size, k_roll))
+            stats = dict(st, episodes=zero, episode_return_sum=zero, episode_penalized_sum=zero,
+                         episode_length_sum=zero)
+            env = dict(env_obs=carry.env_obs, env_t=carry.env_t, env_return=carry.env_return,
+                       env_penalized=carry.env_penalized)
+
+        def do_updates(args):
+            sac, k = args
+
+            def one(s, kk):
+                k_s, k_u = jax.random.split(kk)
+                return update(s, sample(k_s, inp.data, buffer, size), k_u)
+
+            sac, m = jax.lax.scan(one, sac, jax.random.split(k, static.updates_per_iteration))
+            return sac, {name: jnp.mean(m[name]) for name in _SAC_METRICS}
+
+        def skip_updates(args):
+            return args[0], _zero_metrics()
+
+        can = carry.it >= static.learning_starts
+        sac, metrics = jax.lax.cond(can, do_updates, skip_updates, (carry.sac, k_upd))
+        stats.update(metrics)
+        stats["updated"] = can.astype(jnp.float32)
+        new = MStepCarry(sac=sac, buffer=buffer, ptr=ptr, size=size, it=carry.it + 1, key=key, **env)
+        return new, stats
+
+    @jax.jit
+    def run(carry, inp):
+        return jax.lax.scan(lambda c, _: iteration(c, inp), carry, None, length=length)
+
+    return run
+
+
+def init_mstep_carry(key, sac_state: SACState, spec: SACSpec, init_obs, config: OptimizationConfig) -> MStepCarry:
+    """Fresh buffer and model episodes (started from init_obs rows) around ``sac_state``."""
+    k_env, k_loop = jax.random.split(key)
+    cap, s, a = int(config.buffer_size), spec.obs_dim, spec.action_dim
+    buffer = {"observations": jnp.zeros((cap, s), jnp.float32), "actions": jnp.zeros((cap, a), jnp.float32),
+              "rewards": jnp.zeros((cap,), jnp.float32), "next_observations": jnp.zeros((cap, s), jnp.float32),
+              "dones": jnp.zeros((cap,), jnp.float32)}
+    p = int(config.num_envs)
+    env_obs = _uniform_rows(jnp.asarray(init_obs, jnp.float32))(k_env, p)
+    return MStepCarry(sac=sac_state, buffer=buffer, ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32),
+                      env_obs=env_obs, env_t=jnp.zeros((p,), jnp.int32), env_return=jnp.zeros((p,), jnp.float32),
+                      env_penalized=jnp.zeros((p,), jnp.float32), it=jnp.zeros((), jnp.int32), key=k_loop)
+
+
+def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn) -> _Static:
+    batch = int(spec.config.batch_size)
+    n_real = int(round(config.resolved_real_ratio * batch))
+    return _Static(spec=spec, mode=config.rollout_mode, num_envs=int(config.num_envs),
+                   max_episode_steps=int(config.max_episode_steps), branch_horizon=int(config.branch_horizon),
+                   branch_batch_size=int(config.branch_batch_size), branch_every=int(config.branch_every),
+                   learning_starts=int(config.learning_starts), updates_per_iteration=int(config.updates_per_iteration),
+                   n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn)
+
+
+@dataclasses.dataclass
+class MStepResult:
+    """Output of :func:`m_step`: final SAC state, the evaluation curve (one dict per evaluation point
+    with step, real_return, real_return_std, real_normalized, simulated_return,
+    simulated_diverged_fraction, episode_diverged_fraction, chunk statistics)."""
+
+    sac_state: SACState
+    curve: list
+    seconds: float
+
+
+def _summarize_chunk(ys) -> dict:
+    y = {k: np.asarray(v, np.float64) for k, v in ys.items()}
+    upd = y["updated"]
+    out = {"updates": float(upd.sum() * 1.0)}
+    for k in _SAC_METRICS:
+        out[k] = float((y[k] * upd).sum() / upd.sum()) if upd.sum() > 0 else None
+    trans = y["transitions"].sum()
+    out["transitions"] = float(trans)
+    out["penalized_reward_mean"] = float(y["reward_sum"].sum() / trans) if trans else None
+    out["model_reward_mean"] = float(y["raw_reward_sum"].sum() / trans) if trans else None
+    eps = y["episodes"].sum()
+    out["episodes"] = float(eps)
+    out["episode_return_mean"] = float(y["episode_return_sum"].sum() / eps) if eps else None
+    out["episode_penalized_return_mean"] = float(y["episode_penalized_sum"].sum() / eps) if eps else None
+    out["episode_length_mean"] = float(y["episode_length_sum"].sum() / eps) if eps else None
+    out["terminated"] = float(y["terminated"].sum())
+    out["diverged"] = float(y["diverged"].sum())
+    return out
+
+
+def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_model: ErrorModel, coef: float,
+           data, task: Optional[str], config: OptimizationConfig, *, termination_fn=None, reward_clip: float,
+           eval_seed: int = 0, on_eval: Optional[Callable[[dict], None]] = None, progress: bool = False,
+           desc: str = "M-step", resume_from: Optional[tuple] = None,
+           on_chunk: Optional[Callable[[MStepCarry, list], None]] = None) -> MStepResult:
+    """M-step of Algorithm 3 (method.md [M12]): ``config.mstep_steps`` iterations of model rollouts + SAC
+    updates with r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip), run as jitted lax.scan
+    chunks of ``eval_interval`` iterations. After each chunk the deterministic policy is evaluated
+    in the real task (``task``; None skips it) and in the model; ``on_eval(point)`` is called with
+    each evaluation point. ``key`` is split into (loop key, evaluation key).
+
+    Checkpoints: ``on_chunk(carry, curve)`` is called after each chunk and its evaluation (the
+    driver publishes them); ``resume_from=(carry, curve)`` continues after such a checkpoint
+    (the carry restored into the structure of :func:`init_mstep_carry`), which gives exactly the
+    result of the uninterrupted M-step: the carry holds every random key, the evaluations' keys
+    are ``fold_in(k_eval, n)`` with n = len(curve) and the real-task evaluations use ``eval_seed``.
+
+    Divergence: every model rollout uses :func:`data_state_bounds` of ``data`` (config.divergence_factor).
+    Each evaluation point records ``simulated_diverged_fraction`` (of its sim_eval_episodes model
+    episodes) and, in episodes mode, ``episode_diverged_fraction`` (diverged / ended training episodes
+    of the chunk; None without ended episodes). Above 5 % over the whole M-step a RuntimeWarning is raised.
+    """
+    k_loop, k_eval = jax.random.split(key)
+    static = _static_for(spec, config, termination_fn)
+    carry = init_mstep_carry(k_loop, sac_state, spec, data.initial_observations, config)
+    d = {"observations": jnp.asarray(data.observations), "actions": jnp.asarray(data.actions),
+         "rewards": jnp.asarray(data.rewards), "next_observations": jnp.asarray(data.next_observations),
+         "dones": jnp.asarray(data.terminals.astype(np.float32))}
+    init_obs = jnp.asarray(data.initial_observations, jnp.float32)
+    low, high = data_state_bounds(data, config)
+    inp = MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
+                      reward_clip=jnp.float32(reward_clip), max_abs_state=jnp.float32(config.max_abs_state),
+                      state_low=low, state_high=high, data=d, init_obs=init_obs)
+    total = int(config.mstep_steps)
+    done, curve, n_eval = 0, [], 0
+    if resume_from is not None:
+        carry, curve = resume_from
+        curve = list(curve)
+        done, n_eval = (int(curve[-1]["step"]), len(curve)) if curve else (0, 0)
+    t0 = time.perf_counter()
+    bar = tqdm(total=total, initial=done, desc=desc, disable=not progress, leave=False)
+    while done < total:
+        length = min(int(config.eval_interval), total - done)
+        tc = time.perf_counter()
+        carry, ys = _chunk_fn(static, length)(carry, inp)
+        fault_point("mstep_chunk")  # a kill here loses this chunk: the resume redoes it
+        stats = _summarize_chunk(jax.device_get(ys))
+        chunk_s = time.perf_counter() - tc
+        done += length
+        bar.update(length)
+        te = time.perf_counter()
+        params = carry.sac.actor_params
+        sim, sim_div = simulated_returns(jax.random.fold_in(k_eval, n_eval), model, params, spec, init_obs, config,
+                                         termination_fn=termination_fn, reward_clip=reward_clip,
+                                         state_bounds=(low, high), return_diverged=True)
+        point = {"step": done, "simulated_return": float(sim.mean()), "simulated_return_std": float(sim.std()),
+                 "simulated_diverged_fraction": wrollout.diverged_fraction(sim_div)}
+        if task is not None:
+            real = real_returns(task, params, spec, config, config.eval_episodes, eval_seed)
+            point.update(real_return=real["mean"], real_return_std=real["std"],
+                         real_normalized=real.get("normalized_mean"))
+        else:
+            point.update(real_return=None, real_return_std=None, real_normalized=None)
+        point.update(stats, chunk_seconds=chunk_s, eval_seconds=time.perf_counter() - te,
+                     iterations_per_second=length / max(chunk_s, 1e-9),
+                     episode_diverged_fraction=stats["diverged"] / stats["episodes"] if stats["episodes"] else None)
+        n_eval += 1
+        curve.append(point)
+        if on_eval is not None:
+            on_eval(point)
+        if on_chunk is not None:
+            on_chunk(carry, curve)
+        bar.set_postfix(real=f"{point['real_return'] or float('nan'):.1f}", sim=f"{point['simulated_return']:.1f}")
+    bar.close()
+    how = "OptimizationConfig.divergence_factor (larger widens the box; None: only non-finite / |s| > max_abs_state)"
+    sim_fr = [p["simulated_diverged_fraction"] for p in curve if p.get("simulated_diverged_fraction") is not None]
+    if sim_fr:
+        wrollout.warn_if_diverged(float(np.mean(sim_fr)), f"{desc}'s simulated-return evaluation episodes",
+                                  config.divergence_factor, how)
+    n_ep = sum(p.get("episodes") or 0.0 for p in curve)
+    if config.rollout_mode == "episodes" and n_ep:
+        wrollout.warn_if_diverged(sum(p.get("diverged") or 0.0 for p in curve) / n_ep,
+                                  f"{desc}'s ended model training episodes", config.divergence_factor, how)
+    return MStepResult(sac_state=carry.sac, curve=curve, seconds=time.perf_counter() - t0)

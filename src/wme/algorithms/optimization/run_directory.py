@@ -1,0 +1,222 @@
+"""The run directory of Algorithm 3 (:func:`wme.algorithms.optimization.optimize`): crash-safe and
+resumable.
+
+Run directory (``out_dir``)::
+
+  config.json                       the resolved OptimizationConfig, dataset (name, size, sha256), task,
+                                    seed / key, and ``run_id`` (a hash of all of these)
+  metrics.jsonl                     one line per stage (model) and per M-step evaluation
+  iter{i}/stage/                    the model stage of iteration i, published as one directory:
+      model/  error_model/            theta_{i+1} and c_hat
+      stage.json                      b_hat, h_min, losses, fit and weight diagnostics
+      weights.npy  bhat_weights.npy   E-step weights, weights of b_hat (i >= 1)
+      ratio.msgpack                   the density-ratio estimator the next E-step warm-starts from
+      manifest.json                   run_id, iteration, every file's size and sha256
+  iter{i}/mstep_resume/chunk_XXXXXXXX/  M-step checkpoint after each evaluation chunk: carry.msgpack
+                                    (SAC state, model-rollout buffer, model episodes, keys), progress.json
+                                    (the curve so far), manifest.json; the newest two are kept
+  iter{i}/mstep/                    the finished M-step: policy/, sac_state.msgpack, mstep.json, manifest.json
+  final_eval.json  policy/  fig2.png  summary.json (written last: marks the run finished)
+
+Every directory is written under a temporary name and renamed into place
+(``wme.rundir.publish_stage``), single files via a temporary file and ``os.replace``. On a
+re-run with the same ``out_dir`` the published stages are validated against their manifests
+(a bad file is named, with how to recover) and reused; an interrupted model stage is redone
+from its start, an interrupted M-step continues from its newest valid chunk checkpoint. Every
+random key is derived from the run's key, so a resumed run's summary.json equals an
+uninterrupted run's except for the wall-clock fields (``*seconds``, ``iterations_per_second``).
+A different configuration or dataset raises ValueError.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Optional
+
+import flax.serialization
+import jax
+import numpy as np
+
+from wme import models as wmodels
+from wme import ratio as wratio
+from wme.agents.sac import SACSpec, save_policy
+from wme.agents.sac.agent import state_from_bytes, state_to_bytes
+from wme.checked_io import read_json_file, restore_msgpack
+from wme.jsonio import json_default, write_json_atomic
+from wme.models import error_model as werr
+from wme.rundir import CorruptRunError, JsonlLog, publish_stage, remove_temporaries, step_dirs, validate_stage
+
+KEEP_CHUNKS = 2
+
+
+def dataset_sha256(data) -> str:
+    """sha256 over the dataset's arrays (observations, actions, rewards, next_observations, terminals,
+    timeouts): two datasets with the same name but other rows differ here."""
+    h = hashlib.sha256()
+    for a in (data.observations, data.actions, data.rewards, data.next_observations, data.terminals, data.timeouts):
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _as_json(obj):
+    return json.loads(json.dumps(obj, default=json_default))
+
+
+# ---------------------------------------------------------------------------------------------- run directory
+
+
+class _RunDir:
+    """The run directory of one :func:`optimize` call (``root`` None: nothing is written)."""
+
+    def __init__(self, root: Optional[str], header: dict):
+        self.root = None if root is None else Path(root)
+        self.header = _as_json(header)
+        self.run_id = hashlib.sha256(json.dumps(self.header, sort_keys=True).encode()).hexdigest()[:16]
+        self.metrics = JsonlLog(None if root is None else os.path.join(root, "metrics.jsonl"), default=json_default)
+        if self.root is not None:
+            self._open()
+
+    def _open(self) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        if (self.root / "iter0" / "stage.json").is_file():
+            raise CorruptRunError(f"{self.root} was written by an older wme (iter0/stage.json, not a published "
+                                  f"iter0/stage/ directory); it cannot be resumed. Use a new out_dir or delete it.")
+        cfg_path = self.root / "config.json"
+        if cfg_path.is_file():
+            old = read_json_file(cfg_path, "the run's configuration")
+            diff = [k for k in self.header if old.get(k) != self.header[k]]
+            if "config" in diff:
+                diff += [f"config.{k}" for k in self.header["config"]
+                         if (old.get("config") or {}).get(k) != self.header["config"][k]]
+            if diff:
+                raise ValueError(f"{self.root} holds a run with other settings ({', '.join(diff)}); "
+                                 "use a new out_dir or delete it")
+        else:
+            write_json_atomic(cfg_path, {**self.header, "run_id": self.run_id})
+
+    def path(self, *parts) -> Optional[Path]:
+        return None if self.root is None else self.root.joinpath(*parts)
+
+    def _has_metric(self, stage: str, i: int) -> bool:
+        return any(r.get("stage") == stage and r.get("iteration") == i for r in self.metrics.rows())
+
+    # -------------------------------------------------------------- the model stage of iteration i
+    def load_stage(self, i: int):
+        """(stage dict, model, error model, ratio estimator or None) of a published stage, else None."""
+        d = self.path(f"iter{i}", "stage")
+        if d is None or not d.is_dir():
+            return None
+        validate_stage(d, recover=f"delete {d} to redo iteration {i} from its model stage", run=self.run_id,
+                       iteration=i)
+        stage = read_json_file(d / "stage.json", "a model-stage record")
+        ratio = wratio.load_estimator(d / "ratio.msgpack") if (d / "ratio.msgpack").is_file() else None
+        if not self._has_metric("model", i):  # killed after publishing, before logging
+            self.metrics.add({"stage": "model", **stage})
+        return stage, wmodels.load_model(str(d / "model")), werr.load_error_model(str(d / "error_model")), ratio
+
+    def begin_stage(self, i: int) -> None:
+        """A model stage is (re)done: everything downstream of it is stale and removed."""
+        if self.root is None:
+            return
+        idir = self.root / f"iter{i}"
+        remove_temporaries(idir)
+        for p in [idir / "mstep", idir / "mstep_resume", self.root / "policy"]:
+            shutil.rmtree(p, ignore_errors=True)
+        for n, p in step_dirs(self.root, "iter"):
+            if n > i:
+                shutil.rmtree(p, ignore_errors=True)
+        for name in ("final_eval.json", "summary.json", "fig2.png"):
+            (self.root / name).unlink(missing_ok=True)
+        self.metrics.drop(lambda r: int(r.get("iteration", -1)) > i or
+                          (r.get("iteration") == i and r.get("stage") in ("model", "mstep")))
+
+    def publish_stage(self, i: int, stage: dict, model, em, ratio, weights, bhat_weights) -> None:
+        if self.root is None:
+            return
+
+        def write(tmp: Path):
+            wmodels.save_model(model, str(tmp / "model"))
+            werr.save_error_model(em, str(tmp / "error_model"))
+            if weights is not None:
+                np.save(tmp / "weights.npy", weights)
+            if bhat_weights is not None:
+                np.save(tmp / "bhat_weights.npy", bhat_weights)
+            if ratio is not None:
+                wratio.save_estimator(ratio, tmp / "ratio.msgpack")
+            write_json_atomic(tmp / "stage.json", _as_json(stage))
+
+        publish_stage(self.root / f"iter{i}" / "stage", write, run=self.run_id, iteration=i)
+        self.metrics.add({"stage": "model", **stage})
+
+    # -------------------------------------------------------------- the M-step of iteration i
+    def load_mstep(self, i: int, spec: SACSpec):
+        """(SAC state, curve) of a finished M-step, else None."""
+        d = self.path(f"iter{i}", "mstep")
+        if d is None or not d.is_dir():
+            return None
+        validate_stage(d, recover=f"delete {d} to redo iteration {i}'s M-step", run=self.run_id, iteration=i)
+        mres = read_json_file(d / "mstep.json", "a finished M-step record")
+        with open(d / "sac_state.msgpack", "rb") as f:
+            return state_from_bytes(spec, f.read()), mres["curve"]
+
+    def latest_chunk(self, i: int, template):
+        """(carry, curve) of the newest valid M-step checkpoint of iteration i (older ones are tried
+        when a newer one is bad, with a warning), or None. The metrics rows after it are dropped."""
+        import warnings
+
+        root = self.path(f"iter{i}", "mstep_resume")
+        if root is None:
+            return None
+        remove_temporaries(root)
+        problems = []
+        for step, d in reversed(step_dirs(root, "chunk_")):
+            try:
+                validate_stage(d, run=self.run_id, iteration=i, step=step)
+                prog = read_json_file(d / "progress.json", "an M-step checkpoint's progress")
+                carry = restore_msgpack(d / "carry.msgpack", template, "an M-step checkpoint of this run")
+            except (CorruptRunError, ValueError) as e:
+                problems.append(str(e))
+                continue
+            for p in problems:
+                warnings.warn(f"skipping a bad M-step checkpoint: {p}; resuming from step {step}", stacklevel=3)
+            self.metrics.drop(lambda r: r.get("stage") == "mstep" and r.get("iteration") == i
+                              and int(r.get("step", 0)) > step)
+            return carry, prog["curve"]
+        if problems:
+            warnings.warn("no valid M-step checkpoint (" + "; ".join(problems) + f"); iteration {i}'s M-step "
+                          "restarts from its beginning", stacklevel=3)
+        self.metrics.drop(lambda r: r.get("stage") == "mstep" and r.get("iteration") == i)
+        return None
+
+    def save_chunk(self, i: int, carry, curve: list) -> None:
+        if self.root is None:
+            return
+        root = self.root / f"iter{i}" / "mstep_resume"
+        step = int(curve[-1]["step"])
+
+        def write(tmp: Path):
+            (tmp / "carry.msgpack").write_bytes(flax.serialization.to_bytes(jax.device_get(carry)))
+            write_json_atomic(tmp / "progress.json", _as_json({"step": step, "curve": curve}))
+
+        publish_stage(root / f"chunk_{step:08d}", write, run=self.run_id, iteration=i, step=step)
+        for _, old in step_dirs(root, "chunk_")[:-KEEP_CHUNKS]:
+            shutil.rmtree(old, ignore_errors=True)
+
+    def publish_mstep(self, i: int, spec, sac_state, curve, seconds, meta: dict) -> None:
+        if self.root is None:
+            return
+
+        def write(tmp: Path):
+            save_policy(str(tmp / "policy"), spec, sac_state.actor_params, meta)
+            (tmp / "sac_state.msgpack").write_bytes(state_to_bytes(sac_state))
+            write_json_atomic(tmp / "mstep.json", _as_json({"iteration": i, "curve": curve, "seconds": seconds}))
+
+        idir = self.root / f"iter{i}"
+        publish_stage(idir / "mstep", write, run=self.run_id, iteration=i)
+        shutil.rmtree(idir / "mstep_resume", ignore_errors=True)
