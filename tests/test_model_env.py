@@ -4,6 +4,7 @@ divergence, penalised-reward and time-limit rules, seeding, loading from `wme mo
 `wme train` run directories, SB3 SAC in the env, and vmapped episodes."""
 
 import json
+import sys
 
 import gymnasium
 import jax
@@ -18,6 +19,7 @@ from wme.data import Dataset
 from wme.data.normalizer import Normalizer
 from wme.envs import FunctionalModelEnv, ModelEnv
 from wme.envs.termination import get_termination_fn
+from wme.model_env import _jit_step, task_action_bounds
 from wme.models import error_model as werr
 from wme.rundir import CorruptRunError, publish_stage
 
@@ -75,6 +77,7 @@ def _healthy(z=1.25):
     return s
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space m.*:UserWarning")  # unbounded by design
 def test_gymnasium_env_checker_passes(model, data):
     env = ModelEnv(model, data.initial_observations, -1.0, 1.0, termination_fn=HOPPER,
                    state_bounds=wrollout.divergence_bounds(data.observations, 1.0))
@@ -100,6 +103,9 @@ def test_a_step_is_the_models_own_prediction_for_the_documented_key(model, data)
         assert r == pytest.approx(float(want_r[0]), rel=1e-6, abs=1e-6)
         assert info["model_reward"] == pytest.approx(r) and info["penalty"] == 0.0
         assert not (term or trunc or info["diverged"])
+        if _ == 0:
+            compiled = _jit_step._cache_size()
+    assert _jit_step._cache_size() == compiled  # one compiled step, reused by every call
     # the start state is a uniform draw of the dataset's episode starts
     starts = {tuple(s) for s in data.initial_observations}
     assert all(tuple(env.reset(seed=i)[0]) in starts for i in range(5))
@@ -187,16 +193,14 @@ def _save_dataset(data, path):
     return str(path)
 
 
-def test_from_run_loads_a_wme_model_fit_directory(tmp_path, data):
-    from wme.cli import main
-
+def test_from_run_loads_a_wme_model_fit_directory(tmp_path, model, data):
     path = _save_dataset(data, tmp_path / "hopper-tiny.npz")
-    out = tmp_path / "fit"
-    assert main(["model", "fit", path, "--out", str(out), "--model.num_members", "2", "--model.num_elites", "2",
-                 "--model.hidden_sizes", "16", "16", "--model.max_epochs", "2"]) == 0
+    out = tmp_path / "fit"  # what `wme model fit PATH --out DIR` writes (running it costs ~10 s of compiling)
+    models.save_model(model, str(out))
+    (out / "fit.json").write_text(json.dumps({"data": path, "train_rows": data.size, "fit": {}}))
     env = ModelEnv.from_run(out)
     f = env.functional
-    assert f.termination_fn is HOPPER and json.loads((out / "fit.json").read_text())["data"] == path
+    assert f.termination_fn is HOPPER
     np.testing.assert_array_equal(np.asarray(f.init_obs), data.initial_observations)
     low, high = wrollout.divergence_bounds(data.observations, wrollout.DEFAULT_DIVERGENCE_FACTOR,
                                            next_observations=data.next_observations)
@@ -208,6 +212,8 @@ def test_from_run_loads_a_wme_model_fit_directory(tmp_path, data):
     env.step(env.action_space.sample())
     with pytest.raises(ValueError, match="neither"):
         ModelEnv.from_run(tmp_path)
+    low, high = task_action_bounds("Pendulum-v1")
+    assert low.dtype == np.float32 and low.tolist() == [-2.5] and high.tolist() == [2.5]
 
 
 def test_from_run_on_a_train_directory_uses_the_last_stage_and_its_penalty(tmp_path, model, data, error_model):
@@ -236,7 +242,8 @@ def test_from_run_on_a_train_directory_uses_the_last_stage_and_its_penalty(tmp_p
     raw = ModelEnv.from_run(root, penalized=False).functional
     assert raw.error_model is None and float(raw.penalty_coef) == 0.0 and float(raw.max_abs_reward) == 40.0
     first = ModelEnv.from_run(root, data, iteration=0).functional
-    assert float(first.penalty_coef) == pytest.approx(0.1) and float(first.model.target_norm.std[0]) == pytest.approx(1e-6)
+    assert float(first.penalty_coef) == pytest.approx(0.1)
+    assert float(first.model.target_norm.std[0]) == pytest.approx(1e-6)  # iter0's model
     (root / "iter1" / "stage" / "stage.json").write_text("{}")
     with pytest.raises(CorruptRunError, match="stage.json"):
         ModelEnv.from_run(root)
@@ -244,7 +251,10 @@ def test_from_run_on_a_train_directory_uses_the_last_stage_and_its_penalty(tmp_p
         ModelEnv.from_run(root, _hopper_like(n=200), iteration=0)
 
 
-def test_sb3_sac_trains_in_the_model_env(model, data):
+@pytest.mark.parametrize("sb3", ["installed", "missing"])
+def test_sb3_sac_trains_in_the_model_env(model, data, sb3, monkeypatch):
+    if sb3 == "missing":  # the suite without the extra: `import stable_baselines3` fails
+        monkeypatch.setitem(sys.modules, "stable_baselines3", None)
     env = ModelEnv(model, data.initial_observations, -1.0, 1.0, termination_fn=HOPPER, max_episode_steps=40,
                    state_bounds=wrollout.divergence_bounds(data.observations, 1.0))
     try:
@@ -256,8 +266,8 @@ def test_sb3_sac_trains_in_the_model_env(model, data):
                 env.reset()
         assert env.num_steps == 200
         return
-    agent = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, buffer_size=500, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [16, 16]})
+    agent = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, buffer_size=500, train_freq=4, seed=0,
+                device="cpu", policy_kwargs={"net_arch": [16, 16]})
     agent.learn(total_timesteps=200)
     assert env.num_steps == 200 and agent.num_timesteps == 200
     action, _ = agent.predict(env.reset(seed=0)[0], deterministic=True)
@@ -271,19 +281,20 @@ def test_vmapped_functional_episodes_equal_single_episodes_with_the_same_keys(mo
     reset_keys = jax.random.split(jax.random.PRNGKey(0), n)
     step_keys = jax.random.split(jax.random.PRNGKey(1), n)
     actions = jax.random.uniform(jax.random.PRNGKey(2), (n, A), minval=-1, maxval=1)
+    reset, step = jax.jit(fenv.reset), jax.jit(fenv.step, static_argnames="autoreset")
     states, obs = jax.jit(jax.vmap(fenv.reset))(reset_keys)
     batch = jax.jit(jax.vmap(fenv.step))(states, actions, step_keys)
     for i in range(n):
-        st, o = fenv.reset(reset_keys[i])
+        st, o = reset(reset_keys[i])
         np.testing.assert_array_equal(np.asarray(obs[i]), np.asarray(o))
-        one = fenv.step(st, actions[i], step_keys[i])
+        one = step(st, actions[i], step_keys[i])
         for got, want in zip(jax.tree_util.tree_leaves(batch), jax.tree_util.tree_leaves(one)):
             np.testing.assert_allclose(np.asarray(got[i]), np.asarray(want), rtol=1e-6, atol=1e-6)
     # autoreset: after max_episode_steps every episode restarts from reset(split(key)[1])
-    s1, *_ = jax.vmap(fenv.step)(states, actions, step_keys)
-    s2, o2, _, _, trunc, info = jax.vmap(lambda s, a, k: fenv.step(s, a, k, autoreset=True))(s1, actions, step_keys)
+    s1 = batch[0]
+    s2, o2, _, _, trunc, info = jax.jit(jax.vmap(lambda s, a, k: step(s, a, k, autoreset=True)))(s1, actions, step_keys)
     ended = np.asarray(trunc) | np.asarray(info["diverged"]) | np.asarray(info["terminated_by_rule"])
     assert ended.all() and np.all(np.asarray(s2.t) == 0)
     for i in range(n):
-        _, want = fenv.reset(jax.random.split(step_keys[i])[1])
+        _, want = reset(jax.random.split(step_keys[i])[1])
         np.testing.assert_array_equal(np.asarray(o2[i]), np.asarray(want))

@@ -163,7 +163,8 @@ class FunctionalModelEnv:
         nxt, r_hat = model_step(self.model, obs[None], act[None], key, reward_fn=self.reward_fn)
         nxt, r_hat = nxt[0].astype(jnp.float32), jnp.reshape(r_hat, ()).astype(jnp.float32)
         diverged = (~jnp.all(jnp.isfinite(nxt)) | ~jnp.all(jnp.isfinite(act)) | ~jnp.isfinite(r_hat)
-                    | jnp.any((nxt < self.state_low) | (nxt > self.state_high)) | (jnp.abs(r_hat) > self.max_abs_reward))
+                    | jnp.any((nxt < self.state_low) | (nxt > self.state_high))
+                    | (jnp.abs(r_hat) > self.max_abs_reward))
         rule = (jnp.zeros((), bool) if self.termination_fn is None else
                 jnp.reshape(self.termination_fn(obs[None], act[None], nxt[None]), ()).astype(bool) & ~diverged)
         if self.error_model is None:
@@ -384,21 +385,18 @@ class ModelEnv(gymnasium.Env):
 
 
 def task_action_bounds(task: str) -> tuple[np.ndarray, np.ndarray]:
-    """(low (A,), high (A,)) float32 action box of a task: gymnasium's ``wme.eval.GYM_IDS[task]`` for
-    hopper / walker2d / halfcheetah, +-``wme.envs.pendulum.MAX_TORQUE`` for the pendulum."""
+    """(low (A,), high (A,)) float32 action box of a task (any name ``wme.envs.termination`` knows):
+    ``wme.eval.scores.task_action_bounds`` (gymnasium's ``GYM_IDS[task]``) for hopper / walker2d /
+    halfcheetah, +-``wme.envs.pendulum.MAX_TORQUE`` for the pendulum."""
     from wme.envs.termination import canonical_task_name
-    from wme.eval import GYM_IDS
+    from wme.eval.scores import task_action_bounds as gym_action_bounds
 
     key = canonical_task_name(task)
     if key == "pendulum":
         from wme.envs.pendulum import ACTION_DIM, MAX_TORQUE
 
         return np.full(ACTION_DIM, -MAX_TORQUE, np.float32), np.full(ACTION_DIM, MAX_TORQUE, np.float32)
-    env = gymnasium.make(GYM_IDS[key])
-    try:
-        return np.asarray(env.action_space.low, np.float32), np.asarray(env.action_space.high, np.float32)
-    finally:
-        env.close()
+    return gym_action_bounds(key)
 
 
 __all__ = ["FunctionalModelEnv", "ModelEnv", "ModelEnvState", "task_action_bounds"]
