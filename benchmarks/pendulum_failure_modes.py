@@ -22,7 +22,7 @@ import numpy as np
 
 from wme import envs
 from wme import models as wmodels
-from wme.algorithms.evaluation import simulate_state_actions
+from wme.algorithms.model_rollouts import simulate_state_actions
 from wme.bench.pendulum import make_target_policy
 from wme.bench.common import machine_info
 from wme.jsonio import write_json_atomic

@@ -117,7 +117,7 @@ def test_sac_checkpoints_share_one_compilation():
     from wme import rollout as wrollout
     from wme.agents.sac import SACConfig, init_state, make_policy, make_spec
     from wme.agents.sac.agent import policy_apply_fn
-    from wme.algorithms import evaluation as ev
+    from wme.algorithms import model_rollouts as ev
     from wme.api import initial_state_sampler
     from wme.types import ParametricPolicy
 

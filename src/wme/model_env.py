@@ -151,9 +151,10 @@ class FunctionalModelEnv:
 
     def step(self, state: ModelEnvState, action, key: PRNGKey, autoreset: bool = False):
         """One model step (module docstring): (state', obs' (S,), reward (), terminated (), truncated (),
-        info). ``key`` goes to ``wme.models.step`` unchanged (``autoreset``: ``split(key)[1]`` also draws
-        the restart, ``split(key)[0]`` the step). info: ``diverged``, ``terminated_by_rule``, ``model_reward``
-        (r_hat, 0 where diverged), ``penalty`` (c_hat - h_min; 0 without an error model), ``t`` (steps
+        info). ``key`` goes to ``wme.models.step`` unchanged; with ``autoreset`` it is split first,
+        ``split(key)[0]`` for the step and ``split(key)[1]`` for the restart of an ended episode
+        (the state and obs returned are then the fresh start). info: ``diverged``, ``terminated_by_rule``,
+        ``model_reward`` (r_hat, 0 where diverged), ``penalty`` (c_hat - h_min; 0 without an error model), ``t`` (steps
         taken, counting this one); with ``autoreset`` also ``final_obs`` (the state reached)."""
         if autoreset:
             key, k_reset = jax.random.split(key)

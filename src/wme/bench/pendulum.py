@@ -47,7 +47,8 @@ from wme import envs
 from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
-from wme.algorithms.evaluation import METHODS, EvaluationConfig, evaluate, simulate_state_actions
+from wme.algorithms.evaluation import METHODS, EvaluationConfig, evaluate
+from wme.algorithms.model_rollouts import simulate_state_actions
 from wme.bench import plots
 from wme.bench.common import _clean, _read_json, _write_json, machine_info
 from wme.rundir import publish_dir

@@ -1,0 +1,115 @@
+"""A policy in a fitted ensemble: restart-chain samples of d_theta^pi (method.md [M2]) and
+Monte-Carlo returns, jitted once per policy function (a :class:`wme.types.ParametricPolicy`'s
+parameters are traced, so new parameters do not recompile), with the divergence box of
+``wme.rollout`` passed as traced arrays."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wme import models as wmodels
+from wme import rollout as wrollout
+from wme.types import ParametricPolicy
+
+
+@functools.lru_cache(maxsize=None)
+def _closed_apply(policy):
+    """``apply(params, obs, key)`` for a plain policy callable (params unused)."""
+    return lambda params, obs, key: policy(obs, key)
+
+
+def split_policy(policy):
+    """(static apply, traced params) of a policy: see :class:`wme.types.ParametricPolicy`."""
+    if isinstance(policy, ParametricPolicy):
+        return policy.apply, policy.params
+    return _closed_apply(policy), None
+
+
+def _box_args(model, state_bounds, max_abs_state):
+    """(low (S,), high (S,), max_abs_state ()) float32 arrays of the divergence rule, passed to the
+    jitted rollouts as traced values (a new dataset's bounds do not recompile); None: (-inf, inf)."""
+    if state_bounds is None:
+        inf = np.full((model.obs_dim,), np.inf, np.float32)
+        state_bounds = (-inf, inf)
+    low, high = (jnp.asarray(b, jnp.float32) for b in state_bounds)
+    if low.shape != (model.obs_dim,) or high.shape != (model.obs_dim,):
+        raise ValueError(f"state_bounds must be two arrays of shape ({model.obs_dim},), "
+                         f"got {low.shape} and {high.shape}")
+    return low, high, jnp.float32(max_abs_state)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in")
+)
+def _simulate_jit(model, key, policy_params, low, high, max_abs_state, *, policy_apply, init_fn, reward_fn,
+                  termination_fn, gamma, num_chains, num_steps, burn_in):
+    step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
+    return wrollout.restart_chain(
+        key, step_fn, ParametricPolicy(policy_apply, policy_params), init_fn, gamma=gamma, num_chains=num_chains,
+        num_steps=num_steps, burn_in=burn_in, termination_fn=termination_fn, max_abs_state=max_abs_state,
+        state_bounds=(low, high),
+    )
+
+
+def _simulate(model, key, *, policy, state_bounds=None, max_abs_state=1e10, **kw):
+    apply, params = split_policy(policy)
+    return _simulate_jit(model, key, params, *_box_args(model, state_bounds, max_abs_state), policy_apply=apply, **kw)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("policy_apply", "init_fn", "reward_fn", "termination_fn", "gamma", "horizon", "num_episodes")
+)
+def _mc_returns_jit(model, key, policy_params, low, high, max_abs_state, *, policy_apply, init_fn, reward_fn,
+                    termination_fn, gamma, horizon, num_episodes):
+    """(discounted returns (n,), diverged (n,) bool) of n model episodes."""
+    step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
+    returns, info = wrollout.discounted_returns(
+        key, step_fn, ParametricPolicy(policy_apply, policy_params), init_fn, gamma=gamma, horizon=horizon,
+        num_episodes=num_episodes, termination_fn=termination_fn, max_abs_state=max_abs_state,
+        state_bounds=(low, high),
+    )
+    return returns, info["diverged"]
+
+
+def _mc_returns(model, key, *, policy, state_bounds=None, max_abs_state=1e10, **kw):
+    apply, params = split_policy(policy)
+    return _mc_returns_jit(model, key, params, *_box_args(model, state_bounds, max_abs_state), policy_apply=apply,
+                           **kw)
+
+
+def model_return_stats(model, key, policy, init_fn, *, gamma, horizon, num_episodes, reward_fn=None,
+                       termination_fn=None, max_abs_state=1e10, state_bounds=None) -> dict:
+    """Monte-Carlo eta_{P_theta}^pi of ``num_episodes`` model episodes: dict with estimate (mean of the
+    discounted returns), standard_error and diverged_fraction (fraction of episodes ended by the
+    divergence rule: ``state_bounds`` = (low (S,), high (S,)), e.g. :func:`wme.rollout.divergence_bounds`
+    of the data, and |s| > max_abs_state; None: only the latter)."""
+    r, div = _mc_returns(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn,
+                         termination_fn=termination_fn, gamma=gamma, horizon=horizon,
+                         num_episodes=num_episodes, max_abs_state=max_abs_state, state_bounds=state_bounds)
+    r = np.asarray(r)
+    return {"estimate": float(r.mean()), "standard_error": float(r.std(ddof=1) / np.sqrt(len(r))),
+            "diverged_fraction": wrollout.diverged_fraction(div)}
+
+
+def model_return(model, key, policy, init_fn, *, gamma, horizon, num_episodes, reward_fn=None,
+                 termination_fn=None, max_abs_state=1e10, state_bounds=None) -> tuple[float, float]:
+    """Monte-Carlo eta_{P_theta}^pi: (mean, standard error) of :func:`model_return_stats`."""
+    st = model_return_stats(model, key, policy, init_fn, gamma=gamma, horizon=horizon, num_episodes=num_episodes,
+                            reward_fn=reward_fn, termination_fn=termination_fn, max_abs_state=max_abs_state,
+                            state_bounds=state_bounds)
+    return st["estimate"], st["standard_error"]
+
+
+def simulate_state_actions(model, key, policy, init_fn, *, gamma, num_samples, burn_in=None,
+                           reward_fn=None, termination_fn=None, max_abs_state=1e10, state_bounds=None) -> np.ndarray:
+    """num_samples (s, a) pairs ~ d_{P_theta}^pi, one per restart chain after burn-in: (n, S+A).
+    A diverged step (``state_bounds`` (low (S,), high (S,)) or |s| > max_abs_state) restarts its chain."""
+    burn = wrollout.default_burn_in(gamma) if burn_in is None else int(burn_in)
+    cs = _simulate(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn,
+                   gamma=gamma, num_chains=int(num_samples), num_steps=1, burn_in=burn, max_abs_state=max_abs_state,
+                   state_bounds=state_bounds)
+    return np.concatenate([np.asarray(cs.obs[0]), np.asarray(cs.actions[0])], axis=1)
