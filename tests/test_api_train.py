@@ -16,8 +16,9 @@ from wme.algorithms.optimization import OptimizationResult, optimization_preset
 from wme.data import load
 
 ALPHA = 0.2
-OVERRIDES = dict(bprime=0.02, sac={"tau": 0.01})
-"""Overrides of the shared run: a flat field and a nested one given as a dict over the preset's."""
+OVERRIDES = dict(bprime=0.02, sac={"tau": 0.01}, num_iterations=1, mstep_steps=60, eval_interval=30)
+"""Overrides of the shared run: flat fields (one short EM iteration keeps the module fast) and a
+nested one given as a dict over the preset's."""
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,8 @@ def test_train_returns_the_summary_it_writes(trained):
 def test_train_runs_the_preset_with_the_overrides(trained):
     res, out = trained
     base = optimization_preset("smoke")
-    expected = optimization_preset("smoke", alpha=ALPHA, bprime=0.02, sac=dataclasses.replace(base.sac, tau=0.01))
+    expected = optimization_preset("smoke", alpha=ALPHA, bprime=0.02, sac=dataclasses.replace(base.sac, tau=0.01),
+                                   num_iterations=1, mstep_steps=60, eval_interval=30)
     assert json.loads((out / "config.json").read_text())["config"] == expected.to_dict()
 
 
@@ -58,7 +60,7 @@ def test_train_result_has_a_policy_and_a_model(in_smoke_cache, trained):
     obs = np.asarray(data.observations[:5], np.float32)
     act = np.asarray(res.policy()(obs, jax.random.PRNGKey(0)))
     assert act.shape == (5, data.act_dim) and np.all(np.abs(act) <= 1.0)
-    assert res.model is not None and res.error_model is not None and len(res.history) == 2
+    assert res.model is not None and res.error_model is not None and len(res.history) == 1
 
 
 @pytest.mark.parametrize("kwargs,match", [

@@ -55,8 +55,10 @@ def train_data(smoke_cache):
 
 def _train(out):
     # three EM iterations: the third E-step warm-starts its density ratio from the second's
+    # (M-steps of two 30-iteration chunks: half the smoke preset's, enough for a chunk checkpoint)
     return [WME, "train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "smoke", "--seed", "1",
-            "--num_iterations", "3", "--out", str(out), "--no-progress"]
+            "--num_iterations", "3", "--mstep_steps", "60", "--eval_interval", "30", "--learning_starts", "10",
+            "--out", str(out), "--no-progress"]
 
 
 def test_train_killed_at_every_kind_of_place_equals_an_uninterrupted_run(train_data, tmp_path):
@@ -67,14 +69,14 @@ def test_train_killed_at_every_kind_of_place_equals_an_uninterrupted_run(train_d
     assert not (run / "iter0" / "stage").exists()
     # 2. during M-step 0's second chunk: the resume continues after the first chunk's checkpoint
     _run(_train(run), _env(train_data, "mstep_chunk:2"), killed=True)
-    assert [p.name for p in (run / "iter0" / "mstep_resume").iterdir()] == ["chunk_00000060"]
+    assert [p.name for p in (run / "iter0" / "mstep_resume").iterdir()] == ["chunk_00000030"]
     # 3. during iteration 2's E-step (its density ratio warm-starts from iteration 1's, read back from disk)
     _run(_train(run), _env(train_data, "estep:2"), killed=True)
     assert (run / "iter1" / "stage" / "ratio.msgpack").is_file() and not (run / "iter2" / "stage").exists()
     # 4. while a checkpoint is written (after its files, before the rename): the second publication
     #    of this process is M-step 2's first chunk checkpoint
     _run(_train(run), _env(train_data, "publish:2"), killed=True)
-    assert (run / "iter2" / "stage").is_dir() and not (run / "iter2" / "mstep_resume" / "chunk_00000060").exists()
+    assert (run / "iter2" / "stage").is_dir() and not (run / "iter2" / "mstep_resume" / "chunk_00000030").exists()
     assert list((run / "iter2" / "mstep_resume").glob(".tmp-*"))
     # 5. a partial metrics line (a kill while appending), then the resume that finishes
     with open(run / "metrics.jsonl", "a") as f:
@@ -92,12 +94,13 @@ def test_train_killed_at_every_kind_of_place_equals_an_uninterrupted_run(train_d
 
 
 def _ope(out):
-    return [WME, "bench", "ope", "--preset", "smoke", "--out", str(out), "--no-progress"]
+    # the ERM estimates only: the cell's restart is what is tested, not the weighted methods
+    return [WME, "bench", "ope", "--preset", "smoke", "--methods", "erm", "--out", str(out), "--no-progress"]
 
 
 def test_ope_cell_killed_mid_cell_equals_an_uninterrupted_run(train_data, tmp_path):
-    """``wme bench ope``: a kill in the middle of a (dataset, seed) cell (its second model fit:
-    the first weighted re-fit) loses only that cell; the resumed summary equals the uninterrupted one."""
+    """``wme bench ope``: a kill in the middle of a (dataset, seed) cell (during its ERM fit, after
+    the true returns were recorded) loses only that cell; the resumed summary equals the uninterrupted one."""
     ref, run = tmp_path / "ref", tmp_path / "run"
     _run(_ope(ref), _env(train_data), killed=False)
     _run(_ope(run), _env(train_data, "model_fit:1"), killed=True)

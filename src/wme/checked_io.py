@@ -32,14 +32,19 @@ def read_json_file(path, what: str) -> dict:
         raise CorruptFileError(f"{path}: not valid JSON ({what}; {e}); it is truncated or garbled") from None
 
 
-def restore_msgpack(path, template, what: str):
-    """The pytree in msgpack file ``path``, checked leaf by leaf against ``template``'s structure
-    and shapes (flax's ``from_bytes`` alone accepts arrays of any shape)."""
+def read_bytes(path, what: str) -> tuple[str, bytes]:
+    """(path as str, the file's bytes); CorruptFileError if it is missing."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise CorruptFileError(f"{path}: missing ({what})")
     with open(path, "rb") as f:
-        blob = f.read()
+        return path, f.read()
+
+
+def restore_msgpack(path, template, what: str):
+    """The pytree in msgpack file ``path``, checked leaf by leaf against ``template``'s structure
+    and shapes (flax's ``from_bytes`` alone accepts arrays of any shape)."""
+    path, blob = read_bytes(path, what)
     try:
         state = flax.serialization.from_bytes(template, blob)
     except Exception as e:  # noqa: BLE001 - msgpack / flax raise many types for bad bytes

@@ -17,7 +17,7 @@ import flax.serialization
 import jax
 import jax.numpy as jnp
 
-from wme.checked_io import CorruptFileError
+from wme.checked_io import CorruptFileError, read_bytes
 from wme.data.normalizer import Normalizer
 from wme.ratio.base import METHODS, RatioConfig, RatioEstimator
 from wme.ratio.features import FeatureMap
@@ -84,11 +84,7 @@ def save_estimator(est: RatioEstimator, path) -> str:
 
 def load_estimator(path) -> RatioEstimator:
     """The estimator saved by :func:`save_estimator` at ``path``."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise CorruptFileError(f"{path}: missing (density-ratio estimator)")
-    with open(path, "rb") as f:
-        blob = f.read()
+    path, blob = read_bytes(path, "density-ratio estimator")
     try:
         st = flax.serialization.msgpack_restore(blob)
         if not isinstance(st, dict) or st.get("format") != _FORMAT:
