@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(BIN)/wme evaluate pendulum --preset quick --out runs/pendulum-quick
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/ensemble_throughput.py

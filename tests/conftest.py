@@ -29,6 +29,18 @@ def pytest_configure(config):
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# the slowest files first (measured with --durations), so that under pytest-xdist's loadfile
+# distribution no worker is left alone with a long file at the end; the second file needs no smoke
+# cache, so the second worker works while the first builds it
+_HEAVY_FIRST = ("test_optimization.py", "test_bench_pendulum.py", "test_kill_resume.py", "test_cli_commands.py",
+                "test_models.py", "test_evaluation.py", "test_ope.py", "test_sac.py", "test_behaviour_resume.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept otherwise
+
+
 def pytest_unconfigure(config):
     if _OWN_CACHE is not None:
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
