@@ -2,7 +2,8 @@
 every test module that needs trained-here data, instead of one run per module; and one JAX
 persistent compilation cache for the session, so the many ``wme`` subprocesses the CLI and
 kill-and-resume tests start load the programs an earlier process compiled instead of compiling
-them again (the same XLA executables: results are unchanged, only start-up is shorter)."""
+them again (the same XLA executables: results are unchanged, only start-up is shorter); and the
+lowest LLVM optimisation level for the session's XLA programs (see ``pytest_configure``)."""
 
 import os
 import shutil
@@ -21,6 +22,13 @@ def pytest_configure(config):
         os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+    # compile the tests' many small XLA programs with LLVM's lowest optimisation level: compilation is
+    # most of the suite's CPU time and the programs are small (about 25 % faster in all; XLA's CPU
+    # backend does not use fast-math, so only speed changes, and every equality a test checks is
+    # between runs of this same session). The library's own runs keep XLA's defaults.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " --xla_backend_optimization_level=0").strip()
     if "jax" in sys.modules:  # imported before this hook: set the flags directly
         import jax
 
