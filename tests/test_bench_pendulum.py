@@ -218,3 +218,14 @@ def test_report_without_reference_file(smoke_run, tmp_path):
     assert "not found" in text and "| ERM estimate |" in text
     ref, note = load_paper_reference(str(tmp_path / "missing.json"))
     assert ref is None and "not found" in note
+
+
+def test_divergence_rule_of_the_study():
+    """The study keeps the paper's rule (no data box) unless asked; the field reaches every method's
+    EvaluationConfig, and cannot be set twice."""
+    cfg = pendulum_preset("smoke")
+    assert cfg.divergence_factor is None
+    assert all(cfg.evaluation_config(m).divergence_factor is None for m in ("erm", "simplified", "full"))
+    assert pendulum_preset("smoke", divergence_factor=2.0).evaluation_config("simplified").divergence_factor == 2.0
+    with pytest.raises(ValueError, match="set 'divergence_factor' with the PendulumStudyConfig field"):
+        pendulum_preset("smoke", evaluation_overrides=(("divergence_factor", 1.0),))

@@ -102,6 +102,14 @@ class PendulumStudyConfig:
     model_hidden_sizes: tuple[int, ...] = (8,)
     """Hidden widths of the tanh dynamics model (authors' code: one layer of 8; the paper's text:
     "two-layer neural networks with 8 units")."""
+    divergence_factor: Optional[float] = None
+    """The divergence rule of the model rollouts. None (this study's default): only non-finite states
+    or |s| > 1e10 end a rollout, as in the paper's pendulum study: the pendulum's states are bounded
+    (|theta_dot| <= 8), and the data-relative box of ``wme.rollout.divergence_bounds`` (the library's
+    default elsewhere), fitted to five random-torque episodes, restarts the restart chains wherever
+    the swing-up policy's simulated states leave that data, which changes the weights: measured on
+    the quick preset (seeds 0-4, 2026-12-15) it raised Algorithm 2's mean absolute error from 23.8
+    to 34.9 (Algorithm 1: 34.5 to 34.7). A number f: that box, widened by f x the data's range."""
     evaluation_overrides: tuple[tuple[str, Any], ...] = ()
     """Further (field, value) pairs for EvaluationConfig (e.g. (("alpha", 0.5),)); the
     fields above and ``method`` cannot be given here."""
@@ -140,7 +148,7 @@ class PendulumStudyConfig:
             raise ValueError(f"full_refit_max_epochs must be >= 1 or None, got {self.full_refit_max_epochs}")
         valid = {f.name for f in dataclasses.fields(EvaluationConfig)}
         own = {"method", "num_iterations", "refit_max_epochs", "full_refit_max_epochs", "eval_episodes",
-               "num_sim_samples", "lsdg_num_chains", "lsdg_num_steps"}
+               "num_sim_samples", "lsdg_num_chains", "lsdg_num_steps", "divergence_factor"}
         for item in self.evaluation_overrides:
             if not (isinstance(item, tuple) and len(item) == 2):
                 raise ValueError(f"evaluation_overrides must be (field, value) pairs, got {item!r}")
@@ -161,7 +169,7 @@ class PendulumStudyConfig:
             refit_max_epochs=int(self.refit_max_epochs), full_refit_max_epochs=self.full_refit_max_epochs,
             eval_episodes=int(self.eval_episodes), num_sim_samples=int(self.num_sim_samples),
             lsdg_num_chains=int(self.lsdg_num_chains), lsdg_num_steps=int(self.lsdg_num_steps),
-            **dict(self.evaluation_overrides),
+            divergence_factor=self.divergence_factor, **dict(self.evaluation_overrides),
         )
 
     def model_config(self) -> wmodels.EnsembleConfig:
