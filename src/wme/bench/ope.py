@@ -37,7 +37,6 @@ import time
 from pathlib import Path
 from typing import Optional
 
-import jax
 import numpy as np
 from tqdm.auto import tqdm
 
