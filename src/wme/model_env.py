@@ -163,9 +163,7 @@ class FunctionalModelEnv:
                        self.action_high)
         nxt, r_hat = model_step(self.model, obs[None], act[None], key, reward_fn=self.reward_fn)
         nxt, r_hat = nxt[0].astype(jnp.float32), jnp.reshape(r_hat, ()).astype(jnp.float32)
-        diverged = (~jnp.all(jnp.isfinite(nxt)) | ~jnp.all(jnp.isfinite(act)) | ~jnp.isfinite(r_hat)
-                    | jnp.any((nxt < self.state_low) | (nxt > self.state_high))
-                    | (jnp.abs(r_hat) > self.max_abs_reward))
+        diverged = wrollout.step_diverged(nxt, act, r_hat, self.state_low, self.state_high, self.max_abs_reward)
         rule = (jnp.zeros((), bool) if self.termination_fn is None else
                 jnp.reshape(self.termination_fn(obs[None], act[None], nxt[None]), ()).astype(bool) & ~diverged)
         if self.error_model is None:

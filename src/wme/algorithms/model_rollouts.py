@@ -32,13 +32,7 @@ def split_policy(policy):
 def _box_args(model, state_bounds, max_abs_state):
     """(low (S,), high (S,), max_abs_state ()) float32 arrays of the divergence rule, passed to the
     jitted rollouts as traced values (a new dataset's bounds do not recompile); None: (-inf, inf)."""
-    if state_bounds is None:
-        inf = np.full((model.obs_dim,), np.inf, np.float32)
-        state_bounds = (-inf, inf)
-    low, high = (jnp.asarray(b, jnp.float32) for b in state_bounds)
-    if low.shape != (model.obs_dim,) or high.shape != (model.obs_dim,):
-        raise ValueError(f"state_bounds must be two arrays of shape ({model.obs_dim},), "
-                         f"got {low.shape} and {high.shape}")
+    low, high = wrollout.state_bound_arrays(state_bounds, model.obs_dim)
     return low, high, jnp.float32(max_abs_state)
 
 

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from wme.agents.sac.run_state import sha256_file
 from wme.data import cache
 from wme.data.names import KINDS, TASKS
+from wme.rundir import sha256_file
 
 MEDIUM_FRACTION = 1.0 / 3.0
 SHIPPED_KINDS = ("random", "medium", "expert")

@@ -41,12 +41,12 @@ from pathlib import Path
 
 import numpy as np
 
-from wme.agents.sac.run_state import sha256_file
 from wme.data import cache
 from wme.data.dataset import Dataset
 from wme.data.names import KINDS, TASKS, build_command, parse_name
 from wme.datasets import behaviour as B
 from wme.jsonio import write_json_atomic
+from wme.rundir import sha256_file
 
 DEFAULT_SIZE = 1_000_000
 MAX_EPISODE_STEPS = 1000

@@ -46,6 +46,8 @@ from wme.rollout.divergence import (
     DIVERGENCE_MIN_WIDTH,
     diverged_fraction,
     divergence_bounds,
+    state_bound_arrays,
+    step_diverged,
     warn_if_diverged,
 )
 from wme.rollout.returns import discounted_returns, return_estimate
@@ -53,5 +55,6 @@ from wme.rollout.returns import discounted_returns, return_estimate
 __all__ = [
     "BURN_IN_TV", "DEFAULT_DIVERGENCE_FACTOR", "DIVERGED_WARN_FRACTION", "DIVERGENCE_MIN_WIDTH", "MAX_BURN_IN",
     "ChainSamples", "Rollout", "branched_rollout", "default_burn_in", "discounted_returns", "diverged_fraction",
-    "divergence_bounds", "restart_chain", "return_estimate", "warn_if_diverged",
+    "divergence_bounds", "restart_chain", "return_estimate", "state_bound_arrays", "step_diverged",
+    "warn_if_diverged",
 ]

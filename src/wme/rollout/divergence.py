@@ -123,6 +123,31 @@ def _state_box(state_bounds, max_abs_state):
     return jnp.maximum(low, -m), jnp.minimum(high, m)
 
 
+def state_bound_arrays(state_bounds, obs_dim: int):
+    """``state_bounds`` = (low, high) as two float32 arrays of shape (obs_dim,) for jitted rollouts
+    (traced values: a new dataset's box does not recompile); None: the unbounded box (-inf, inf)."""
+    if state_bounds is None:
+        inf = jnp.full((obs_dim,), jnp.inf, jnp.float32)
+        return -inf, inf
+    low, high = (jnp.asarray(b, jnp.float32) for b in state_bounds)
+    if low.shape != (obs_dim,) or high.shape != (obs_dim,):
+        raise ValueError(f"state_bounds must be two arrays of shape ({obs_dim},), got {low.shape} and {high.shape}")
+    return low, high
+
+
+def step_diverged(next_obs, action, reward, low, high, max_abs_reward):
+    """The divergence rule of one model step (package docstring): (...) bool, true where ``next_obs``
+    (..., S), ``action`` (..., A) or ``reward`` (...) has a non-finite entry, ``next_obs`` leaves
+    [low, high] in some coordinate, or |reward| > max_abs_reward."""
+    return (
+        ~jnp.all(jnp.isfinite(next_obs), axis=-1)
+        | ~jnp.all(jnp.isfinite(action), axis=-1)
+        | ~jnp.isfinite(reward)
+        | jnp.any((next_obs < low) | (next_obs > high), axis=-1)
+        | (jnp.abs(reward) > max_abs_reward)
+    )
+
+
 def _model_step(step_fn, policy, termination_fn, obs, key, low, high, max_abs_reward):
     """One step of (pi, P) from obs (B, S) with divergence / termination detection; a next state
     with some coordinate j outside [low_j, high_j] (low, high of shape (S,) or ()) diverges."""
@@ -133,14 +158,7 @@ def _model_step(step_fn, policy, termination_fn, obs, key, low, high, max_abs_re
     next_obs, reward = step_fn(obs, action, k_step)
     next_obs = next_obs.astype(obs.dtype)
     reward = jnp.reshape(reward, obs.shape[:1]).astype(obs.dtype)
-    act2 = action.reshape(action.shape[0], -1)
-    diverged = (
-        ~jnp.all(jnp.isfinite(next_obs), axis=-1)
-        | ~jnp.all(jnp.isfinite(act2), axis=-1)
-        | ~jnp.isfinite(reward)
-        | jnp.any((next_obs < low) | (next_obs > high), axis=-1)
-        | (jnp.abs(reward) > max_abs_reward)
-    )
+    diverged = step_diverged(next_obs, action.reshape(action.shape[0], -1), reward, low, high, max_abs_reward)
     if termination_fn is None:
         terminated = jnp.zeros_like(diverged)
     else:

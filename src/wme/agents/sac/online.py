@@ -47,6 +47,7 @@ from wme.agents.sac.buffer import ReplayBuffer
 from wme.agents.sac.run_state import CorruptRunError
 from wme.envs import snapshot as env_snapshot
 from wme.jsonio import write_json_atomic as _write_json
+from wme.rundir import publish_dir, sha256_file
 
 
 @dataclasses.dataclass(frozen=True)
@@ -300,7 +301,7 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
         if scored:
             info["eval_normalized"] = row["eval_normalized"]
         actor = jax.device_get(loop.state.actor_params)
-        run_state.publish_dir(run / "checkpoints" / name, lambda tmp: save_policy(str(tmp), spec, actor, info))
+        publish_dir(run / "checkpoints" / name, lambda tmp: save_policy(str(tmp), spec, actor, info))
         loop.index = [c for c in loop.index if c["step"] != step] + [dict(info, name=name)]
         with open(run / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
@@ -347,7 +348,7 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
         "final_eval_return": final["eval_return"],
         "best_eval_return": max(c["eval_return"] for c in loop.index),
         "checkpoints": loop.index,
-        "replay_sha256": run_state.sha256_file(run / "replay.npz"),
+        "replay_sha256": sha256_file(run / "replay.npz"),
         "finished": True,
     }
     if scored:

@@ -24,7 +24,7 @@ import shutil
 import warnings
 from pathlib import Path
 
-from wme.rundir import CorruptRunError, publish_dir, publish_stage, sha256_file, step_dirs, validate_stage  # noqa: F401 (re-exported)
+from wme.rundir import CorruptRunError, publish_stage, step_dirs, validate_stage
 
 KEEP_RESUME = 2
 MANIFEST = "manifest.json"
@@ -46,18 +46,14 @@ def write_resume(run_dir: Path, step: int, *, state_bytes: bytes, buffer, progre
             json.dump(progress, f)
 
     out = publish_stage(root / step_name(step), write, step=int(step), buffer_rows=int(buffer.size))
-    for old in sorted(_resume_dirs(root))[:-KEEP_RESUME]:
+    for old in step_dirs(root)[:-KEEP_RESUME]:
         shutil.rmtree(old[1], ignore_errors=True)
     return out
 
 
-def _resume_dirs(root: Path) -> list[tuple[int, Path]]:
-    return step_dirs(root)
-
-
 def reached_step(run_dir) -> int:
     """The newest step with a resume directory in ``run_dir`` (complete or not), or -1."""
-    return max((s for s, _ in _resume_dirs(Path(run_dir) / "resume")), default=-1)
+    return max((s for s, _ in step_dirs(Path(run_dir) / "resume")), default=-1)
 
 
 def validate_resume(path: Path) -> dict:
@@ -90,7 +86,7 @@ def latest_resume(run_dir: Path) -> dict | None:
             f"{run_dir} was written by an older wme (resume/progress.json, not step-stamped resume "
             f"directories); it cannot be resumed safely. Start a new run directory or delete {run_dir}.")
     problems = []
-    for step, path in reversed(_resume_dirs(run_dir / "resume")):
+    for step, path in reversed(step_dirs(run_dir / "resume")):
         try:
             found = validate_resume(path)
         except CorruptRunError as e:

@@ -191,8 +191,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
         else:
             if sac_state is None or not cfg.warm_start_policy:
                 sac_state = init_state(k_init, spec)
-            template = init_mstep_carry(jax.random.PRNGKey(0), sac_state, spec, init_obs, cfg)
-            resume = run.latest_chunk(i, template) if run.root is not None else None
+            resume = run.latest_chunk(  # the template (a buffer of zeros) is built only if a checkpoint exists
+                i, lambda: init_mstep_carry(jax.random.PRNGKey(0), sac_state, spec, init_obs, cfg))
             if resume is not None:
                 log(f"[iter {i}] M-step resumes after step {resume[1][-1]['step']}")
 

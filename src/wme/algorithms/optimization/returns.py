@@ -14,7 +14,7 @@ from wme import models as wmodels
 from wme import rollout as wrollout
 from wme.agents.sac import SACSpec, make_policy
 from wme.algorithms.optimization.config import OptimizationConfig
-from wme.algorithms.optimization.simulation import _bounds_or_unbounded, _uniform_rows
+from wme.algorithms.optimization.simulation import _uniform_rows
 
 
 @functools.lru_cache(maxsize=16)
@@ -41,7 +41,7 @@ def simulated_returns(key, model, actor_params, spec, init_obs, config: Optimiza
     fn = _sim_eval_fn(spec, int(config.sim_eval_episodes), int(config.eval_max_episode_steps), float(config.gamma),
                       termination_fn, bool(config.deterministic_eval))
     init_obs = jnp.asarray(init_obs, jnp.float32)
-    low, high = _bounds_or_unbounded(state_bounds, init_obs.shape[1])
+    low, high = wrollout.state_bound_arrays(state_bounds, init_obs.shape[1])
     r, _, div = fn(model, actor_params, init_obs, key, low, high, jnp.float32(config.max_abs_state),
                    jnp.float32(reward_clip))
     return (np.asarray(r), np.asarray(div)) if return_diverged else np.asarray(r)

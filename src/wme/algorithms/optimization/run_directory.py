@@ -34,6 +34,7 @@ import hashlib
 import json
 import os
 import shutil
+import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -165,17 +166,18 @@ class _RunDir:
         with open(d / "sac_state.msgpack", "rb") as f:
             return state_from_bytes(spec, f.read()), mres["curve"]
 
-    def latest_chunk(self, i: int, template):
+    def latest_chunk(self, i: int, make_template):
         """(carry, curve) of the newest valid M-step checkpoint of iteration i (older ones are tried
-        when a newer one is bad, with a warning), or None. The metrics rows after it are dropped."""
-        import warnings
-
+        when a newer one is bad, with a warning), or None. ``make_template()`` builds the carry
+        structure a checkpoint is restored into (called only when one exists). The metrics rows after
+        the checkpoint are dropped."""
         root = self.path(f"iter{i}", "mstep_resume")
         if root is None:
             return None
         remove_temporaries(root)
-        problems = []
+        problems, template = [], None
         for step, d in reversed(step_dirs(root, "chunk_")):
+            template = make_template() if template is None else template
             try:
                 validate_stage(d, run=self.run_id, iteration=i, step=step)
                 prog = read_json_file(d / "progress.json", "an M-step checkpoint's progress")

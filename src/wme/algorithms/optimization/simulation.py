@@ -35,17 +35,6 @@ def data_state_bounds(data, config: OptimizationConfig) -> tuple[jax.Array, jax.
     return jnp.asarray(low), jnp.asarray(high)
 
 
-def _bounds_or_unbounded(state_bounds, obs_dim: int) -> tuple[jax.Array, jax.Array]:
-    """``state_bounds`` as two float32 (S,) arrays; None: (-inf, inf)."""
-    if state_bounds is None:
-        inf = jnp.full((obs_dim,), jnp.inf, jnp.float32)
-        return -inf, inf
-    low, high = (jnp.asarray(b, jnp.float32) for b in state_bounds)
-    if low.shape != (obs_dim,) or high.shape != (obs_dim,):
-        raise ValueError(f"state_bounds must be two arrays of shape ({obs_dim},), got {low.shape} and {high.shape}")
-    return low, high
-
-
 @functools.partial(jax.jit, static_argnames=("spec", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in"))
 def _simulate(model, actor_params, init_obs, key, low, high, max_abs_state, max_abs_reward, *, spec, termination_fn,
               gamma, num_chains, num_steps, burn_in):
@@ -71,7 +60,7 @@ def simulate_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpe
     chains = int(min(config.sim_num_chains, num_samples))
     steps = int(math.ceil(num_samples / chains))
     init_obs = jnp.asarray(init_obs, jnp.float32)
-    low, high = _bounds_or_unbounded(state_bounds, init_obs.shape[1])
+    low, high = wrollout.state_bound_arrays(state_bounds, init_obs.shape[1])
     x = _simulate(model, actor_params, init_obs, key, low, high, jnp.float32(config.max_abs_state),
                   jnp.float32(reward_clip), spec=spec, termination_fn=termination_fn, gamma=float(config.gamma),
                   num_chains=chains, num_steps=steps, burn_in=burn)
