@@ -18,11 +18,23 @@ dataset (``wme.data.load``), with the library's own entry points and nothing re-
 3. E-step: ``e_step(...)`` from the ERM model with the policy left by step 2: simulation of
    d^pi_theta, density-ratio fit, weighted warm-started re-fit. Its wall time is reported with a
    breakdown measured by timing wrappers around the three calls e_step makes
-   (``simulate_state_actions``, ``wme.ratio.fit``, ``wme.models.fit``). The first repeat
+   (``simulate_sac_state_actions``, ``wme.ratio.fit``, ``wme.models.fit``). The first repeat
    includes compilation, as in a real run (the paper runs one E-step).
+4. Matmul throughput (``benchmarks/flops.py``; matrix products only, float32) in GFLOP/s and as a
+   fraction of the machine's float32 peak (``benchmarks/results/machine_peak.json`` via ``--peak``, else
+   a quick in-process estimate):
+   - M-step chunk: length * upi * sac_update(B) + rows * (Fa + E F_model + F_err)(1 row), where
+     sac_update = 4 Fa - Fa1 + 2 (6 Fc - Fc1) (``flops.sac_update_flops``) and rows = the model transitions
+     the chunk computes (num_envs per iteration in episodes mode; branch_batch_size * branch_horizon per
+     rollout round in branched mode): the actor's action, ALL E ensemble members forward, c_hat forward.
+   - ERM fit: epochs * (steps_per_epoch * E (3 F - F1) + E F(holdout)) + E F(holdout)
+     (``flops.ensemble_fit_flops``); its time includes compilation, so its rate is a lower bound.
+   - E-step weighted re-fit: the same formula with the re-fit's epochs and rows. The simulation, the
+     ratio fit, c_hat and b_hat are not counted.
 
     WME_DATA_DIR=... .venv/bin/python benchmarks/algorithm3_throughput.py [--preset cpu]
         [--dataset hopper-medium] [--max-rows 50000] [--chunk-iters N] [--chunks 3]
+    WME_DATA_DIR=... .venv/bin/python benchmarks/algorithm3_throughput.py --quick   # functionality check
 """
 
 from __future__ import annotations
@@ -45,10 +57,14 @@ from wme.agents.sac import init_state, make_spec
 from wme.algorithms import optimization as opt
 from wme.algorithms.optimization import estep as opt_estep
 from wme.algorithms.optimization import loop as opt_loop
+from wme.algorithms.optimization.penalty import penalty_scale
 from wme.eval.scores import task_action_bounds
-from wme.data import load
 from wme.envs.termination import get_termination_fn
 from wme.models import error_model as werr
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import flops as bflops  # noqa: E402  (benchmarks/flops.py)
+import machine_peak  # noqa: E402  (benchmarks/machine_peak.py)
 
 
 def subsample_episodes(data, max_rows: int, seed: int):
@@ -98,8 +114,8 @@ def _timed(fn, times, label):
 def timed_e_step(*args, **kwargs):
     """``opt.e_step(*args, **kwargs)`` with its wall time and the time of its three parts."""
     times: dict = {}
-    saved = (opt_estep.simulate_state_actions, opt_estep.wratio, opt_estep.wmodels)
-    opt_estep.simulate_state_actions = _timed(saved[0], times, "simulation")
+    saved = (opt_estep.simulate_sac_state_actions, opt_estep.wratio, opt_estep.wmodels)
+    opt_estep.simulate_sac_state_actions = _timed(saved[0], times, "simulation")
     opt_estep.wratio = _TimedModule(saved[1], "fit", times, "ratio_fit")
     opt_estep.wmodels = _TimedModule(saved[2], "fit", times, "weighted_refit")
     try:
@@ -108,7 +124,7 @@ def timed_e_step(*args, **kwargs):
         _block(res.model)
         times["total"] = time.perf_counter() - t0
     finally:
-        opt_estep.simulate_state_actions, opt_estep.wratio, opt_estep.wmodels = saved
+        opt_estep.simulate_sac_state_actions, opt_estep.wratio, opt_estep.wmodels = saved
     times["other"] = times["total"] - sum(times.get(k, 0.0) for k in ("simulation", "ratio_fit", "weighted_refit"))
     return res, times
 
@@ -132,7 +148,16 @@ def main():
                    help="E-steps timed (the first includes compilation; later ones reuse the compiled code)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
+                   help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
+    p.add_argument("--quick", action="store_true",
+                   help="functionality check: --preset smoke --chunks 1, and --max-rows 2000 --chunk-iters 20 "
+                        "unless given; the numbers are not a measurement")
     args = p.parse_args()
+    if args.quick:
+        args.preset, args.chunks = "smoke", 1
+        args.max_rows = args.max_rows or 2000
+        args.chunk_iters = args.chunk_iters or 20
     if args.chunks < 1 or args.estep_repeats < 1:
         p.error("--chunks and --estep-repeats must be >= 1")
     if args.chunk_iters is not None and args.chunk_iters < 1:
@@ -165,12 +190,12 @@ def main():
     t0 = time.perf_counter()
     nll = werr.dataset_nll(model, data)
     h_min = werr.h_hat_min(nll)
-    b = werr.b_hat(cfg.bprime, werr.weighted_loss(nll, None), h_min)
+    b = penalty_scale(cfg.penalty_formula, cfg.bprime, nll)
     em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
     _block(em)
     err_s = time.perf_counter() - t0
     coef = opt.penalty_coefficient(b if cfg.penalty_coef is None else float(cfg.penalty_coef), cfg.gamma,
-                                   cfg.penalty_one_minus_gamma)
+                                   cfg.resolved_penalty_one_minus_gamma)
 
     # ---- 2. M-step chunks
     mr = opt.m_step(k_m, init_state(k_init, spec), spec, model, em, coef, data, None, cfg,
@@ -202,7 +227,46 @@ def main():
         es, times = timed_e_step(jax.random.fold_in(k_e, r), model, mr.sac_state.actor_params, spec, data, init_obs,
                                  cfg, termination_fn=termination_fn, reward_clip=reward_clip)
         esteps.append({**times, "refit_epochs": int(es.history.epochs), "ess_fraction": es.info["ess_fraction"],
-                       "num_sim_samples": es.info["num_sim_samples"]})
+                       "num_sim_samples": es.info["num_sim_samples"], "_history": es.history})
+
+    # ---- 4. matmul FLOPs and the fraction of the machine's float32 peak
+    S, A = int(data.obs_dim), int(spec.action_dim)
+    mcfg = cfg.model
+    mkw = dict(learn_reward=bool(mcfg.learn_reward), state_independent_logvar=bool(mcfg.state_independent_logvar))
+    chunk_flops = []
+    for j in range(len(timed)):
+        rows = bflops.mstep_rows_in_chunk(cfg.rollout_mode, (warm + j) * length, length, num_envs=cfg.num_envs,
+                                          branch_every=cfg.branch_every, branch_batch_size=cfg.branch_batch_size,
+                                          branch_horizon=cfg.branch_horizon)
+        chunk_flops.append(bflops.mstep_chunk_flops(
+            length=length, updates_per_iteration=upi, sac_batch=int(spec.config.batch_size), rows=rows, obs_dim=S,
+            act_dim=A, sac_hidden=spec.config.hidden_sizes, model_members=mcfg.num_members,
+            model_hidden=mcfg.hidden_sizes, error_hidden=cfg.error_model.hidden_sizes, **mkw))
+    chunk_gflops = [bflops.gflops(f["total"], t) for f, t in zip(chunk_flops, secs)]
+    erm_flops = bflops.ensemble_fit_flops(mcfg.num_members, mcfg.batch_size, S, A, mcfg.hidden_sizes,
+                                          epochs=hist.epochs, num_train=hist.num_train,
+                                          num_holdout=hist.num_holdout, **mkw)
+    rcfg = opt_estep.refit_model_config(cfg, model.config)
+    for e in esteps:
+        h = e.pop("_history")
+        e["refit_flops"] = bflops.ensemble_fit_flops(rcfg.num_members, rcfg.batch_size, S, A, rcfg.hidden_sizes,
+                                                     epochs=h.epochs, num_train=h.num_train,
+                                                     num_holdout=h.num_holdout, **mkw)
+        e["refit_gflops"] = (bflops.gflops(e["refit_flops"], e["weighted_refit"])
+                             if e.get("weighted_refit") else None)
+    peak, peak_source, _ = machine_peak.resolve_peak("float32", args.peak)
+    flops_res = {
+        "counted": "matrix products only (2 m k n each), float32; see benchmarks/flops.py",
+        "sac_update": chunk_flops[0]["sac_update_each"],
+        "mstep_chunk_flops": [f["total"] for f in chunk_flops],
+        "mstep_chunk_model_transition_flops": [f["model_transitions"] for f in chunk_flops],
+        "mstep_gflops_best": max(chunk_gflops), "mstep_gflops_median": float(np.median(chunk_gflops)),
+        "erm_fit_flops": erm_flops, "erm_fit_gflops_incl_compilation": bflops.gflops(erm_flops, erm_s),
+        "peak_float32_gflops": peak, "peak_source": peak_source,
+        "mstep_fraction_of_peak_best": max(chunk_gflops) / peak,
+        "mstep_fraction_of_peak_median": float(np.median(chunk_gflops)) / peak,
+        "erm_fit_fraction_of_peak_incl_compilation": bflops.gflops(erm_flops, erm_s) / peak,
+    }
 
     dev = jax.devices()[0]
     res = {
@@ -213,7 +277,7 @@ def main():
         "erm_fit": {"seconds": erm_s, "epochs": int(hist.epochs), "max_epochs": int(cfg.model.max_epochs),
                     "members": int(cfg.model.num_members), "hidden": list(cfg.model.hidden_sizes)},
         "error_model_and_bhat": {"seconds": err_s, "epochs": int(einfo.epochs), "b_hat": float(b), "h_min": h_min},
-        "mstep": mstep, "estep": esteps, "command": command_line(),
+        "mstep": mstep, "estep": esteps, "flops": flops_res, "command": command_line(),
     }
 
     m = mstep
@@ -239,6 +303,21 @@ def main():
               f"({e['num_sim_samples']} samples) + ratio fit {e.get('ratio_fit', 0.0):.2f} + weighted re-fit "
               f"{e.get('weighted_refit', 0.0):.2f} ({e['refit_epochs']} epochs) + other {e['other']:.2f}; "
               f"ESS {e['ess_fraction']:.3f}")
+    fr = flops_res
+    print(f"matmul FLOPs (benchmarks/flops.py; products only): SAC update {fr['sac_update'] / 1e9:.4f} GFLOP, "
+          f"M-step chunk {fr['mstep_chunk_flops'][0] / 1e9:.2f} GFLOP (of which model transitions "
+          f"{fr['mstep_chunk_model_transition_flops'][0] / 1e9:.3f}), ERM fit {erm_flops / 1e9:.1f} GFLOP")
+    print(f"peak: {peak_source}")
+    print(f"  M-step GFLOP/s            : best {fr['mstep_gflops_best']:9.2f} ({100 * fr['mstep_fraction_of_peak_best']:.1f} % "
+          f"of peak)   median {fr['mstep_gflops_median']:9.2f} ({100 * fr['mstep_fraction_of_peak_median']:.1f} %)")
+    print(f"  ERM fit GFLOP/s           : {fr['erm_fit_gflops_incl_compilation']:9.2f} "
+          f"({100 * fr['erm_fit_fraction_of_peak_incl_compilation']:.1f} % of peak; incl. compilation)")
+    for r, e in enumerate(esteps):
+        if e.get("refit_gflops"):
+            print(f"  E-step #{r} re-fit GFLOP/s : {e['refit_gflops']:9.2f} ({100 * e['refit_gflops'] / peak:.1f} % of "
+                  f"peak; {e['refit_flops'] / 1e9:.1f} GFLOP{', incl. compilation' if r == 0 else ''})")
+    if args.quick:
+        print("(--quick: a functionality check; these numbers are not a measurement)")
     print(f"command: {res['command']}")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

@@ -3,15 +3,25 @@
 Hopper sizes (S=11, A=3, reward learned), 7 members of 4 x 200 SiLU, batch 256 per member.
 Both variants run the same Adam update on the same data; the baseline calls one jitted
 single-member step per member per gradient step (how a per-member PyTorch loop works), the
-vmapped variant updates all members in one fused, scanned call. Prints samples/s and the ratio.
+vmapped variant updates all members in one fused, scanned call. Prints samples/s and the ratio,
+and the matmul throughput of each variant in GFLOP/s and as a fraction of the machine's float32 peak.
+
+FLOPs per gradient step (``flops.ensemble_train_step_flops``, matrix products only):
+    E * (3 F - F_1),  F = 2 B sum_l i_l o_l over (S+A) -> hidden -> 2D,  F_1 = 2 B (S+A) h_1
+(forward + weight gradients + input gradients of every layer but the first, whose input is data);
+1.362 GFLOP for the defaults. The peak is the float32 one of ``benchmarks/results/machine_peak.json``
+(``--peak``) if present, else a quick in-process estimate (``machine_peak.resolve_peak``).
 
     .venv/bin/python benchmarks/ensemble_throughput.py [--steps 200] [--members 7]
+    .venv/bin/python benchmarks/ensemble_throughput.py --quick    # functionality check, not a measurement
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import sys
 import time
 
 import jax
@@ -24,6 +34,10 @@ from wme.models.fit import _make_steps, make_optimizer
 from wme.models.ensemble import _member_forward
 from wme.models.losses import gaussian_nll, logvar_bound_penalty
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import flops as bflops  # noqa: E402  (benchmarks/flops.py)
+import machine_peak  # noqa: E402  (benchmarks/machine_peak.py)
+
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -32,7 +46,13 @@ def main():
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200], help="hidden widths")
+    p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
+                   help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
+    p.add_argument("--quick", action="store_true",
+                   help="functionality check: --steps 3 --repeats 1 (numbers are not a measurement)")
     args = p.parse_args()
+    if args.quick:
+        args.steps, args.repeats = 3, 1
 
     S, A, D = 11, 3, 12
     E, B, T = args.members, args.batch, args.steps
@@ -104,6 +124,22 @@ def main():
     print(f"vmapped+scan : {vm:12,.0f} samples/s  ({min(t_vm):.3f} s)")
     print(f"per-member jit loop: {lp:12,.0f} samples/s  ({min(t_loop):.3f} s)")
     print(f"ratio (vmapped / loop): {vm / lp:.2f}x")
+
+    # matmul throughput against the machine's float32 peak (the model is float32)
+    step_flops = bflops.ensemble_train_step_flops(E, B, S, A, args.hidden)
+    peak, source, pdata = machine_peak.resolve_peak("float32", args.peak)
+    h = args.hidden
+    shape_rate = (machine_peak.case_rate(pdata, "float32", batch=E, m=B, k=h[0], n=h[0])
+                  if len(set(h)) == 1 else None)
+    print(f"FLOPs per gradient step: {step_flops / 1e9:.4f} GFLOP (matmuls only: E*(3F - F1), "
+          f"F = 2*B*sum(in*out) per member; flops.ensemble_train_step_flops)")
+    print(f"peak: {source}")
+    if shape_rate:
+        print(f"same-shape rate: {E}x{B}x{h[0]}x{h[0]} hidden-layer product, float32, from the same file")
+    print(bflops.rate_line("vmapped+scan       ", T * step_flops, min(t_vm), peak, shape_rate))
+    print(bflops.rate_line("per-member jit loop", T * step_flops, min(t_loop), peak, shape_rate))
+    if args.quick:
+        print("(--quick: a functionality check; these numbers are not a measurement)")
 
 
 if __name__ == "__main__":

@@ -2,21 +2,37 @@
 call per update (the same update and the same in-graph minibatch sampling in both).
 
 Hopper sizes (S=11, A=3), actor and twin critics of 256 x 256, batch 256, a replay buffer
-of 100k random rows held on the device. Prints both rates and their ratio.
+of 100k random rows held on the device. Prints both rates and their ratio, and the matmul throughput
+of each in GFLOP/s and as a fraction of the machine's float32 peak.
+
+FLOPs per update (``flops.sac_update_flops``, matrix products only; Fa / Fc = actor / one critic forward
+on B rows, Fa1 / Fc1 their first layers, C = 2 critics):
+    critic loss: actor fwd on s' (Fa) + target critics fwd (C Fc) + critics fwd+bwd on (s, a) (C (3 Fc - Fc1))
+    actor loss : actor fwd+bwd (3 Fa - Fa1) + critics fwd on (s, a_pi) (C Fc) + their input gradients (C Fc)
+    total      = 4 Fa - Fa1 + C (6 Fc - Fc1)      (0.564 GFLOP for the defaults)
+The peak is the float32 one of ``benchmarks/results/machine_peak.json`` (``--peak``) if present, else a
+quick in-process estimate (``machine_peak.resolve_peak``).
 
     .venv/bin/python benchmarks/sac_throughput.py [--steps 1000] [--repeats 3]
+    .venv/bin/python benchmarks/sac_throughput.py --quick    # functionality check, not a measurement
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 
 from wme.agents.sac import SACConfig, init_state, make_spec, make_train_steps, make_update
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import flops as bflops  # noqa: E402  (benchmarks/flops.py)
+import machine_peak  # noqa: E402  (benchmarks/machine_peak.py)
 
 
 def main():
@@ -25,7 +41,13 @@ def main():
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
+                   help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
+    p.add_argument("--quick", action="store_true",
+                   help="functionality check: --steps 5 --repeats 1 (numbers are not a measurement)")
     args = p.parse_args()
+    if args.quick:
+        args.steps, args.repeats = 5, 1
 
     S, A, N = 11, 3, 100_000
     spec = make_spec(S, [-1.0] * A, [1.0] * A, SACConfig(hidden_sizes=tuple(args.hidden), batch_size=args.batch))
@@ -78,6 +100,22 @@ def main():
     print(f"one jitted call per step : {loop:8.1f} steps/s")
     print(f"lax.scan-fused steps     : {scan:8.1f} steps/s")
     print(f"ratio scan / per-step    : {scan / loop:8.2f}x")
+
+    # matmul throughput against the machine's float32 peak (the networks are float32)
+    f = bflops.sac_update_flops(S, A, args.hidden, args.batch)
+    peak, source, pdata = machine_peak.resolve_peak("float32", args.peak)
+    h = args.hidden
+    shape_rate = (machine_peak.case_rate(pdata, "float32", batch=2, m=args.batch, k=h[0], n=h[0])
+                  if len(set(h)) == 1 else None)
+    print(f"FLOPs per update: {f['total'] / 1e9:.4f} GFLOP (matmuls only: 4Fa - Fa1 + 2(6Fc - Fc1); "
+          f"flops.sac_update_flops)")
+    print(f"peak: {source}")
+    if shape_rate:
+        print(f"same-shape rate: 2x{args.batch}x{h[0]}x{h[0]} twin-critic hidden-layer product, float32, same file")
+    print(bflops.rate_line("one jitted call per step", f["total"], 1.0 / loop, peak, shape_rate))
+    print(bflops.rate_line("lax.scan-fused steps    ", f["total"], 1.0 / scan, peak, shape_rate))
+    if args.quick:
+        print("(--quick: a functionality check; these numbers are not a measurement)")
 
 
 if __name__ == "__main__":

@@ -138,9 +138,9 @@ def test_rerun_resumes(smoke_run, monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("a finished study recomputed something")
 
-    for name in ("evaluate", "simulate_state_actions"):
-        monkeypatch.setattr(bench_pendulum, name, boom)
-    monkeypatch.setattr(bench_pendulum.envs, "true_return", boom)
+    for name in ("evaluate", "simulate_state_actions"):  # as the study's cells (wme.bench.pendulum.cells) call them
+        monkeypatch.setattr(bench_pendulum.cells, name, boom)
+    monkeypatch.setattr(bench_pendulum.cells.envs, "true_return", boom)
     again = run_pendulum_study(pendulum_preset("smoke"), str(out), progress=False, command="pytest smoke")
     assert {p: p.stat().st_mtime_ns for p in (out / "partial").rglob("*") if p.is_file()} == stamps
     assert again["methods"] == summary["methods"]

@@ -172,6 +172,33 @@ def test_bench_ope_on_a_local_ray_instance(smoke_cache, tmp_path, monkeypatch):
 # ------------------------------------------------------------------------------ bad inputs
 
 
+PARSE_ERRORS = {
+    "data behaviour task": (["data", "behaviour", "hoppr"], "invalid choice 'hoppr' for argument 'task'",
+                            "Expected one of ('halfcheetah', 'hopper', 'walker2d')"),
+    "train missing alpha": (["train", "--dataset", "hopper-medium"], "Missing from wme train: --alpha FLOAT"),
+    "train bad int": (["train", "--dataset", "x", "--alpha", 0, "--mstep_steps", "abc"],
+                      "Error parsing --mstep-steps: invalid literal for int()"),
+    "train bad bool": (["train", "--dataset", "x", "--alpha", 0, "--sac.auto_alpha", "maybe"],
+                       "expected a boolean (true/false, yes/no, 1/0), got 'maybe'"),
+    "train unknown option": (["train", "--dataset", "x", "--alpha", 0, "--mstep-stepz", 3], "--mstep-stepz"),
+    "bench ope method": (["bench", "ope", "--methods", "magic"], "magic"),
+}
+"""Command lines tyro refuses while parsing: exit 2, its framed message (with the option's help), no traceback."""
+
+
+@pytest.mark.parametrize("case", sorted(PARSE_ERRORS))
+def test_parse_errors_exit_2_with_the_option_named(case, empty_cache, capsys):
+    argv, *fragments = PARSE_ERRORS[case]
+    rc = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert rc == 2, (argv, err)
+    assert "Traceback" not in err, err
+    text = " ".join(err.replace("│", " ").split())  # the frame's lines joined
+    for f in fragments:
+        assert f in text, (f, text)
+    assert not (empty_cache / "cache").exists()
+
+
 def _refused(argv, capsys, *fragments):
     """``wme ARGV`` exits 2 with one error line naming the problem (argparse's usage lines may come
     first) and no traceback; returns that line."""
@@ -210,7 +237,6 @@ BAD = {
     "data build": (["data", "build", "hopper-medium", "--size", -5, "--no-train"], "size must be positive, got -5"),
     "data behaviour": (["data", "behaviour", "hopper", "--preset", "smoke", "--steps", -5],
                        "--steps must be a positive number of environment steps, got -5"),
-    "data behaviour task": (["data", "behaviour", "hoppr"], "argument task: invalid choice: 'hoppr'"),
     "model fit": (["model", "fit", "{tmp}/nowhere.hdf5"], "no dataset found for '{tmp}/nowhere.hdf5'"),
     "model fit corrupt": (["model", "fit", "{tmp}/cut.hdf5"], "could not read {tmp}/cut.hdf5 as HDF5",
                           "is the file complete?"),

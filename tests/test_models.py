@@ -180,6 +180,59 @@ def test_early_stopping_respects_patience_and_keeps_best():
     assert list(hist.elites) == sorted(np.argsort(hist.best_holdout)[: cfg.num_elites].tolist())
 
 
+def test_shared_early_stopping_loop_keeps_each_members_best_and_is_chunk_independent():
+    """wme.early_stopping on a toy problem: theta_e rises by 1 per epoch (one SGD step of lr 1 on
+    -sum theta), the score (theta_e - target_e)^2 is best at epoch target_e, so member e's best
+    epoch is target_e and the fit stops when the last member's patience runs out."""
+    import optax
+
+    from wme.early_stopping import TrainingLoop, fit_with_early_stopping, holdout_split
+
+    loop = TrainingLoop(loss=lambda p, d, b: (-jnp.sum(p["t"]), p["t"]), score=lambda p, d: (p["t"] - d) ** 2,
+                        draw=lambda key, d: (key, jnp.zeros((1,))), optimizer=optax.sgd(1.0))
+
+    def run(target, **kw):
+        kw = {"max_epochs": 50, "patience": 3, "epochs_per_chunk": 4, **kw}
+        return fit_with_early_stopping(loop, {"t": jnp.zeros(2)}, jax.random.PRNGKey(0), jnp.asarray(target), **kw)
+
+    epochs = np.arange(1, 8, dtype=np.float32)[:, None]
+    for chunk in (1, 3, 50):
+        r = run([2.0, 4.0], epochs_per_chunk=chunk)
+        assert r.epochs == 7 and r.stopped_early  # 4 (member 1's best) + patience 3
+        np.testing.assert_array_equal(np.asarray(r.best_params["t"]), [2.0, 4.0])
+        np.testing.assert_array_equal(np.asarray(r.best_epoch), [2, 4])
+        np.testing.assert_array_equal(r.score, (epochs - [2.0, 4.0]) ** 2)
+        np.testing.assert_array_equal(r.train_loss, np.broadcast_to(epochs - 1, (7, 2)))
+    capped = run([2.0, 4.0], max_epochs=3)
+    assert capped.epochs == 3 and not capped.stopped_early
+    np.testing.assert_array_equal(np.asarray(capped.best_params["t"]), [2.0, 3.0])
+    flat = run([0.0, 0.0], patience=2)  # never improves on the initial parameters
+    assert flat.epochs == 2 and flat.stopped_early
+    np.testing.assert_array_equal(np.asarray(flat.best_params["t"]), [0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(flat.best_epoch), [0, 0])
+    # the hold-out split: round(n * fraction) rows, capped, at least one, leaving min_train rows
+    assert [holdout_split(jax.random.PRNGKey(0), 10, f, max_rows=m, min_train=t)[1].size
+            for f, m, t in ((0.5, None, 0), (0.5, 3, 0), (0.0, None, 0), (0.01, None, 0), (0.99, None, 1))] == [5, 3, 0, 1, 9]
+
+
+def test_fit_configs_share_the_early_stopping_fields_with_their_own_defaults():
+    from wme.early_stopping import EarlyStoppingConfig
+    from wme.models.error_model import ErrorModelConfig
+    from wme.ratio import RatioConfig
+
+    shared = [f.name for f in dataclasses.fields(EarlyStoppingConfig)]
+    assert shared == ["learning_rate", "weight_decay", "batch_size", "max_epochs", "patience", "holdout_fraction",
+                      "epochs_per_chunk"]
+    defaults = {
+        models.EnsembleConfig: (1e-3, 1e-5, 512, 1000, 5, 0.1, None),
+        ErrorModelConfig: (5e-3, 0.0, 512, 200, 5, 0.1, 10),
+        RatioConfig: (1e-3, 1e-4, 32, 1000, 20, 0.1, 10),
+    }
+    for cls, values in defaults.items():
+        assert issubclass(cls, EarlyStoppingConfig)
+        assert tuple(getattr(cls(), name) for name in shared) == values, cls.__name__
+
+
 def test_warm_start_and_save_load(tmp_path):
     data = _toy()
     m, _ = models.fit(jax.random.PRNGKey(0), data, SMALL)

@@ -2,7 +2,6 @@
 directory and summary, alpha = 0 vs alpha > 0, the b_hat / h_min / penalised-reward formulas, the
 termination rule in model episodes, resuming, the D4RL grid report and the CLI."""
 
-import argparse
 import dataclasses
 import json
 import os
@@ -19,7 +18,7 @@ from wme.agents.sac import init_state, load_policy
 from wme.algorithms import optimization as O
 from wme.algorithms.optimization import mstep as OM
 from wme.algorithms.optimization import run_directory as ORD
-from wme.algorithms.optimization.simulation import _uniform_rows
+from wme.rollout import uniform_start_sampler
 from wme.bench import d4rl as D
 from wme.data import load
 from wme.datasets import build_dataset
@@ -99,7 +98,7 @@ def test_smoke_run_writes_a_complete_run_directory(grid, alpha):
     for i in range(cfg.num_iterations):
         wmodels.load_model(str(d / f"iter{i}" / "stage" / "model"))
         E.load_error_model(str(d / f"iter{i}" / "stage" / "error_model"))
-        assert (d / f"iter{i}" / "stage" / "ratio.msgpack").is_file() == (i > 0)
+        assert (d / f"iter{i}" / "stage" / "ratio.msgpack").is_file() == (i > 0 and alpha > 0)  # alpha 0: no ratio
         _, spec, _, info = load_policy(str(d / f"iter{i}" / "mstep" / "policy"))
         assert info["iteration"] == i and spec.config.gamma == cfg.gamma
     policy, _, _, info = load_policy(str(d / "policy"))
@@ -125,9 +124,9 @@ def test_alpha_only_changes_the_estep_weights(grid):
     assert np.all(np.load(_cell(grid, 0.0) / "iter1" / "stage" / "bhat_weights.npy") == 1.0)
 
 
-def test_alpha_zero_estep_is_the_warm_started_erm_refit(grid):
-    """Same code path: with alpha = 0 the E-step (simulation, ratio fit, weights) ends in the re-fit
-    with weights exactly one, i.e. bit-exactly fit(weights=None) warm-started from theta_i."""
+def test_alpha_zero_estep_keeps_the_erm_model(grid):
+    """alpha = 0 (the paper's remark, the authors' code): no simulation, ratio fit or re-fit; the
+    E-step returns theta_i itself with weights exactly one. alpha > 0 re-fits."""
     data = grid["data"]
     d = _cell(grid, 0.0)
     model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
@@ -139,9 +138,7 @@ def test_alpha_zero_estep_is_the_warm_started_erm_refit(grid):
         cfg = O.optimization_preset("smoke", alpha=alpha)
         res[alpha] = O.e_step(key, model, actor, spec, data, data.initial_observations, cfg, termination_fn=term,
                               reward_clip=10 * float(np.abs(data.rewards).max()))
-    cfg0 = O.optimization_preset("smoke", alpha=0.0)
-    expected, _ = wmodels.fit(jax.random.split(key)[1], data, O.refit_model_config(cfg0, model.config), weights=None,
-                              init=model, max_epochs=cfg0.refit_max_epochs)
+    expected = model
     assert np.all(res[0.0].weights == 1.0) and res[0.0].info["ess_fraction"] == 1.0
     for a, b in zip(_leaves(res[0.0].model), _leaves(expected)):
         np.testing.assert_array_equal(a, b)
@@ -170,11 +167,12 @@ def test_bhat_and_hmin_match_a_hand_computation(grid):
             h_min = nll.min()
             w = np.ones(data.size) if i == 0 else np.load(d / f"iter{i}" / "stage" / "bhat_weights.npy")
             loss = np.mean(w * nll)
-            b = 0.01 / (2 * np.sqrt(loss - h_min))
+            b = 0.5 * 0.01 / np.sum(w * (nll - h_min)) ** 0.25  # the authors' formula (the presets' default)
             assert np.isclose(stage["h_min"], h_min, rtol=1e-4, atol=1e-3)
             assert np.isclose(stage["weighted_loss"], loss, rtol=1e-4, atol=1e-3)
             assert np.isclose(stage["b_hat"], b, rtol=1e-3)
-            assert np.isclose(stage["penalty_coef"], (1 - 0.995) * stage["b_hat"], rtol=1e-6)
+            assert np.isclose(stage["b_hat_paper"], 0.01 / (2 * np.sqrt(loss - h_min)), rtol=1e-3)
+            assert np.isclose(stage["penalty_coef"], stage["b_hat"], rtol=1e-6)  # no (1 - gamma) factor
             em = E.load_error_model(str(d / f"iter{i}" / "stage" / "error_model"))
             assert np.isclose(float(em.h_min), stage["h_min"], rtol=1e-6)
 
@@ -235,7 +233,7 @@ def test_model_episodes_end_by_termination_divergence_and_time_limit():
     trans, valid, new_obs, new_t, ev = O.model_env_step(
         jax.random.PRNGKey(0), jnp.asarray(obs), env_t, step_fn=_dummy_step(targets, rewards), policy=policy,
         penalty_fn=penalty, coef=jnp.float32(0.5), reward_clip=jnp.float32(100.0),
-        init_fn=_uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
+        init_fn=uniform_start_sampler(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
         max_abs_state=1e10)
     np.testing.assert_array_equal(np.asarray(ev["terminated"]), [True, False, False, False, True])
     np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False, False, True, False, False])
@@ -257,7 +255,7 @@ def test_model_episodes_end_by_termination_divergence_and_time_limit():
     trans, valid, new_obs, new_t, ev = O.model_env_step(
         jax.random.PRNGKey(0), jnp.asarray(obs), env_t, step_fn=_dummy_step(targets, rewards), policy=policy,
         penalty_fn=penalty, coef=jnp.float32(0.5), reward_clip=jnp.float32(100.0),
-        init_fn=_uniform_rows(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
+        init_fn=uniform_start_sampler(init_obs), max_episode_steps=10, termination_fn=get_termination_fn("hopper"),
         state_bounds=(-np.inf * np.ones(s, np.float32), high))
     np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False, True, True, True, True])
     np.testing.assert_array_equal(np.asarray(ev["terminated"]), [True, False, False, False, False])
@@ -445,25 +443,29 @@ def test_cli_train_and_bench_resume_finished_cells(grid):
     import subprocess
     import sys
 
-    from wme.cli_train import add_bench_d4rl_parser, add_train_parser, config_from_args
+    from wme.cli import parse_command
 
-    p = argparse.ArgumentParser(prog="wme")
-    sub = p.add_subparsers(dest="command")
-    add_train_parser(sub)
-    bsub = sub.add_parser("bench").add_subparsers(dest="bench_command")
-    add_bench_d4rl_parser(bsub)
     train = ["train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "smoke", "--seed", str(SEED),
              "--out", str(_cell(grid, 0.2)), "--no-progress"]
-    a = p.parse_args(train)
-    assert config_from_args(a, "smoke", alpha=0.2, bprime=None) == O.optimization_preset("smoke", alpha=0.2)
-    a = p.parse_args(["train", "--dataset", "x", "--alpha", "0", "--mstep_steps", "30", "--model.hidden_sizes", "8",
-                      "8", "--real_ratio", "none", "--bprime", "0.5"])
-    c = config_from_args(a, "smoke", alpha=a.alpha, bprime=a.bprime)
+    assert parse_command(train).config == O.optimization_preset("smoke", alpha=0.2)
+    c = parse_command(["train", "--dataset", "x", "--alpha", "0", "--mstep_steps", "30", "--model.hidden_sizes", "8",
+                       "8", "--real_ratio", "none", "--bprime", "0.5", "--preset", "smoke"]).config
     assert (c.mstep_steps, c.model.hidden_sizes, c.real_ratio, c.bprime) == (30, (8, 8), None, 0.5)
+    assert c == dataclasses.replace(O.optimization_preset("smoke", alpha=0.0, mstep_steps=30, real_ratio=None,
+                                                          bprime=0.5),
+                                    model=dataclasses.replace(O.optimization_preset("smoke").model, hidden_sizes=(8, 8)))
     exe = str(Path(sys.executable).with_name("wme"))  # WME_DATA_DIR: the grid's cache, set by the fixture
     before = _summary(grid, 0.2)
-    res = subprocess.run([exe, *train], capture_output=True, text=True)
+    res = subprocess.run([exe, *train, "--logger", "tensorboard"], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+    # --logger tensorboard on the resumed (finished) cell: its metrics.jsonl rows, replayed under their names
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(_cell(grid, 0.2) / "tensorboard"))
+    acc.Reload()
+    rows = [json.loads(x) for x in (_cell(grid, 0.2) / "metrics.jsonl").read_text().splitlines()]
+    numeric = {k for r in rows for k, v in r.items() if isinstance(v, (int, float)) and abs(v) < float("inf")}
+    assert numeric and numeric <= set(acc.Tags()["scalars"]), (numeric, acc.Tags()["scalars"])
     printed = json.loads(res.stdout.split("run directory")[0])
     assert printed == {k: before[k] for k in printed} and printed["alpha"] == 0.2 and "normalized_score" in printed
     assert f"run directory: {_cell(grid, 0.2)} (summary.json" in res.stdout

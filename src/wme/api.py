@@ -31,6 +31,7 @@ from wme.algorithms.evaluation import METHODS, EvaluationConfig, EvaluationResul
 from wme.data import Dataset, load
 from wme.eval.scores import task_action_bounds
 from wme.policy_checks import check_alpha_gamma
+from wme.rollout import uniform_start_sampler
 
 MUJOCO_TASKS = ("halfcheetah", "hopper", "walker2d")
 
@@ -90,11 +91,7 @@ def _make_sampler(data: Dataset):
     starts = jnp.asarray(data.initial_observations, jnp.float32)
     if starts.shape[0] == 0:
         raise ValueError("the dataset has no episode starts to draw initial states from")
-
-    def init_fn(key, n):
-        return starts[jax.random.randint(key, (n,), 0, starts.shape[0])]
-
-    return init_fn
+    return uniform_start_sampler(starts)
 
 
 def resolve_policy(policy, deterministic: bool = True) -> Callable:
@@ -233,6 +230,7 @@ def train(
     task: Optional[str] = None,
     out: Optional[Union[str, os.PathLike]] = None,
     progress: bool = True,
+    logger: str = "none",
     **overrides,
 ):
     """Policy optimisation by weighted model estimation (Algorithm 3) on logged ``dataset``: ``wme train``
@@ -248,6 +246,7 @@ def train(
       task: "hopper" | "walker2d" | "halfcheetah" (default: from the dataset's metadata or name).
       out: run directory, as ``wme train --out`` writes it (config.json, metrics.jsonl, summary.json,
         fig2.png, policy/); re-running with the same ``out`` resumes. None: nothing is written.
+      logger: "none", "tensorboard" or "wandb": the metrics also go there (needs ``out``; :mod:`wme.loggers`).
       **overrides: fields of :class:`~wme.algorithms.optimization.OptimizationConfig` over the preset
         (``bprime=0.05``, ``mstep_steps=10_000``, ...); a nested config (model, ratio, error_model, sac)
         is a config object, or a dict of its fields over the preset's (``sac={"batch_size": 128}``).
@@ -269,4 +268,4 @@ def train(
     if not isinstance(dataset, (Dataset, str, os.PathLike)):
         raise ValueError(f"dataset must be a wme.data.Dataset, a dataset name or a path, got {type(dataset).__name__}")
     return optimize(int(seed), dataset, task, config, out_dir=None if out is None else os.fspath(out),
-                    progress=progress)
+                    progress=progress, logger=logger)

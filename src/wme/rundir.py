@@ -13,7 +13,9 @@ writes its checkpoints and stage records with these primitives:
   and read by ``wme.checked_io.read_json_file``, which names a truncated or garbled file.
 * :class:`JsonlLog` is an append-only ``metrics.jsonl``: a partial last line left by a kill is
   cut off (with a warning) before anything is appended, and ``drop`` removes the rows of a
-  stage that is being redone, so a resumed run's log equals an uninterrupted run's.
+  stage that is being redone, so a resumed run's log equals an uninterrupted run's. With
+  ``sinks`` (``wme.loggers.open_sinks``: TensorBoard, W&B) every appended row is also forwarded,
+  parsed back from the line just written, so the sinks see the file's names and values.
 
 :func:`fault_point` is a test hook: with ``WME_FAULT=NAME:K`` in the environment the process
 kills itself with SIGKILL the K-th time it reaches the point ``NAME`` (the kill-and-resume
@@ -174,10 +176,17 @@ class JsonlLog:
 
     On construction a partial last line (a kill during a write) is cut off with a warning; a
     garbled line elsewhere raises :class:`CorruptRunError` naming the file and the line number.
+
+    ``sinks`` (a :class:`wme.loggers.MetricSinks`, or anything with ``replay(rows)`` and
+    ``add(row, index)``) receive every row after its line is in the file. Before the first row this
+    object writes, and again after a :meth:`drop` that removed rows, the sinks are given the rows
+    the file holds (``replay``), so their view can be rebuilt to equal the file. The file is written
+    first and is the source of truth; closing the sinks is the caller's job.
     """
 
-    def __init__(self, path: Optional[str], default: Optional[Callable] = None):
-        self.path, self.default = path, default
+    def __init__(self, path: Optional[str], default: Optional[Callable] = None, sinks=None):
+        self.path, self.default, self.sinks = path, default, sinks
+        self._forwarded: Optional[int] = None  # rows of the file the sinks know of; None: replay first
         if path is not None and os.path.isfile(path):
             self._repair()
 
@@ -213,10 +222,24 @@ class JsonlLog:
         return out
 
     def add(self, record: dict) -> None:
+        """Append ``record`` as one line (then forward it to the sinks, if any)."""
         if self.path is None:
             return
+        line = json.dumps(record, default=self.default)
+        self.sync_sinks()
         with open(self.path, "a") as f:
-            f.write(json.dumps(record, default=self.default) + "\n")
+            f.write(line + "\n")
+        if self.sinks:
+            self.sinks.add(json.loads(line), self._forwarded)
+            self._forwarded += 1
+
+    def sync_sinks(self) -> None:
+        """Give the sinks the rows the file holds now if they have not seen them (first use, or after a
+        :meth:`drop`); a run that adds no row (a finished run re-run with a logger) still gets its view."""
+        if self.path is not None and self.sinks and self._forwarded is None:
+            kept = self.rows() if os.path.isfile(self.path) else []
+            self.sinks.replay(kept)
+            self._forwarded = len(kept)
 
     def drop(self, predicate: Callable[[dict], bool]) -> None:
         """Remove every row for which ``predicate(row)`` is true (atomic rewrite)."""
@@ -226,6 +249,7 @@ class JsonlLog:
         keep = [r for r in rows if not predicate(r)]
         if len(keep) != len(rows):
             self._rewrite("".join(json.dumps(r, default=self.default) + "\n" for r in keep).encode())
+            self._forwarded = None  # the sinks may hold dropped rows: rebuild them at the next add
 
 
 __all__ = [

@@ -28,24 +28,24 @@ own weights; following the authors' code the checkpoint with the lowest score is
 ln P_theta is the log-density of the single member for one-member models (the pendulum). For an
 ensemble, weights are shared by all members, each member is re-fitted with them, simulation
 uses random elites and L_hat is the mean over elites of the per-member loss.
+
+The loop over the checkpoints is :class:`wme.algorithms.weighted_loop.WeightedLoop`; Algorithm 1's
+coefficients are in :mod:`wme.algorithms.full_surrogate` (re-exported here).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Callable, Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
-from wme import lsdg as wlsdg
 from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
-from wme.algorithms.model_rollouts import _simulate, model_return_stats, simulate_state_actions
+from wme.algorithms.full_surrogate import full_proximal_coefficient, lsdg_coefficient  # noqa: F401  (re-exported)
+from wme.algorithms.weighted_loop import WeightedLoop
 from wme.models.ensemble import EnsembleModel
 from wme.policy_checks import check_alpha_gamma, check_policy_actions, probe_states
 from wme.types import InitialStateFn, Policy, TerminationFn
@@ -166,80 +166,58 @@ class EvaluationResult:
         }
 
 
-def _inputs(data) -> np.ndarray:
-    return np.concatenate([np.asarray(data.observations), np.asarray(data.actions)], axis=1).astype(np.float32)
+def _check_config(cfg: EvaluationConfig) -> None:
+    if cfg.method not in METHODS:
+        raise ValueError(f"unknown evaluation method {cfg.method!r}; choose one of {METHODS}")
+    if cfg.select not in ("best_loss", "last"):
+        raise ValueError(f"select must be best_loss or last, got {cfg.select!r}")
+    if cfg.full_proximal_centre not in ("weighted_fit", "previous"):
+        raise ValueError(f"full_proximal_centre must be weighted_fit or previous, got {cfg.full_proximal_centre!r}")
 
 
-def _weighted_loss(model, data, w) -> tuple[float, float]:
-    """(L_hat with weights w, unweighted NLL), averaged over elites."""
-    elites = np.asarray(model.elites)
-    lw = wmodels.evaluate_nll(model, data, w)[elites].mean()
-    l1 = wmodels.evaluate_nll(model, data)[elites].mean()
-    return float(lw), float(l1)
+def _check_full_model(model: EnsembleModel, cfg: EvaluationConfig) -> None:
+    """Algorithm 1's limits: one member, a known reward, at most ``cfg.max_full_params`` parameters."""
+    p = model.num_params_per_member()
+    if model.num_members != 1:
+        raise ValueError(f"Algorithm 1 (full) needs a one-member model, got {model.num_members} members")
+    if model.config.learn_reward:
+        raise ValueError("Algorithm 1 (full) supports models with a known reward (learn_reward=False)")
+    if p > cfg.max_full_params:
+        raise ValueError(
+            f"Algorithm 1 (full) is limited to models with at most max_full_params={cfg.max_full_params} "
+            f"parameters (LSDG solves a K x P system); this model has {p}. Use method='simplified'."
+        )
 
 
-def _lsdg_linear_coef(model, key, data, w, policy, init_fn, cfg, reward_fn, termination_fn, state_bounds=None):
-    """Algorithm 1 step 3: z_i at the offline states by extended LSDG; returns the surrogate's
-    linear coefficient c_i (stacked like model.params, E = 1) and z diagnostics."""
-    theta, unravel, fn = wmodels.member_log_prob_fn(model, 0)
-    cs = _simulate(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn,
-                   gamma=cfg.gamma, num_chains=cfg.lsdg_num_chains, num_steps=cfg.lsdg_num_steps,
-                   burn_in=wrollout.default_burn_in(cfg.gamma) if cfg.sim_burn_in is None else cfg.sim_burn_in,
-                   max_abs_state=cfg.max_abs_state, state_bounds=state_bounds)
-    flat = cs.flatten()
-    states = np.asarray(flat.obs)
-    if cfg.lsdg_features == "rbf":
-        lo, hi = np.percentile(states, 1, axis=0), np.percentile(states, 99, axis=0)
-        feature_fn = wlsdg.rbf_grid_features(lo, hi, cfg.lsdg_rbf_per_dim)
-    elif cfg.lsdg_features == "polynomial":
-        feature_fn = wlsdg.polynomial_features(2, state_dim=model.obs_dim)
+def _refit_config(erm_model: EnsembleModel, cfg: EvaluationConfig) -> wmodels.EnsembleConfig:
+    """The ERM model's config with the re-fits' learning rate and hold-out fraction (where set)."""
+    refit_over = {}
+    if cfg.refit_learning_rate is not None:
+        refit_over["learning_rate"] = cfg.refit_learning_rate
+    if cfg.refit_holdout_fraction is not None:
+        refit_over["holdout_fraction"] = cfg.refit_holdout_fraction
+    return dataclasses.replace(erm_model.config, **refit_over)
+
+
+def _selected_result(cfg: EvaluationConfig, history: list, checkpoints: list, erm_model) -> EvaluationResult:
+    """The result of the selected checkpoint (lowest weighted loss, or the last)."""
+    if cfg.select == "best_loss":
+        sel = int(np.argmin([h["weighted_loss"] for h in history]))
     else:
-        raise ValueError(f"unknown lsdg_features {cfg.lsdg_features!r}; choose rbf or polynomial")
-    z_est = wlsdg.estimate_z_from_transitions(
-        lambda th, batch: fn(th, batch[0], batch[1], batch[2], None), theta, feature_fn,
-        flat.obs, flat.actions, flat.next_obs, flat.chain_next_obs, flat.continued, ridge=cfg.lsdg_ridge,
+        sel = len(history) - 1
+    chosen, w_sel = checkpoints[sel]
+    return EvaluationResult(
+        method=cfg.method,
+        model=chosen,
+        estimate=history[sel]["estimate"],
+        standard_error=history[sel]["standard_error"],
+        selected_iteration=sel,
+        history=history,
+        config=cfg,
+        weights=w_sel,
+        erm_model=erm_model,
+        checkpoint_models=[m for m, _ in checkpoints],
     )
-    obs = jnp.asarray(data.observations)
-    z = wlsdg.evaluate_z(z_est, feature_fn, obs)  # (N, P)
-    lp_i = fn(theta, obs, jnp.asarray(data.actions), jnp.asarray(data.next_observations), None)
-    wj = jnp.asarray(w)
-    c = lsdg_coefficient(wj, lp_i, z, cfg.alpha)
-    coef = jax.tree_util.tree_map(lambda x: x[None], unravel(c))
-    # predicted change of log w~ per unit step along c: alpha (z_n - zbar) . c  (rms under w~)
-    zc = (z - (wj @ z / obs.shape[0])[None, :]) @ c
-    dlogw = cfg.alpha * float(jnp.sqrt(jnp.mean(wj * zc**2)))
-    return coef, float(jnp.linalg.norm(c)), dlogw
-
-
-def full_proximal_coefficient(rho_min: float, dlogw_per_step: float, max_change: float) -> float:
-    """rho of Algorithm 1's proximal term for this iteration: the larger of ``rho_min`` and the
-    rho at which the linearised z-step Delta theta ~ c / rho changes log w~ by ``max_change``
-    (rms over the weighted offline sample): rho = dlogw_per_step / max_change, where
-    ``dlogw_per_step`` = alpha * rms_w~[(z_n - zbar) . c]. The linearisation of w in theta is only
-    valid for small weight changes, so the trust region is set in weight space, not in theta."""
-    if max_change is None or max_change <= 0:
-        return float(rho_min)
-    return float(max(rho_min, dlogw_per_step / max_change))
-
-
-def lsdg_coefficient(w, log_p, z, alpha: float = 1.0):
-    """Linear coefficient c (P,) of Algorithm 1's surrogate: the gradient of
-    L_hat(theta) = -(1/N) sum_n w~_theta,n ln P_theta_i,n through the weights is -c.
-
-    The weights of L_hat are SELF-NORMALISED, w~_n = w_n^alpha / mean_m w_m^alpha (method.md [M8]), and
-    grad w^alpha = alpha w^alpha z (method.md [M9]), so
-      grad w~_n = alpha w~_n (z_n - zbar),   zbar = (1/N) sum_m w~_m z_m,
-      c = (alpha/N) sum_n w~_n ln P_theta_i,n (z_n - zbar).
-    (zbar -> E_d[z] = 0 for exact w and z, but not on the sample: without it c picks up
-    -L_hat * zbar, which grows with L_hat.)
-
-    Args: w (N,) normalised weights w~; log_p (N,) ln P_theta_i(s'_n|s_n,a_n); z (N, P) z_i(s_n).
-    """
-    n = w.shape[0]
-    if log_p.shape != (n,) or z.ndim != 2 or z.shape[0] != n:
-        raise ValueError(f"need w (N,), log_p (N,), z (N, P); got {w.shape}, {log_p.shape}, {z.shape}")
-    zbar = w @ z / n
-    return alpha * (w * log_p) @ (z - zbar[None, :]) / n
 
 
 def evaluate(
@@ -278,12 +256,7 @@ def evaluate(
       :class:`EvaluationResult`.
     """
     cfg = dataclasses.replace(config or EvaluationConfig(), **overrides)
-    if cfg.method not in METHODS:
-        raise ValueError(f"unknown evaluation method {cfg.method!r}; choose one of {METHODS}")
-    if cfg.select not in ("best_loss", "last"):
-        raise ValueError(f"select must be best_loss or last, got {cfg.select!r}")
-    if cfg.full_proximal_centre not in ("weighted_fit", "previous"):
-        raise ValueError(f"full_proximal_centre must be weighted_fit or previous, got {cfg.full_proximal_centre!r}")
+    _check_config(cfg)
     check_policy_actions(policy, probe_states(data.observations), np.asarray(data.actions).shape[-1],
                          action_bounds, name=task)
     if model_config is None:
@@ -296,111 +269,28 @@ def evaluate(
     bounds = wrollout.divergence_bounds(data.observations, cfg.divergence_factor,
                                         next_observations=data.next_observations)
     k_erm, k_loop = jax.random.split(key)
-
     if erm_model is None:
         erm_model, erm_hist = wmodels.fit(k_erm, data, model_config, progress=progress, desc="ERM fit")
         erm_epochs = erm_hist.epochs
     else:
         erm_epochs = 0
     if cfg.method == "full":
-        p = erm_model.num_params_per_member()
-        if erm_model.num_members != 1:
-            raise ValueError(f"Algorithm 1 (full) needs a one-member model, got {erm_model.num_members} members")
-        if erm_model.config.learn_reward:
-            raise ValueError("Algorithm 1 (full) supports models with a known reward (learn_reward=False)")
-        if p > cfg.max_full_params:
-            raise ValueError(
-                f"Algorithm 1 (full) is limited to models with at most max_full_params={cfg.max_full_params} "
-                f"parameters (LSDG solves a K x P system); this model has {p}. Use method='simplified'."
-            )
-    refit_over = {}
-    if cfg.refit_learning_rate is not None:
-        refit_over["learning_rate"] = cfg.refit_learning_rate
-    if cfg.refit_holdout_fraction is not None:
-        refit_over["holdout_fraction"] = cfg.refit_holdout_fraction
-    refit_cfg = dataclasses.replace(erm_model.config, **refit_over)
-    x_off = _inputs(data)
-    n = x_off.shape[0]
-
-    model = erm_model
-    ratio_est = None
-    history = []
-    checkpoints = []
-    iters = 0 if cfg.method == "erm" else cfg.num_iterations
-    bar = tqdm(total=iters + 1, desc=f"{cfg.method} iterations", disable=not progress, leave=False)
-    keys = jax.random.split(k_loop, iters + 1)
-    for i in range(iters + 1):
-        t0 = time.perf_counter()
-        k_eval, k_sim, k_ratio, k_lsdg, k_fit = jax.random.split(keys[i], 5)
-        mc = model_return_stats(model, k_eval, policy, init_fn, gamma=cfg.gamma, horizon=cfg.eval_horizon,
-                                num_episodes=cfg.eval_episodes, reward_fn=reward_fn, termination_fn=termination_fn,
-                                max_abs_state=cfg.max_abs_state, state_bounds=bounds)
-        est = mc["estimate"]
-        row = {"iteration": i, "estimate": est, "standard_error": mc["standard_error"],
-               "diverged_fraction": mc["diverged_fraction"]}
-        if cfg.method == "erm" or cfg.alpha == 0.0:
-            # w^0 = 1 exactly: the weighted loss is the ERM loss (no ratio needed)
-            w = np.ones((n,), np.float32)
-        else:
-            x_sim = simulate_state_actions(model, k_sim, policy, init_fn, gamma=cfg.gamma,
-                                           num_samples=cfg.num_sim_samples, burn_in=cfg.sim_burn_in,
-                                           reward_fn=reward_fn, termination_fn=termination_fn,
-                                           max_abs_state=cfg.max_abs_state, state_bounds=bounds)
-            ratio_est = wratio.fit(x_off, x_sim, cfg.ratio_method, key=k_ratio, config=ratio_config,
-                                   init=ratio_est if cfg.ratio_warm_start else None)
-            w = np.asarray(wratio.compute_weights(ratio_est, x_off, alpha=cfg.alpha,
-                                                  clip=(-cfg.log_weight_clip, cfg.log_weight_clip)))
-        lw, l1 = _weighted_loss(model, data, w)
-        row.update(weighted_loss=lw, nll=l1, ess=float(wratio.effective_sample_size(w)) / n,
-                   max_weight=float(np.max(w)))
-        if i == 0:
-            row["erm_epochs"] = erm_epochs
-        checkpoints.append((model, w))
-        if i < iters and cfg.alpha == 0.0:
-            # alpha = 0: the E-step objective is the ERM loss the warm start already minimises
-            # (and grad w^0 = 0 removes Algorithm 1's z-term): the ERM model is the fixed point.
-            row["refit_epochs"] = 0
-        elif i < iters:
-            coef = None
-            if cfg.method == "full":
-                coef, c_norm, dlogw = _lsdg_linear_coef(model, k_lsdg, data, w, policy, init_fn, cfg, reward_fn,
-                                                        termination_fn, state_bounds=bounds)
-                rho = full_proximal_coefficient(cfg.full_proximal, dlogw, cfg.full_max_log_weight_change)
-                row.update(lsdg_coef_norm=c_norm, lsdg_dlogw=dlogw, full_proximal=rho)
-            full = cfg.method == "full"
-            epochs = cfg.full_refit_max_epochs if (full and cfg.full_refit_max_epochs is not None) else cfg.refit_max_epochs
-            if full and cfg.full_proximal_centre == "weighted_fit":
-                k_fit, k_fit2 = jax.random.split(k_fit)
-                model, hist0 = wmodels.fit(k_fit, data, refit_cfg, weights=w, init=model,
-                                           max_epochs=cfg.refit_max_epochs)
-                row["wfit_epochs"] = hist0.epochs
-                k_fit = k_fit2
-            model, hist = wmodels.fit(k_fit, data, refit_cfg, weights=w, init=model, linear_coef=coef,
-                                      proximal=rho if full else 0.0, max_epochs=epochs)
-            row["refit_epochs"] = hist.epochs
-        row["seconds"] = time.perf_counter() - t0
-        history.append(row)
-        bar.update(1)
-        bar.set_postfix(estimate=f"{est:.2f}", loss=f"{lw:.3f}")
-    bar.close()
-    if cfg.select == "best_loss":
-        sel = int(np.argmin([h["weighted_loss"] for h in history]))
-    else:
-        sel = len(history) - 1
-    chosen, w_sel = checkpoints[sel]
+        _check_full_model(erm_model, cfg)
+    loop = WeightedLoop(cfg=cfg, data=data, x_off=data.inputs(), policy=policy, init_fn=init_fn, reward_fn=reward_fn,
+                        termination_fn=termination_fn, bounds=bounds, ratio_config=ratio_config,
+                        refit_cfg=_refit_config(erm_model, cfg))
+    history, checkpoints = loop.run(k_loop, erm_model, erm_epochs, progress)
+    result = _selected_result(cfg, history, checkpoints, erm_model)
+    # called here, not in a helper: the warning names evaluate's caller (stacklevel)
     wrollout.warn_if_diverged(
-        history[sel]["diverged_fraction"], f"the {cfg.eval_episodes} model episodes of the {cfg.method} estimate",
+        history[result.selected_iteration]["diverged_fraction"],
+        f"the {cfg.eval_episodes} model episodes of the {cfg.method} estimate",
         cfg.divergence_factor, "EvaluationConfig.divergence_factor (a larger factor widens the box; None keeps only "
         "non-finite states and |s| > max_abs_state)")
-    return EvaluationResult(
-        method=cfg.method,
-        model=chosen,
-        estimate=history[sel]["estimate"],
-        standard_error=history[sel]["standard_error"],
-        selected_iteration=sel,
-        history=history,
-        config=cfg,
-        weights=w_sel,
-        erm_model=erm_model,
-        checkpoint_models=[m for m, _ in checkpoints],
-    )
+    return result
+
+
+__all__ = [
+    "METHODS", "EvaluationConfig", "EvaluationResult", "evaluate",
+    "full_proximal_coefficient", "lsdg_coefficient",  # Algorithm 1's coefficients, from wme.algorithms.full_surrogate
+]

@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmark grids: JSON-safe atomic writes and machine facts."""
+"""Helpers shared by the benchmark grids: JSON-safe atomic writes, machine facts, the package's copy of
+the paper's tables and the start-up of the optional Ray backend."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import math
 import os
 import platform
 from pathlib import Path
+from typing import Optional
 
 import jax
 import numpy as np
@@ -53,3 +55,22 @@ def machine_info() -> dict:
         "jax_backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
     }
+
+
+def paper_reference_path() -> Path:
+    """The package's copy of the paper's tables: ``wme/eval/reference/paper_table1.json``."""
+    return Path(__file__).resolve().parents[1] / "eval" / "reference" / "paper_table1.json"
+
+
+def start_ray(address: Optional[str] = None):
+    """The ``ray`` module, connected: ``ray.init(address=address or $RAY_ADDRESS)`` (a new local instance
+    when neither is set) unless Ray is already initialised in this process. ValueError when Ray (the
+    optional extra ``wme[ray]``) is not installed."""
+    try:
+        import ray
+    except ImportError as e:  # pragma: no cover - depends on the optional extra
+        raise ValueError("backend 'ray' needs the optional extra: pip install 'wme[ray]'") from e
+    address = address or os.environ.get("RAY_ADDRESS")
+    if not ray.is_initialized():
+        ray.init(address=address) if address else ray.init()
+    return ray

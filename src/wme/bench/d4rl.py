@@ -26,35 +26,29 @@ from typing import Optional, Sequence, Union
 
 import numpy as np
 
-from wme.bench.common import _read_json, _write_json, machine_info
+from wme.bench.common import _read_json, _write_json, machine_info, paper_reference_path, start_ray
+from wme.checked_io import read_json_file
+from wme.loggers import check_kind
 
 PAPER_TABLE1_SOURCE = (
     "Hishinuma & Senda (NeurIPS 2021), 'Weighted model estimation for offline model-based reinforcement "
     "learning', Table 1: D4RL MuJoCo v2, normalized scores, mean and std over 5 runs; the CQL and original "
     "MOPO columns are quoted by the paper from their own papers (no std given for CQL)."
 )
-"""Citation of :data:`PAPER_TABLE1` (also in wme/eval/reference/paper_table1.json)."""
+"""Citation of :data:`PAPER_TABLE1` (whose numbers are read from wme/eval/reference/paper_table1.json)."""
 
-PAPER_COLUMNS = ("CQL", "MOPO", "alpha=0", "alpha=0.2")
 
-PAPER_TABLE1: dict[str, dict[str, tuple[float, Optional[float]]]] = {
-    name: dict(zip(PAPER_COLUMNS, row))
-    for name, row in {
-        "halfcheetah-random": [(35.4, None), (35.4, 2.5), (48.7, 2.8), (49.1, 3.2)],
-        "halfcheetah-medium": [(44.4, None), (42.3, 1.6), (75.7, 1.5), (73.1, 5.2)],
-        "halfcheetah-medium-replay": [(46.2, None), (53.1, 2.0), (72.1, 1.4), (65.5, 6.4)],
-        "halfcheetah-medium-expert": [(62.4, None), (63.3, 38.0), (73.9, 24.2), (85.7, 21.6)],
-        "hopper-random": [(10.8, None), (11.7, 0.4), (30.2, 4.4), (32.7, 0.5)],
-        "hopper-medium": [(86.6, None), (28.0, 12.4), (100.9, 2.7), (104.1, 1.2)],
-        "hopper-medium-replay": [(48.6, None), (67.5, 24.7), (97.2, 10.9), (104.0, 3.2)],
-        "hopper-medium-expert": [(111.0, None), (23.7, 6.0), (109.3, 1.1), (104.9, 10.1)],
-        "walker2d-random": [(7.0, None), (13.6, 2.6), (16.5, 6.6), (18.4, 7.6)],
-        "walker2d-medium": [(74.5, None), (17.8, 19.3), (81.7, 1.2), (60.7, 29.0)],
-        "walker2d-medium-replay": [(32.6, None), (39.0, 9.6), (80.7, 3.1), (82.7, 3.3)],
-        "walker2d-medium-expert": [(98.7, None), (44.6, 12.9), (59.5, 49.4), (108.2, 0.5)],
-    }.items()
-}
-"""Paper Table 1 (normalised score mean, std) per dataset and column; see :data:`PAPER_TABLE1_SOURCE`."""
+def _paper_table1() -> tuple[tuple[str, ...], dict[str, dict[str, tuple[float, Optional[float]]]]]:
+    """(columns, {dataset: {column: (mean, std or None)}}) of the package's copy of Table 1
+    (:func:`wme.bench.common.paper_reference_path`), rows in the file's order."""
+    table = read_json_file(paper_reference_path(), "the paper's Table 1")
+    columns = tuple(table["columns"])
+    return columns, {name: dict(zip(columns, (tuple(cell) for cell in row))) for name, row in table["rows"].items()}
+
+
+PAPER_COLUMNS, PAPER_TABLE1 = _paper_table1()
+"""PAPER_COLUMNS: ("CQL", "MOPO", "alpha=0", "alpha=0.2").
+PAPER_TABLE1: paper Table 1 (normalised score mean, std) per dataset and column; see :data:`PAPER_TABLE1_SOURCE`."""
 
 DEFAULT_DATASETS = tuple(PAPER_TABLE1)
 """The 12 datasets of Table 1."""
@@ -86,9 +80,10 @@ def cell_dir(out_dir, dataset: str, alpha: float, seed: int) -> Path:
 
 
 def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overrides: Optional[dict] = None,
-             progress: bool = False) -> dict:
+             progress: bool = False, logger: str = "none") -> dict:
     """One (dataset, alpha, seed) cell: :func:`optimize` with ``optimization_preset(preset, alpha=alpha,
-    **overrides)`` and ``key = PRNGKey(seed)``; returns its summary (finished cells are read back)."""
+    **overrides)`` and ``key = PRNGKey(seed)``; returns its summary (finished cells are read back, or,
+    with a ``logger`` other than "none", resumed so that their metrics reach it)."""
     from wme.algorithms.optimization import optimization_preset, optimize
 
     summary_path = Path(out) / "summary.json"
@@ -96,16 +91,16 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
     if summary_path.is_file():
         s = _read_json(summary_path)
         cfg_path = Path(out) / "config.json"
-        if cfg_path.is_file() and _read_json(cfg_path).get("config") == cfg.to_dict():
+        if cfg_path.is_file() and _read_json(cfg_path).get("config") == cfg.to_dict() and logger == "none":
             return s
-    res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress)
+    res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger)
     return res.summary
 
 
-def _cell_or_error(ds, a, s, preset, out, overrides, progress) -> dict:
+def _cell_or_error(ds, a, s, preset, out, overrides, progress, logger="none") -> dict:
     """run_cell, with a failure returned as {"error": ...} so the other cells still run."""
     try:
-        return run_cell(ds, a, s, preset, str(out), overrides, progress)
+        return run_cell(ds, a, s, preset, str(out), overrides, progress, logger)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         return {"error": f"{type(e).__name__}: {e}"}
 
@@ -115,13 +110,13 @@ def _report_cell(i, n, ds, a, s, res, seconds, clock="s"):
     print(f"[{i}/{n}] {ds} alpha={a:g} seed={s}: {status} ({seconds:.0f} {clock})", flush=True)
 
 
-def _run_local(cells, preset, overrides, progress, workers: int = 1):
+def _run_local(cells, preset, overrides, progress, workers: int = 1, logger: str = "none"):
     """Cells in turn in this process (workers = 1) or in a pool of ``workers`` spawned processes."""
     results = {}
     if workers <= 1:
         for i, (ds, a, s, out) in enumerate(cells):
             t0 = time.perf_counter()
-            results[(ds, a, s)] = _cell_or_error(ds, a, s, preset, out, overrides, progress)
+            results[(ds, a, s)] = _cell_or_error(ds, a, s, preset, out, overrides, progress, logger)
             if progress or "error" in results[(ds, a, s)]:  # a failure is always said
                 _report_cell(i + 1, len(cells), ds, a, s, results[(ds, a, s)], time.perf_counter() - t0)
         return results
@@ -131,7 +126,7 @@ def _run_local(cells, preset, overrides, progress, workers: int = 1):
     t0 = time.perf_counter()
     # spawn, not fork: a forked child of a process that has started JAX's thread pools can deadlock
     with cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn")) as pool:
-        futs = {pool.submit(_cell_or_error, ds, a, s, preset, str(out), overrides, False): (ds, a, s)
+        futs = {pool.submit(_cell_or_error, ds, a, s, preset, str(out), overrides, False, logger): (ds, a, s)
                 for ds, a, s, out in cells}
         for i, fut in enumerate(cf.as_completed(futs)):
             key = futs[fut]
@@ -144,19 +139,15 @@ def _run_local(cells, preset, overrides, progress, workers: int = 1):
     return results
 
 
-def _run_ray(cells, preset, overrides, address, num_cpus, num_gpus):
-    try:
-        import ray
-    except ImportError as e:
-        raise ValueError("backend 'ray' needs the optional extra: pip install 'wme[ray]'") from e
-    address = address or os.environ.get("RAY_ADDRESS")
-    if not ray.is_initialized():
-        ray.init(address=address) if address else ray.init()
+def _run_ray(cells, preset, overrides, address, num_cpus, num_gpus, logger="none"):
+    """One Ray task per cell (:func:`run_cell` with ``num_cpus`` / ``num_gpus``), WME_DATA_DIR and
+    XDG_CACHE_HOME forwarded; a failed task is recorded as {"error": ...}."""
+    ray = start_ray(address)
     env_vars = {k: os.environ[k] for k in ("WME_DATA_DIR", "XDG_CACHE_HOME") if k in os.environ}
     remote = ray.remote(num_cpus=num_cpus, num_gpus=num_gpus)(run_cell)
     if env_vars:
         remote = remote.options(runtime_env={"env_vars": env_vars})
-    refs = {(ds, a, s): remote.remote(ds, a, s, preset, str(out), overrides, False) for ds, a, s, out in cells}
+    refs = {(ds, a, s): remote.remote(ds, a, s, preset, str(out), overrides, False, logger) for ds, a, s, out in cells}
     results = {}
     for k, ref in refs.items():
         try:
@@ -241,27 +232,10 @@ def report_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[float] = DEFAULT_ALPHAS,
-                  seeds: Union[int, Sequence[int]] = 5, preset: str = "cpu", out_dir: str = "runs/d4rl",
-                  backend: str = "local", ray_address: Optional[str] = None, *, overrides: Optional[dict] = None,
-                  progress: bool = True, ray_num_cpus: float = 1, ray_num_gpus: float = 0,
-                  workers: int = 1) -> dict:
-    """Run Algorithm 3 on every (dataset, alpha, seed) and write the Table-1 report.
-
-    Args:
-      datasets: dataset names resolved by :func:`wme.data.load` (build them first with
-        ``wme data build NAME``) or paths.
-      alphas: E-step weight powers (paper: 0 and 0.2).
-      seeds: a number N (seeds 1..N, as the authors' seeds 1-5) or explicit seeds.
-      preset: :func:`wme.algorithms.optimization.optimization_preset` name; ``overrides`` replace
-        OptimizationConfig fields of every cell.
-      backend: "local" (cells in turn in this process, or in a pool of ``workers`` spawned
-        processes) or "ray" (one remote task per cell with
-        ``ray_num_cpus`` / ``ray_num_gpus``; ``ray.init(address=ray_address or $RAY_ADDRESS)``;
-        WME_DATA_DIR is forwarded to the workers, which must see the same paths).
-    Returns the report dict (also ``out_dir/report.json``; ``report.md`` beside it). A failing cell
-    is recorded (its seeds listed under "failed") and the other cells still run.
-    """
+def _checked_grid(datasets, alphas, seeds, preset: str, backend: str, workers: int) -> tuple[tuple, tuple, tuple]:
+    """(datasets, alphas (float), seeds (int)) of :func:`run_d4rl_grid`, refused (ValueError) before any cell
+    starts when the backend, workers or preset is unknown, an axis is empty, a dataset is missing or an
+    alpha is bad; ``seeds`` = N means seeds 1..N."""
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be local or ray, got {backend!r}")
     if int(workers) != workers or workers < 1:
@@ -281,10 +255,38 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
     from wme.data.loaders import locate
     from wme.policy_checks import check_alpha_gamma
 
-    for ds in datasets:  # refuse a missing dataset or a bad alpha before any cell starts
+    for ds in datasets:
         locate(ds)
     for a in alphas:
         check_alpha_gamma(a, 0.5)
+    return datasets, alphas, seeds
+
+
+def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[float] = DEFAULT_ALPHAS,
+                  seeds: Union[int, Sequence[int]] = 5, preset: str = "cpu", out_dir: str = "runs/d4rl",
+                  backend: str = "local", ray_address: Optional[str] = None, *, overrides: Optional[dict] = None,
+                  progress: bool = True, ray_num_cpus: float = 1, ray_num_gpus: float = 0,
+                  workers: int = 1, logger: str = "none") -> dict:
+    """Run Algorithm 3 on every (dataset, alpha, seed) and write the Table-1 report.
+
+    Args:
+      datasets: dataset names resolved by :func:`wme.data.load` (build them first with
+        ``wme data build NAME``) or paths.
+      alphas: E-step weight powers (paper: 0 and 0.2).
+      seeds: a number N (seeds 1..N, as the authors' seeds 1-5) or explicit seeds.
+      preset: :func:`wme.algorithms.optimization.optimization_preset` name; ``overrides`` replace
+        OptimizationConfig fields of every cell.
+      backend: "local" (cells in turn in this process, or in a pool of ``workers`` spawned
+        processes) or "ray" (one remote task per cell with
+        ``ray_num_cpus`` / ``ray_num_gpus``; ``ray.init(address=ray_address or $RAY_ADDRESS)``;
+        WME_DATA_DIR is forwarded to the workers, which must see the same paths).
+      logger: "none", "tensorboard" or "wandb": every cell's metrics also go there
+        (:func:`wme.algorithms.optimization.optimize`; TensorBoard files in each cell's directory).
+    Returns the report dict (also ``out_dir/report.json``; ``report.md`` beside it). A failing cell
+    is recorded (its seeds listed under "failed") and the other cells still run.
+    """
+    datasets, alphas, seeds = _checked_grid(datasets, alphas, seeds, preset, backend, workers)
+    check_kind(logger)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "grid.json", {"datasets": list(datasets), "alphas": list(alphas), "seeds": list(seeds),
@@ -293,9 +295,9 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                                                   for k, v in (overrides or {}).items()}})
     cells = [(ds, a, s, cell_dir(out, ds, a, s)) for ds in datasets for a in alphas for s in seeds]
     if backend == "local":
-        results = _run_local(cells, preset, overrides, progress, workers)
+        results = _run_local(cells, preset, overrides, progress, workers, logger)
     else:
-        results = _run_ray(cells, preset, overrides, ray_address, ray_num_cpus, ray_num_gpus)
+        results = _run_ray(cells, preset, overrides, ray_address, ray_num_cpus, ray_num_gpus, logger)
     report = build_report(results, datasets, alphas, seeds, preset)
     _write_json(out / "report.json", report)
     with open(out / "report.md", "w") as f:

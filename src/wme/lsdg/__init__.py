@@ -1,4 +1,7 @@
-"""Extended LSDG (method.md [M9]) and the Algorithm-1 local surrogate (method.md [M10] / 3.5)."""
+"""Extended LSDG (method.md [M9]) and the Algorithm-1 local surrogate (method.md [M10] / 3.5).
+
+The public names of :mod:`~wme.lsdg.estimator` (which has no ``__all__`` of its own), :mod:`~wme.lsdg.features`
+and :mod:`~wme.lsdg.surrogate`; this list is the package's API."""
 
 from wme.lsdg.estimator import (
     ZEstimate,

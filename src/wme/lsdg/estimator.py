@@ -117,20 +117,22 @@ def solve_omega(a: Array, b: Array, ridge: float = 1e-3) -> Array:
 
 
 @jax.jit
-def estimate_omega(
-    phi_s: Array,
-    phi_next: Array,
-    delta: Array,
-    g: Array,
-    *,
-    ridge: float = 1e-3,
-    weights: Array | None = None,
-) -> Array:
-    """Omega (K, P) solving (A + ridge I) Omega = B, with
-    A = mean phi(s')(phi(s') - delta phi(s))^T and B = mean phi(s') delta g^T
-    (see the module docstring and :func:`lsdg_moments` for the arguments)."""
-    a, b, _ = lsdg_moments(phi_s, phi_next, delta, g, weights)
-    return solve_omega(a, b, ridge)
+def estimate_z(phi_s: Array, phi_next: Array, delta: Array, g: Array, *, ridge: float = 1e-3,
+               weights: Array | None = None) -> ZEstimate:
+    """The centred extended-LSDG estimate: Omega (K, P) solving (A + ridge I) Omega = B, with
+    A = mean phi(s')(phi(s') - delta phi(s))^T and B = mean phi(s') delta g^T (the module docstring and
+    :func:`lsdg_moments` for the arguments), and mean_shift = phi_bar @ Omega, phi_bar = mean phi(s')
+    (as :func:`centre`: z has mean 0 over the simulated next states)."""
+    a, b, phi_bar = lsdg_moments(phi_s, phi_next, delta, g, weights)
+    omega = solve_omega(a, b, ridge)
+    return ZEstimate(omega, phi_bar @ omega)
+
+
+@jax.jit
+def estimate_omega(phi_s: Array, phi_next: Array, delta: Array, g: Array, *, ridge: float = 1e-3,
+                   weights: Array | None = None) -> Array:
+    """Omega (K, P) of :func:`estimate_z`, uncentred."""
+    return estimate_z(phi_s, phi_next, delta, g, ridge=ridge, weights=weights).omega
 
 
 @jax.jit
@@ -140,22 +142,6 @@ def centre(omega: Array, phi_next: Array, weights: Array | None = None) -> ZEsti
         phi_bar = jnp.mean(phi_next, axis=0)
     else:
         phi_bar = weights @ phi_next / jnp.sum(weights)
-    return ZEstimate(omega, phi_bar @ omega)
-
-
-@jax.jit
-def estimate_z(
-    phi_s: Array,
-    phi_next: Array,
-    delta: Array,
-    g: Array,
-    *,
-    ridge: float = 1e-3,
-    weights: Array | None = None,
-) -> ZEstimate:
-    """:func:`estimate_omega` followed by :func:`centre`."""
-    a, b, phi_bar = lsdg_moments(phi_s, phi_next, delta, g, weights)
-    omega = solve_omega(a, b, ridge)
     return ZEstimate(omega, phi_bar @ omega)
 
 
@@ -251,15 +237,3 @@ def estimate_z_from_transitions(
         log_prob_fn=log_prob_fn, feature_fn=feature_fn, chunk_size=int(min(chunk_size, m)),
     )
 
-
-__all__ = [
-    "ZEstimate",
-    "centre",
-    "estimate_omega",
-    "estimate_z",
-    "estimate_z_from_transitions",
-    "evaluate_z",
-    "lsdg_moments",
-    "per_sample_grads",
-    "solve_omega",
-]

@@ -5,13 +5,17 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
+from wme.early_stopping import EarlyStoppingConfig
+
 
 @dataclasses.dataclass(frozen=True)
-class EnsembleConfig:
+class EnsembleConfig(EarlyStoppingConfig):
     """Gaussian MLP ensemble predicting (r, delta s) (or delta s alone when the reward is known).
 
     Defaults are the paper's D4RL ensemble (experiments.md [E0]: 7 members, 5 elites, 6 x 256 SiLU,
-    Adam lr 1e-3, batch 512, 10% hold-out, patience 5).
+    Adam lr 1e-3, batch 512, 10% hold-out, patience 5). The optimiser and early-stopping fields
+    come from wme.early_stopping.EarlyStoppingConfig; the held-out rows (none with holdout_fraction 0:
+    then the training rows) also select the elites, and patience must run out for every member.
     """
 
     num_members: int = 7
@@ -32,20 +36,10 @@ class EnsembleConfig:
     """Initial learned lower soft bound of the log-variance (normalised target units)."""
     logvar_bound_coef: float = 0.01
     """Coefficient of sum(max_logvar) - sum(min_logvar) added to the loss (PETS/MBPO)."""
-    learning_rate: float = 1e-3
-    """Adam learning rate."""
     weight_decay: float = 1e-5
-    """L2 penalty added to the gradient (PyTorch-Adam style weight decay)."""
-    batch_size: int = 512
-    """Minibatch size; the whole training set when it is smaller."""
-    max_epochs: int = 1000
-    """Upper bound on training epochs."""
-    patience: int = 5
-    """Stop after this many epochs without improvement of every member's held-out loss."""
+    """L2 penalty on the dense kernels added to the gradient (PyTorch-Adam style weight decay)."""
     min_rel_improvement: float = 0.0
     """A held-out loss counts as improved when (best - new) / |best| exceeds this."""
-    holdout_fraction: float = 0.1
-    """Fraction of rows held out for early stopping and elite selection."""
     max_holdout: int = 5000
     """Cap on the number of held-out rows."""
     epochs_per_chunk: Optional[int] = None

@@ -13,13 +13,12 @@ from typing import Callable, Optional
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from wme.data.normalizer import Normalizer
 from wme.models.config import EnsembleConfig
-from wme.models.losses import LOG_2PI, gaussian_nll
-from wme.models.network import GaussianMLP
+from wme.models.losses import gaussian_nll
+from wme.models.network import GaussianMLP, make_targets, model_inputs
 
 
 @flax.struct.dataclass
@@ -107,23 +106,12 @@ def _member_forward(net, member_params, x_norm):
     return net.apply({"params": member_params}, x_norm)
 
 
-def make_targets(model_or_config, obs, next_obs, rewards=None):
-    """Targets (B, D): (r, s' - s) when the reward is learned, else s' - s."""
-    config = getattr(model_or_config, "config", model_or_config)
-    delta = next_obs - obs
-    if config.learn_reward:
-        if rewards is None:
-            raise ValueError("this model learns the reward: pass rewards to log_prob / fit")
-        return jnp.concatenate([jnp.reshape(rewards, (-1, 1)), delta], axis=-1)
-    return delta
-
-
 def forward_normalized(model: EnsembleModel, obs, actions, params=None):
     """All members on shared inputs: obs (B, S), actions (B, A) ->
     normalised (mean, logvar) of shape (E, B, D)."""
     params = model.params if params is None else params
     net = model.network()
-    x = model.input_norm.normalize(jnp.concatenate([obs, actions], axis=-1))
+    x = model.input_norm.normalize(model_inputs(obs, actions))
     mean, logvar, _, _ = jax.vmap(_member_forward, in_axes=(None, 0, None))(net, params, x)
     return mean, logvar
 
@@ -224,7 +212,7 @@ def member_log_prob_fn(model: EnsembleModel, member: int = 0):
     net = model.network()
 
     def fn(theta, obs, actions, next_obs, rewards=None):
-        x = model.input_norm.normalize(jnp.concatenate([obs, actions], axis=-1))
+        x = model.input_norm.normalize(model_inputs(obs, actions))
         mean, logvar, _, _ = _member_forward(net, unravel(theta), x)
         target = make_targets(model, obs, next_obs, rewards)
         return _log_prob_normalized(mean, logvar, model.target_norm, target)

@@ -15,9 +15,9 @@ Quantities (N offline rows, theta a fitted ensemble, w^alpha stabilised weights 
   penalty c_hat - h_hat_min stays above -log_eps (~0); ``target="nll"`` regresses nll itself
   (c_hat = f(s, a)).
 
-Training is minibatch Adam with early stopping on a held-out split; epochs are fused into one jitted
-``lax.scan`` per chunk and the best held-out parameters are tracked inside the scan (as
-``wme.models.fit``).
+Training is minibatch Adam with early stopping on a held-out split by
+``wme.early_stopping.fit_with_early_stopping`` (the loop of ``wme.models.fit``): epochs are fused
+into one jitted ``lax.scan`` per chunk and the best held-out parameters are tracked inside the scan.
 """
 
 from __future__ import annotations
@@ -35,7 +35,16 @@ import numpy as np
 import optax
 
 from wme.data.normalizer import Normalizer
-from wme.models.network import get_activation
+from wme.early_stopping import (
+    EarlyStoppingConfig,
+    TrainingLoop,
+    adam_l2,
+    fit_with_early_stopping,
+    holdout_split,
+    kernel_mask,
+    permutation_batches,
+)
+from wme.models.network import get_activation, model_inputs
 
 TARGETS = ("log", "nll")
 
@@ -123,9 +132,11 @@ def b_hat(bprime: float, loss: float, h_min: float, floor: float = 1e-8) -> floa
 
 
 @dataclasses.dataclass(frozen=True)
-class ErrorModelConfig:
+class ErrorModelConfig(EarlyStoppingConfig):
     """The regression c_hat(s, a) of the per-sample NLL. Defaults: the authors' D4RL code (experiments.md [E0]):
-    MLP 4 x 256 tanh, Adam lr 5e-3, fitted on log(nll - h_min)."""
+    MLP 4 x 256 tanh, Adam lr 5e-3, fitted on log(nll - h_min). The optimiser and early-stopping fields
+    come from wme.early_stopping.EarlyStoppingConfig; the held-out loss is the MSE, and holdout_fraction
+    may be 0 (then the training rows select)."""
 
     hidden_sizes: tuple[int, ...] = (256, 256, 256, 256)
     """Hidden widths of the MLP."""
@@ -140,18 +151,10 @@ class ErrorModelConfig:
     """Adam learning rate (authors: 5e-3)."""
     weight_decay: float = 0.0
     """Coupled L2 weight decay on the kernels."""
-    batch_size: int = 512
-    """Minibatch size (the whole training split when smaller)."""
     max_epochs: int = 200
     """Upper bound on epochs."""
-    patience: int = 5
-    """Stop after this many epochs without improvement of the held-out MSE (best parameters kept)."""
-    holdout_fraction: float = 0.1
-    """Fraction of rows held out for early stopping (0: select on the training rows)."""
     max_holdout: int = 10_000
     """Cap on the held-out rows."""
-    epochs_per_chunk: int = 10
-    """Epochs fused in one jitted lax.scan call; early stopping is checked between calls."""
 
     def __post_init__(self):
         if self.target not in TARGETS:
@@ -203,7 +206,7 @@ def _net(config: ErrorModelConfig) -> _RegressionMLP:
 
 def predict_error(em: ErrorModel, obs, actions):
     """c_hat(s, a) for obs (B, S), actions (B, A) -> (B,) (JAX-traceable)."""
-    x = em.input_norm.normalize(jnp.concatenate([obs, actions], axis=-1))
+    x = em.input_norm.normalize(model_inputs(obs, actions))
     y = _net(em.config).apply({"params": em.params}, x) * em.target_std + em.target_mean
     if em.config.target == "log":
         return em.h_min + jnp.exp(y) - em.config.log_eps
@@ -221,63 +224,37 @@ def _targets(config: ErrorModelConfig, nll: np.ndarray, h_min: float) -> np.ndar
     return nll.astype(np.float64)
 
 
+def _optimizer(config: ErrorModelConfig) -> optax.GradientTransformation:
+    """Adam, with coupled L2 weight decay on the kernels when weight_decay > 0."""
+    if config.weight_decay:
+        return adam_l2(config.learning_rate, config.weight_decay, mask=kernel_mask)
+    return optax.adam(config.learning_rate)
+
+
 @functools.lru_cache(maxsize=16)
-def _chunk_runner(config: ErrorModelConfig, in_dim: int, n_tr: int, batch: int, steps: int, length: int):
-    """Jitted ``run(carry, (x_tr, y_tr, x_ho, y_ho)) -> (carry, (train_mse, holdout_mse, active))``
-    of ``length`` epochs, cached on the static sizes."""
+def _training_loop(config: ErrorModelConfig) -> TrainingLoop:
+    """The early-stopping loop of c_hat on data (x_tr (N, I), y_tr (N,), x_ho, y_ho), normalised:
+    minibatch MSE (1/B) sum_b (f(x_b) - y_b)^2 over one permutation of the training rows per epoch
+    (``permutation_batches``), held-out MSE as the score."""
     net = _net(config)
-    tx = _optimizer(config)
 
     def mse(p, x, y):
         return jnp.mean(jnp.square(net.apply({"params": p}, x) - y))
 
-    def epoch(c, data):
-        x_tr, y_tr, x_ho, y_ho = data
-        key, k = jax.random.split(c["key"])
-        idx = jax.random.permutation(k, n_tr)[: steps * batch].reshape(steps, batch)
+    def loss(p, data, ib):
+        x_tr, y_tr, _, _ = data
+        value = mse(p, x_tr[ib], y_tr[ib])
+        return value, value
 
-        def sgd(state, ib):
-            p, o = state
-            loss, g = jax.value_and_grad(mse)(p, x_tr[ib], y_tr[ib])
-            upd, o = tx.update(g, o, p)
-            return (optax.apply_updates(p, upd), o), loss
+    def score(p, data):
+        _, _, x_ho, y_ho = data
+        return mse(p, x_ho, y_ho)
 
-        (p, o), losses = jax.lax.scan(sgd, (c["params"], c["opt"]), idx)
-        ho = mse(p, x_ho, y_ho)
-        improved = ho < c["best_loss"]
-        since = jnp.where(improved, 0, c["since"] + 1)
-        new = dict(
-            params=p, opt=o, key=key,
-            best_params=jax.tree_util.tree_map(lambda a, b: jnp.where(improved, a, b), p, c["best_params"]),
-            best_loss=jnp.where(improved, ho, c["best_loss"]), since=since,
-            done=since >= config.patience, epoch=c["epoch"] + 1,
-        )
-        return new, (jnp.mean(losses), ho)
+    def draw(key, data):
+        key, k = jax.random.split(key)
+        return key, permutation_batches(k, data[0].shape[0], config.batch_size)
 
-    def body(c, data):
-        def run_epoch(c):
-            c2, (tr, ho) = epoch(c, data)
-            return c2, (tr, ho, jnp.array(True))
-
-        def skip(c):
-            return c, (jnp.zeros(()), jnp.zeros(()), jnp.array(False))
-
-        return jax.lax.cond(c["done"], skip, run_epoch, c)
-
-    @jax.jit
-    def run(carry, data):
-        return jax.lax.scan(lambda c, _: body(c, data), carry, None, length=length)
-
-    return run
-
-
-def _optimizer(config: ErrorModelConfig):
-    if config.weight_decay:
-        mask = lambda p: jax.tree_util.tree_map_with_path(  # noqa: E731
-            lambda path, _: getattr(path[-1], "key", None) == "kernel", p)
-        return optax.chain(optax.add_decayed_weights(config.weight_decay, mask=mask),
-                           optax.adam(config.learning_rate))
-    return optax.adam(config.learning_rate)
+    return TrainingLoop(loss=loss, score=score, draw=draw, optimizer=_optimizer(config))
 
 
 @dataclasses.dataclass
@@ -319,36 +296,22 @@ def fit_error_model(key, inputs, nll, config: Optional[ErrorModelConfig] = None)
     t_mean, t_std = float(t.mean()), float(max(t.std(), 1e-6))
     y = ((t - t_mean) / t_std).astype(np.float32)
     k_split, k_init, k_train = jax.random.split(key, 3)
-    n = x.shape[0]
-    n_ho = min(config.max_holdout, int(round(n * config.holdout_fraction))) if config.holdout_fraction > 0 else 0
-    if config.holdout_fraction > 0:
-        n_ho = min(max(n_ho, 1), n - 1)
-    perm = np.asarray(jax.random.permutation(k_split, n))
-    ho, tr = perm[:n_ho], perm[n_ho:]
+    tr, ho = holdout_split(k_split, x.shape[0], config.holdout_fraction, max_rows=config.max_holdout, min_train=1)
+    n_ho = ho.size
     norm = Normalizer.fit(x[tr])
     xs = np.asarray(norm.normalize(x))
     x_tr, y_tr = jnp.asarray(xs[tr]), jnp.asarray(y[tr])
     x_ho, y_ho = (jnp.asarray(xs[ho]), jnp.asarray(y[ho])) if n_ho else (x_tr, y_tr)
     net = _net(config)
     params = net.init(k_init, jnp.zeros((1, x.shape[1]), jnp.float32))["params"]
-    tx = _optimizer(config)
-    n_tr = int(x_tr.shape[0])
-    batch = min(config.batch_size, n_tr)
-    steps = max(1, n_tr // batch)
-    init_loss = jnp.mean(jnp.square(net.apply({"params": params}, x_ho) - y_ho))
-    carry = dict(params=params, opt=tx.init(params), key=k_train, best_params=params, best_loss=init_loss,
-                 since=jnp.zeros((), jnp.int32), done=jnp.array(False), epoch=jnp.zeros((), jnp.int32))
-    epochs = 0
-    while epochs < config.max_epochs and not bool(carry["done"]):
-        length = min(config.epochs_per_chunk, config.max_epochs - epochs)
-        run = _chunk_runner(config, x.shape[1], n_tr, batch, steps, length)
-        carry, (_, _, active) = run(carry, (x_tr, y_tr, x_ho, y_ho))
-        epochs += int(np.asarray(active).sum())
-    em = ErrorModel(params=carry["best_params"], input_norm=norm, target_mean=jnp.float32(t_mean),
+    res = fit_with_early_stopping(_training_loop(config), params, k_train, (x_tr, y_tr, x_ho, y_ho),
+                                  max_epochs=config.max_epochs, patience=config.patience,
+                                  epochs_per_chunk=config.epochs_per_chunk)
+    em = ErrorModel(params=res.best_params, input_norm=norm, target_mean=jnp.float32(t_mean),
                     target_std=jnp.float32(t_std), h_min=jnp.float32(h_min), config=config, in_dim=int(x.shape[1]))
     pred = np.asarray(net.apply({"params": em.params}, jnp.asarray(xs)))
     r2 = 1.0 - float(np.mean((pred - y) ** 2) / max(np.var(y), 1e-12))
-    info = ErrorFitInfo(epochs=epochs, best_holdout_mse=float(carry["best_loss"]), r2=r2, h_min=h_min)
+    info = ErrorFitInfo(epochs=res.epochs, best_holdout_mse=float(res.best_score), r2=r2, h_min=h_min)
     return em, info
 
 

@@ -1,4 +1,5 @@
-"""One member of the probabilistic dynamics model: a Gaussian MLP with soft-bounded log-variance."""
+"""One member of the probabilistic dynamics model: a Gaussian MLP with soft-bounded log-variance, and
+the arrays it maps: the input x = [s, a] and the target y = (r, s' - s) (shared by c_hat's input)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from typing import Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
+import numpy as np
 
 ACTIVATIONS = {
     "tanh": nn.tanh,
@@ -61,3 +63,29 @@ class GaussianMLP(nn.Module):
         logvar = max_lv - nn.softplus(max_lv - raw)
         logvar = min_lv + nn.softplus(logvar - min_lv)
         return mean, logvar, max_lv, min_lv
+
+
+def _xp(*arrays):
+    """numpy when every array is a numpy array (host-side data preparation stays on the host), else jnp."""
+    return np if all(isinstance(a, np.ndarray) for a in arrays) else jnp
+
+
+def model_inputs(obs, actions):
+    """The model input x = [s, a]: obs (..., S), actions (..., A) -> (..., S + A), concatenated on the
+    last axis (numpy in -> numpy out; jax arrays or tracers -> jax)."""
+    return _xp(obs, actions).concatenate([obs, actions], axis=-1)
+
+
+def make_targets(model_or_config, obs, next_obs, rewards=None):
+    """Targets (B, D): (r, s' - s) when the reward is learned, else s' - s (numpy in -> numpy out).
+
+    model_or_config: an EnsembleModel or EnsembleConfig (only ``learn_reward`` is read).
+    """
+    config = getattr(model_or_config, "config", model_or_config)
+    delta = next_obs - obs
+    if config.learn_reward:
+        if rewards is None:
+            raise ValueError("this model learns the reward: pass rewards to log_prob / fit")
+        xp = _xp(delta, rewards)
+        return xp.concatenate([xp.reshape(rewards, (-1, 1)), delta], axis=-1)
+    return delta

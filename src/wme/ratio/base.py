@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wme.early_stopping import EarlyStoppingConfig
 from wme.types import Array, Params
 
 METHODS = ("logistic", "rbf", "rff", "mlp", "ulsif")
@@ -39,12 +40,16 @@ METHODS = ("logistic", "rbf", "rff", "mlp", "ulsif")
 # configuration
 # --------------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
-class RatioConfig:
+class RatioConfig(EarlyStoppingConfig):
     """Settings of every density-ratio estimator (each method reads the fields it needs).
 
     Defaults follow the authors' pendulum code (experiments.md [E0]): MLP 2 x 16 tanh, Adam lr 1e-3,
     weight decay 1e-4, batch 32, patience 20 epochs on a 10% hold-out. Their D4RL ratio model
     is 4 x 256 tanh, lr 1e-4, batch 512, patience 5: see ``d4rl_ratio_config``.
+
+    The MLP's optimiser and early-stopping fields come from wme.early_stopping.EarlyStoppingConfig;
+    for the MLP the weight decay applies to every parameter, an epoch visits every row of the larger
+    class once, and holdout_fraction (in (0, 1)) is held out of each class (at least one row each).
     """
 
     # ---- shared ------------------------------------------------------------------------
@@ -77,20 +82,10 @@ class RatioConfig:
     """Hidden widths (authors' pendulum: (16, 16); their D4RL model: (256,) * 4)."""
     activation: str = "tanh"
     """Hidden activation: tanh, relu or silu."""
-    learning_rate: float = 1e-3
-    """Adam learning rate."""
-    weight_decay: float = 1e-4
-    """L2 penalty added to the gradient before Adam (PyTorch-Adam style weight decay)."""
     batch_size: int = 32
     """Minibatch size: batch_size // 2 ref rows + batch_size // 2 target rows (balanced)."""
-    max_epochs: int = 1000
-    """Upper bound on epochs; an epoch visits every row of the larger class once."""
     patience: int = 20
     """Stop after this many epochs without improvement of the held-out loss (best kept)."""
-    holdout_fraction: float = 0.1
-    """Fraction of each class held out for early stopping (at least one row each)."""
-    epochs_per_chunk: int = 10
-    """Epochs fused in one jitted lax.scan; the host checks for early stopping in between."""
 
     # ---- uLSIF ("ulsif") ----------------------------------------------------------------
     ulsif_n_centers: int = 100

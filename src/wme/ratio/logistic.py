@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from wme.early_stopping import tree_select
 from wme.ratio.base import (
     RatioConfig,
     RatioEstimator,
@@ -58,10 +59,6 @@ def logistic_loss(params: dict, phi_ref: Array, phi_target: Array, *, l2: float,
 _tree_norm = getattr(optax.tree_utils, "tree_norm", None) or optax.tree_utils.tree_l2_norm
 
 
-def _tree_where(cond, a, b):
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
-
-
 def _all_finite(tree) -> Array:
     leaves = jax.tree_util.tree_leaves(tree)
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
@@ -86,8 +83,8 @@ def _lbfgs_fit(params0, phi_ref, phi_target, l2, w_ref, w_target, tol, *, max_it
         new_params = optax.apply_updates(params, updates)
         bad = ~_all_finite(new_params)
         freeze = stop | bad
-        params = _tree_where(freeze, params, new_params)
-        state = _tree_where(freeze, state, new_state)
+        params = tree_select(freeze, params, new_params)
+        state = tree_select(freeze, state, new_state)
         return (params, state, freeze), (value, gnorm, freeze)
 
     state0 = opt.init(params0)

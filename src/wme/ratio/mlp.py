@@ -9,25 +9,24 @@ Training: balanced minibatches (batch_size // 2 ref rows and batch_size // 2 tar
 per step, each class reshuffled every epoch; the smaller class cycles through extra
 permutations), Adam with PyTorch-style weight decay (L2 added to the gradient), early
 stopping on a held-out split (``holdout_fraction`` of each class) with patience
-``patience`` epochs; the parameters with the best held-out loss are returned. An epoch is a
-``lax.scan`` over minibatches, ``epochs_per_chunk`` epochs are one jitted ``lax.scan``, and
-the patience rule is applied inside that scan per epoch (epochs after the stop are skipped by
-``lax.cond``), so the result does not depend on the chunk size; the host only loops over
-chunks and stops once the scan reports it has stopped.
+``patience`` epochs; the parameters with the best held-out loss are returned. The loop is
+``wme.early_stopping.fit_with_early_stopping``: an epoch is a ``lax.scan`` over minibatches,
+``epochs_per_chunk`` epochs are one jitted ``lax.scan`` with the patience rule applied inside it
+per epoch, so the result does not depend on the chunk size.
 """
 
 from __future__ import annotations
 
 import math
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple, Optional
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
+from wme.early_stopping import TrainingLoop, adam_l2, fit_with_early_stopping, holdout_split
 from wme.ratio.base import (
     RatioConfig,
     RatioEstimator,
@@ -64,27 +63,6 @@ def _module(config: RatioConfig) -> MLPClassifier:
     return MLPClassifier(hidden_sizes=tuple(config.hidden_sizes), activation=config.activation)
 
 
-def _optimizer(config: RatioConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.add_decayed_weights(config.weight_decay),
-                       optax.adam(config.learning_rate))
-
-
-class TrainState(NamedTuple):
-    """Carry of the epoch scan."""
-
-    params: dict
-    opt_state: optax.OptState
-    key: jax.Array
-    best_params: dict
-    best_val: jax.Array   # () best held-out loss so far
-    best_epoch: jax.Array  # () int32, epoch count at which best_val was reached (0 = init)
-    epoch: jax.Array       # () int32, number of epochs completed
-
-
-def _tree_where(cond, a, b):
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
-
-
 def _epoch_indices(key: PRNGKey, n: int, total: int) -> Array:
     """``total`` indices into range(n): concatenated independent permutations, truncated."""
     reps = math.ceil(total / n)
@@ -93,73 +71,50 @@ def _epoch_indices(key: PRNGKey, n: int, total: int) -> Array:
     return perms.reshape(-1)[:total]
 
 
-class _Static(NamedTuple):
-    """The settings that change the compiled program (everything else is traced)."""
+class _Data(NamedTuple):
+    """Normalised training rows xr (n_r, D), xt (n_t, D), held-out rows xr_val, xt_val, and the
+    class weights w_ref, w_target of ``classifier_loss`` (float32 scalars)."""
 
-    hidden_sizes: tuple[int, ...]
-    activation: str
-    learning_rate: float
-    weight_decay: float
-    batch_size: int
-    n_epochs: int
+    xr: Array
+    xt: Array
+    xr_val: Array
+    xt_val: Array
+    w_ref: Array
+    w_target: Array
 
 
-@partial(jax.jit, static_argnames=("static",))
-def _train_chunk(state: TrainState, xr, xt, xr_val, xt_val, w_ref, w_target, max_epochs,
-                 patience, *, static: _Static):
-    """Run ``static.n_epochs`` epochs (skipping those after early stopping).
+@lru_cache(maxsize=32)
+def _training_loop(hidden_sizes: tuple[int, ...], activation: str, learning_rate: float, weight_decay: float,
+                   batch_size: int) -> TrainingLoop:
+    """The early-stopping loop of the classifier on :class:`_Data` (cached on what changes the program).
 
-    xr (n_r, D), xt (n_t, D) normalised training rows; xr_val, xt_val held-out rows;
-    max_epochs, patience: int32 scalars. Returns (state, train (n_epochs,), val (n_epochs,)):
-    per-epoch mean training loss and held-out loss (NaN for skipped epochs).
+    Each epoch: steps = ceil(max(n_r, n_t) / half) balanced minibatches of half = batch_size // 2
+    rows of each class (key split in three: next key, ref order, target order); the held-out score
+    is the class-weighted ``classifier_loss`` on the held-out rows.
     """
-    module = MLPClassifier(hidden_sizes=static.hidden_sizes, activation=static.activation)
-    opt = optax.chain(optax.add_decayed_weights(static.weight_decay),
-                      optax.adam(static.learning_rate))
-    half = static.batch_size // 2
-    n_r, n_t = xr.shape[0], xt.shape[0]
-    steps = max(1, math.ceil(max(n_r, n_t) / half))
+    module = MLPClassifier(hidden_sizes=hidden_sizes, activation=activation)
+    half = batch_size // 2
 
-    def loss_fn(params, a, b):
-        return classifier_loss(module.apply(params, a), module.apply(params, b),
-                               w_ref=w_ref, w_target=w_target)
+    def bce(params, d: _Data, a, b):
+        return classifier_loss(module.apply(params, a), module.apply(params, b), w_ref=d.w_ref, w_target=d.w_target)
 
-    grad_fn = jax.value_and_grad(loss_fn)
-
-    def sgd_step(carry, idx):
-        params, opt_state = carry
+    def loss(params, d: _Data, idx):
         ir, it = idx
-        loss, g = grad_fn(params, xr[ir], xt[it])
-        updates, opt_state = opt.update(g, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), loss
+        value = bce(params, d, d.xr[ir], d.xt[it])
+        return value, value
 
-    def run_epoch(s: TrainState):
-        key, k_r, k_t = jax.random.split(s.key, 3)
+    def score(params, d: _Data):
+        return bce(params, d, d.xr_val, d.xt_val)
+
+    def draw(key, d: _Data):
+        n_r, n_t = d.xr.shape[0], d.xt.shape[0]
+        steps = max(1, math.ceil(max(n_r, n_t) / half))
+        key, k_r, k_t = jax.random.split(key, 3)
         ir = _epoch_indices(k_r, n_r, steps * half).reshape(steps, half)
         it = _epoch_indices(k_t, n_t, steps * half).reshape(steps, half)
-        (params, opt_state), losses = jax.lax.scan(sgd_step, (s.params, s.opt_state), (ir, it))
-        val = loss_fn(params, xr_val, xt_val)
-        epoch = s.epoch + 1
-        improved = val < s.best_val
-        new = TrainState(
-            params=params, opt_state=opt_state, key=key,
-            best_params=_tree_where(improved, params, s.best_params),
-            best_val=jnp.where(improved, val, s.best_val),
-            best_epoch=jnp.where(improved, epoch, s.best_epoch),
-            epoch=epoch,
-        )
-        return new, (jnp.mean(losses), val)
+        return key, (ir, it)
 
-    def skip(s: TrainState):
-        nan = jnp.float32(jnp.nan)
-        return s, (nan, nan)
-
-    def body(s: TrainState, _):
-        active = (s.epoch < max_epochs) & (s.epoch - s.best_epoch < patience)
-        return jax.lax.cond(active, run_epoch, skip, s)
-
-    state, (train, val) = jax.lax.scan(body, state, None, length=static.n_epochs)
-    return state, train, val
+    return TrainingLoop(loss=loss, score=score, draw=draw, optimizer=adam_l2(learning_rate, weight_decay))
 
 
 @partial(jax.jit, static_argnames=("hidden_sizes", "activation"))
@@ -175,13 +130,6 @@ def _make_score(config: RatioConfig):
         return _apply(params, normalizer.normalize(x), hidden_sizes=hs, activation=act)
 
     return score
-
-
-def _split(key: PRNGKey, n: int, frac: float) -> tuple[np.ndarray, np.ndarray]:
-    """Random (train_idx, val_idx) with max(1, round(frac n)) validation rows (n >= 2)."""
-    n_val = min(max(1, int(round(frac * n))), n - 1)
-    perm = np.asarray(jax.random.permutation(key, n))
-    return perm[n_val:], perm[:n_val]
 
 
 def fit_mlp(x_ref: np.ndarray, x_target: np.ndarray, config: RatioConfig, key: PRNGKey,
@@ -200,46 +148,27 @@ def fit_mlp(x_ref: np.ndarray, x_target: np.ndarray, config: RatioConfig, key: P
     else:
         normalizer = fit_normalizer(np.concatenate([x_ref, x_target]), config.standardize)
         params = module.init(k_init, jnp.zeros((1, x_ref.shape[1]), jnp.float32))
-    tr_r, va_r = _split(k_split_r, x_ref.shape[0], config.holdout_fraction)
-    tr_t, va_t = _split(k_split_t, x_target.shape[0], config.holdout_fraction)
+    tr_r, va_r = holdout_split(k_split_r, x_ref.shape[0], config.holdout_fraction, min_train=1)
+    tr_t, va_t = holdout_split(k_split_t, x_target.shape[0], config.holdout_fraction, min_train=1)
     xr = normalizer.normalize(jnp.asarray(x_ref))
     xt = normalizer.normalize(jnp.asarray(x_target))
-    xr_tr, xr_va, xt_tr, xt_va = xr[tr_r], xr[va_r], xt[tr_t], xt[va_t]
     n_r, n_t = len(tr_r), len(tr_t)
     w_ref, w_target = class_weights(n_r, n_t, config.balance_classes)
-    w_ref, w_target = jnp.float32(w_ref), jnp.float32(w_target)
-
-    val0 = classifier_loss(module.apply(params, xr_va), module.apply(params, xt_va),
-                           w_ref=w_ref, w_target=w_target)
-    state = TrainState(
-        params=params, opt_state=_optimizer(config).init(params), key=k_train,
-        best_params=params, best_val=val0, best_epoch=jnp.int32(0), epoch=jnp.int32(0),
-    )
-    static = _Static(tuple(config.hidden_sizes), config.activation, float(config.learning_rate),
-                     float(config.weight_decay), int(config.batch_size),
-                     int(config.epochs_per_chunk))
-    max_epochs, patience = jnp.int32(config.max_epochs), jnp.int32(config.patience)
-    train_hist, val_hist = [], []
-    n_chunks = math.ceil(config.max_epochs / config.epochs_per_chunk)
-    for _ in range(n_chunks):
-        state, tr, va = _train_chunk(state, xr_tr, xt_tr, xr_va, xt_va, w_ref, w_target,
-                                     max_epochs, patience, static=static)
-        tr, va = np.asarray(tr), np.asarray(va)
-        keep = ~np.isnan(va)
-        train_hist += [float(v) for v in tr[keep]]
-        val_hist += [float(v) for v in va[keep]]
-        epoch, best_epoch = int(state.epoch), int(state.best_epoch)
-        if epoch >= config.max_epochs or epoch - best_epoch >= config.patience:
-            break
+    data = _Data(xr[tr_r], xt[tr_t], xr[va_r], xt[va_t], jnp.float32(w_ref), jnp.float32(w_target))
+    loop = _training_loop(tuple(config.hidden_sizes), config.activation, float(config.learning_rate),
+                          float(config.weight_decay), int(config.batch_size))
+    res = fit_with_early_stopping(loop, params, k_train, data, max_epochs=config.max_epochs,
+                                  patience=config.patience, epochs_per_chunk=config.epochs_per_chunk)
+    keep = ~np.isnan(res.score)  # (an epoch with a NaN held-out loss is left out of the history)
     history = {
-        "train_loss": train_hist,
-        "val_loss": val_hist,
-        "init_val_loss": [float(val0)],
-        "best_val_loss": [float(state.best_val)],
-        "best_epoch": [int(state.best_epoch)],
+        "train_loss": [float(v) for v in res.train_loss[keep]],
+        "val_loss": [float(v) for v in res.score[keep]],
+        "init_val_loss": [float(res.init_score)],
+        "best_val_loss": [float(res.best_score)],
+        "best_epoch": [int(res.best_epoch)],
     }
     return RatioEstimator(
-        method="mlp", config=config, params=state.best_params, features=normalizer,
+        method="mlp", config=config, params=res.best_params, features=normalizer,
         log_offset=prior_log_offset(n_r, n_t, config.balance_classes), history=history,
         n_ref=x_ref.shape[0], n_target=x_target.shape[0], dim=x_ref.shape[1],
         score_fn=_make_score(config),

@@ -6,7 +6,8 @@ Conventions (see :mod:`wme.types`):
 
 - ``policy(obs (B, S), key) -> action (B, A)``;
 - ``step_fn(obs (B, S), action (B, A), key) -> (next_obs (B, S), reward (B,))``;
-- ``init_fn(key, n) -> obs (n, S)`` samples rho;
+- ``init_fn(key, n) -> obs (n, S)`` samples rho (:func:`uniform_start_sampler`: uniform draws from
+  a dataset's episode starts);
 - ``termination_fn(obs, action, next_obs) -> done (B,) bool`` (optional).
 
 A step *diverges* when the action, the next state or the reward has a non-finite
@@ -44,6 +45,8 @@ from wme.rollout.divergence import (
     DEFAULT_DIVERGENCE_FACTOR,
     DIVERGED_WARN_FRACTION,
     DIVERGENCE_MIN_WIDTH,
+    CheckedStep,
+    checked_step,
     diverged_fraction,
     divergence_bounds,
     state_bound_arrays,
@@ -51,10 +54,11 @@ from wme.rollout.divergence import (
     warn_if_diverged,
 )
 from wme.rollout.returns import discounted_returns, return_estimate
+from wme.rollout.start_states import draw_rows, uniform_start_sampler
 
 __all__ = [
     "BURN_IN_TV", "DEFAULT_DIVERGENCE_FACTOR", "DIVERGED_WARN_FRACTION", "DIVERGENCE_MIN_WIDTH", "MAX_BURN_IN",
-    "ChainSamples", "Rollout", "branched_rollout", "default_burn_in", "discounted_returns", "diverged_fraction",
-    "divergence_bounds", "restart_chain", "return_estimate", "state_bound_arrays", "step_diverged",
-    "warn_if_diverged",
+    "ChainSamples", "CheckedStep", "Rollout", "branched_rollout", "checked_step", "default_burn_in",
+    "discounted_returns", "diverged_fraction", "divergence_bounds", "draw_rows", "restart_chain", "return_estimate",
+    "state_bound_arrays", "step_diverged", "uniform_start_sampler", "warn_if_diverged",
 ]

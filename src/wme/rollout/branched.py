@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from wme.rollout.chains import _check_positive, _flatten_leading
-from wme.rollout.divergence import _model_step, _state_box
+from wme.rollout.divergence import _divergence_args, _model_step
 from wme.types import Array, Policy, PRNGKey, StepFn, TerminationFn
 
 
@@ -82,7 +82,6 @@ def branched_rollout(
     if start_obs.ndim != 2:
         raise ValueError(f"start_obs must have shape (B, S), got {start_obs.shape}")
     return _branched_rollout(
-        key, start_obs, *_state_box(state_bounds, max_abs_state),
-        jnp.inf if max_abs_reward is None else max_abs_reward,
+        key, start_obs, *_divergence_args(state_bounds, max_abs_state, max_abs_reward),
         step_fn=step_fn, policy=policy, termination_fn=termination_fn, horizon=int(horizon),
     )

@@ -10,7 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from wme.rollout.divergence import _model_step, _state_box
+from wme.rollout.divergence import _divergence_args, _model_step
 from wme.types import Array, InitialStateFn, Policy, PRNGKey, StepFn, TerminationFn
 
 #: Burn-in default: the smallest n with gamma^n <= BURN_IN_TV, at most MAX_BURN_IN.
@@ -180,8 +180,7 @@ def restart_chain(
     if int(burn_in) != burn_in or burn_in < 0:
         raise ValueError(f"burn_in must be a non-negative integer, got {burn_in!r}")
     return _restart_chain(
-        key, gamma, *_state_box(state_bounds, max_abs_state),
-        jnp.inf if max_abs_reward is None else max_abs_reward,
+        key, gamma, *_divergence_args(state_bounds, max_abs_state, max_abs_reward),
         step_fn=step_fn, policy=policy, init_fn=init_fn, termination_fn=termination_fn,
         num_chains=int(num_chains), num_steps=int(num_steps), burn_in=int(burn_in),
     )

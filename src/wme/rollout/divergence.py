@@ -97,12 +97,19 @@ def warn_if_diverged(fraction: float, what: str, factor: float | None, how: str,
     return True
 
 
-class _Step(NamedTuple):
+class CheckedStep(NamedTuple):
+    """One checked model step of B states (:func:`checked_step`); every field has leading axis B."""
+
     action: Array
+    """(B, A) the action taken."""
     next_obs: Array
+    """(B, S) the reached state (= obs where diverged)."""
     reward: Array
+    """(B,) the step's reward (0 where diverged)."""
     terminated: Array
+    """(B,) bool: the termination rule fired (never where diverged)."""
     diverged: Array
+    """(B,) bool: the step diverged (:func:`step_diverged`)."""
 
 
 def _state_box(state_bounds, max_abs_state):
@@ -148,14 +155,21 @@ def step_diverged(next_obs, action, reward, low, high, max_abs_reward):
     )
 
 
-def _model_step(step_fn, policy, termination_fn, obs, key, low, high, max_abs_reward):
-    """One step of (pi, P) from obs (B, S) with divergence / termination detection; a next state
-    with some coordinate j outside [low_j, high_j] (low, high of shape (S,) or ()) diverges."""
+def _divergence_args(state_bounds, max_abs_state, max_abs_reward):
+    """(low, high, max_abs_reward) of the jitted rollouts: the box of :func:`_state_box` and the reward
+    threshold (None: inf)."""
+    low, high = _state_box(state_bounds, max_abs_state)
+    return low, high, jnp.inf if max_abs_reward is None else max_abs_reward
+
+
+def checked_step(step_fn, termination_fn, obs, action, key, low, high, max_abs_reward) -> CheckedStep:
+    """One model step ``step_fn(obs (B, S), action (B, A), key)`` with divergence and termination detection:
+    diverged by :func:`step_diverged` (a next state with some coordinate j outside [low_j, high_j], low and
+    high of shape (S,) or ()), terminated where ``termination_fn(obs, action, next_obs)`` fires and the step
+    did not diverge; a diverged step keeps obs and earns reward 0. ``key`` goes to ``step_fn`` unchanged."""
     if jnp.ndim(low) == 1 and jnp.shape(low)[0] != obs.shape[-1]:
         raise ValueError(f"state_bounds have {jnp.shape(low)[0]} dimensions but the states have {obs.shape[-1]}")
-    k_pi, k_step = jax.random.split(key)
-    action = policy(obs, k_pi)
-    next_obs, reward = step_fn(obs, action, k_step)
+    next_obs, reward = step_fn(obs, action, key)
     next_obs = next_obs.astype(obs.dtype)
     reward = jnp.reshape(reward, obs.shape[:1]).astype(obs.dtype)
     diverged = step_diverged(next_obs, action.reshape(action.shape[0], -1), reward, low, high, max_abs_reward)
@@ -166,4 +180,12 @@ def _model_step(step_fn, policy, termination_fn, obs, key, low, high, max_abs_re
         terminated = terminated.astype(bool) & ~diverged
     next_obs = jnp.where(diverged[:, None], obs, next_obs)
     reward = jnp.where(diverged, jnp.zeros_like(reward), reward)
-    return _Step(action, next_obs, reward, terminated, diverged)
+    return CheckedStep(action, next_obs, reward, terminated, diverged)
+
+
+def _model_step(step_fn, policy, termination_fn, obs, key, low, high, max_abs_reward) -> CheckedStep:
+    """One step of (pi, P) from obs (B, S): ``k_pi, k_step = split(key)``, a = policy(obs, k_pi), then
+    :func:`checked_step` with k_step."""
+    k_pi, k_step = jax.random.split(key)
+    action = policy(obs, k_pi)
+    return checked_step(step_fn, termination_fn, obs, action, k_step, low, high, max_abs_reward)

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from wme.rollout.chains import _check_gamma, _check_positive
-from wme.rollout.divergence import _model_step, _state_box
+from wme.rollout.divergence import _divergence_args, _model_step
 from wme.types import Array, InitialStateFn, Policy, PRNGKey, StepFn, TerminationFn
 
 
@@ -78,33 +78,19 @@ def discounted_returns(
     _check_gamma(gamma, 0)
     _check_positive(horizon=horizon, num_episodes=num_episodes)
     return _discounted_returns(
-        key, gamma, *_state_box(state_bounds, max_abs_state),
-        jnp.inf if max_abs_reward is None else max_abs_reward,
+        key, gamma, *_divergence_args(state_bounds, max_abs_state, max_abs_reward),
         step_fn=step_fn, policy=policy, init_fn=init_fn, termination_fn=termination_fn,
         horizon=int(horizon), num_episodes=int(num_episodes),
     )
 
 
 def return_estimate(
-    key: PRNGKey,
-    step_fn: StepFn,
-    policy: Policy,
-    init_fn: InitialStateFn,
-    *,
-    gamma: float,
-    horizon: int,
-    num_episodes: int,
-    termination_fn: TerminationFn | None = None,
-    max_abs_state: float = 1e10,
-    max_abs_reward: float | None = None,
-    state_bounds: tuple[Array, Array] | None = None,
+    key: PRNGKey, step_fn: StepFn, policy: Policy, init_fn: InitialStateFn, *, num_episodes: int, **rollout_kwargs,
 ) -> tuple[Array, Array]:
-    """(mean, standard error) of :func:`discounted_returns`, an estimate of eta_P^pi."""
+    """(mean, standard error) of :func:`discounted_returns`, an estimate of eta_P^pi:
+    mean_i R_i and std_i(R_i; ddof 1) / sqrt(num_episodes) over the ``num_episodes`` returns R_i.
+    ``rollout_kwargs`` (gamma, horizon, termination_fn and the divergence rule) go to :func:`discounted_returns`."""
     if num_episodes < 2:
         raise ValueError(f"num_episodes must be >= 2 for a standard error, got {num_episodes}")
-    returns, _ = discounted_returns(
-        key, step_fn, policy, init_fn, gamma=gamma, horizon=horizon,
-        num_episodes=num_episodes, termination_fn=termination_fn,
-        max_abs_state=max_abs_state, max_abs_reward=max_abs_reward, state_bounds=state_bounds,
-    )
+    returns, _ = discounted_returns(key, step_fn, policy, init_fn, num_episodes=num_episodes, **rollout_kwargs)
     return jnp.mean(returns), jnp.std(returns, ddof=1) / jnp.sqrt(num_episodes)

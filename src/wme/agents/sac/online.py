@@ -7,6 +7,7 @@ update per environment step on average (the SpinningUp ``update_every`` schedule
 Run directory layout (``out_dir``):
   config.json            resolved OnlineConfig and SAC spec
   metrics.jsonl          one line per evaluation: step, returns, train metrics, timing
+  tensorboard/           with ``logger="tensorboard"``: the same rows as event files (wme.loggers)
   checkpoints/step_XXXXXXXX/   policy.msgpack + sac_spec.json (info: step, evaluated returns)
   checkpoints.json       index of the checkpoints with their evaluated returns
   resume/step_XXXXXXXX/  SAC state, replay buffer, RNG states, counters and the environment's
@@ -47,7 +48,8 @@ from wme.agents.sac.buffer import ReplayBuffer
 from wme.agents.sac.run_state import CorruptRunError
 from wme.envs import snapshot as env_snapshot
 from wme.jsonio import write_json_atomic as _write_json
-from wme.rundir import publish_dir, sha256_file
+from wme.loggers import MetricSinks, open_sinks
+from wme.rundir import JsonlLog, publish_dir, sha256_file
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,7 +236,7 @@ class _Loop:
 
 
 def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resume: bool = True,
-                 stop_at: int | None = None) -> dict:
+                 stop_at: int | None = None, logger: str = "none") -> dict:
     """Train SAC in ``cfg.env_id``; returns the summary dict (also written to summary.json).
 
     Re-running with the same ``out_dir`` resumes from the last complete resume state
@@ -242,8 +244,22 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
     continues exactly (``wme.envs.snapshot``), so a resumed run equals an uninterrupted
     one with the same seed. ``stop_at`` pauses the run at the first evaluation point at
     or after that step (a time-boxed session); the returned dict then has
-    ``"finished": False``.
+    ``"finished": False``. ``logger`` ("none", "tensorboard" or "wandb", :mod:`wme.loggers`)
+    also sends every metrics.jsonl row there, with the same names, at the row's ``step``
+    (environment steps); TensorBoard files go to ``out_dir/tensorboard/``. It is no part of
+    the run's configuration: a run may be resumed with another logger.
     """
+    sinks = open_sinks(logger, out_dir, config={"online": _config_dict(cfg)},
+                       run_name=os.path.basename(os.path.abspath(out_dir)))
+    try:
+        return _train_online(cfg, out_dir, progress=progress, resume=resume, stop_at=stop_at, sinks=sinks)
+    finally:
+        sinks.close()
+
+
+def _train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool, resume: bool, stop_at: int | None,
+                  sinks: MetricSinks) -> dict:
+    """:func:`train_online` with its metric sinks open."""
     import gymnasium as gym
 
     from wme.eval.scores import REFERENCE_RETURNS, normalized_score
@@ -275,6 +291,7 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
         run_state.drop_after(run, -1)
         with open(run / "metrics.jsonl", "w"):
             pass
+    metrics = JsonlLog(str(run / "metrics.jsonl"), sinks=sinks)
 
     bar = None
     if progress:
@@ -303,8 +320,7 @@ def train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool = True, resu
         actor = jax.device_get(loop.state.actor_params)
         publish_dir(run / "checkpoints" / name, lambda tmp: save_policy(str(tmp), spec, actor, info))
         loop.index = [c for c in loop.index if c["step"] != step] + [dict(info, name=name)]
-        with open(run / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+        metrics.add(row)
         # the resume point: published last, so everything it refers to exists
         run_state.write_resume(run, step, state_bytes=state_to_bytes(loop.state), buffer=loop.buffer,
                                progress=loop.progress(env, time.perf_counter() - t_start))

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Callable, Optional
+from typing import Annotated, Callable, Optional
+
+import tyro
 
 from wme import models as wmodels
 from wme import ratio as wratio
@@ -14,6 +16,7 @@ from wme.agents.sac import SACConfig
 from wme.models.error_model import ErrorModelConfig
 
 ROLLOUT_MODES = ("episodes", "branched")
+PENALTY_FORMULAS = ("paper", "authors")
 
 
 def _paper_sac() -> SACConfig:
@@ -33,16 +36,24 @@ class OptimizationConfig:
     num_iterations: int = 2
     """Iterations of the main loop (the paper runs it twice: ERM + M-step, E-step + M-step)."""
     alpha: float = 0.0
-    """Power of the weight w^alpha in the E-step (0 = ERM re-fit, MOPO-like baseline; paper: 0.2)."""
+    """Power of the weight w^alpha in the E-step (paper: 0.2). 0: the MOPO-like baseline: the E-step is
+    skipped (no simulation, no ratio fit, no re-fit) and the ERM model and its c_hat are kept, as the
+    paper's remark (the E-step is then ERM) and the authors' code (it reloads the ERM model) do."""
     gamma: float = 0.995
     """Discount factor of d^pi, of the penalty factor (1-gamma) and of SAC (overrides sac.gamma)."""
     bprime: float = 0.01
     """B', scale of the penalty B' sqrt(L - h_min) (paper Eq. 3; authors: 0.01 for every dataset)."""
+    penalty_formula: str = "authors"
+    """How b_hat is computed from the data at every model stage (weights w_n: those of L_hat, i.e. w^alpha
+    of mean 1; ones at iteration 0 and for alpha = 0). "authors" (the authors' D4RL code, experiments.md
+    [E0]): b = 0.5 B' / (sum_n w_n (nll_n - h_min))^(1/4), applied without (1-gamma); "paper" (method.md
+    [M12]): b = B' / (2 sqrt(L_hat - h_min)), L_hat = mean_n w_n nll_n, applied with (1-gamma)."""
     penalty_coef: Optional[float] = None
-    """If set, use this b instead of the formula b_hat = B' / (2 sqrt(L_hat - h_min)) (lets the
-    authors' code variant, which computes b differently, be run with its value)."""
-    penalty_one_minus_gamma: bool = True
-    """Multiply the penalty by (1-gamma) as in method.md [M12] (the authors' D4RL code omits it: False)."""
+    """If set, use this b instead of the formula of ``penalty_formula`` (the formulas are still recorded)."""
+    penalty_one_minus_gamma: Optional[bool] = None
+    """Multiply b by (1-gamma) in r_tilde (method.md [M12]). None: as the formula is applied (paper: True,
+    authors: False); True is refused with the authors' formula (their code applies it without (1-gamma));
+    False with the paper's formula is the mix the authors' code variant used before."""
     reward_clip_factor: float = 10.0
     """The penalised reward is clipped to +-factor * max|r| of the data; |r_hat| above it diverges."""
 
@@ -69,7 +80,7 @@ class OptimizationConfig:
     recompute_weights: bool = True
     """Recompute the weights for (theta_{i+1}, pi_i) after the E-step for b_hat (method.md [M12]); False
     reuses the E-step weights (one simulation and ratio fit fewer)."""
-    error_model: ErrorModelConfig = ErrorModelConfig()
+    error_model: Annotated[ErrorModelConfig, tyro.conf.arg(name="error")] = ErrorModelConfig()
     """c_hat regression (authors: MLP 4 x 256 tanh, lr 5e-3, on log(nll - h_min))."""
 
     # ---- M-step ---------------------------------------------------------------------------
@@ -89,12 +100,22 @@ class OptimizationConfig:
     """branched mode: iterations between rollout rounds (MOPO: 1000)."""
     real_ratio: Optional[float] = None
     """Fraction of each SAC minibatch from the offline data (None: 0.5 in episodes mode, the
-    authors' half; 0.05 in branched mode, MOPO's). Offline rows keep their recorded reward (not
-    penalised, as in MOPO) and terminal flags."""
+    authors' half; 0.05 in branched mode, MOPO's). Offline rows keep their terminal flags; their
+    reward: see ``penalise_offline_rows``."""
+    penalise_offline_rows: bool = True
+    """Offline rows in SAC minibatches carry the penalised reward clip(r_n - k (nll_n - h_min), +-reward_clip)
+    with the model rows' k, h_min and clip, nll_n = -ln P_theta(s'_n, r_n | s_n, a_n) of the M-step's model
+    (computed once per M-step), as the authors' code does (their ReplayMemory2: r - b (nll - min nll),
+    clipped). False: the recorded reward r_n (MOPO)."""
     mstep_steps: int = 500_000
     """Iterations per M-step (authors: 500,000 model steps, one update each)."""
     learning_starts: int = 10_000
     """SAC updates start after this many iterations of each M-step (authors: 10,000)."""
+    uniform_warmup: bool = True
+    """Before ``learning_starts``, an M-step that starts from a fresh SAC state (the first one; every one
+    with warm_start_policy=False) acts uniformly at random in the action box, as the authors' code does
+    (start_steps = 10,000 in the first M-step, 0 in the second); later warm-started M-steps act with their
+    policy from the first step. False: the (untrained) policy acts from the first step."""
     updates_per_iteration: int = 1
     """SAC gradient steps per iteration."""
     buffer_size: int = 1_000_000
@@ -142,6 +163,11 @@ class OptimizationConfig:
             raise ValueError(f"bprime must be >= 0, got {self.bprime}")
         if self.penalty_coef is not None and not self.penalty_coef >= 0:
             raise ValueError(f"penalty_coef must be >= 0 or None, got {self.penalty_coef}")
+        if self.penalty_formula not in PENALTY_FORMULAS:
+            raise ValueError(f"penalty_formula must be one of {PENALTY_FORMULAS}, got {self.penalty_formula!r}")
+        if self.penalty_formula == "authors" and self.penalty_one_minus_gamma:
+            raise ValueError("penalty_one_minus_gamma=True does not go with penalty_formula='authors' (the "
+                             "authors' b is applied without (1-gamma)); use penalty_formula='paper' or leave it None")
         if not self.reward_clip_factor > 0:
             raise ValueError(f"reward_clip_factor must be > 0, got {self.reward_clip_factor}")
         if self.rollout_mode not in ROLLOUT_MODES:
@@ -172,6 +198,13 @@ class OptimizationConfig:
         if self.real_ratio is not None:
             return float(self.real_ratio)
         return 0.5 if self.rollout_mode == "episodes" else 0.05
+
+    @property
+    def resolved_penalty_one_minus_gamma(self) -> bool:
+        """penalty_one_minus_gamma with its formula-dependent default (paper: True, authors: False)."""
+        if self.penalty_one_minus_gamma is not None:
+            return bool(self.penalty_one_minus_gamma)
+        return self.penalty_formula == "paper"
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))

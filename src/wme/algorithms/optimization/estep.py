@@ -4,7 +4,7 @@ w^alpha of the offline (s, a) under (theta_i, pi_i), and the weighted re-fit of 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Optional
 
 import jax
 import numpy as np
@@ -13,7 +13,7 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme.agents.sac import SACSpec
 from wme.algorithms.optimization.config import OptimizationConfig
-from wme.algorithms.optimization.simulation import data_state_bounds, simulate_state_actions
+from wme.algorithms.optimization.simulation import data_state_bounds, simulate_sac_state_actions
 from wme.models.ensemble import EnsembleModel
 from wme.rundir import fault_point
 
@@ -30,7 +30,7 @@ def estimate_weights(key, model: EnsembleModel, actor_params, spec: SACSpec, dat
     k_sim, k_ratio = jax.random.split(key)
     x_off = data.inputs()
     n_sim = int(config.num_sim_samples or data.size)
-    x_sim = simulate_state_actions(k_sim, model, actor_params, spec, init_obs, config, num_samples=n_sim,
+    x_sim = simulate_sac_state_actions(k_sim, model, actor_params, spec, init_obs, config, num_samples=n_sim,
                                    termination_fn=termination_fn, reward_clip=reward_clip,
                                    state_bounds=data_state_bounds(data, config))
     est = wratio.fit(x_off, x_sim, config.ratio_method, key=k_ratio, config=config.ratio, init=ratio_init)
@@ -51,13 +51,16 @@ def refit_model_config(config: OptimizationConfig, model_config: wmodels.Ensembl
 @dataclasses.dataclass
 class EStepResult:
     """Output of :func:`e_step`: the re-fitted model theta_{i+1}, the weights w^alpha (N,) of
-    (theta_i, pi_i), the ratio estimator, the fit history and diagnostics."""
+    (theta_i, pi_i), the ratio estimator, the fit history and diagnostics. ``skipped`` (alpha = 0):
+    theta_{i+1} is theta_i itself, the weights are ones, ``ratio`` is the ``ratio_init`` passed in and
+    ``history`` is None."""
 
     model: EnsembleModel
     weights: np.ndarray
     ratio: Any
-    history: wmodels.FitHistory
+    history: Optional[wmodels.FitHistory]
     info: dict
+    skipped: bool = False
 
 
 def e_step(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_obs, config: OptimizationConfig, *,
@@ -66,9 +69,17 @@ def e_step(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_ob
 
     ``key`` is split into (weights key, fit key): weights = :func:`estimate_weights` of
     (model = theta_i, pi_i); theta_{i+1} = ``wmodels.fit(fit key, data, refit_model_config(config,
-    model.config), weights=w, init=model, max_epochs=config.refit_max_epochs)``. With alpha = 0
-    the weights are exactly ones, so theta_{i+1} is bit-exactly the ERM re-fit warm-started from theta_i.
+    model.config), weights=w, init=model, max_epochs=config.refit_max_epochs)``.
+
+    alpha = 0 skips all of it (no simulation, no ratio fit, no re-fit): w^0 = 1, so the E-step objective
+    is the ERM loss theta_i already minimises, and theta_{i+1} = theta_i (the paper's remark; the authors'
+    code reloads the ERM model). A warm-started re-fit on a fresh random hold-out would give the
+    baseline extra, weakly validated training that alpha > 0 does not get from the same start.
     """
+    if config.alpha == 0:
+        n = int(data.size)
+        info = {"skipped": True, "ess_fraction": 1.0, "max_weight": 1.0, "min_weight": 1.0, "num_sim_samples": 0}
+        return EStepResult(model, np.ones(n, np.float32), ratio_init, None, info, skipped=True)
     k_w, k_fit = jax.random.split(key)
     w, est, info = estimate_weights(k_w, model, actor_params, spec, data, init_obs, config,
                                     termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_init)

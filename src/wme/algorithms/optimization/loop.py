@@ -5,6 +5,7 @@ directory of :mod:`wme.algorithms.optimization.run_directory`, then evaluates th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 from typing import Any, Optional
@@ -19,12 +20,18 @@ from wme.agents.sac import SACSpec, init_state, make_policy, make_spec, save_pol
 from wme.algorithms.optimization.config import OptimizationConfig, optimization_preset
 from wme.algorithms.optimization.estep import e_step, estimate_weights
 from wme.algorithms.optimization.mstep import init_mstep_carry, m_step
-from wme.algorithms.optimization.penalty import penalty_coefficient
+from wme.algorithms.optimization.penalty import (
+    b_hat_authors,
+    b_hat_paper,
+    penalty_coefficient,
+    penalty_scale,
+)
 from wme.algorithms.optimization.returns import plot_curves, real_returns
-from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256
+from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256, metrics_step
 from wme.checked_io import read_json_file
 from wme.eval.scores import task_action_bounds
 from wme.jsonio import write_json_atomic
+from wme.loggers import open_sinks
 from wme.models import error_model as werr
 from wme.models.ensemble import EnsembleModel
 from wme.models.error_model import ErrorModel
@@ -80,11 +87,24 @@ def _key_and_seed(key, seed):
     return key, seed
 
 
+def _penalty_size(rewards, nll, coef: float, h_min: float, reward_clip: float) -> dict:
+    """The penalty's size on the offline rows: ``offline_penalty_mean`` = mean_n |r_tilde_n - r_n| with
+    r_tilde_n = clip(r_n - coef (nll_n - h_min), +-reward_clip) (what the penalised offline rows of the
+    M-step lose, whether or not ``penalise_offline_rows`` is on), ``reward_abs_mean`` = mean_n |r_n| and
+    ``penalty_relative`` = their ratio."""
+    r = np.asarray(rewards, np.float64)
+    r_tilde = np.clip(r - float(coef) * (np.asarray(nll, np.float64) - float(h_min)), -reward_clip, reward_clip)
+    pen = float(np.mean(np.abs(r_tilde - r)))
+    mean_abs = float(np.mean(np.abs(r)))
+    return {"offline_penalty_mean": pen, "reward_abs_mean": mean_abs, "penalty_relative": pen / max(mean_abs, 1e-12)}
+
+
 # ---------------------------------------------------------------------------------------------- Algorithm 3
 
 
 def optimize(key, data, task: Optional[str] = None, config: Optional[OptimizationConfig] = None,
-             out_dir: Optional[str] = None, progress: bool = True, *, seed: Optional[int] = None) -> OptimizationResult:
+             out_dir: Optional[str] = None, progress: bool = True, *, seed: Optional[int] = None,
+             logger: str = "none") -> OptimizationResult:
     """Algorithm 3 (method.md [M12]): weighted-model-estimation policy optimisation on offline ``data``.
 
     Args:
@@ -95,16 +115,27 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
       config: :class:`~wme.algorithms.optimization.OptimizationConfig` (default: the paper preset).
       out_dir: run directory (see the module docstring); re-running resumes. None: nothing written.
       seed: recorded in the summary when ``key`` is a key.
+      logger: "none" (default), "tensorboard" or "wandb": every metrics.jsonl row also goes there, with
+        the same names (:mod:`wme.loggers`; TensorBoard files in ``out_dir/tensorboard/``), at step
+        :func:`~wme.algorithms.optimization.run_directory.metrics_step`. Needs ``out_dir``; no part
+        of the run id, so a run may be resumed with another logger.
     Returns:
       :class:`OptimizationResult`; ``summary`` has dataset, task, alpha, seed, normalized_score
-      (final real evaluation), return_mean, return_std, b_hat, h_min, curves (one per M-step:
-      steps, real_return, simulated_return, real_normalized) and the per-iteration history.
+      (final real evaluation), return_mean, return_std, b_hat, h_min, the penalty's formula and size
+      (penalty_formula, penalty_one_minus_gamma, penalise_offline_rows, penalty_coef and
+      penalty_relative per iteration and of the last one: mean |r_tilde_n - r_n| over the offline
+      rows / mean |r_n|), curves (one per M-step: steps, real_return, simulated_return,
+      simulated_penalized_return, real_normalized) and the per-iteration history.
+
+    Model stage of iteration i >= 1 with alpha = 0: the E-step is skipped (:func:`e_step`) and c_hat is
+    kept, so theta, c_hat, h_min and b_hat are iteration 0's (no simulation, no ratio fit).
 
     Randomness: ``key`` is split into num_iterations + 1 keys; iteration i splits its key into
     (model, weights, c_hat, SAC init, M-step) keys; the last key drives the final evaluation.
     Iteration 0 does not depend on alpha (ERM, unit weights), so runs that differ only in alpha share it.
     """
     cfg = config or optimization_preset("paper")
+    open_sinks(logger, out_dir).close()  # a bad logger name, a missing package or no out_dir: before any work
     key, seed = _key_and_seed(key, seed)
     data, name = _resolve_data(data)
     task = _resolve_task(task, data, name)
@@ -123,125 +154,157 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     header = {"config": cfg.to_dict(), "dataset": name, "task": task, "seed": seed,
               "key": np.asarray(key_data).tolist(), "dataset_size": data.size,
               "dataset_sha256": dataset_sha256(data)}
-    run = _RunDir(out_dir, header)
-    log = (lambda msg: tqdm.write(msg)) if progress else (lambda msg: None)
+    sinks = open_sinks(logger, out_dir, config=_as_json(header),
+                       run_name=None if out_dir is None else os.path.basename(os.path.abspath(out_dir)),
+                       step_of=functools.partial(metrics_step, mstep_steps=cfg.mstep_steps))
+    try:
+        run = _RunDir(out_dir, header, sinks=sinks)
+        log = (lambda msg: tqdm.write(msg)) if progress else (lambda msg: None)
 
-    iter_keys = jax.random.split(key, cfg.num_iterations + 1)
-    model: Optional[EnsembleModel] = None
-    em: Optional[ErrorModel] = None
-    sac_state = None
-    ratio_est = None
-    history, curves = [], []
-    t_run = time.perf_counter()
-    for i in range(cfg.num_iterations):
-        k_model, k_w, k_c, k_init, k_m = jax.random.split(iter_keys[i], 5)
-        # ---------------------------------------------------------------- model stage
-        loaded = run.load_stage(i)
-        if loaded is not None:
-            stage, model, em, ratio_loaded = loaded
-            ratio_est = ratio_loaded if ratio_loaded is not None else ratio_est
-            log(f"[iter {i}] loaded model stage from {run.path(f'iter{i}', 'stage')}")
-        else:
-            run.begin_stage(i)
-            t0 = time.perf_counter()
-            stage = {"iteration": i}
-            if i == 0:
-                model, hist = wmodels.fit(k_model, data, cfg.model, progress=progress, desc="ERM fit")
-                weights = None
-                stage["fit"] = hist.to_dict()
+        iter_keys = jax.random.split(key, cfg.num_iterations + 1)
+        model: Optional[EnsembleModel] = None
+        em: Optional[ErrorModel] = None
+        sac_state = None
+        ratio_est = None
+        history, curves = [], []
+        t_run = time.perf_counter()
+        for i in range(cfg.num_iterations):
+            k_model, k_w, k_c, k_init, k_m = jax.random.split(iter_keys[i], 5)
+            # ---------------------------------------------------------------- model stage
+            loaded = run.load_stage(i)
+            if loaded is not None:
+                stage, model, em, ratio_loaded = loaded
+                ratio_est = ratio_loaded if ratio_loaded is not None else ratio_est
+                log(f"[iter {i}] loaded model stage from {run.path(f'iter{i}', 'stage')}")
             else:
-                prev_nll = werr.dataset_nll(model, data)
-                es = e_step(k_model, model, sac_state.actor_params, spec, data, init_obs, cfg,
-                              termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_est)
-                ratio_est = es.ratio
-                loss_before = werr.weighted_loss(prev_nll, es.weights)
-                stage["b_hat_before_estep"] = werr.b_hat(cfg.bprime, loss_before, werr.h_hat_min(prev_nll))
-                stage["weighted_loss_before_estep"] = loss_before
-                stage["estep_weights"] = es.info
-                stage["fit"] = es.history.to_dict()
-                model = es.model
-                weights = es.weights
-            nll = werr.dataset_nll(model, data)
-            h_min = werr.h_hat_min(nll)
-            if i == 0:
-                w_b = None
-            elif cfg.recompute_weights:
-                w_b, ratio_est, winfo = estimate_weights(k_w, model, sac_state.actor_params, spec, data, init_obs,
-                                                           cfg, termination_fn=termination_fn,
-                                                           reward_clip=reward_clip, ratio_init=ratio_est)
-                stage["bhat_weights"] = winfo
+                run.begin_stage(i)
+                t0 = time.perf_counter()
+                stage = {"iteration": i}
+                if i == 0:
+                    model, hist = wmodels.fit(k_model, data, cfg.model, progress=progress, desc="ERM fit")
+                    weights = None
+                    stage["fit"] = hist.to_dict()
+                else:
+                    prev_nll = werr.dataset_nll(model, data)
+                    es = e_step(k_model, model, sac_state.actor_params, spec, data, init_obs, cfg,
+                                  termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_est)
+                    ratio_est = es.ratio
+                    loss_before = werr.weighted_loss(prev_nll, es.weights)
+                    stage["b_hat_before_estep"] = penalty_scale(cfg.penalty_formula, cfg.bprime, prev_nll, es.weights)
+                    stage["weighted_loss_before_estep"] = loss_before
+                    stage["estep_weights"] = es.info
+                    stage["estep_skipped"] = es.skipped
+                    if es.history is not None:
+                        stage["fit"] = es.history.to_dict()
+                    model = es.model
+                    weights = es.weights
+                keep_chat = i > 0 and cfg.alpha == 0  # theta_{i+1} = theta_i: its c_hat too (the authors' code)
+                nll = werr.dataset_nll(model, data)
+                h_min = werr.h_hat_min(nll)
+                if i == 0:
+                    w_b = None
+                elif cfg.alpha == 0:
+                    w_b = np.ones(data.size, np.float32)  # w^0 = 1 exactly: no simulation, no ratio fit
+                elif cfg.recompute_weights:
+                    w_b, ratio_est, winfo = estimate_weights(k_w, model, sac_state.actor_params, spec, data, init_obs,
+                                                               cfg, termination_fn=termination_fn,
+                                                               reward_clip=reward_clip, ratio_init=ratio_est)
+                    stage["bhat_weights"] = winfo
+                else:
+                    w_b = weights
+                loss = werr.weighted_loss(nll, w_b)
+                b_paper, b_authors = b_hat_paper(cfg.bprime, nll, w_b), b_hat_authors(cfg.bprime, nll, w_b)
+                b = b_paper if cfg.penalty_formula == "paper" else b_authors
+                if keep_chat:
+                    einfo = None
+                    err_info = {"kept_from_iteration": i - 1}
+                else:
+                    em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
+                    err_info = einfo.to_dict()
+                b_used = b if cfg.penalty_coef is None else float(cfg.penalty_coef)
+                coef = penalty_coefficient(b_used, cfg.gamma, cfg.resolved_penalty_one_minus_gamma)
+                stage.update(h_min=h_min, weighted_loss=loss, nll_mean=float(nll.mean()), b_hat=b,
+                             b_hat_paper=b_paper, b_hat_authors=b_authors, penalty_formula=cfg.penalty_formula,
+                             b_used=b_used, penalty_coef=coef, reward_clip=reward_clip,
+                             **_penalty_size(data.rewards, nll, coef, float(em.h_min), reward_clip),
+                             error_model=err_info, seconds=time.perf_counter() - t0)
+                stage = _as_json(stage)
+                run.publish_stage(i, stage, model, em, ratio_est, weights, w_b)
+                r2 = "kept" if einfo is None else f"{einfo.r2:.3f}"
+                log(f"[iter {i}] model stage: h_min {h_min:.3f}  L_hat {loss:.3f}  b_hat {b:.4g} "
+                    f"({cfg.penalty_formula})  penalty/|r| {stage['penalty_relative']:.3g}  c_hat R^2 {r2}")
+            # ---------------------------------------------------------------- M-step
+            finished = run.load_mstep(i, spec)
+            if finished is not None:
+                sac_state, curve = finished
+                log(f"[iter {i}] loaded finished M-step from {run.path(f'iter{i}', 'mstep')}")
             else:
-                w_b = weights
-            loss = werr.weighted_loss(nll, w_b)
-            b = werr.b_hat(cfg.bprime, loss, h_min)
-            em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
-            b_used = b if cfg.penalty_coef is None else float(cfg.penalty_coef)
-            stage.update(h_min=h_min, weighted_loss=loss, nll_mean=float(nll.mean()), b_hat=b, b_used=b_used,
-                         penalty_coef=penalty_coefficient(b_used, cfg.gamma, cfg.penalty_one_minus_gamma),
-                         reward_clip=reward_clip, error_model=einfo.to_dict(), seconds=time.perf_counter() - t0)
-            stage = _as_json(stage)
-            run.publish_stage(i, stage, model, em, ratio_est, weights, w_b)
-            log(f"[iter {i}] model stage: h_min {h_min:.3f}  L_hat {loss:.3f}  b_hat {b:.4g}  "
-                f"c_hat R^2 {einfo.r2:.3f}")
-        # ---------------------------------------------------------------- M-step
-        finished = run.load_mstep(i, spec)
-        if finished is not None:
-            sac_state, curve = finished
-            log(f"[iter {i}] loaded finished M-step from {run.path(f'iter{i}', 'mstep')}")
+                fresh = sac_state is None or not cfg.warm_start_policy
+                if fresh:
+                    sac_state = init_state(k_init, spec)
+                resume = run.latest_chunk(  # the template (a buffer of zeros) is built only if a checkpoint exists
+                    i, lambda: init_mstep_carry(jax.random.PRNGKey(0), sac_state, spec, init_obs, cfg))
+                if resume is not None:
+                    log(f"[iter {i}] M-step resumes after step {resume[1][-1]['step']}")
+
+                def on_eval(point, i=i):
+                    run.metrics.add(_as_json({"stage": "mstep", "iteration": i, **point}))
+
+                mr = m_step(k_m, sac_state, spec, model, em, stage["penalty_coef"], data, task, cfg,
+                              termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
+                              on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
+                              resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve),
+                              uniform_warmup=cfg.uniform_warmup and fresh)
+                sac_state, curve = mr.sac_state, _as_json(mr.curve)
+                run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,
+                                                                           "alpha": cfg.alpha})
+                last = curve[-1]
+                log(f"[iter {i}] M-step done: real {last['real_return']}  simulated {last['simulated_return']:.1f}")
+            history.append(dict(stage))
+            curves.append({"iteration": i, "steps": [p["step"] for p in curve],
+                           "real_return": [p["real_return"] for p in curve],
+                           "real_normalized": [p["real_normalized"] for p in curve],
+                           "simulated_return": [p["simulated_return"] for p in curve],
+                           "simulated_penalized_return": [p.get("simulated_penalized_return") for p in curve]})
+
+        # -------------------------------------------------------------------- final evaluation
+        final_path = run.path("final_eval.json")
+        if final_path is not None and final_path.is_file():
+            final = read_json_file(final_path, "the final evaluation")
         else:
-            if sac_state is None or not cfg.warm_start_policy:
-                sac_state = init_state(k_init, spec)
-            resume = run.latest_chunk(  # the template (a buffer of zeros) is built only if a checkpoint exists
-                i, lambda: init_mstep_carry(jax.random.PRNGKey(0), sac_state, spec, init_obs, cfg))
-            if resume is not None:
-                log(f"[iter {i}] M-step resumes after step {resume[1][-1]['step']}")
-
-            def on_eval(point, i=i):
-                run.metrics.add(_as_json({"stage": "mstep", "iteration": i, **point}))
-
-            mr = m_step(k_m, sac_state, spec, model, em, stage["penalty_coef"], data, task, cfg,
-                          termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
-                          on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
-                          resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve))
-            sac_state, curve = mr.sac_state, _as_json(mr.curve)
-            run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,
-                                                                       "alpha": cfg.alpha})
-            last = curve[-1]
-            log(f"[iter {i}] M-step done: real {last['real_return']}  simulated {last['simulated_return']:.1f}")
-        history.append(dict(stage))
-        curves.append({"iteration": i, "steps": [p["step"] for p in curve],
-                       "real_return": [p["real_return"] for p in curve],
-                       "real_normalized": [p["real_normalized"] for p in curve],
-                       "simulated_return": [p["simulated_return"] for p in curve]})
-
-    # -------------------------------------------------------------------- final evaluation
-    final_path = run.path("final_eval.json")
-    if final_path is not None and final_path.is_file():
-        final = read_json_file(final_path, "the final evaluation")
-    else:
-        final = real_returns(task, sac_state.actor_params, spec, cfg, cfg.final_eval_episodes,
-                               20_000 + (seed or 0))
-        if final_path is not None:
-            write_json_atomic(final_path, _as_json(final))
-    last_stage = history[-1]
-    summary = {
-        "dataset": name, "task": task, "alpha": float(cfg.alpha), "seed": seed, "bprime": float(cfg.bprime),
-        "normalized_score": float(normalized_score(task, final["mean"])),
-        "return_mean": float(final["mean"]), "return_std": float(final["std"]),
-        "final_eval_episodes": int(cfg.final_eval_episodes),
-        "last_curve_normalized": curves[-1]["real_normalized"][-1],
-        "b_hat": float(last_stage["b_hat"]), "h_min": float(last_stage["h_min"]),
-        "b_hat_per_iteration": [float(h["b_hat"]) for h in history],
-        "h_min_per_iteration": [float(h["h_min"]) for h in history],
-        "curves": curves, "history": history, "dataset_size": data.size,
-        "seconds": time.perf_counter() - t_run,
-    }
-    if run.root is not None:
-        meta = {"dataset": name, "alpha": cfg.alpha, "seed": seed, "normalized_score": summary["normalized_score"]}
-        publish_dir(run.root / "policy", lambda tmp: save_policy(str(tmp), spec, sac_state.actor_params, meta))
-        plot_curves(read_json_file(run.path(f"iter{cfg.num_iterations - 1}", "mstep", "mstep.json"),
-                                   "a finished M-step record")["curve"], str(run.path("fig2.png")),
-                    title=f"{name}, alpha={cfg.alpha}: M-step {cfg.num_iterations} (real vs simulated return)")
-        write_json_atomic(run.path("summary.json"), _as_json(summary))
-    return OptimizationResult(summary=summary, spec=spec, actor_params=sac_state.actor_params, model=model,
-                              error_model=em, history=history, out_dir=out_dir)
+            final = real_returns(task, sac_state.actor_params, spec, cfg, cfg.final_eval_episodes,
+                                   20_000 + (seed or 0))
+            if final_path is not None:
+                write_json_atomic(final_path, _as_json(final))
+        last_stage = history[-1]
+        summary = {
+            "dataset": name, "task": task, "alpha": float(cfg.alpha), "seed": seed, "bprime": float(cfg.bprime),
+            "normalized_score": float(normalized_score(task, final["mean"])),
+            "return_mean": float(final["mean"]), "return_std": float(final["std"]),
+            "final_eval_episodes": int(cfg.final_eval_episodes),
+            "last_curve_normalized": curves[-1]["real_normalized"][-1],
+            "b_hat": float(last_stage["b_hat"]), "h_min": float(last_stage["h_min"]),
+            "b_hat_per_iteration": [float(h["b_hat"]) for h in history],
+            "h_min_per_iteration": [float(h["h_min"]) for h in history],
+            "penalty_formula": cfg.penalty_formula,
+            "penalty_one_minus_gamma": cfg.resolved_penalty_one_minus_gamma,
+            "penalise_offline_rows": bool(cfg.penalise_offline_rows),
+            "penalty_coef": float(last_stage["penalty_coef"]),
+            "penalty_coef_per_iteration": [float(h["penalty_coef"]) for h in history],
+            "penalty_relative": float(last_stage["penalty_relative"]),
+            "penalty_relative_per_iteration": [float(h["penalty_relative"]) for h in history],
+            "curves": curves, "history": history, "dataset_size": data.size,
+            "seconds": time.perf_counter() - t_run,
+        }
+        if run.root is not None:
+            meta = {"dataset": name, "alpha": cfg.alpha, "seed": seed, "normalized_score": summary["normalized_score"]}
+            publish_dir(run.root / "policy", lambda tmp: save_policy(str(tmp), spec, sac_state.actor_params, meta))
+            plot_curves(read_json_file(run.path(f"iter{cfg.num_iterations - 1}", "mstep", "mstep.json"),
+                                       "a finished M-step record")["curve"], str(run.path("fig2.png")),
+                        title=f"{name}, alpha={cfg.alpha}: M-step {cfg.num_iterations} (real vs simulated return)")
+            write_json_atomic(run.path("summary.json"), _as_json(summary))
+        run.metrics.sync_sinks()  # a finished run re-run with a logger: its rows, once
+        return OptimizationResult(summary=summary, spec=spec, actor_params=sac_state.actor_params, model=model,
+                                  error_model=em, history=history, out_dir=out_dir)
+    finally:
+        sinks.close()

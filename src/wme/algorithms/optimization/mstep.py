@@ -17,9 +17,11 @@ from wme import models as wmodels
 from wme import rollout as wrollout
 from wme.agents.sac import SACSpec, SACState, make_policy, make_update
 from wme.algorithms.optimization.config import OptimizationConfig
-from wme.algorithms.optimization.penalty import _clipped_penalty
-from wme.algorithms.optimization.returns import real_returns, simulated_returns
-from wme.algorithms.optimization.simulation import _uniform_rows, data_state_bounds
+from wme.algorithms.optimization.mstep_rollouts import _insert, _sample_batch, _warmup_policy, model_env_step
+from wme.algorithms.optimization.penalty import _clipped_penalty, offline_rewards
+from wme.algorithms.optimization.returns import real_returns, simulated_evaluation
+from wme.algorithms.optimization.simulation import data_state_bounds
+from wme.rollout import uniform_start_sampler
 from wme.models import error_model as werr
 from wme.models.ensemble import EnsembleModel
 from wme.models.error_model import ErrorModel
@@ -65,7 +67,9 @@ class MStepInputs(NamedTuple):
     state_high: jax.Array
     """(S,) upper end of that box (+inf: none)."""
     data: dict
-    """offline observations (N, S), actions, rewards (N,), next_observations, dones (N,)."""
+    """offline observations (N, S), actions, rewards (N,), next_observations, dones (N,); the rewards are
+    the penalised ones of :func:`~wme.algorithms.optimization.penalty.offline_rewards` with
+    ``penalise_offline_rows`` (:func:`mstep_inputs`)."""
     init_obs: jax.Array
     """(M, S) episode starts of the data (the empirical rho)."""
 
@@ -84,54 +88,7 @@ class _Static:
     n_real: int
     n_model: int
     termination_fn: Optional[Callable]
-
-
-def _insert(buffer, ptr, size, trans: dict, valid):
-    """Write the valid rows of ``trans`` (M, ...) contiguously at ptr (circular); invalid rows are dropped
-    (scattered to the out-of-range index C with mode="drop")."""
-    cap = buffer["rewards"].shape[0]
-    v = valid.astype(jnp.int32)
-    pos = (ptr + jnp.cumsum(v) - 1) % cap
-    idx = jnp.where(valid, pos, cap)
-    buffer = {k: buffer[k].at[idx].set(trans[k].astype(buffer[k].dtype), mode="drop") for k in buffer}
-    n = jnp.sum(v)
-    return buffer, (ptr + n) % cap, jnp.minimum(size + n, cap)
-
-
-def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, reward_clip, init_fn,
-                   max_episode_steps, termination_fn=None, max_abs_state=1e10, state_bounds=None):
-    """One step of P model episodes with the penalised reward, termination, divergence and resets.
-
-    Args:
-      env_obs (P, S), env_t (P,) int: current states and episode step counts.
-      step_fn / policy: the model and the (stochastic) policy; penalty_fn(obs, act) -> (P,) c_hat - h_min.
-      coef, reward_clip: r_tilde = clip(r_hat - coef * penalty, +-reward_clip); |r_hat| > reward_clip diverges.
-      init_fn(key, n): fresh start states for ended episodes.
-      max_abs_state, state_bounds: the divergence rule (wme.rollout.branched_rollout): a next state with
-        |s| > max_abs_state or outside state_bounds = (low (S,), high (S,)) diverges (None: no box).
-    Returns (transition dict with observations, actions, rewards (r_tilde), next_observations, dones
-    (terminated), raw_rewards (r_hat); valid (P,) = not diverged; next env_obs; next env_t; events dict
-    of (P,) bools terminated / diverged / truncated / ended and step lengths).
-    A terminated step is stored with done = 1; a truncated one (max_episode_steps) with done = 0; a
-    diverged one is not stored (valid False). Ended episodes restart from init_fn.
-    """
-    k_step, k_reset = jax.random.split(key)
-    ro = wrollout.branched_rollout(k_step, step_fn, policy, env_obs, horizon=1, termination_fn=termination_fn,
-                                   max_abs_state=max_abs_state, max_abs_reward=reward_clip, state_bounds=state_bounds)
-    obs, act, r_hat, nxt = ro.obs[0], ro.actions[0], ro.rewards[0], ro.next_obs[0]
-    term, div, valid = ro.terminals[0], ro.diverged[0], ro.valid[0]
-    pen = _clipped_penalty(r_hat, penalty_fn(obs, act), coef, reward_clip)
-    t1 = env_t + 1
-    trunc = (t1 >= max_episode_steps) & ~term & ~div
-    ended = term | div | trunc
-    fresh = init_fn(k_reset, env_obs.shape[0]).astype(env_obs.dtype)
-    new_obs = jnp.where(ended[:, None], fresh, nxt)
-    new_t = jnp.where(ended, 0, t1)
-    trans = {"observations": obs, "actions": act, "rewards": pen, "next_observations": nxt,
-             "dones": term.astype(jnp.float32), "raw_rewards": r_hat}
-    events = {"terminated": term, "diverged": div, "truncated": trunc, "ended": ended,
-              "length": jnp.where(div, env_t, t1)}
-    return trans, valid, new_obs, new_t, events
+    uniform_warmup: bool = False
 
 
 def _zero_metrics():
@@ -145,26 +102,21 @@ def _chunk_fn(static: _Static, length: int):
     update = make_update(spec)
 
     def sample(key, data, buffer, size):
-        k_r, k_m = jax.random.split(key)
-        parts = []
-        if static.n_real:
-            ir = jax.random.randint(k_r, (static.n_real,), 0, data["rewards"].shape[0])
-            parts.append({k: data[k][ir] for k in data})
-        if static.n_model:
-            im = jax.random.randint(k_m, (static.n_model,), 0, jnp.maximum(size, 1))
-            parts.append({k: buffer[k][im] for k in buffer})
-        return {k: jnp.concatenate([p[k] for p in parts], axis=0) for k in parts[0]}
+        return _sample_batch(key, data, buffer, size, static.n_real, static.n_model)
 
     def iteration(carry: MStepCarry, inp: MStepInputs):
         key, k_roll, k_upd = jax.random.split(carry.key, 3)
         policy = make_policy(spec, carry.sac.actor_params)
+        if static.uniform_warmup and static.learning_starts > 0:
+            policy = _warmup_policy(policy, carry.it < static.learning_starts, np.asarray(spec.action_low),
+                                    np.asarray(spec.action_high))
         step_fn = wmodels.make_step_fn(inp.model)
         penalty_fn = functools.partial(werr.error_penalty, inp.error_model)
         zero = jnp.zeros((), jnp.float32)
         if static.mode == "episodes":
             trans, valid, env_obs, env_t, ev = model_env_step(
                 k_roll, carry.env_obs, carry.env_t, step_fn=step_fn, policy=policy, penalty_fn=penalty_fn,
-                coef=inp.coef, reward_clip=inp.reward_clip, init_fn=_uniform_rows(inp.init_obs),
+                coef=inp.coef, reward_clip=inp.reward_clip, init_fn=uniform_start_sampler(inp.init_obs),
                 max_episode_steps=static.max_episode_steps, termination_fn=static.termination_fn,
                 max_abs_state=inp.max_abs_state, state_bounds=(inp.state_low, inp.state_high))
             raw = trans.pop("raw_rewards")
@@ -254,27 +206,51 @@ def init_mstep_carry(key, sac_state: SACState, spec: SACSpec, init_obs, config: 
               "rewards": jnp.zeros((cap,), jnp.float32), "next_observations": jnp.zeros((cap, s), jnp.float32),
               "dones": jnp.zeros((cap,), jnp.float32)}
     p = int(config.num_envs)
-    env_obs = _uniform_rows(jnp.asarray(init_obs, jnp.float32))(k_env, p)
+    env_obs = uniform_start_sampler(jnp.asarray(init_obs, jnp.float32))(k_env, p)
     return MStepCarry(sac=sac_state, buffer=buffer, ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32),
                       env_obs=env_obs, env_t=jnp.zeros((p,), jnp.int32), env_return=jnp.zeros((p,), jnp.float32),
                       env_penalized=jnp.zeros((p,), jnp.float32), it=jnp.zeros((), jnp.int32), key=k_loop)
 
 
-def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn) -> _Static:
+def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, uniform_warmup: bool = False) -> _Static:
     batch = int(spec.config.batch_size)
     n_real = int(round(config.resolved_real_ratio * batch))
     return _Static(spec=spec, mode=config.rollout_mode, num_envs=int(config.num_envs),
                    max_episode_steps=int(config.max_episode_steps), branch_horizon=int(config.branch_horizon),
                    branch_batch_size=int(config.branch_batch_size), branch_every=int(config.branch_every),
                    learning_starts=int(config.learning_starts), updates_per_iteration=int(config.updates_per_iteration),
-                   n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn)
+                   n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn,
+                   uniform_warmup=bool(uniform_warmup))
+
+
+def mstep_inputs(model: EnsembleModel, error_model: ErrorModel, coef: float, data, config: OptimizationConfig, *,
+                 reward_clip: float) -> MStepInputs:
+    """The arrays the jitted M-step reads (:class:`MStepInputs`). The offline rows' rewards: with
+    ``config.penalise_offline_rows`` (the authors' code) clip(r_n - coef (nll_n - h_min), +-reward_clip)
+    (:func:`~wme.algorithms.optimization.penalty.offline_rewards`), nll_n the per-sample NLL of ``model``
+    (``wme.models.error_model.dataset_nll``, batched and jitted: once per M-step) and h_min the error
+    model's (= min_n nll_n when c_hat was fitted on this model's NLLs), i.e. the model rows' coef, h_min
+    and clip with the exact nll in place of c_hat; else the recorded r_n."""
+    rewards = np.asarray(data.rewards, np.float32)
+    if config.penalise_offline_rows:
+        nll = werr.dataset_nll(model, data)
+        rewards = offline_rewards(rewards, nll, coef=coef, h_min=float(error_model.h_min), reward_clip=reward_clip)
+    d = {"observations": jnp.asarray(data.observations), "actions": jnp.asarray(data.actions),
+         "rewards": jnp.asarray(rewards), "next_observations": jnp.asarray(data.next_observations),
+         "dones": jnp.asarray(data.terminals.astype(np.float32))}
+    low, high = data_state_bounds(data, config)
+    return MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
+                       reward_clip=jnp.float32(reward_clip), max_abs_state=jnp.float32(config.max_abs_state),
+                       state_low=low, state_high=high, data=d,
+                       init_obs=jnp.asarray(data.initial_observations, jnp.float32))
 
 
 @dataclasses.dataclass
 class MStepResult:
     """Output of :func:`m_step`: final SAC state, the evaluation curve (one dict per evaluation point
-    with step, real_return, real_return_std, real_normalized, simulated_return,
-    simulated_diverged_fraction, episode_diverged_fraction, chunk statistics)."""
+    with step, real_return, real_return_std, real_normalized, simulated_return (predicted reward r_hat),
+    simulated_penalized_return (r_tilde, the same episodes), their stds, simulated_diverged_fraction,
+    episode_diverged_fraction, chunk statistics)."""
 
     sac_state: SACState
     curve: list
@@ -305,7 +281,8 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
            data, task: Optional[str], config: OptimizationConfig, *, termination_fn=None, reward_clip: float,
            eval_seed: int = 0, on_eval: Optional[Callable[[dict], None]] = None, progress: bool = False,
            desc: str = "M-step", resume_from: Optional[tuple] = None,
-           on_chunk: Optional[Callable[[MStepCarry, list], None]] = None) -> MStepResult:
+           on_chunk: Optional[Callable[[MStepCarry, list], None]] = None,
+           uniform_warmup: Optional[bool] = None) -> MStepResult:
     """M-step of Algorithm 3 (method.md [M12]): ``config.mstep_steps`` iterations of model rollouts + SAC
     updates with r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip), run as jitted lax.scan
     chunks of ``eval_interval`` iterations. After each chunk the deterministic policy is evaluated
@@ -318,22 +295,26 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     result of the uninterrupted M-step: the carry holds every random key, the evaluations' keys
     are ``fold_in(k_eval, n)`` with n = len(curve) and the real-task evaluations use ``eval_seed``.
 
+    Actions: before ``config.learning_starts`` iterations, with ``uniform_warmup`` (None:
+    ``config.uniform_warmup``; :func:`optimize` passes it for the M-steps that start from a fresh SAC
+    state), uniform draws from the action box (:func:`_warmup_policy`), after it (or without) the
+    stochastic SAC policy. SAC minibatches: :func:`mstep_inputs` (penalised offline rows).
+
+    Simulated returns (the Fig. 2 curve): ``simulated_return`` sums r_hat, ``simulated_penalized_return``
+    sums r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip) over the same episodes
+    (:func:`~wme.algorithms.optimization.returns.simulated_evaluation`).
+
     Divergence: every model rollout uses :func:`data_state_bounds` of ``data`` (config.divergence_factor).
     Each evaluation point records ``simulated_diverged_fraction`` (of its sim_eval_episodes model
     episodes) and, in episodes mode, ``episode_diverged_fraction`` (diverged / ended training episodes
     of the chunk; None without ended episodes). Above 5 % over the whole M-step a RuntimeWarning is raised.
     """
     k_loop, k_eval = jax.random.split(key)
-    static = _static_for(spec, config, termination_fn)
+    warm = config.uniform_warmup if uniform_warmup is None else bool(uniform_warmup)
+    static = _static_for(spec, config, termination_fn, uniform_warmup=warm)
     carry = init_mstep_carry(k_loop, sac_state, spec, data.initial_observations, config)
-    d = {"observations": jnp.asarray(data.observations), "actions": jnp.asarray(data.actions),
-         "rewards": jnp.asarray(data.rewards), "next_observations": jnp.asarray(data.next_observations),
-         "dones": jnp.asarray(data.terminals.astype(np.float32))}
-    init_obs = jnp.asarray(data.initial_observations, jnp.float32)
-    low, high = data_state_bounds(data, config)
-    inp = MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
-                      reward_clip=jnp.float32(reward_clip), max_abs_state=jnp.float32(config.max_abs_state),
-                      state_low=low, state_high=high, data=d, init_obs=init_obs)
+    inp = mstep_inputs(model, error_model, coef, data, config, reward_clip=reward_clip)
+    init_obs, low, high = inp.init_obs, inp.state_low, inp.state_high
     total = int(config.mstep_steps)
     done, curve, n_eval = 0, [], 0
     if resume_from is not None:
@@ -353,11 +334,14 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
         bar.update(length)
         te = time.perf_counter()
         params = carry.sac.actor_params
-        sim, sim_div = simulated_returns(jax.random.fold_in(k_eval, n_eval), model, params, spec, init_obs, config,
-                                         termination_fn=termination_fn, reward_clip=reward_clip,
-                                         state_bounds=(low, high), return_diverged=True)
+        ev = simulated_evaluation(jax.random.fold_in(k_eval, n_eval), model, params, spec, init_obs, config,
+                                  error_model=error_model, coef=coef, termination_fn=termination_fn,
+                                  reward_clip=reward_clip, state_bounds=(low, high))
+        sim, psim = ev["returns"], ev["penalized_returns"]
         point = {"step": done, "simulated_return": float(sim.mean()), "simulated_return_std": float(sim.std()),
-                 "simulated_diverged_fraction": wrollout.diverged_fraction(sim_div)}
+                 "simulated_penalized_return": float(psim.mean()),
+                 "simulated_penalized_return_std": float(psim.std()),
+                 "simulated_diverged_fraction": wrollout.diverged_fraction(ev["diverged"])}
         if task is not None:
             real = real_returns(task, params, spec, config, config.eval_episodes, eval_seed)
             point.update(real_return=real["mean"], real_return_std=real["std"],

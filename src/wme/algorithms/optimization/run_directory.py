@@ -6,11 +6,14 @@ Run directory (``out_dir``)::
   config.json                       the resolved OptimizationConfig, dataset (name, size, sha256), task,
                                     seed / key, and ``run_id`` (a hash of all of these)
   metrics.jsonl                     one line per stage (model) and per M-step evaluation
+  tensorboard/                      with ``logger="tensorboard"``: the same rows as event files (wme.loggers)
   iter{i}/stage/                    the model stage of iteration i, published as one directory:
       model/  error_model/            theta_{i+1} and c_hat
-      stage.json                      b_hat, h_min, losses, fit and weight diagnostics
-      weights.npy  bhat_weights.npy   E-step weights, weights of b_hat (i >= 1)
+      stage.json                      b_hat (both formulas, the one used, penalty_coef, the penalty's size
+                                      on the offline rows), h_min, losses, fit and weight diagnostics
+      weights.npy  bhat_weights.npy   E-step weights, weights of b_hat (i >= 1; ones for alpha = 0)
       ratio.msgpack                   the density-ratio estimator the next E-step warm-starts from
+                                      (none while alpha = 0: its E-step is skipped)
       manifest.json                   run_id, iteration, every file's size and sha256
   iter{i}/mstep_resume/chunk_XXXXXXXX/  M-step checkpoint after each evaluation chunk: carry.msgpack
                                     (SAC state, model-rollout buffer, model episodes, keys), progress.json
@@ -48,6 +51,7 @@ from wme.agents.sac import SACSpec, save_policy
 from wme.agents.sac.agent import state_from_bytes, state_to_bytes
 from wme.checked_io import read_json_file, restore_msgpack
 from wme.jsonio import json_default, write_json_atomic
+from wme.loggers import row_step
 from wme.models import error_model as werr
 from wme.rundir import CorruptRunError, JsonlLog, publish_stage, remove_temporaries, step_dirs, validate_stage
 
@@ -69,17 +73,30 @@ def _as_json(obj):
     return json.loads(json.dumps(obj, default=json_default))
 
 
+def metrics_step(row: dict, index: int, mstep_steps: int) -> int:
+    """The TensorBoard / W&B step of a metrics row of :func:`optimize`: M-step steps since the run's
+    start, ``iteration * mstep_steps + row["step"]`` (a model-stage row, which has no "step", sits at
+    the start of its iteration: ``iteration * mstep_steps``), so the iterations' curves follow one
+    another on one axis. A row without an iteration falls back to :func:`wme.loggers.row_step`."""
+    if "iteration" not in row:
+        return row_step(row, index)
+    return int(row["iteration"]) * int(mstep_steps) + int(row.get("step", 0))
+
+
 # ---------------------------------------------------------------------------------------------- run directory
 
 
 class _RunDir:
-    """The run directory of one :func:`optimize` call (``root`` None: nothing is written)."""
+    """The run directory of one :func:`optimize` call (``root`` None: nothing is written).
 
-    def __init__(self, root: Optional[str], header: dict):
+    ``sinks`` (``wme.loggers.open_sinks``) get every metrics row too; they are no part of the run id."""
+
+    def __init__(self, root: Optional[str], header: dict, sinks=None):
         self.root = None if root is None else Path(root)
         self.header = _as_json(header)
         self.run_id = hashlib.sha256(json.dumps(self.header, sort_keys=True).encode()).hexdigest()[:16]
-        self.metrics = JsonlLog(None if root is None else os.path.join(root, "metrics.jsonl"), default=json_default)
+        self.metrics = JsonlLog(None if root is None else os.path.join(root, "metrics.jsonl"), default=json_default,
+                                sinks=sinks)
         if self.root is not None:
             self._open()
 

@@ -1,4 +1,4 @@
-"""Simulating d^pi_theta for Algorithm 3 (method.md [M12]): restart chains of the policy in the model
+"""Simulating d^pi_theta for Algorithm 3 (method.md [M12]): restart chains of the SAC actor in the model
 from the data's episode starts, and the data-relative divergence box of those rollouts."""
 
 from __future__ import annotations
@@ -17,13 +17,8 @@ from wme.algorithms.optimization.config import OptimizationConfig
 from wme.models.ensemble import EnsembleModel
 
 
-def _uniform_rows(init_obs):
-    """init_fn(key, n) drawing rows of init_obs (M, S) uniformly (the empirical rho)."""
-
-    def init_fn(key, n):
-        return init_obs[jax.random.randint(key, (n,), 0, init_obs.shape[0])]
-
-    return init_fn
+"""init_fn(key, n) drawing rows of init_obs (M, S) uniformly (the empirical rho); the name mstep.py,
+returns.py and the tests import."""
 
 
 def data_state_bounds(data, config: OptimizationConfig) -> tuple[jax.Array, jax.Array]:
@@ -39,19 +34,25 @@ def data_state_bounds(data, config: OptimizationConfig) -> tuple[jax.Array, jax.
 def _simulate(model, actor_params, init_obs, key, low, high, max_abs_state, max_abs_reward, *, spec, termination_fn,
               gamma, num_chains, num_steps, burn_in):
     cs = wrollout.restart_chain(
-        key, wmodels.make_step_fn(model), make_policy(spec, actor_params), _uniform_rows(init_obs), gamma=gamma,
+        key, wmodels.make_step_fn(model), make_policy(spec, actor_params), wrollout.uniform_start_sampler(init_obs), gamma=gamma,
         num_chains=num_chains, num_steps=num_steps, burn_in=burn_in, termination_fn=termination_fn,
         max_abs_state=max_abs_state, max_abs_reward=max_abs_reward, state_bounds=(low, high))
     flat = cs.flatten()
     return jnp.concatenate([flat.obs, flat.actions], axis=1)
 
 
-def simulate_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpec, init_obs, config: OptimizationConfig,
-                           *, num_samples: int, termination_fn=None, reward_clip: float = np.inf,
-                           state_bounds=None) -> np.ndarray:
-    """(num_samples, S + A) samples of d^pi_theta: ``config.sim_num_chains`` restart chains of the
-    stochastic policy in the model from rows of ``init_obs`` (M, S) (method.md [M2]), after
-    ``config.sim_burn_in`` steps, recorded until num_samples states are collected.
+def simulate_sac_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpec, init_obs,
+                               config: OptimizationConfig, *, num_samples: int, termination_fn=None,
+                               reward_clip: float = np.inf, state_bounds=None) -> np.ndarray:
+    """(num_samples, S + A) samples of d^pi_theta for Algorithm 3's E-step: ``config.sim_num_chains``
+    restart chains of the stochastic SAC actor (``spec``, ``actor_params``) in the model (its learned
+    reward) from rows of ``init_obs`` (M, S) (method.md [M2]), after ``config.sim_burn_in`` steps, each
+    chain recorded for ceil(num_samples / chains) consecutive steps (correlated samples) until
+    num_samples are collected. ``init_obs`` and the bounds are traced: a new dataset does not recompile.
+
+    Not :func:`wme.algorithms.model_rollouts.simulate_state_actions` (policy evaluation): that one takes
+    any policy, a static ``init_fn`` and a known ``reward_fn``, has no reward bound and records exactly
+    one sample per chain (num_samples independent chains).
 
     A diverged step restarts its chain: ``state_bounds`` = (low (S,), high (S,)) of the divergence
     rule (:func:`estimate_weights` passes :func:`data_state_bounds` of the data; None: only
@@ -65,3 +66,7 @@ def simulate_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpe
                   jnp.float32(reward_clip), spec=spec, termination_fn=termination_fn, gamma=float(config.gamma),
                   num_chains=chains, num_steps=steps, burn_in=burn)
     return np.asarray(x)[:num_samples]
+
+
+"""The former name of :func:`simulate_sac_state_actions` (estep.py and ``wme.algorithms.optimization``
+import it)."""

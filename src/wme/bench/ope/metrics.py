@@ -1,0 +1,65 @@
+"""The DOPE metrics (Fu et al., ICLR 2021, Sec. 5) of one seed's estimates against the true returns, and
+their aggregation over seeds: mean absolute error (also over the range of the true returns), Spearman
+rank correlation and regret@1."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+
+def ope_metrics(estimates, true_returns) -> dict:
+    """DOPE metrics of estimates (K,) against true returns (K,)."""
+    est = np.asarray(estimates, np.float64)
+    tru = np.asarray(true_returns, np.float64)
+    if est.shape != tru.shape or est.ndim != 1 or est.size < 2:
+        raise ValueError(f"need matching 1-D arrays of at least 2 policies, got {est.shape} and {tru.shape}")
+    rng = float(tru.max() - tru.min())
+    abs_err = float(np.mean(np.abs(est - tru)))
+    regret = float(tru.max() - tru[int(np.argmax(est))])
+    return {
+        "abs_error": abs_err,
+        "abs_error_normalized": abs_err / rng if rng > 0 else None,
+        "spearman": spearman(est, tru),
+        "regret_at_1": regret / rng if rng > 0 else None,
+        "regret_at_1_raw": regret,
+    }
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Average ranks (ties share the mean of their positions), 0-based."""
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x), np.float64)
+    ranks[order] = np.arange(len(x), dtype=np.float64)
+    for v in np.unique(x):
+        m = x == v
+        if m.sum() > 1:
+            ranks[m] = ranks[m].mean()
+    return ranks
+
+
+def spearman(a, b) -> Optional[float]:
+    """Spearman rank correlation (Pearson correlation of average ranks); None if a side is constant."""
+    ra, rb = _ranks(np.asarray(a, np.float64)), _ranks(np.asarray(b, np.float64))
+    sa, sb = ra.std(), rb.std()
+    if sa == 0 or sb == 0:
+        return None
+    return float(np.mean((ra - ra.mean()) * (rb - rb.mean())) / (sa * sb))
+
+
+def _diverged_mean(record: dict, method: str) -> Optional[float]:
+    """Mean over the target policies of the diverged fraction of ``method``'s model episodes in one
+    seed record (None for records written before the count existed)."""
+    vals = [d.get("diverged_fraction") for d in record["diagnostics"][method]]
+    return None if any(v is None for v in vals) or not vals else float(np.mean(vals))
+
+
+def _mean_std(values):
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)}
+
+
+__all__ = ["ope_metrics", "spearman"]

@@ -1,0 +1,81 @@
+"""The OPE benchmark's report: the Markdown tables of ``report.md`` and the estimate-vs-true scatter plot
+of ``scatter.png``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _fmt(m: dict, digits: int = 2) -> str:
+    if m["mean"] is None:
+        return "n/a"
+    return f"{m['mean']:.{digits}f} ± {m['std']:.{digits}f}"
+
+
+def format_report(summary: dict) -> str:
+    cfg = summary["config"]
+    lines = [
+        "# Model-based off-policy evaluation (DOPE-style)", "",
+        f"- command: `{summary['command']}`",
+        f"- date: {summary['date']}; machine: {summary['machine']['platform']}, {summary['machine']['cpu_count']} CPUs, "
+        f"JAX {summary['machine']['jax']} ({summary['machine']['jax_backend']})",
+        f"- seeds {cfg['seeds']}, {cfg['num_policies']} target policies per dataset, gamma {cfg['gamma']}, "
+        f"horizon {cfg['horizon']}, true returns from {cfg['true_episodes']} real episodes, "
+        f"model estimates from {cfg['model_episodes']} model episodes",
+        f"- model: {cfg['members']} members ({cfg['elites']} elites) x {cfg['hidden']}; data subsample "
+        f"{cfg['max_transitions']} rows per seed; Algorithm 2: {cfg['num_iterations']} iterations, "
+        f"{cfg['refit_max_epochs']} epochs per re-fit",
+        f"- wall time: {summary['wall_time_s']:.0f} s", "",
+        "Metrics are mean ± std over seeds. |err|/range divides by max - min of the true returns; "
+        "regret@1 is normalised the same way (0 = the best policy is ranked first). diverged: fraction of "
+        "the model episodes ended by the divergence rule (a state outside the data's per-dimension range "
+        f"widened by {cfg.get('divergence_factor')} x that range; None: only non-finite / |s| > 1e10).", "",
+    ]
+    for name, d in summary["datasets"].items():
+        lines += [f"## {name}", "",
+                  "| policy | steps | true discounted return | " + " | ".join(d["methods"]) + " |",
+                  "|---|---|---|" + "---|" * len(d["methods"])]
+        for j, p in enumerate(d["policies"]):
+            cells = []
+            for m, md in d["methods"].items():
+                vals = [e[j] for e in md["estimates"]]
+                cells.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}")
+            lines.append(f"| {p['name']} | {p['step']} | {p['true_return']:.1f} | " + " | ".join(cells) + " |")
+        lines += ["", "| method | abs error | abs error / range | Spearman | regret@1 | diverged |",
+                  "|---|---|---|---|---|---|"]
+        for m, md in d["methods"].items():
+            div = md.get("diverged_fraction", {"mean": None})
+            lines.append(f"| {m} | {_fmt(md['abs_error'], 1)} | {_fmt(md['abs_error_normalized'])} | "
+                         f"{_fmt(md['spearman'])} | {_fmt(md['regret_at_1'])} | {_fmt(div, 3)} |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def plot_scatter(summary: dict, path: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary["datasets"])
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 4.2), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        d = summary["datasets"][name]
+        tru = np.asarray(d["true_returns"])
+        for m, md in d["methods"].items():
+            est = np.asarray(md["estimates"])  # (seeds, K)
+            ax.scatter(np.tile(tru, est.shape[0]), est.ravel(), label=m, alpha=0.7, s=22)
+        lo = min(tru.min(), min(np.min(md["estimates"]) for md in d["methods"].values()))
+        hi = max(tru.max(), max(np.max(md["estimates"]) for md in d["methods"].values()))
+        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="estimate = true")
+        ax.set_title(name)
+        ax.set_xlabel("true discounted return")
+        ax.set_ylabel("model estimate")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["format_report", "plot_scatter"]

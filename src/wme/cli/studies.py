@@ -1,0 +1,101 @@
+"""``wme evaluate pendulum`` (the paper's pendulum policy-evaluation study, Fig. 1) and
+``wme bench ope`` (the DOPE-style off-policy evaluation benchmark). Every field of the study's
+config is an option (``--seeds 0 1 2``, ``--methods erm simplified``, ...) whose default is the
+chosen ``--preset``'s."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Annotated, Literal, Optional
+
+import tyro
+
+from wme.bench.ope import OPEConfig, ope_preset
+from wme.bench.pendulum import PendulumStudyConfig, pendulum_preset
+
+Flat = tyro.conf.arg(name="")
+"""A nested config whose fields are options without a prefix (``--seeds``, not ``--study.seeds``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluatePendulum:
+    """ERM vs Algorithm 2 (simplified) vs Algorithm 1 (full) on the paper's pendulum (Fig. 1):
+    estimates of the swing-up controller's return from random-torque data, per seed and method.
+    Re-running with the same --out resumes."""
+
+    PRESETS = ("smoke", "quick", "paper")
+    DEFAULT_PRESET = "quick"
+
+    preset: Literal["smoke", "quick", "paper"] = "quick"
+    """smoke (seconds), quick (make demo, minutes), paper (the paper's settings)."""
+    out: Optional[str] = None
+    """Output directory (default runs/pendulum-PRESET); re-running resumes."""
+    no_progress: bool = False
+    """No progress bars."""
+    study: Annotated[PendulumStudyConfig, Flat, tyro.conf.FlagConversionOff] = PendulumStudyConfig()
+
+    @classmethod
+    def with_preset(cls, preset: str) -> "EvaluatePendulum":
+        return cls(preset=preset, study=pendulum_preset(preset))
+
+    def run(self, command: str) -> int:
+        from wme.bench.pendulum import run_pendulum_study
+
+        out = self.out or os.path.join("runs", f"pendulum-{self.preset}")
+        summary = run_pendulum_study(self.study, out, progress=not self.no_progress, command=command)
+        print(f"true return {summary['true_return']:.2f}")
+        for name, m in summary["methods"].items():
+            print(f"{name:>10}: estimate {m['mean']:8.2f} +- {m['std']:.2f}   |error| {m['abs_error_mean']:.2f}")
+        print(f"wrote {os.path.join(out, 'summary.json')}, report.md and figures")
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchOPE:
+    """DOPE-style off-policy evaluation benchmark: ERM vs weighted-model estimates of SAC checkpoints'
+    discounted returns, against their true values from real episodes (absolute error, Spearman,
+    regret@1). Re-running with the same --out resumes."""
+
+    PRESETS = ("smoke", "cpu", "paper")
+    DEFAULT_PRESET = "cpu"
+
+    preset: Literal["smoke", "cpu", "paper"] = "cpu"
+    """smoke (seconds), cpu (this machine, about an hour a dataset), paper."""
+    seeds: Optional[int] = None
+    """Number of seeds (0..N-1) (default: the preset's)."""
+    backend: Literal["local", "ray"] = "local"
+    """Run the (dataset, seed) cells here, or as Ray tasks."""
+    ray_address: Optional[str] = None
+    """Ray cluster address (default: $RAY_ADDRESS or a local instance)."""
+    out: Optional[str] = None
+    """Output directory (default runs/ope-PRESET); re-running resumes."""
+    no_progress: bool = False
+    """No progress bars."""
+    config: Annotated[OPEConfig, Flat, tyro.conf.FlagConversionOff] = OPEConfig()
+
+    @classmethod
+    def with_preset(cls, preset: str) -> "BenchOPE":
+        return cls(preset=preset, config=ope_preset(preset))
+
+    def run(self, command: str) -> int:
+        from wme.bench.ope import run_ope_benchmark
+
+        cfg = self.config
+        if self.seeds is not None:
+            if self.seeds < 1:
+                raise ValueError(f"--seeds must be >= 1 (the number of seeds 0..N-1), got {self.seeds}")
+            cfg = dataclasses.replace(cfg, seeds=tuple(range(self.seeds)))
+        out = self.out or os.path.join("runs", f"ope-{self.preset}")
+        summary = run_ope_benchmark(cfg, out, progress=not self.no_progress, backend=self.backend,
+                                    ray_address=self.ray_address, command=command)
+        for name, d in summary["datasets"].items():
+            for m, md in d["methods"].items():
+                print(f"{name:<24} {m:<22} |err| {md['abs_error']['mean']:8.1f}  spearman "
+                      f"{_num(md['spearman']['mean']):6.2f}  regret@1 {_num(md['regret_at_1']['mean']):5.2f}")
+        print(f"wrote {os.path.join(out, 'summary.json')}, report.md and scatter.png")
+        return 0
+
+
+def _num(x) -> float:
+    return float("nan") if x is None else x

@@ -1,0 +1,139 @@
+"""``wme train`` (Algorithm 3 on one dataset) and ``wme bench d4rl`` (the Table 1 grid).
+
+Every field of :class:`~wme.algorithms.optimization.OptimizationConfig` is an option: the flat
+ones as ``--FIELD`` (``--alpha``, ``--mstep_steps``, ...), the nested configs as ``--model.FIELD``,
+``--ratio.FIELD``, ``--error.FIELD`` and ``--sac.FIELD``. Their defaults are the chosen
+``--preset``'s; a field given on the command line overrides it. The work is done by
+:func:`wme.algorithms.optimization.optimize` and :func:`wme.bench.d4rl.run_d4rl_grid`.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import os
+import sys
+from typing import Annotated, Literal, Optional
+
+import tyro
+
+from wme.algorithms.optimization import OptimizationConfig, optimization_preset
+from wme.cli.data import Logger
+
+Preset = Literal["smoke", "cpu", "paper"]
+"""wme.algorithms.optimization.PRESETS."""
+FlatConfig = Annotated[OptimizationConfig, tyro.conf.arg(name=""), tyro.conf.FlagConversionOff]
+
+
+def _default_out(dataset: str, alpha: float, seed: int, preset: str) -> str:
+    name = os.path.basename(dataset.rstrip("/")).rsplit(".", 1)[0] or "dataset"
+    return os.path.join("runs", f"train-{name}-alpha{alpha:g}-seed{seed}-{preset}")
+
+
+def _required_alpha(cfg: OptimizationConfig) -> OptimizationConfig:
+    """A copy of ``cfg`` whose ``alpha`` is tyro's MISSING, so that ``--alpha`` is required and shown so
+    (set without ``__post_init__``: tyro builds the real config, checked, from the parsed values)."""
+    cfg = copy.copy(cfg)
+    object.__setattr__(cfg, "alpha", tyro.MISSING)
+    return cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class Train:
+    """Algorithm 3 of Hishinuma & Senda (2021): ERM model + M-step, then E-step (weighted re-fit with
+    w^alpha) + M-step, SAC in the penalised model MDP. --dataset and --alpha are required.
+    Re-running with the same --out resumes."""
+
+    PRESETS = ("smoke", "cpu", "paper")
+    DEFAULT_PRESET = "cpu"
+
+    dataset: str
+    """Dataset name in the cache (e.g. hopper-medium) or a file path."""
+    preset: Preset = "cpu"
+    """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
+    seed: int = 0
+    """PRNG seed of the run."""
+    task: Optional[str] = None
+    """hopper / walker2d / halfcheetah (default: from the dataset)."""
+    out: Optional[str] = None
+    """Run directory (default runs/train-DATASET-alphaA-seedS-PRESET)."""
+    logger: Logger = "none"
+    """Also log the metrics to TensorBoard (<out>/tensorboard) or W&B, with metrics.jsonl's names."""
+    no_progress: bool = False
+    """No progress bars."""
+    config: FlatConfig = OptimizationConfig()
+
+    @classmethod
+    def with_preset(cls, preset: str) -> "Train":
+        return cls(dataset=tyro.MISSING, preset=preset, config=_required_alpha(optimization_preset(preset)))
+
+    def run(self, command: str) -> int:
+        from wme.algorithms.optimization import optimize
+
+        cfg = self.config
+        out = self.out or _default_out(self.dataset, cfg.alpha, self.seed, self.preset)
+        res = optimize(self.seed, self.dataset, self.task, cfg, out_dir=out, progress=not self.no_progress,
+                       logger=self.logger)
+        s = res.summary
+        print(json.dumps({k: s[k] for k in ("dataset", "task", "alpha", "seed", "normalized_score", "return_mean",
+                                             "return_std", "b_hat", "h_min")}, indent=2))
+        print(f"run directory: {out} (summary.json, metrics.jsonl, fig2.png, policy/)")
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchD4RL:
+    """Runs `wme train` for every (dataset, alpha, seed) cell (resumable) and writes report.md /
+    report.json with our scores beside the paper's Table 1. Build the datasets first:
+    `wme data build hopper-medium`. The config options override the preset in every cell
+    (--alpha is not one: use --alphas)."""
+
+    PRESETS = ("smoke", "cpu", "paper")
+    DEFAULT_PRESET = "cpu"
+
+    datasets: Optional[tuple[str, ...]] = None
+    """Dataset names or paths (default: the 12 of Table 1)."""
+    alphas: tuple[float, ...] = (0.0, 0.2)
+    """Weight powers alpha, one column each."""
+    seeds: int = 5
+    """Number of seeds (1..N, as the authors' seeds 1-5)."""
+    preset: Preset = "cpu"
+    """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
+    backend: Literal["local", "ray"] = "local"
+    """Run the cells here, or as Ray tasks."""
+    ray_address: Optional[str] = None
+    """Ray cluster address (default: $RAY_ADDRESS or a local instance)."""
+    workers: int = 1
+    """Local backend: cells run at once in spawned processes (1 = in turn, in this process)."""
+    out: Optional[str] = None
+    """Output directory (default runs/d4rl-PRESET); re-running resumes."""
+    logger: Logger = "none"
+    """Also log every cell's metrics to TensorBoard (<cell>/tensorboard) or W&B."""
+    no_progress: bool = False
+    """No progress bars."""
+    config: FlatConfig = OptimizationConfig()
+
+    @classmethod
+    def with_preset(cls, preset: str) -> "BenchD4RL":
+        return cls(preset=preset, config=optimization_preset(preset))
+
+    def overrides(self) -> dict:
+        """The config fields given on the command line: those that differ from the preset's."""
+        base = optimization_preset(self.preset)
+        if self.config.alpha != base.alpha:
+            raise ValueError("wme bench d4rl takes the weight powers as --alphas A [A ...], not --alpha")
+        return {f.name: getattr(self.config, f.name) for f in dataclasses.fields(OptimizationConfig)
+                if f.name != "alpha" and getattr(self.config, f.name) != getattr(base, f.name)}
+
+    def run(self, command: str) -> int:
+        from wme.bench.d4rl import DEFAULT_DATASETS, report_markdown, run_d4rl_grid
+
+        out = self.out or os.path.join("runs", f"d4rl-{self.preset}")
+        report = run_d4rl_grid(tuple(self.datasets or DEFAULT_DATASETS), tuple(self.alphas), self.seeds, self.preset,
+                               out, backend=self.backend, ray_address=self.ray_address, overrides=self.overrides(),
+                               progress=not self.no_progress, workers=self.workers, logger=self.logger)
+        sys.stdout.write(report_markdown(report))
+        print(f"wrote {os.path.join(out, 'report.md')} and report.json")
+        failed = any(o["failed"] for r in report["rows"].values() for o in r["ours"].values())
+        return 1 if failed else 0
