@@ -18,6 +18,7 @@ errors from that dataclass. This module only
 from __future__ import annotations
 
 import importlib
+import os
 import shlex
 import sys
 from typing import Any, Optional, Sequence
@@ -203,6 +204,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except CommandLineError as e:
         print(f"wme: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `wme ... --help | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except KeyboardInterrupt:
         print("wme: interrupted (long runs resume where they stopped when re-run)", file=sys.stderr)
         return 130
