@@ -23,13 +23,16 @@ from wme.bench.pendulum import (
 )
 
 TOP_KEYS = {"true_return", "true_return_se", "methods", "config", "seconds", "machine", "date", "command"}
-METHOD_KEYS = {"estimates", "mean", "std", "abs_error_mean", "abs_errors", "diverged_fractions", "histories"}
+METHOD_KEYS = {"estimates", "mean", "std", "abs_error_mean", "abs_errors", "diverged_fractions", "histories",
+               "final_grad_norms", "final_grad_norms_unregularised", "final_weighted_losses", "final_grad_norm_mean",
+               "final_weighted_loss_mean"}
+WEIGHTED = ("simplified", "full", "full_authors")
 PNGS = ("fig1a_states.png", "fig1b_weighted_loss.png", "fig1c_simulated_states.png")
 
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
-    """One smoke study (1 seed x erm/simplified/full, 2 iterations), shared by the tests."""
+    """One smoke study (1 seed x erm/simplified/full/full_authors, 2 iterations), shared by the tests."""
     out = tmp_path_factory.mktemp("pendulum_smoke")
     summary = run_pendulum_study(pendulum_preset("smoke"), str(out), progress=False, command="pytest smoke")
     return out, summary
@@ -76,7 +79,7 @@ def test_smoke_outputs(smoke_run):
     assert _finite(summary["seconds"]) and summary["seconds"] > 0
     assert summary["machine"]["cpu_count"] >= 1 and summary["date"]
     assert summary["config"]["study"]["seeds"] == [0]
-    assert list(summary["methods"]) == ["erm", "simplified", "full"]
+    assert list(summary["methods"]) == ["erm", "simplified", "full", "full_authors"]
     true = summary["true_return"]
     for m, s in summary["methods"].items():
         assert set(s) == METHOD_KEYS, m
@@ -90,14 +93,24 @@ def test_smoke_outputs(smoke_run):
         assert len(s["diverged_fractions"]) == len(cfg.seeds)
         assert s["diverged_fractions"][0] in [h["diverged_fraction"] for h in s["histories"][0]]
         assert all(0.0 <= f <= 1.0 for f in s["diverged_fractions"])
-        n_ckpt = 1 if m == "erm" else cfg.num_iterations + 1
         hist = s["histories"][0]
-        assert [h["iteration"] for h in hist] == list(range(n_ckpt))
+        if m == "full":  # the descent scheme: one checkpoint per accepted step, at most K + 1
+            assert 1 <= len(hist) <= cfg.num_iterations + 1 and hist[-1]["descent_stop"]
+            assert all(_finite(h["grad_norm"]) for h in hist) and hist[0]["accepted"] is False
+        else:
+            assert len(hist) == (1 if m == "erm" else cfg.num_iterations + 1)
+        assert [h["iteration"] for h in hist] == list(range(len(hist)))
         for h in hist:
             assert _finite(h["estimate"]) and _finite(h["weighted_loss"]) and _finite(h["nll"])
-    # both weighted methods start from the same ERM model with the same keys: checkpoint 0 agrees
-    h_s, h_f = summary["methods"]["simplified"]["histories"][0][0], summary["methods"]["full"]["histories"][0][0]
-    assert h_s["estimate"] == h_f["estimate"] and h_s["weighted_loss"] == h_f["weighted_loss"]
+        # the returned model's stationarity, under the seed's common fresh weights
+        assert len(s["final_grad_norms"]) == len(cfg.seeds) and all(_finite(g) and g > 0 for g in s["final_grad_norms"])
+        assert all(_finite(v) for v in s["final_weighted_losses"] + s["final_grad_norms_unregularised"])
+        assert s["final_grad_norm_mean"] == pytest.approx(np.mean(s["final_grad_norms"]))
+    # the weighted methods start from the same ERM model with the same keys: checkpoint 0 agrees
+    h_s = summary["methods"]["simplified"]["histories"][0][0]
+    for m in WEIGHTED[1:]:
+        h_f = summary["methods"][m]["histories"][0][0]
+        assert h_s["estimate"] == h_f["estimate"] and h_s["weighted_loss"] == h_f["weighted_loss"], m
     # ... and its unweighted NLL is the ERM model's
     np.testing.assert_allclose(h_s["nll"], summary["methods"]["erm"]["histories"][0][0]["nll"], rtol=1e-6)
     # the ERM estimate is its saved model's return: the same loop with the model's steps agrees
@@ -108,7 +121,7 @@ def test_smoke_outputs(smoke_run):
     mean, se = _direct_return(policy, jax.random.PRNGKey(7), 200, step)
     assert abs(summary["methods"]["erm"]["estimates"][0] - mean) < 4 * np.hypot(h_erm["standard_error"], se)
     # the reported estimate is the selected (lowest weighted loss) checkpoint's
-    for m in ("simplified", "full"):
+    for m in WEIGHTED:
         hist = summary["methods"][m]["histories"][0]
         best = int(np.argmin([h["weighted_loss"] for h in hist]))
         assert summary["methods"][m]["estimates"][0] == hist[best]["estimate"]
@@ -118,13 +131,14 @@ def test_smoke_outputs(smoke_run):
         assert len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n", name
     report = (out / "report.md").read_text()
     assert "pytest smoke" in report and "| Alg. 1 (full) estimate |" in report
+    assert "| Alg. 1 (authors' variant) estimate |" in report and "## Stationarity of the returned models" in report
     # the package's copy of the paper's numbers always exists (cross-check with the project's shared
     # copy: tests/test_eval_scores.py), and the report quotes them
     ref, note = load_paper_reference()
     assert ref is not None, note
     assert (ref["true_return"], ref["erm_estimate"], ref["algorithm1_estimate"]) == (-15.7, -80.7, -17.8)
     assert "-15.7" in report and "-80.7" in report and "-17.8" in report
-    for m in ("erm", "simplified", "full"):
+    for m in ("erm",) + WEIGHTED:
         assert (out / "partial" / f"seed0_{m}.json").exists()
         assert (out / "partial" / f"seed0_{m}_model" / "state.msgpack").exists()
 
@@ -179,8 +193,9 @@ def test_partial_rerun_recomputes_only_missing_and_is_deterministic(smoke_run):
     assert again["methods"]["full"]["estimates"] == summary["methods"]["full"]["estimates"]
     strip = lambda hist: [{k: v for k, v in h.items() if k != "seconds"} for h in hist[0]]  # timings differ
     assert strip(again["methods"]["full"]["histories"]) == strip(summary["methods"]["full"]["histories"])
-    assert again["methods"]["erm"] == summary["methods"]["erm"]
-    assert again["methods"]["simplified"] == summary["methods"]["simplified"]
+    for m in ("erm", "simplified", "full_authors"):
+        assert again["methods"][m] == summary["methods"][m], m
+    assert again["methods"]["full"]["final_grad_norms"] == summary["methods"]["full"]["final_grad_norms"]
 
 
 def test_changed_config_in_same_dir_is_refused(smoke_run):
@@ -200,6 +215,8 @@ def test_bad_arguments_raise():
         PendulumStudyConfig(seeds=())
     with pytest.raises(ValueError, match="not an EvaluationConfig field"):
         PendulumStudyConfig(evaluation_overrides=(("no_such_field", 1),))
+    with pytest.raises(ValueError, match="chosen by the method name"):
+        PendulumStudyConfig(evaluation_overrides=(("full_scheme", "weighted_fit"),))
     with pytest.raises(ValueError, match="PendulumStudyConfig"):
         run_pendulum_study({"seeds": (0,)}, "/nonexistent")
 
@@ -210,6 +227,15 @@ def test_presets():
     assert paper.evaluation_config("full").num_iterations == 10
     assert paper.model_config().max_epochs == 50_000 and paper.model_config().hidden_sizes == (8,)
     assert paper.evaluation_config("simplified").num_sim_samples == 1000
+    assert quick.methods == paper.methods == ("erm", "simplified", "full", "full_authors")
+    # Algorithm 1's schemes by method name: full = descent (default), full_authors, full_weighted_fit
+    for m, scheme in (("full", "descent"), ("full_authors", "authors"), ("full_weighted_fit", "weighted_fit")):
+        ev = quick.evaluation_config(m)
+        assert (ev.method, ev.full_scheme) == ("full", scheme)
+    # a two-layer model and a longer descent can be asked for (the presets' numbers are unchanged)
+    big = pendulum_preset("quick", model_hidden_sizes=(8, 8), num_iterations=40)
+    assert big.model_config().hidden_sizes == (8, 8) and big.evaluation_config("full").num_iterations == 40
+    assert quick.num_iterations == 10 and quick.model_hidden_sizes == (8,)
 
 
 def test_report_without_reference_file(smoke_run, tmp_path):
@@ -225,7 +251,7 @@ def test_divergence_rule_of_the_study():
     EvaluationConfig, and cannot be set twice."""
     cfg = pendulum_preset("smoke")
     assert cfg.divergence_factor is None
-    assert all(cfg.evaluation_config(m).divergence_factor is None for m in ("erm", "simplified", "full"))
+    assert all(cfg.evaluation_config(m).divergence_factor is None for m in ("erm",) + WEIGHTED)
     assert pendulum_preset("smoke", divergence_factor=2.0).evaluation_config("simplified").divergence_factor == 2.0
     with pytest.raises(ValueError, match="set 'divergence_factor' with the PendulumStudyConfig field"):
         pendulum_preset("smoke", evaluation_overrides=(("divergence_factor", 1.0),))

@@ -92,10 +92,15 @@ def test_simplified_history_and_weights(setup, simplified):
     assert res.selected_iteration == sel
 
 
-def test_full_runs_and_refuses_large_models(setup, simplified):
+def test_full_weighted_fit_scheme_runs_and_refuses_large_models(setup, simplified):
+    """The earlier Algorithm 1 (full_scheme="weighted_fit", an ablation since the descent scheme became
+    the default): Algorithm 2's re-fit, then the surrogate centred at it."""
     policy, data, erm = setup
     res = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=SMOKE,
-                   model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="full", erm_model=erm.model)
+                   model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="full", erm_model=erm.model,
+                   full_scheme="weighted_fit")
+    assert len(res.history) == SMOKE.num_iterations + 1
+    assert all(h["grad_norm"] > 0 for h in res.history[:-1])
     # same key and ERM start as Algorithm 2's run: checkpoint 0 (ERM model, first ratio fit) is identical
     for k in ("estimate", "standard_error", "weighted_loss", "nll", "ess", "max_weight"):
         assert res.history[0][k] == simplified.history[0][k], k
@@ -114,9 +119,15 @@ def test_full_runs_and_refuses_large_models(setup, simplified):
     assert res.model is res.checkpoint_models[res.selected_iteration]
     assert res.history[res.selected_iteration]["weighted_loss"] == pytest.approx(
         _direct_loss(res.model, data, res.weights), rel=1e-4)
-    with pytest.raises(ValueError, match="full_proximal_centre"):
-        evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE, model_config=MODEL,
-                 reward_fn=_reward, method="full", erm_model=erm.model, full_proximal_centre="nope")
+    bad = [dict(full_proximal_centre="nope"), dict(full_scheme="nope"),
+           dict(full_scheme="authors", full_proximal_centre="previous"), dict(full_authors_keep="nope"),
+           dict(full_descent_accept_ratio=1.0), dict(full_descent_rho_increase=1.0), dict(full_proximal=0.0)]
+    for kw, match in zip(bad, ["full_proximal_centre must", "full_scheme must", "conflicts with full_scheme",
+                               "full_authors_keep", "full_descent_accept_ratio", "full_descent_rho_increase",
+                               "full_proximal > 0"]):
+        with pytest.raises(ValueError, match=match):
+            evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE, model_config=MODEL,
+                     reward_fn=_reward, method="full", erm_model=erm.model, **kw)
     big = models.pendulum_model_config(hidden_sizes=(256, 256), max_epochs=1)
     with pytest.raises(ValueError, match=r"at most max_full_params=20000 parameters .* this model has \d+"):
         evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, config=SMOKE, model_config=big,
@@ -167,3 +178,97 @@ def test_full_proximal_coefficient():
     assert full_proximal_coefficient(10.0, 2.0, 0.5) == 10.0  # step c/10 changes log w by 0.2 < 0.5
     assert full_proximal_coefficient(10.0, 40.0, 0.5) == 80.0  # raised: c/80 changes log w by 0.5
     assert full_proximal_coefficient(10.0, 40.0, None) == 10.0
+
+
+DESCENT_STOPS = ("max_iterations", "max_backtracks", "rho_max", "resolution", "converged")
+
+
+def test_full_descent_scheme(setup, simplified):
+    """Algorithm 1's default scheme, the descent on L_hat + R: each checkpoint is an accepted iterate,
+    and with no noise slack every accepted step decreased the objective re-estimated with common random
+    numbers at theta_{j-1} and theta_j (descent_reference -> descent_objective) by at least
+    accept_ratio x the predicted decrease; the weights of a checkpoint are those of that comparison
+    (memoised), so its weighted loss + R is the descent objective; the gradient norms are recorded."""
+    from wme.algorithms.full_surrogate import flat_weighted_nll
+
+    policy, data, erm = setup
+    cfg = dataclasses.replace(SMOKE, num_iterations=3, full_descent_noise_factor=0.0)
+    res = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=cfg, model_config=MODEL,
+                   ratio_config=RATIO, reward_fn=_reward, method="full", erm_model=erm.model)
+    assert cfg.full_scheme == "descent"
+    hist = res.history
+    assert 2 <= len(hist) <= cfg.num_iterations + 1
+    assert [h["iteration"] for h in hist] == list(range(len(hist)))
+    assert hist[-1]["descent_stop"] in DESCENT_STOPS
+    if len(hist) < cfg.num_iterations + 1:
+        assert hist[-1]["descent_stop"] != "max_iterations"
+    # checkpoint 0: the ERM model with Algorithm 2's checkpoint-0 draws (same key)
+    for k in ("estimate", "weighted_loss", "ess", "max_weight"):
+        assert hist[0][k] == simplified.history[0][k], k
+    assert hist[0]["accepted"] is False and all(h["accepted"] for h in hist[1:])
+    for j, h in enumerate(hist):
+        assert h["grad_norm"] > 0 and h["grad_norm_unregularised"] > 0 and h["lsdg_coef_norm"] > 0
+        model, w = res.checkpoint_models[j], np.asarray(res.checkpoint_weights[j])
+        theta, _, _, reg = flat_weighted_nll(model, data, model.config)
+        assert h["weighted_loss"] == pytest.approx(_direct_loss(model, data, w), rel=1e-4)
+        assert h["descent_objective"] == pytest.approx(h["weighted_loss"] + float(reg(theta)), rel=1e-4, abs=1e-5)
+        if j == 0:
+            continue
+        prev = hist[j - 1]
+        assert h["rho"] >= prev["rho_floor"] * (1 - 1e-6)
+        assert h["descent_predicted"] > 0 and h["descent_tolerance"] == 0.0
+        assert h["descent_objective"] <= h["descent_reference"] - cfg.full_descent_accept_ratio * h["descent_predicted"]
+        assert h["descent_actual"] == pytest.approx(h["descent_reference"] - h["descent_objective"], rel=1e-5)
+        assert len(prev["descent_fit_epochs"]) == h["backtracks"] + 1 and prev["refit_epochs"] >= 1
+        assert any(np.max(np.abs(a - b)) > 0 for a, b in zip(_leaves(model), _leaves(res.checkpoint_models[j - 1])))
+    assert res.selected_iteration == int(np.argmin([h["weighted_loss"] for h in hist]))
+    assert res.model is res.checkpoint_models[res.selected_iteration]
+
+
+
+def test_full_authors_scheme_runs(setup, simplified):
+    """The authors' Algorithm 1 (full_scheme="authors"): K iterations of the weighted re-fit whose z-term
+    enters only the early-stopping score; the same checkpoint 0 as Algorithm 2 (same key)."""
+    policy, data, erm = setup
+    res = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=SMOKE, model_config=MODEL,
+                   ratio_config=RATIO, reward_fn=_reward, method="full", erm_model=erm.model, full_scheme="authors")
+    assert len(res.history) == SMOKE.num_iterations + 1
+    assert res.history[0]["weighted_loss"] == simplified.history[0]["weighted_loss"]
+    for h in res.history[:-1]:
+        assert h["full_proximal"] == SMOKE.full_authors_proximal == 0.0
+        assert 1 <= h["refit_epochs"] <= SMOKE.full_refit_max_epochs and 0 <= h["refit_best_epoch"] <= h["refit_epochs"]
+        assert h["grad_norm"] > 0 and h["lsdg_coef_norm"] > 0
+    assert res.selected_iteration == int(np.argmin([h["weighted_loss"] for h in res.history]))
+
+
+def test_fit_with_the_linear_term_in_the_score_only(setup, simplified):
+    """models.fit(linear_in_loss=False): the z-term (and proximal term) enter the early-stopping score
+    only. The gradient steps are exactly Algorithm 2's (same key: identical per-epoch training records
+    and, after as many epochs, identical parameters), while the stopping epoch differs: with
+    c = -M d (d the direction in which Algorithm 2's fit moves) the score rises from the first epoch,
+    so patience runs out at epoch `patience` with best epoch 0. With the term in the loss the steps differ."""
+    from jax.flatten_util import ravel_pytree
+
+    from wme.algorithms.full_surrogate import stacked_coef
+
+    _, data, erm = setup
+    cfg = dataclasses.replace(MODEL, holdout_fraction=0.0)
+    w = simplified.weights
+    key = jax.random.PRNGKey(5)
+    a_model, a = models.fit(key, data, cfg, weights=w, init=erm.model, max_epochs=200)
+    assert a.epochs > cfg.patience + 1
+    flat = lambda m: ravel_pytree(m.member_params(0))[0]  # noqa: E731
+    d = flat(a_model) - flat(erm.model)
+    coef = stacked_coef(erm.model, -1e4 * d / float(np.linalg.norm(d)))
+    b_model, b = models.fit(key, data, cfg, weights=w, init=erm.model, linear_coef=coef, linear_in_loss=False,
+                            keep="last", max_epochs=200)
+    assert b.epochs == cfg.patience and int(b.best_epoch[0]) == 0 and b.epochs < a.epochs
+    np.testing.assert_array_equal(b.train_loss, a.train_loss[: b.epochs])
+    assert not np.allclose(b.holdout_loss, a.holdout_loss[: b.epochs])  # the scores differ
+    a20_model, _ = models.fit(key, data, cfg, weights=w, init=erm.model, max_epochs=cfg.patience, keep="last")
+    for x, y in zip(_leaves(b_model), _leaves(a20_model)):
+        np.testing.assert_array_equal(x, y)
+    _, c = models.fit(key, data, cfg, weights=w, init=erm.model, linear_coef=coef, max_epochs=3)
+    assert not np.allclose(c.train_loss, a.train_loss[:3])  # in the loss, the term changes the steps
+    with pytest.raises(ValueError, match="keep must be"):
+        models.fit(key, data, cfg, weights=w, init=erm.model, keep="nope")

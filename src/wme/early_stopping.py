@@ -191,7 +191,8 @@ class EarlyStoppingResult:
     best_params: the parameters with the best held-out score (per member); best_score, best_epoch:
     jax arrays of the score's shape; init_score: the score of the initial parameters; epochs: epochs
     run; stopped_early: patience ran out before max_epochs; train_loss, score: numpy (epochs,) +
-    score shape, the per-epoch mean training record and the held-out score after each epoch.
+    score shape, the per-epoch mean training record and the held-out score after each epoch;
+    last_params: the parameters after the last epoch run (the initial ones when none ran).
     """
 
     best_params: Any
@@ -202,6 +203,7 @@ class EarlyStoppingResult:
     stopped_early: bool
     train_loss: np.ndarray
     score: np.ndarray
+    last_params: Any = None
 
 
 def _epoch(loop: TrainingLoop, patience, state: StoppingState, data):
@@ -306,6 +308,7 @@ def fit_with_early_stopping(
         stopped_early=bool(state.stopped),
         train_loss=np.concatenate(train, 0) if train else empty,
         score=np.concatenate(scores, 0) if scores else empty,
+        last_params=state.params,
     )
 
 

@@ -5,11 +5,13 @@ on the same :class:`~wme.algorithms.algorithm1_descent.WeightedLossProblem` (the
   -(1/N) sum_n w_{theta_i,n} ln P_theta,n (weights frozen at theta_i). A fixed point theta* solves
   grad_theta weighted_nll(theta*, w_theta*) = 0, so grad L_hat(theta*) = -c(theta*) (the z-term),
   which is not 0 in general.
-- :func:`weighted_fit_centred_scheme` (the current ``method="full"`` of evaluation.py):
+- :func:`weighted_fit_centred_scheme` (evaluation.py's earlier ``method="full"``, now
+  ``full_scheme="weighted_fit"``):
   theta_wfit,i = argmin weighted_nll(., w_i), then theta_{i+1} = argmin S_i(theta) +
   (rho_i/2)||theta - theta_wfit,i||^2. At a fixed point grad S_i(theta*) + rho (theta* - theta_wfit*) = 0
   and grad S_i(theta*) = grad L_hat(theta*), so grad L_hat(theta*) = -rho (theta* - theta_wfit*) != 0.
-- :func:`authors_variant` (numahha/wmopo ``regression.py``, SPEC 4.0): the z-term and the proximal
+- :func:`authors_variant` (numahha/wmopo ``regression.py``, SPEC 4.0; evaluation.py's
+  ``full_scheme="authors"`` for the neural model): the z-term and the proximal
   term are built from detached parameters, so the re-fit descends the weighted NLL only and the
   two terms enter the early-stopping score. Modelled here deterministically: full-batch gradient
   descent theta_{k+1} = theta_k - lr grad weighted_nll(theta_k, w_i) from theta_i, score_k =

@@ -39,7 +39,10 @@ theta_i, so the fixed point is grad L_hat = 0 instead of grad L_hat = -rho (thet
 With noise_tolerance = 0 every accepted step strictly decreases the objective the driver sees.
 
 Comparison schemes (Algorithm 2, the old weighted-fit-centred scheme, the authors' variant)
-are in :mod:`wme.algorithms.algorithm1_comparisons`.
+are in :mod:`wme.algorithms.algorithm1_comparisons`. For the neural dynamics model (L_hat estimated
+from simulated samples and a fitted density ratio) the callbacks are
+:class:`wme.algorithms.full_surrogate.FullDescent` (``evaluate(method="full")``'s default
+``full_scheme="descent"``), with common random numbers in ``objective_pair``.
 """
 
 from __future__ import annotations
@@ -133,7 +136,9 @@ class DescentConfig:
 class DescentResult:
     """theta (P,) the last accepted iterate; history: one dict per accepted iterate
     (iteration 0 = theta0) with objective, grad_norm, rho (of the accepted step), backtracks,
-    ratio (act / pred), predicted, actual, step_norm, theta (the iterate, (P,)); reason: converged, max_iterations,
+    ratio (act / pred), predicted, actual, reference (the L_hat(theta_i) the step was compared
+    with: the cached value, or the pair's first), tolerance (the noise slack of its test),
+    step_norm, theta (the iterate, (P,)); reason: converged, max_iterations,
     max_backtracks, rho_max or resolution; num_objective_evals counts calls of ``objective``
     (or of ``objective_pair``)."""
 
@@ -152,6 +157,7 @@ def algorithm1_descent(
     *,
     objective_pair: Optional[Callable[[Array, Array], tuple]] = None,
     rho_floor: Optional[Callable[[Array, LocalInfo], float]] = None,
+    on_accept: Optional[Callable[[dict], None]] = None,
 ) -> DescentResult:
     """Descend L_hat from ``theta0`` (P,) by proximal steps on Algorithm 1's surrogate (module doc).
 
@@ -159,9 +165,14 @@ def algorithm1_descent(
       with common random numbers (same simulated samples / ratio-fit seed for both), used for the
       acceptance test instead of the cached L_hat(theta_i) and objective(theta_c): for an
       estimated L_hat the paired difference is far less noisy than two independent estimates.
-      The history's objective is then the pair's second value at each accepted candidate.
+      The history's objective is then the pair's second value at each accepted candidate. It may
+      return a third value, a noise slack of this comparison (e.g. 2 standard errors of the paired
+      difference), added to ``config.noise_tolerance`` in the acceptance test.
     rho_floor: optional ``(theta_i, info_i) -> rho`` lower bound applied at the start of each
       iteration (e.g. the weight-space trust region of evaluation.full_proximal_coefficient).
+    on_accept: optional callback with each history row as soon as it is recorded (theta0's row
+      first, then every accepted iterate's, after ``weights_and_z`` of that iterate was called):
+      lets a caller score the checkpoints (Monte-Carlo estimates, progress) as they come.
     """
     cfg = config or DescentConfig()
     grad_nll = jax.jit(jax.grad(problem.weighted_nll))
@@ -175,7 +186,9 @@ def algorithm1_descent(
     tol = max(cfg.grad_tol, cfg.grad_rtol * gnorm)
     rho = cfg.rho0
     history = [dict(iteration=0, objective=obj, grad_norm=gnorm, rho=None, backtracks=0, ratio=None,
-                    predicted=None, actual=None, step_norm=0.0, theta=theta)]
+                    predicted=None, actual=None, reference=None, tolerance=None, step_norm=0.0, theta=theta)]
+    if on_accept is not None:
+        on_accept(history[0])
     reason = "max_iterations"
     for it in range(1, cfg.max_iterations + 1):
         if gnorm <= tol:
@@ -200,13 +213,18 @@ def algorithm1_descent(
                 reason = "resolution"
                 break
             if finite and pred > 0:
+                slack = 0.0
                 if objective_pair is not None:
-                    ref, obj_c = (float(v) for v in objective_pair(theta, cand))
+                    vals = [float(v) for v in objective_pair(theta, cand)]
+                    ref, obj_c = vals[0], vals[1]
+                    if len(vals) > 2:
+                        slack = vals[2]
                 else:
                     ref, obj_c = obj, float(problem.objective(cand))
                 n_evals += 1
                 act = ref - obj_c
-                if math.isfinite(act) and act >= cfg.accept_ratio * pred - cfg.noise_tolerance:
+                tolerance = cfg.noise_tolerance + slack
+                if math.isfinite(act) and act >= cfg.accept_ratio * pred - tolerance:
                     accepted = True
                     break
             backtracks += 1
@@ -224,8 +242,10 @@ def algorithm1_descent(
         g = loss_gradient(grad_nll, theta, info)
         gnorm = float(jnp.linalg.norm(g))
         history.append(dict(iteration=it, objective=obj, grad_norm=gnorm, rho=rho, backtracks=backtracks,
-                            ratio=ratio, predicted=pred, actual=act, step_norm=float(jnp.linalg.norm(step)),
-                            theta=theta))
+                            ratio=ratio, predicted=pred, actual=act, reference=ref, tolerance=tolerance,
+                            step_norm=float(jnp.linalg.norm(step)), theta=theta))
+        if on_accept is not None:
+            on_accept(history[-1])
         if ratio >= cfg.good_ratio:
             rho = max(cfg.rho_min, rho * cfg.decrease)
     else:

@@ -10,20 +10,28 @@ One routine, :func:`evaluate`, with a ``method`` switch:
   (warm-started) on the weighted NLL -(1/N) sum_n w_i,n ln P_theta(s'_n | s_n, a_n) (Eq. 7).
 - ``"full"`` (Algorithm 1): as above, plus the extended-LSDG estimate z_i(s) of
   grad_theta ln d_theta^pi(s) (method.md [M9]) and the local surrogate of Eq. 5, whose extra term is
-  linear in theta: the re-fit minimises  weighted NLL - <c_i, theta>,
+  linear in theta,  S_i(theta) = weighted NLL(theta; w_i) - <c_i, theta - theta_i>,
   c_i = (alpha/N) sum_n w_i,n ln P_theta_i(s'_n|s_n,a_n) (z_i(s_n) - zbar_i), zbar_i = (1/N) sum_n w_i,n z_i(s_n)
   (:func:`lsdg_coefficient`; zbar is the derivative of the renormalisation of w^alpha to mean 1).
   Its gradient at theta_i equals grad L_hat(theta_i) (tested exactly on a tabular MDP in
   tests/test_lsdg.py and for self-normalised weights in tests/test_evaluation.py).
-  The linear term makes the surrogate unbounded below, so it gets a trust region: each
-  iteration first re-fits theta on the weighted NLL exactly as Algorithm 2, then minimises the
-  surrogate plus (rho_i/2)||theta - theta_wfit||^2, with rho_i large enough that the linearised
-  z-step changes log w by at most ``full_max_log_weight_change`` (:func:`full_proximal_coefficient`).
+  ``full_scheme`` chooses how the surrogate is used (:mod:`wme.algorithms.weighted_loop`):
+  "descent" (default): a proximal-point descent on L_hat + R (R: the fits' regulariser):
+  candidate theta_c = argmin S_i(theta) + (rho/2)||theta - theta_i||^2, accepted when L_hat
+  re-estimated with common random numbers at theta_i and theta_c decreases by at least
+  ``full_descent_accept_ratio`` x the predicted decrease (minus ``full_descent_noise_factor`` standard
+  errors), else rho *= ``full_descent_rho_increase``; rho is at least the weight-space trust region of
+  :func:`full_proximal_coefficient`; its fixed points are stationary points of L_hat + R.
+  "weighted_fit" (the earlier scheme, an ablation): Algorithm 2's re-fit to theta_wfit, then
+  argmin S_i + (rho_i/2)||theta - theta_wfit||^2. "previous": one surrogate re-fit centred at theta_i
+  per iteration, always accepted. "authors" (numahha/wmopo): Algorithm 2's re-fit early-stopped on the
+  surrogate's value (the z-term enters the score only).
 
-Every checkpoint theta_0 (ERM), ..., theta_K gets its weighted-loss score
-L_hat(theta_i) = -(1/N) sum_n w_{theta_i}(s_n,a_n) ln P_theta_i(s'_n|s_n,a_n) computed with its
-own weights; following the authors' code the checkpoint with the lowest score is returned
-(``select="best_loss"``; ``select="last"`` returns theta_K).
+Every checkpoint theta_0 (ERM), ..., theta_K (descent: one per accepted step, at most K + 1) gets its
+weighted-loss score L_hat(theta_i) = -(1/N) sum_n w_{theta_i}(s_n,a_n) ln P_theta_i(s'_n|s_n,a_n)
+computed with its own weights; following the authors' code the checkpoint with the lowest score is
+returned (``select="best_loss"``; ``select="last"`` returns the last checkpoint).
+:func:`estimate_stationarity` gives ||grad L_hat|| and L_hat of any one-member model under fresh weights.
 
 ln P_theta is the log-density of the single member for one-member models (the pendulum). For an
 ensemble, weights are shared by all members, each member is re-fitted with them, simulation
@@ -45,12 +53,14 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
 from wme.algorithms.full_surrogate import full_proximal_coefficient, lsdg_coefficient  # noqa: F401  (re-exported)
+from wme.algorithms.weighted_loop import FULL_SCHEMES as _FULL_SCHEMES
 from wme.algorithms.weighted_loop import WeightedLoop
 from wme.models.ensemble import EnsembleModel
 from wme.policy_checks import check_alpha_gamma, check_policy_actions, probe_states
 from wme.types import InitialStateFn, Policy, TerminationFn
 
 METHODS = ("erm", "simplified", "full")
+FULL_SCHEMES = _FULL_SCHEMES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,26 +109,50 @@ class EvaluationConfig:
     """Restart chains for the LSDG pairs (full only)."""
     lsdg_num_steps: int = 200
     """Recorded steps per LSDG chain: lsdg_num_chains * lsdg_num_steps pairs."""
+    full_scheme: str = "descent"
+    """Algorithm 1's scheme (module doc): descent (a descent method on L_hat, default), weighted_fit
+    (the earlier scheme: Algorithm 2's re-fit, then the surrogate with a proximal term centred at
+    it), previous (one surrogate re-fit centred at theta_i per iteration, always accepted), authors
+    (numahha/wmopo: the weighted re-fit early-stopped on the surrogate's value)."""
     full_proximal: float = 10.0
-    """Algorithm 1: smallest proximal coefficient rho of (rho/2)||theta - theta_c||^2 added to the
-    local surrogate (theta_c: see full_proximal_centre; without it the linear z-term makes the
-    surrogate unbounded below and a long re-fit diverges). Raised per iteration by
-    full_max_log_weight_change."""
+    """Algorithm 1: smallest proximal coefficient rho of (rho/2)||theta - centre||^2 added to the
+    local surrogate (centre: theta_i for descent / previous, theta_wfit for weighted_fit; without it
+    the linear z-term makes the surrogate unbounded below and a long re-fit diverges). Raised per
+    iteration by full_max_log_weight_change (descent: the floor of rho at every iterate, and rho0)."""
     full_max_log_weight_change: Optional[float] = 0.5
     """Algorithm 1: trust region in weight space. The proximal coefficient of an iteration is
     raised above full_proximal until the linearised z-step c / rho changes log w by at most
     this much (rms over the weighted offline sample), see full_proximal_coefficient. None or 0:
     always full_proximal."""
-    full_proximal_centre: str = "weighted_fit"
-    """Algorithm 1: where the proximal term is centred. "weighted_fit": first re-fit theta on the
-    weighted NLL exactly as Algorithm 2 (the part of the surrogate that is exact for the current
-    weights), then minimise the full surrogate with (rho/2)||theta - theta_wfit||^2, so the
-    trust region bounds only the move caused by the linearised z-term; "previous": centre on
-    theta_i (the whole re-fit is damped: with rho far above the NLL curvature, the re-fit is a
-    small gradient step and the weighted fit never happens)."""
+    full_proximal_centre: Optional[str] = None
+    """Deprecated alias of full_scheme for the two proximal-step schemes: "weighted_fit" or
+    "previous" selects that scheme (it may be combined only with the default full_scheme or the same
+    value). None: use full_scheme."""
     full_refit_max_epochs: Optional[int] = None
-    """Algorithm 1: epochs of each surrogate re-fit (None: refit_max_epochs); with
-    full_proximal_centre="weighted_fit" the preceding weighted-NLL re-fit uses refit_max_epochs."""
+    """Algorithm 1: epochs of each surrogate re-fit (None: refit_max_epochs); with the weighted_fit
+    scheme the preceding weighted-NLL re-fit uses refit_max_epochs."""
+    full_descent_max_backtracks: int = 4
+    """descent: rejected candidates allowed in one step (rho *= full_descent_rho_increase after each);
+    one more ends the run (fewer than num_iterations + 1 checkpoints)."""
+    full_descent_rho_increase: float = 4.0
+    """descent: factor on rho after a rejected candidate (> 1)."""
+    full_descent_accept_ratio: float = 0.1
+    """descent: accept theta_c if the re-estimated decrease >= this x the surrogate's predicted
+    decrease - slack (in [0, 1))."""
+    full_descent_noise_factor: float = 2.0
+    """descent: slack = this x the standard error over the offline rows of the paired difference
+    w_c,n nll_c,n - w_i,n nll_i,n (or x the spread over replicate key pairs, if larger); 0: none."""
+    full_descent_noise_replicates: int = 0
+    """descent: extra key pairs per comparison whose spread of the paired difference can widen the
+    slack (each costs a simulation and a ratio fit at theta_i and at theta_c)."""
+    full_descent_resolution: Optional[float] = None
+    """descent: stop when the predicted decrease is at most this (None: 16 float32 eps x |L_hat|)."""
+    full_authors_proximal: float = 0.0
+    """authors: rho_a of (rho_a/2)||theta - theta_i||^2 in the early-stopping score (their
+    param_update_penalty p is rho_a = 2 p; their pendulum run uses 0)."""
+    full_authors_keep: str = "last"
+    """authors: which parameters a re-fit returns: last (after the last epoch, their code) or best
+    (the best score, as wme's other fits)."""
     max_full_params: int = 20_000
     """Algorithm 1 is refused for members with more parameters than this (LSDG is K x P)."""
     divergence_factor: Optional[float] = wrollout.DEFAULT_DIVERGENCE_FACTOR
@@ -141,7 +175,11 @@ class EvaluationResult:
     history: one dict per checkpoint i = 0..K with keys iteration, estimate, standard_error,
       diverged_fraction (fraction of the eval_episodes model episodes that diverged),
       weighted_loss (L_hat(theta_i) with its own weights), nll (unweighted), ess (effective
-      sample size of w_i^alpha / N), max_weight, fit_epochs, seconds.
+      sample size of w_i^alpha / N), max_weight, refit_epochs (of the step from i), seconds; Algorithm 1
+      adds lsdg_coef_norm, lsdg_dlogw, grad_norm (||grad (L_hat + R)(theta_i)|| estimate, R the fits'
+      regulariser) and grad_norm_unregularised where c_i was computed, and the descent scheme's
+      rows (one per accepted iterate, at most K + 1) rho, backtracks, accepted and the descent_*
+      entries of :meth:`wme.algorithms.weighted_loop.WeightedLoop.run_descent`.
     """
 
     method: str
@@ -154,6 +192,8 @@ class EvaluationResult:
     weights: Optional[np.ndarray] = None
     erm_model: Optional[EnsembleModel] = None
     checkpoint_models: list = dataclasses.field(default_factory=list)
+    checkpoint_weights: list = dataclasses.field(default_factory=list)
+    """The weights (N,) of every checkpoint (those of its weighted_loss)."""
 
     def to_dict(self) -> dict:
         return {
@@ -166,13 +206,43 @@ class EvaluationResult:
         }
 
 
-def _check_config(cfg: EvaluationConfig) -> None:
+def _check_config(cfg: EvaluationConfig) -> str:
+    """Validate ``cfg``; returns Algorithm 1's resolved scheme."""
     if cfg.method not in METHODS:
         raise ValueError(f"unknown evaluation method {cfg.method!r}; choose one of {METHODS}")
     if cfg.select not in ("best_loss", "last"):
         raise ValueError(f"select must be best_loss or last, got {cfg.select!r}")
-    if cfg.full_proximal_centre not in ("weighted_fit", "previous"):
-        raise ValueError(f"full_proximal_centre must be weighted_fit or previous, got {cfg.full_proximal_centre!r}")
+    scheme = resolved_full_scheme(cfg)
+    if cfg.method == "full" and scheme == "descent":
+        if not cfg.full_proximal > 0:
+            raise ValueError(f"full_scheme='descent' needs full_proximal > 0 (rho's floor), got {cfg.full_proximal}")
+        if cfg.full_descent_max_backtracks < 0 or not cfg.full_descent_rho_increase > 1:
+            raise ValueError("need full_descent_max_backtracks >= 0 and full_descent_rho_increase > 1, got "
+                             f"{cfg.full_descent_max_backtracks}, {cfg.full_descent_rho_increase}")
+        if not 0 <= cfg.full_descent_accept_ratio < 1:
+            raise ValueError(f"full_descent_accept_ratio must be in [0, 1), got {cfg.full_descent_accept_ratio}")
+        if cfg.full_descent_noise_factor < 0 or cfg.full_descent_noise_replicates < 0:
+            raise ValueError("full_descent_noise_factor and full_descent_noise_replicates must be >= 0")
+    if cfg.full_authors_keep not in ("best", "last"):
+        raise ValueError(f"full_authors_keep must be best or last, got {cfg.full_authors_keep!r}")
+    if cfg.full_authors_proximal < 0:
+        raise ValueError(f"full_authors_proximal must be >= 0, got {cfg.full_authors_proximal}")
+    return scheme
+
+
+def resolved_full_scheme(cfg: EvaluationConfig) -> str:
+    """Algorithm 1's scheme of ``cfg``: full_scheme, or the deprecated full_proximal_centre's value."""
+    if cfg.full_scheme not in FULL_SCHEMES:
+        raise ValueError(f"full_scheme must be one of {FULL_SCHEMES}, got {cfg.full_scheme!r}")
+    centre = cfg.full_proximal_centre
+    if centre is None:
+        return cfg.full_scheme
+    if centre not in ("weighted_fit", "previous"):
+        raise ValueError(f"full_proximal_centre must be weighted_fit, previous or None, got {centre!r}")
+    if cfg.full_scheme not in ("descent", centre):
+        raise ValueError(f"full_proximal_centre={centre!r} conflicts with full_scheme={cfg.full_scheme!r}; "
+                         "set full_scheme only")
+    return centre
 
 
 def _check_full_model(model: EnsembleModel, cfg: EvaluationConfig) -> None:
@@ -217,6 +287,7 @@ def _selected_result(cfg: EvaluationConfig, history: list, checkpoints: list, er
         weights=w_sel,
         erm_model=erm_model,
         checkpoint_models=[m for m, _ in checkpoints],
+        checkpoint_weights=[w for _, w in checkpoints],
     )
 
 
@@ -256,7 +327,7 @@ def evaluate(
       :class:`EvaluationResult`.
     """
     cfg = dataclasses.replace(config or EvaluationConfig(), **overrides)
-    _check_config(cfg)
+    scheme = _check_config(cfg)
     check_policy_actions(policy, probe_states(data.observations), np.asarray(data.actions).shape[-1],
                          action_bounds, name=task)
     if model_config is None:
@@ -278,7 +349,7 @@ def evaluate(
         _check_full_model(erm_model, cfg)
     loop = WeightedLoop(cfg=cfg, data=data, x_off=data.inputs(), policy=policy, init_fn=init_fn, reward_fn=reward_fn,
                         termination_fn=termination_fn, bounds=bounds, ratio_config=ratio_config,
-                        refit_cfg=_refit_config(erm_model, cfg))
+                        refit_cfg=_refit_config(erm_model, cfg), scheme=scheme)
     history, checkpoints = loop.run(k_loop, erm_model, erm_epochs, progress)
     result = _selected_result(cfg, history, checkpoints, erm_model)
     # called here, not in a helper: the warning names evaluate's caller (stacklevel)
@@ -290,7 +361,31 @@ def evaluate(
     return result
 
 
+def estimate_stationarity(key, data, model: EnsembleModel, policy: Policy, init_fn: InitialStateFn, *,
+                          config: Optional[EvaluationConfig] = None, ratio_config: Optional[wratio.RatioConfig] = None,
+                          reward_fn: Optional[Callable] = None, termination_fn: Optional[TerminationFn] = None,
+                          **overrides) -> dict:
+    """How stationary a one-member ``model`` is for the weighted loss, under fresh weights (any method's
+    result, so the numbers compare; the same ``key`` for several models gives them common random numbers).
+
+    With w (N,) from ``num_sim_samples`` draws of d^pi_theta and a density ratio fitted from scratch, and
+    c (P,) from extended LSDG (``lsdg_*`` settings): returns dict(weighted_loss = L_hat(theta),
+    objective = L_hat + R, grad_norm = ||grad weighted_nll(theta; w) - c|| (R included),
+    grad_norm_unregularised = ||grad L_hat||, lsdg_coef_norm = ||c||, ess). ``config.method`` is ignored
+    (the weights are w^alpha even for an ERM result); the model's own config is the fits' (for R)."""
+    cfg = dataclasses.replace(config or EvaluationConfig(), method="full", **overrides)
+    _check_config(cfg)
+    _check_full_model(model, cfg)
+    bounds = wrollout.divergence_bounds(data.observations, cfg.divergence_factor,
+                                        next_observations=data.next_observations)
+    loop = WeightedLoop(cfg=cfg, data=data, x_off=data.inputs(), policy=policy, init_fn=init_fn, reward_fn=reward_fn,
+                        termination_fn=termination_fn, bounds=bounds, ratio_config=ratio_config or wratio.RatioConfig(),
+                        refit_cfg=_refit_config(model, cfg))
+    return loop.stationarity(model, key)
+
+
 __all__ = [
-    "METHODS", "EvaluationConfig", "EvaluationResult", "evaluate",
+    "FULL_SCHEMES", "METHODS", "EvaluationConfig", "EvaluationResult", "estimate_stationarity", "evaluate",
+    "resolved_full_scheme",
     "full_proximal_coefficient", "lsdg_coefficient",  # Algorithm 1's coefficients, from wme.algorithms.full_surrogate
 ]

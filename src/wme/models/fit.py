@@ -5,7 +5,10 @@ Minimises, for every member e independently (all at once with vmap),
                  [ - <linear_coef_e, theta_e> ]                                   (optional)
 with minibatch Adam. ``weights`` all ones (or None) is ordinary maximum likelihood (ERM);
 weights w^alpha give paper Eq. 7 (Algorithm 2); the optional linear term turns the loss into
-Algorithm 1's local surrogate (paper Eq. 5), whose z-term is linear in theta.
+Algorithm 1's local surrogate (paper Eq. 5), whose z-term is linear in theta. With
+``linear_in_loss=False`` that term (and its proximal part) enters only the early-stopping score,
+not the loss (the authors' Algorithm 1, method.md [M10]); ``keep="last"`` returns the parameters
+after the last epoch instead of the best-scoring ones (as the authors' code does).
 
 The steps of :func:`fit`: split and validate the rows (``wme.models.fit_data``), initialise or warm
 start the model, normalise the rows, train with ``wme.early_stopping.fit_with_early_stopping`` on the
@@ -99,6 +102,8 @@ def fit(
     init: Optional[EnsembleModel] = None,
     linear_coef=None,
     proximal: float = 0.0,
+    linear_in_loss: bool = True,
+    keep: str = "best",
     max_epochs: Optional[int] = None,
     progress: bool = False,
     desc: str = "model fit",
@@ -115,9 +120,15 @@ def fit(
     proximal: rho >= 0; with ``linear_coef`` the loss also gets (rho/2) ||theta_e - theta_init,e||^2
       (a trust region around the warm start that leaves the gradient there unchanged; it keeps
       the linear surrogate bounded below). Requires ``init``.
-    Returns the fitted model (best held-out parameters per member, elites by held-out loss)
-    and a :class:`FitHistory`.
+    linear_in_loss: False: the linear and proximal terms enter the early-stopping score only
+      (score = weighted NLL - <linear_coef, theta> + (rho/2)||theta - theta_init||^2), the
+      gradient steps are exactly those without them.
+    keep: "best" (the parameters of the best held-out score, per member) or "last" (those after
+      the last epoch run; the history's best_holdout / best_epoch still describe the best score).
+    Returns the fitted model (elites by best held-out loss) and a :class:`FitHistory`.
     """
+    if keep not in ("best", "last"):
+        raise ValueError(f"keep must be best or last, got {keep!r}")
     config = _resolve_config(config, init)
     max_epochs = config.max_epochs if max_epochs is None else int(max_epochs)
     k_split, k_init, k_train = jax.random.split(key, 3)
@@ -126,7 +137,9 @@ def fit(
     arrays = _normalized(model, rows, linear_term(linear_coef, proximal, init))
     log_jac = float(np.sum(np.log(np.asarray(model.target_norm.std))))
     t0 = time.perf_counter()
-    result = _train(k_train, model, arrays, max_epochs, log_jac, progress, desc)
+    result = _train(k_train, model, arrays, max_epochs, log_jac, progress, desc, linear_in_loss)
+    if keep == "last":
+        result.best_params = result.last_params
     return _finish(model, result, log_jac, time.perf_counter() - t0, arrays)
 
 
@@ -159,11 +172,12 @@ def _normalized(model: EnsembleModel, rows: FitRows, linear) -> FitData:
 
 
 def _train(key, model: EnsembleModel, arrays: FitData, max_epochs: int, log_jac: float, progress: bool,
-           desc: str) -> EarlyStoppingResult:
+           desc: str, linear_in_loss: bool = True) -> EarlyStoppingResult:
     """Early-stopped training from ``model.params``; chunks of ``config.epochs_per_chunk`` epochs
     (None: about 4096 gradient steps), a tqdm bar when ``progress``, a fault point per chunk."""
     config = model.config
-    loop = ensemble_loop(config, model.obs_dim + model.act_dim, model.target_dim, arrays.linear is not None)
+    loop = ensemble_loop(config, model.obs_dim + model.act_dim, model.target_dim, arrays.linear is not None,
+                         bool(linear_in_loss))
     _, steps_per_epoch = minibatch_shape(arrays.x_tr.shape[0], config.batch_size)
     chunk = config.epochs_per_chunk or int(max(1, min(max_epochs, 4096 // steps_per_epoch)))
     bar = tqdm(total=max_epochs, desc=desc, disable=not progress, leave=False)

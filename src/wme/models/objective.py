@@ -10,6 +10,11 @@ is Algorithm 1's linear surrogate (coef = linear_coef) with a proximal term (rho
 theta_0||^2 folded in: (rho/2)||theta - theta_0||^2 = (rho/2)||theta||^2 - rho <theta_0, theta> +
 const, so coef = linear_coef + rho theta_0 (:func:`linear_term`).
 
+With ``linear_in_loss=False`` (:func:`ensemble_loop`) the optional term enters the held-out
+criterion only: the gradient steps are those of the weighted NLL alone (Algorithm 2's), and the
+term changes only which epoch is best and when patience runs out. This is the authors' Algorithm 1
+(numahha/wmopo builds its z-term and proximal term from detached parameters ``p.data``, method.md [M10]).
+
 The step functions are cached on the static configuration, so the EM and policy-evaluation loops,
 which re-fit one architecture many times, compile once.
 """
@@ -121,18 +126,23 @@ def _steps_for(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear:
 
 
 @functools.lru_cache(maxsize=32)
-def ensemble_loop(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear: bool) -> TrainingLoop:
+def ensemble_loop(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear: bool,
+                  linear_in_loss: bool = True) -> TrainingLoop:
     """The :class:`~wme.early_stopping.TrainingLoop` of a fit on :class:`FitData`.
 
     Each epoch every member draws its own permutation of the training rows (E keys split from one),
     cut into steps x batch minibatches (``permutation_batches``); a member's
     held-out criterion improves when (best - new) > min_rel_improvement * |best|.
+    linear_in_loss: False puts the optional linear term (``FitData.linear``) into the held-out
+    criterion only; the minibatch loss is then exactly the one without it (module doc).
     """
-    total_loss, eval_fn, opt = _objective(config, in_dim, target_dim, has_linear)
+    _, eval_fn, opt = _objective(config, in_dim, target_dim, has_linear)
+    loss_has_linear = has_linear and linear_in_loss
+    total_loss = _objective(config, in_dim, target_dim, loss_has_linear)[0]
     e = config.num_members
 
     def loss(params, d: FitData, ib):  # ib (E, B) row indices
-        return total_loss(params, d.x_tr[ib], d.y_tr[ib], d.w_tr[ib], d.linear)
+        return total_loss(params, d.x_tr[ib], d.y_tr[ib], d.w_tr[ib], d.linear if loss_has_linear else None)
 
     def score(params, d: FitData):
         return eval_fn(params, d.x_ho, d.y_ho, d.w_ho, d.linear)

@@ -18,7 +18,7 @@ from wme import envs
 from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
-from wme.algorithms.evaluation import evaluate
+from wme.algorithms.evaluation import estimate_stationarity, evaluate
 from wme.algorithms.model_rollouts import simulate_state_actions
 from wme.bench.common import _clean, _read_json, _write_json
 from wme.bench.pendulum.config import PendulumStudyConfig
@@ -81,6 +81,12 @@ def _seed_keys(seed: int):
     return jax.random.split(k, 3)  # ERM, weighted loop, figures
 
 
+def _stationarity_key(seed: int):
+    """The key of every method's stationarity estimate for ``seed`` (common random numbers across methods;
+    folded from the study key, so the keys of :func:`_seed_keys` are unchanged)."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(int(seed)), _STUDY_SALT), 1)
+
+
 class _Study:
     """Host-side state of one run_pendulum_study call (lazy policy, partial-result I/O)."""
 
@@ -122,17 +128,23 @@ class _Study:
         return wmodels.load_model(str(self._paths(seed, method)[1]))
 
     def run_stage(self, seed: int, method: str, data, key, erm_model) -> tuple[dict, Any]:
-        """Run one (seed, method), save its model and record; returns (record, model)."""
+        """Run one (seed, method), save its model and record; returns (record, model). The record's
+        ``stationarity`` is :func:`estimate_stationarity` of the returned model with the seed's
+        stationarity key (the same for every method) and ``stationarity_seconds`` its time."""
         t0 = time.perf_counter()
-        res = evaluate(key, data, self.policy, envs.evaluation_initial_states,
-                       config=self.config.evaluation_config(method), model_config=self.model_config,
-                       ratio_config=self.ratio_config, reward_fn=envs.pendulum_reward,
-                       erm_model=erm_model, progress=False)
+        cfg = self.config.evaluation_config(method)
+        res = evaluate(key, data, self.policy, envs.evaluation_initial_states, config=cfg,
+                       model_config=self.model_config, ratio_config=self.ratio_config,
+                       reward_fn=envs.pendulum_reward, erm_model=erm_model, progress=False)
+        t1 = time.perf_counter()
+        stat = estimate_stationarity(_stationarity_key(seed), data, res.model, self.policy,
+                                     envs.evaluation_initial_states, config=cfg, ratio_config=self.ratio_config,
+                                     reward_fn=envs.pendulum_reward)
         rec = {
             "seed": int(seed), "method": method, "estimate": res.estimate,
             "standard_error": res.standard_error, "selected_iteration": res.selected_iteration,
             "history": res.history, "weights": np.asarray(res.weights, np.float64),
-            "seconds": time.perf_counter() - t0,
+            "stationarity": stat, "seconds": t1 - t0, "stationarity_seconds": time.perf_counter() - t1,
         }
         js, md = self._paths(seed, method)
         # the model directory is published atomically first; the JSON record (atomic) marks completion

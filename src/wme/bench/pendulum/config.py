@@ -9,7 +9,15 @@ from typing import Any, Optional
 
 from wme import models as wmodels
 from wme import ratio as wratio
-from wme.algorithms.evaluation import METHODS, EvaluationConfig
+from wme.algorithms.evaluation import EvaluationConfig
+
+STUDY_METHODS = ("erm", "simplified", "full", "full_authors", "full_weighted_fit")
+"""The study's method names, in report order: erm, simplified (Algorithm 2), full (Algorithm 1, the
+descent scheme), full_authors (Algorithm 1 as the authors' code: the z-term only in the early-stopping
+score), full_weighted_fit (the earlier scheme centred at Algorithm 2's re-fit, an ablation)."""
+
+_FULL_SCHEME_OF = {"full": None, "full_authors": "authors", "full_weighted_fit": "weighted_fit"}
+"""Study method -> EvaluationConfig.full_scheme (None: the library default, descent)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,15 +30,16 @@ class PendulumStudyConfig:
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     """Seeds of the offline data and of the fits; one estimate per seed and method."""
-    methods: tuple[str, ...] = ("erm", "simplified", "full")
-    """Methods to run (subset of erm, simplified, full). ERM is always fitted and reported:
-    it is the common start of the weighted methods."""
+    methods: tuple[str, ...] = ("erm", "simplified", "full", "full_authors")
+    """Methods to run (subset of STUDY_METHODS: erm, simplified, full, full_authors, full_weighted_fit).
+    ERM is always fitted and reported: it is the common start of the weighted methods."""
     noise_std: float = 0.0
     """Std of the Gaussian torque noise of the target swing-up policy (0 = deterministic)."""
     num_offline_episodes: int = 5
     """Offline episodes of 200 random-torque steps per seed (experiments.md [E0]: 5 -> N = 1000)."""
     num_iterations: int = 10
-    """K outer iterations of Algorithms 1 and 2 (checkpoints theta_0..theta_K)."""
+    """K outer iterations of Algorithms 1 and 2 (checkpoints theta_0..theta_K; for full, the descent
+    scheme, at most K accepted steps)."""
     erm_max_epochs: int = 50_000
     """Epoch cap of the ERM fit (early stopping, patience 20, usually stops far earlier)."""
     refit_max_epochs: int = 10_000
@@ -58,10 +67,12 @@ class PendulumStudyConfig:
     default elsewhere), fitted to five random-torque episodes, restarts the restart chains wherever
     the swing-up policy's simulated states leave that data, which changes the weights: measured on
     the quick preset (seeds 0-4, 2026-12-15) it raised Algorithm 2's mean absolute error from 23.8
-    to 34.9 (Algorithm 1: 34.5 to 34.7). A number f: that box, widened by f x the data's range."""
+    to 34.9 (Algorithm 1, then the weighted_fit scheme: 34.5 to 34.7). A number f: that box, widened
+    by f x the data's range."""
     evaluation_overrides: tuple[tuple[str, Any], ...] = ()
-    """Further (field, value) pairs for EvaluationConfig (e.g. (("alpha", 0.5),)); the
-    fields above and ``method`` cannot be given here."""
+    """Further (field, value) pairs for EvaluationConfig (e.g. (("alpha", 0.5),) or
+    (("full_descent_max_backtracks", 6),)); the fields above, ``method`` and Algorithm 1's scheme
+    (``full_scheme``, ``full_proximal_centre``: choose it with the method name) cannot be given here."""
     true_return_episodes: int = 100
     """Real episodes (200 steps) for the true discounted return (experiments.md [E0]: 100)."""
     true_return_seed: int = 0
@@ -75,10 +86,10 @@ class PendulumStudyConfig:
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct, got {self.seeds}")
         if len(self.methods) == 0:
-            raise ValueError(f"methods must contain at least one of {METHODS}")
-        bad = [m for m in self.methods if m not in METHODS]
+            raise ValueError(f"methods must contain at least one of {STUDY_METHODS}")
+        bad = [m for m in self.methods if m not in STUDY_METHODS]
         if bad:
-            raise ValueError(f"unknown method(s) {bad}; choose from {METHODS}")
+            raise ValueError(f"unknown method(s) {bad}; choose from {STUDY_METHODS}")
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"methods must be distinct, got {self.methods}")
         if self.noise_std < 0:
@@ -98,6 +109,7 @@ class PendulumStudyConfig:
         valid = {f.name for f in dataclasses.fields(EvaluationConfig)}
         own = {"method", "num_iterations", "refit_max_epochs", "full_refit_max_epochs", "eval_episodes",
                "num_sim_samples", "lsdg_num_chains", "lsdg_num_steps", "divergence_factor"}
+        schemes = {"full_scheme", "full_proximal_centre"}
         for item in self.evaluation_overrides:
             if not (isinstance(item, tuple) and len(item) == 2):
                 raise ValueError(f"evaluation_overrides must be (field, value) pairs, got {item!r}")
@@ -105,16 +117,25 @@ class PendulumStudyConfig:
                 raise ValueError(f"evaluation_overrides: {item[0]!r} is not an EvaluationConfig field; valid: {sorted(valid)}")
             if item[0] in own:
                 raise ValueError(f"evaluation_overrides: set {item[0]!r} with the PendulumStudyConfig field instead")
+            if item[0] in schemes:
+                raise ValueError(f"evaluation_overrides: {item[0]!r} is chosen by the method name "
+                                 "(full, full_authors, full_weighted_fit)")
 
     @property
     def run_methods(self) -> tuple[str, ...]:
         """The methods actually run, in canonical order: always erm, then the weighted ones."""
-        return ("erm",) + tuple(m for m in METHODS[1:] if m in self.methods)
+        return ("erm",) + tuple(m for m in STUDY_METHODS[1:] if m in self.methods)
 
     def evaluation_config(self, method: str) -> EvaluationConfig:
-        """The EvaluationConfig of ``method`` for this study."""
+        """The EvaluationConfig of study method ``method`` (full_authors / full_weighted_fit: method
+        "full" with that full_scheme)."""
+        if method not in STUDY_METHODS:
+            raise ValueError(f"unknown method {method!r}; choose from {STUDY_METHODS}")
+        scheme = _FULL_SCHEME_OF.get(method)
+        extra = {} if scheme is None else {"full_scheme": scheme}
         return dataclasses.replace(
-            EvaluationConfig(), method=method, num_iterations=int(self.num_iterations),
+            EvaluationConfig(), method="full" if method in _FULL_SCHEME_OF else method, **extra,
+            num_iterations=int(self.num_iterations),
             refit_max_epochs=int(self.refit_max_epochs), full_refit_max_epochs=self.full_refit_max_epochs,
             eval_episodes=int(self.eval_episodes), num_sim_samples=int(self.num_sim_samples),
             lsdg_num_chains=int(self.lsdg_num_chains), lsdg_num_steps=int(self.lsdg_num_steps),
@@ -153,4 +174,4 @@ def pendulum_preset(name: str, **overrides) -> PendulumStudyConfig:
     return PendulumStudyConfig(**{**_PRESETS[name], **overrides})
 
 
-__all__ = ["PendulumStudyConfig", "pendulum_preset"]
+__all__ = ["STUDY_METHODS", "PendulumStudyConfig", "pendulum_preset"]

@@ -18,13 +18,16 @@ from wme.bench import plots
 from wme.bench.common import _clean, _write_json, machine_info
 from wme.bench.pendulum.cells import _check_fingerprint, _seed_keys, _Study
 from wme.bench.pendulum.config import PendulumStudyConfig
-from wme.bench.pendulum.report import _method_summary, format_report
+from wme.bench.pendulum.report import _method_summary, format_report, method_label
 
 
 def _figure_method(methods: tuple[str, ...]) -> Optional[str]:
-    """The weighted method of Fig. 1(c): full if run, else simplified if run, else None (ERM only)."""
-    weighted = [m for m in methods if m != "erm"]
-    return "full" if "full" in weighted else ("simplified" if weighted else None)
+    """The weighted method of Fig. 1(c): the first of full, full_authors, full_weighted_fit, simplified
+    that was run, else None (ERM only)."""
+    for m in ("full", "full_authors", "full_weighted_fit", "simplified"):
+        if m in methods:
+            return m
+    return None
 
 
 def _run_seed(study: _Study, seed: int, alg_method: Optional[str], records: dict, bar, with_figure: bool):
@@ -78,11 +81,13 @@ def _draw_figures(out: Path, seed0: int, fig_data: dict, records: dict, alg_meth
     """fig1a (first seed), fig1b (all seeds), fig1c (first seed) in ``out``."""
     weighted = [m for m in records if m != "erm"]
     plots.plot_offline_vs_real_states(fig_data["offline_states"], fig_data["real_states"], str(out / "fig1a_states.png"))
-    plots.plot_weighted_loss_curves({m: [r["history"] for r in records[m]] for m in weighted},
+    # keyed by method name where wme.bench.plots knows it (its colours), else by the study's label
+    plots.plot_weighted_loss_curves({(m if m in plots.METHOD_LABELS else method_label(m)):
+                                     [r["history"] for r in records[m]] for m in weighted},
                                     str(out / "fig1b_weighted_loss.png"))
     panels = [(f"ERM model (seed {seed0})", fig_data["erm_sim"], fig_data["erm_w"])]
     if alg_method is not None:
-        panels.append((f"{plots.METHOD_LABELS[alg_method]}, selected iteration {int(fig_data['alg_selected'])} "
+        panels.append((f"{method_label(alg_method)}, selected iteration {int(fig_data['alg_selected'])} "
                        f"(seed {seed0})", fig_data["alg_sim"], fig_data["alg_w"]))
     plots.plot_simulated_states(fig_data["offline_states"], panels, str(out / "fig1c_simulated_states.png"))
 
@@ -122,9 +127,12 @@ def run_pendulum_study(config: PendulumStudyConfig, out_dir: str, progress: bool
       reference_path: the paper reference JSON (default :func:`default_reference_path`).
     Returns:
       the summary dict written to ``summary.json``: true_return, true_return_se, methods
-      (erm / simplified / full as run -> estimates (per seed), mean, std (ddof 1; 0 for one
-      seed), abs_error_mean, abs_errors, diverged_fractions (per seed: fraction of the selected
-      checkpoint's model episodes that diverged), histories (per seed the checkpoint dicts)), config,
+      (erm / simplified / full / full_authors / full_weighted_fit as run -> estimates (per seed), mean,
+      std (ddof 1; 0 for one seed), abs_error_mean, abs_errors, diverged_fractions (per seed: fraction
+      of the selected checkpoint's model episodes that diverged), final_grad_norms,
+      final_grad_norms_unregularised, final_weighted_losses (per seed: the returned model's
+      ||grad (L_hat + R)||, ||grad L_hat|| and L_hat under fresh weights common to the seed's methods),
+      final_grad_norm_mean, final_weighted_loss_mean, histories (per seed the checkpoint dicts)), config,
       seconds (wall time of this call), machine, date, command. Non-finite numbers become null.
     """
     if not isinstance(config, PendulumStudyConfig):
