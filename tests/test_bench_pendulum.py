@@ -227,7 +227,7 @@ def test_presets():
     assert paper.evaluation_config("full").num_iterations == 10
     assert paper.model_config().max_epochs == 50_000 and paper.model_config().hidden_sizes == (8,)
     assert paper.evaluation_config("simplified").num_sim_samples == 1000
-    assert quick.methods == paper.methods == ("erm", "simplified", "full", "full_authors")
+    assert quick.methods == ("erm", "simplified", "full") and paper.methods == ("erm", "simplified", "full", "full_authors")
     # Algorithm 1's schemes by method name: full = descent (default), full_authors, full_weighted_fit
     for m, scheme in (("full", "descent"), ("full_authors", "authors"), ("full_weighted_fit", "weighted_fit")):
         ev = quick.evaluation_config(m)

@@ -24,11 +24,14 @@ from matplotlib.figure import Figure
 METHOD_LABELS = {
     "erm": "ERM",
     "simplified": "Alg. 2 (simplified)",
-    "full": "Alg. 1 (full)",
+    "full": "Alg. 1 (full, descent on L_hat)",
+    "full_authors": "Alg. 1 (authors' variant)",
+    "full_weighted_fit": "Alg. 1 (old weighted-fit-centred scheme)",
 }
 """Legend labels of the evaluation methods."""
 
-_METHOD_COLORS = {"erm": "tab:gray", "simplified": "tab:blue", "full": "tab:red"}
+_METHOD_COLORS = {"erm": "tab:gray", "simplified": "tab:blue", "full": "tab:red", "full_authors": "tab:orange",
+                  "full_weighted_fit": "tab:purple"}
 
 
 def _save(fig: Figure, path: str) -> str:

@@ -159,7 +159,10 @@ _PRESETS = {
                   true_return_episodes=20, plot_real_episodes=4),
     # 5 seeds with the authors' loop settings; the epoch caps are safety bounds (the early
     # stopping with patience 20 ends the fits long before them on this data).
-    "quick": dict(seeds=(0, 1, 2, 3, 4), erm_max_epochs=10_000, refit_max_epochs=2_000),
+    # make demo (at most 5 minutes on 2 cores): ERM, Algorithm 2 and ours; the authors' variant and the old
+    # scheme are ablations (--methods erm simplified full full_authors full_weighted_fit).
+    "quick": dict(seeds=(0, 1, 2, 3, 4), erm_max_epochs=10_000, refit_max_epochs=2_000,
+                  methods=("erm", "simplified", "full")),
     # The authors' full settings (experiments.md [E0]), 10 seeds as their Fig. 1(b).
     "paper": dict(seeds=tuple(range(10))),
 }
