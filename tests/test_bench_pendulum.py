@@ -130,7 +130,7 @@ def test_smoke_outputs(smoke_run):
         data = (out / name).read_bytes()
         assert len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n", name
     report = (out / "report.md").read_text()
-    assert "pytest smoke" in report and "| Alg. 1 (full) estimate |" in report
+    assert "pytest smoke" in report and "| Alg. 1 (full, descent on L_hat) estimate |" in report
     assert "| Alg. 1 (authors' variant) estimate |" in report and "## Stationarity of the returned models" in report
     # the package's copy of the paper's numbers always exists (cross-check with the project's shared
     # copy: tests/test_eval_scores.py), and the report quotes them
