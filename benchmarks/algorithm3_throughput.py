@@ -143,7 +143,8 @@ def main():
     p.add_argument("--chunk-iters", type=int, default=None,
                    help="M-step iterations per jitted chunk (default: the preset's eval_interval)")
     p.add_argument("--chunks", type=int, default=3, help="timed M-step chunks (after the warm-up chunks)")
-    p.add_argument("--alpha", type=float, default=None, help="override the preset's alpha (E-step weight power)")
+    p.add_argument("--alpha", type=float, default=0.2,
+                   help="the E-step weight power (default 0.2: alpha = 0 skips the E-step, so it has nothing to time)")
     p.add_argument("--estep-repeats", type=int, default=1,
                    help="E-steps timed (the first includes compilation; later ones reuse the compiled code)")
     p.add_argument("--seed", type=int, default=0)
@@ -163,7 +164,9 @@ def main():
     if args.chunk_iters is not None and args.chunk_iters < 1:
         p.error("--chunk-iters must be >= 1")
 
-    over = {} if args.alpha is None else {"alpha": args.alpha}
+    if args.alpha <= 0:
+        raise SystemExit("--alpha must be > 0: alpha = 0 keeps the ERM model and runs no E-step to time")
+    over = {"alpha": args.alpha}
     base = opt.optimization_preset(args.preset, **over)
     full, name = opt_loop._resolve_data(args.dataset)
     data = subsample_episodes(full, args.max_rows, args.seed)
