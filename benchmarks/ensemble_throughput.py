@@ -127,10 +127,8 @@ def main():
 
     # matmul throughput against the machine's float32 peak (the model is float32)
     step_flops = bflops.ensemble_train_step_flops(E, B, S, A, args.hidden)
-    peak, source, pdata = machine_peak.resolve_peak("float32", args.peak)
+    peak, source, shape_rate = machine_peak.peak_with_shape_rate(args.peak, args.hidden, batch=E, m=B)
     h = args.hidden
-    shape_rate = (machine_peak.case_rate(pdata, "float32", batch=E, m=B, k=h[0], n=h[0])
-                  if len(set(h)) == 1 else None)
     print(f"FLOPs per gradient step: {step_flops / 1e9:.4f} GFLOP (matmuls only: E*(3F - F1), "
           f"F = 2*B*sum(in*out) per member; flops.ensemble_train_step_flops)")
     print(f"peak: {source}")

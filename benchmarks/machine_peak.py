@@ -276,6 +276,15 @@ def resolve_peak(dtype: str = "float32", path: str = DEFAULT_OUT, *, quick_sizes
             f"run benchmarks/machine_peak.py for the real ceiling)", {"results": rows})
 
 
+def peak_with_shape_rate(path: str, hidden: Sequence[int], *, batch: int, m: int):
+    """(float32 peak, its source line, the file's rate of the hidden-layer product batch x m x h x h, or None when the
+    hidden widths differ or the file lacks that case): what the throughput scripts compare themselves with."""
+    peak, source, data = resolve_peak("float32", path)
+    h = tuple(hidden)
+    rate = case_rate(data, "float32", batch=batch, m=m, k=h[0], n=h[0]) if len(set(h)) == 1 else None
+    return peak, source, rate
+
+
 def command_line() -> str:
     return " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
 

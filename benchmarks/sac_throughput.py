@@ -103,10 +103,8 @@ def main():
 
     # matmul throughput against the machine's float32 peak (the networks are float32)
     f = bflops.sac_update_flops(S, A, args.hidden, args.batch)
-    peak, source, pdata = machine_peak.resolve_peak("float32", args.peak)
+    peak, source, shape_rate = machine_peak.peak_with_shape_rate(args.peak, args.hidden, batch=2, m=args.batch)
     h = args.hidden
-    shape_rate = (machine_peak.case_rate(pdata, "float32", batch=2, m=args.batch, k=h[0], n=h[0])
-                  if len(set(h)) == 1 else None)
     print(f"FLOPs per update: {f['total'] / 1e9:.4f} GFLOP (matmuls only: 4Fa - Fa1 + 2(6Fc - Fc1); "
           f"flops.sac_update_flops)")
     print(f"peak: {source}")
