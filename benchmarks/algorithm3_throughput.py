@@ -129,6 +129,46 @@ def timed_e_step(*args, **kwargs):
     return res, times
 
 
+def with_precision(cfg, precision: str):
+    """``cfg`` with ``precision`` on the ensemble, c_hat, the density-ratio MLP and SAC."""
+    return dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, precision=precision),
+        error_model=dataclasses.replace(cfg.error_model, precision=precision),
+        ratio=dataclasses.replace(cfg.ratio, precision=precision),
+        sac=dataclasses.replace(cfg.sac, precision=precision))
+
+
+def time_rollout_round(key, model, spec, actor_params, data, cfg, termination_fn, repeats: int) -> dict:
+    """Wall time of one branched rollout round as the M-step runs it: ``branch_batch_size`` start states
+    drawn from the data, ``branch_horizon`` steps of (SAC policy, ensemble) each, jitted; the first call
+    compiles, the best and median of ``repeats`` later calls are reported."""
+    from wme.agents.sac import make_policy
+    from wme.rollout import branched_rollout
+
+    obs = jax.numpy.asarray(data.observations)
+    n, h = int(cfg.branch_batch_size), int(cfg.branch_horizon)
+
+    @jax.jit
+    def one_round(params, actor, k):
+        k_s, k_r = jax.random.split(k)
+        starts = obs[jax.random.randint(k_s, (n,), 0, obs.shape[0])]
+        ro = branched_rollout(k_r, wmodels.make_step_fn(model.replace(params=params)), make_policy(spec, actor),
+                              starts, horizon=h, termination_fn=termination_fn)
+        return ro.next_obs, ro.rewards
+
+    t0 = time.perf_counter()
+    _block(one_round(model.params, actor_params, key))
+    first = time.perf_counter() - t0
+    secs = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        _block(one_round(model.params, actor_params, jax.random.fold_in(key, r + 1)))
+        secs.append(time.perf_counter() - t0)
+    return {"model_steps": n * h, "start_states": n, "horizon": h, "first_call_seconds_incl_compilation": first,
+            "seconds_best": min(secs), "seconds_median": float(np.median(secs)),
+            "model_steps_per_second_best": n * h / min(secs)}
+
+
 def command_line() -> str:
     env = f"WME_DATA_DIR={shlex.quote(os.environ['WME_DATA_DIR'])} " if os.environ.get("WME_DATA_DIR") else ""
     return env + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
@@ -147,6 +187,14 @@ def main():
                    help="the E-step weight power (default 0.2: alpha = 0 skips the E-step, so it has nothing to time)")
     p.add_argument("--estep-repeats", type=int, default=1,
                    help="E-steps timed (the first includes compilation; later ones reuse the compiled code)")
+    p.add_argument("--mopo", action="store_true",
+                   help="the MOPO settings of issue 17's comparison table: 7 x (4 x 200) ensemble with batch 256 "
+                        "(mopo_model_config), branched rollouts of 50,000 x 5 steps every 1,000 iterations, "
+                        "chunks of 1,000 iterations (the preset's SAC: 2 x 256, batch 256)")
+    p.add_argument("--precision", default=None, choices=["float32", "bf16"],
+                   help="matmul precision of the ensemble, c_hat, the ratio MLP and SAC (default: the preset's)")
+    p.add_argument("--rollout-repeats", type=int, default=3,
+                   help="timed rounds of branch_batch_size x branch_horizon model steps (after a compiling one)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
@@ -167,7 +215,13 @@ def main():
     if args.alpha <= 0:
         raise SystemExit("--alpha must be > 0: alpha = 0 keeps the ERM model and runs no E-step to time")
     over = {"alpha": args.alpha}
+    if args.mopo:
+        over.update(model=wmodels.mopo_model_config(max_epochs=opt.optimization_preset(args.preset).model.max_epochs),
+                    rollout_mode="branched", branch_every=1000)
+        args.chunk_iters = args.chunk_iters or 1000
     base = opt.optimization_preset(args.preset, **over)
+    if args.precision:
+        base = with_precision(base, args.precision)
     full, name = opt_loop._resolve_data(args.dataset)
     data = subsample_episodes(full, args.max_rows, args.seed)
     task = opt_loop._resolve_task(None, data, name)
@@ -223,6 +277,10 @@ def main():
         "rollout_mode": cfg.rollout_mode, "num_envs": int(cfg.num_envs),
         "projected_mstep_seconds": base.mstep_steps * med / length,
     }
+
+    # ---- 2b. one rollout round of branch_batch_size x branch_horizon model steps (the M-step's policy)
+    rollout_round = time_rollout_round(jax.random.fold_in(k_m, 7), model, spec, mr.sac_state.actor_params, data, cfg,
+                                       termination_fn, args.rollout_repeats)
 
     # ---- 3. E-step from the ERM model with the M-step's policy
     esteps = []
@@ -280,12 +338,14 @@ def main():
         "erm_fit": {"seconds": erm_s, "epochs": int(hist.epochs), "max_epochs": int(cfg.model.max_epochs),
                     "members": int(cfg.model.num_members), "hidden": list(cfg.model.hidden_sizes)},
         "error_model_and_bhat": {"seconds": err_s, "epochs": int(einfo.epochs), "b_hat": float(b), "h_min": h_min},
-        "mstep": mstep, "estep": esteps, "flops": flops_res, "command": command_line(),
+        "precision": cfg.model.precision, "mopo_settings": bool(args.mopo),
+        "mstep": mstep, "rollout_round": rollout_round, "estep": esteps, "flops": flops_res, "command": command_line(),
     }
 
     m = mstep
     print(f"device: {res['device']}, jax {jax.__version__}")
-    print(f"preset: {args.preset} (alpha {cfg.alpha})  dataset: {name} ({task}), {data.size} rows / "
+    print(f"preset: {args.preset}{' with MOPO settings' if args.mopo else ''} (alpha {cfg.alpha}, precision "
+          f"{cfg.model.precision})  dataset: {name} ({task}), {data.size} rows / "
           f"{data.num_episodes} episodes (of {full.size} rows)")
     print(f"ERM fit        : {erm_s:8.2f} s  ({hist.epochs}/{cfg.model.max_epochs} epochs, "
           f"{cfg.model.num_members} x {list(cfg.model.hidden_sizes)}, incl. compilation)")
@@ -300,6 +360,10 @@ def main():
     print(f"  model transitions/s       : median {m['model_transitions_per_second_median']:9.1f}")
     print(f"  => one M-step of {base.mstep_steps} iterations: ~{m['projected_mstep_seconds']:.0f} s "
           "(chunks only, without evaluations)")
+    rr = rollout_round
+    print(f"rollout round  : {rr['start_states']} x {rr['horizon']} = {rr['model_steps']} model steps: best "
+          f"{rr['seconds_best']:.3f} s, median {rr['seconds_median']:.3f} s "
+          f"({rr['model_steps_per_second_best']:,.0f} steps/s; first call {rr['first_call_seconds_incl_compilation']:.2f} s)")
     for r, e in enumerate(esteps):
         tag = "incl. compilation" if r == 0 else "compiled"
         print(f"E-step #{r}      : {e['total']:8.2f} s  ({tag}) = simulation {e.get('simulation', 0.0):.2f} "

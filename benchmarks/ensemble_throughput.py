@@ -46,6 +46,8 @@ def main():
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200], help="hidden widths")
+    p.add_argument("--precision", default="float32", choices=["float32", "bf16"],
+                   help="matmul precision of the hidden-to-hidden layers (wme.precision)")
     p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
                    help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
     p.add_argument("--quick", action="store_true",
@@ -56,7 +58,8 @@ def main():
 
     S, A, D = 11, 3, 12
     E, B, T = args.members, args.batch, args.steps
-    cfg = EnsembleConfig(num_members=E, num_elites=min(5, E), hidden_sizes=tuple(args.hidden), activation="silu", batch_size=B)
+    cfg = EnsembleConfig(num_members=E, num_elites=min(5, E), hidden_sizes=tuple(args.hidden), activation="silu", batch_size=B,
+                         precision=args.precision)
     model = init_ensemble(jax.random.PRNGKey(0), S, A, cfg)
     rng = np.random.default_rng(0)
     N = 20000
@@ -120,7 +123,7 @@ def main():
     vm, lp = samples / min(t_vm), samples / min(t_loop)
     hidden_str = "x".join(map(str, args.hidden))
     print(f"machine: {platform.machine()} {platform.processor() or ''} cpus={jax.local_device_count()} backend={jax.default_backend()} jax={jax.__version__}")
-    print(f"config: members={E} hidden={hidden_str} silu batch={B} steps={T} (Hopper: S={S}, A={A}, D={D}); best of {args.repeats}")
+    print(f"config: members={E} hidden={hidden_str} silu batch={B} precision={args.precision} steps={T} (Hopper: S={S}, A={A}, D={D}); best of {args.repeats}")
     print(f"vmapped+scan : {vm:12,.0f} samples/s  ({min(t_vm):.3f} s)")
     print(f"per-member jit loop: {lp:12,.0f} samples/s  ({min(t_loop):.3f} s)")
     print(f"ratio (vmapped / loop): {vm / lp:.2f}x")

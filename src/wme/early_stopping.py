@@ -91,10 +91,35 @@ def minibatch_shape(n: int, batch_size: int) -> tuple[int, int]:
 
 
 def permutation_batches(key, n: int, batch_size: int):
-    """One epoch's minibatches: (steps, batch) row indices, a random permutation of range(n) cut into
-    :func:`minibatch_shape` minibatches (the remaining n - steps * batch rows sit this epoch out)."""
+    """One epoch's minibatches: (steps, batch) int32 row indices, a uniformly random permutation of
+    range(n) cut into :func:`minibatch_shape` minibatches (the remaining n - steps * batch rows sit this
+    epoch out). Works under vmap (one permutation per key).
+
+    On the CPU backend the permutation is drawn by numpy on the host (``jax.pure_callback``, seeded by
+    128 bits drawn from ``key``, so it is a deterministic function of ``key``): XLA's CPU sort, which
+    ``jax.random.permutation`` uses, took 309 ms for 7 permutations of 95,000 rows against 7.5 ms here,
+    about a tenth of an epoch of ensemble training in bf16. Other backends use ``jax.random.permutation``.
+    """
     batch, steps = minibatch_shape(n, batch_size)
-    return jax.random.permutation(key, n)[: steps * batch].reshape(steps, batch)
+    if jax.default_backend() != "cpu":
+        return jax.random.permutation(key, n)[: steps * batch].reshape(steps, batch)
+    seed = jax.random.bits(key, (4,), jnp.uint32)
+    out = jax.ShapeDtypeStruct(seed.shape[:-1] + (steps, batch), jnp.int32)
+    return jax.pure_callback(partial(_host_permutations, n=n, steps=steps, batch=batch), out, seed,
+                             vmap_method="expand_dims")
+
+
+def _host_permutations(seed, *, n: int, steps: int, batch: int) -> np.ndarray:
+    """seed (..., 4) uint32 -> (..., steps, batch) int32: for each seed, numpy's permutation of range(n)
+    (PCG64 seeded by the seed's four words), first steps * batch entries."""
+    seed = np.asarray(seed)
+    lead = seed.shape[:-1]
+    flat = seed.reshape(-1, 4)
+    out = np.empty((flat.shape[0], steps * batch), np.int32)
+    for i, words in enumerate(flat):
+        rng = np.random.Generator(np.random.PCG64([int(w) for w in words]))
+        out[i] = rng.permutation(n)[: steps * batch]
+    return out.reshape(*lead, steps, batch)
 
 
 # ----------------------------------------------------------------------------------------------

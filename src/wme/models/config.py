@@ -6,6 +6,7 @@ import dataclasses
 from typing import Optional
 
 from wme.early_stopping import EarlyStoppingConfig
+from wme.precision import check_precision
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +49,12 @@ class EnsembleConfig(EarlyStoppingConfig):
     """Standardise (s, a) with statistics of the training rows."""
     normalize_targets: bool = True
     """Standardise targets; log_prob is still reported in original units (Jacobian added)."""
+    precision: str = "float32"
+    """Matrix products of the hidden-to-hidden layers: float32, or bf16 (bfloat16 inputs, float32
+    accumulation; parameters, losses and optimiser state float32; wme.precision)."""
+
+    def __post_init__(self):
+        check_precision(self.precision)
 
 
 def pendulum_model_config(**overrides) -> EnsembleConfig:

@@ -65,6 +65,7 @@ def make_network(config: EnsembleConfig, target_dim: int) -> GaussianMLP:
         state_independent_logvar=config.state_independent_logvar,
         max_logvar_init=config.max_logvar_init,
         min_logvar_init=config.min_logvar_init,
+        precision=config.precision,
     )
 
 

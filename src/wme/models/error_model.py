@@ -45,6 +45,7 @@ from wme.early_stopping import (
     permutation_batches,
 )
 from wme.models.network import get_activation, model_inputs
+from wme.precision import check_precision, dense, hidden_precisions
 
 TARGETS = ("log", "nll")
 
@@ -155,8 +156,12 @@ class ErrorModelConfig(EarlyStoppingConfig):
     """Upper bound on epochs."""
     max_holdout: int = 10_000
     """Cap on the held-out rows."""
+    precision: str = "float32"
+    """Matrix products of the hidden-to-hidden layers: float32, or bf16 (bfloat16 inputs, float32
+    accumulation; parameters, loss and optimiser state float32; wme.precision)."""
 
     def __post_init__(self):
+        check_precision(self.precision)
         if self.target not in TARGETS:
             raise ValueError(f"ErrorModelConfig.target must be one of {TARGETS}, got {self.target!r}")
         get_activation(self.activation)
@@ -175,14 +180,19 @@ class ErrorModelConfig(EarlyStoppingConfig):
 
 
 class _RegressionMLP(nn.Module):
+    """x (B, I) -> (B,); ``precision`` "bf16": hidden-to-hidden products in bfloat16 with float32
+    accumulation (``wme.precision``; first and output layers float32)."""
+
     hidden_sizes: tuple[int, ...]
     activation: str
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         act = get_activation(self.activation)
-        for i, width in enumerate(self.hidden_sizes):
-            x = act(nn.Dense(width, name=f"hidden_{i}")(x))
+        precs = hidden_precisions(len(self.hidden_sizes), self.precision)
+        for i, (width, prec) in enumerate(zip(self.hidden_sizes, precs)):
+            x = act(dense(width, prec, name=f"hidden_{i}")(x))
         return nn.Dense(1, name="out")(x)[..., 0]
 
 
@@ -201,7 +211,7 @@ class ErrorModel:
 
 
 def _net(config: ErrorModelConfig) -> _RegressionMLP:
-    return _RegressionMLP(tuple(config.hidden_sizes), config.activation)
+    return _RegressionMLP(tuple(config.hidden_sizes), config.activation, config.precision)
 
 
 def predict_error(em: ErrorModel, obs, actions):

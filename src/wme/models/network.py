@@ -9,6 +9,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
+from wme.precision import dense, hidden_precisions
+
 ACTIVATIONS = {
     "tanh": nn.tanh,
     "relu": nn.relu,
@@ -31,7 +33,8 @@ class GaussianMLP(nn.Module):
 
     logvar = max - softplus(max - raw); logvar = min + softplus(logvar - min)  (PETS/MBPO soft bounds,
     with learned max/min vectors). With ``state_independent_logvar`` the raw log-variance is a
-    learned vector (the authors' pendulum model) broadcast over the batch.
+    learned vector (the authors' pendulum model) broadcast over the batch. ``precision`` "bf16":
+    hidden-to-hidden products in bfloat16 with float32 accumulation (``wme.precision``).
     """
 
     out_dim: int
@@ -40,13 +43,14 @@ class GaussianMLP(nn.Module):
     state_independent_logvar: bool = False
     max_logvar_init: float = 0.5
     min_logvar_init: float = -10.0
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         act = get_activation(self.activation)
         h = x
-        for i, width in enumerate(self.hidden_sizes):
-            h = act(nn.Dense(width, name=f"hidden_{i}")(h))
+        for i, (width, prec) in enumerate(zip(self.hidden_sizes, hidden_precisions(len(self.hidden_sizes), self.precision))):
+            h = act(dense(width, prec, name=f"hidden_{i}")(h))
         if self.state_independent_logvar:
             mean = nn.Dense(self.out_dim, name="mean")(h)
             raw = self.param("logvar", nn.initializers.zeros, (self.out_dim,))

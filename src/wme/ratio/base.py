@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wme.early_stopping import EarlyStoppingConfig
+from wme.precision import PRECISIONS
 from wme.types import Array, Params
 
 METHODS = ("logistic", "rbf", "rff", "mlp", "ulsif")
@@ -86,6 +87,9 @@ class RatioConfig(EarlyStoppingConfig):
     """Minibatch size: batch_size // 2 ref rows + batch_size // 2 target rows (balanced)."""
     patience: int = 20
     """Stop after this many epochs without improvement of the held-out loss (best kept)."""
+    precision: str = "float32"
+    """Matrix products of the hidden-to-hidden layers: float32, or bf16 (bfloat16 inputs, float32
+    accumulation; parameters, loss and optimiser state float32; wme.precision)."""
 
     # ---- uLSIF ("ulsif") ----------------------------------------------------------------
     ulsif_n_centers: int = 100
@@ -115,6 +119,7 @@ class RatioConfig(EarlyStoppingConfig):
             (len(self.ulsif_lambdas) >= 1 and min(self.ulsif_lambdas) > 0,
              f"ulsif_lambdas must be non-empty and positive, got {self.ulsif_lambdas}"),
             (self.ulsif_floor > 0, f"ulsif_floor must be > 0, got {self.ulsif_floor}"),
+            (self.precision in PRECISIONS, f"unknown precision {self.precision!r}; choose one of {list(PRECISIONS)}"),
         ]
         for bw in (self.rbf_bandwidth, self.rff_bandwidth):
             checks.append((bw is None or bw > 0, f"bandwidths must be > 0 or None, got {bw}"))

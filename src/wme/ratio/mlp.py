@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wme.early_stopping import TrainingLoop, adam_l2, fit_with_early_stopping, holdout_split
+from wme.precision import dense, hidden_precisions
 from wme.ratio.base import (
     RatioConfig,
     RatioEstimator,
@@ -41,17 +42,20 @@ _ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "silu": nn.silu}
 
 
 class MLPClassifier(nn.Module):
-    """x (B, D) normalised -> logit (B,)."""
+    """x (B, D) normalised -> logit (B,). ``precision`` "bf16": the hidden-to-hidden products in
+    bfloat16 with float32 accumulation (``wme.precision``; first and output layers float32)."""
 
     hidden_sizes: tuple[int, ...]
     activation: str = "tanh"
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         act = _ACTIVATIONS[self.activation]
         h = x
-        for i, width in enumerate(self.hidden_sizes):
-            h = act(nn.Dense(width, name=f"hidden_{i}")(h))
+        precs = hidden_precisions(len(self.hidden_sizes), self.precision)
+        for i, (width, prec) in enumerate(zip(self.hidden_sizes, precs)):
+            h = act(dense(width, prec, name=f"hidden_{i}")(h))
         return nn.Dense(1, name="out")(h)[..., 0]
 
 
@@ -60,7 +64,8 @@ def _module(config: RatioConfig) -> MLPClassifier:
         raise ValueError(
             f"unknown activation {config.activation!r}; choose one of {sorted(_ACTIVATIONS)}"
         )
-    return MLPClassifier(hidden_sizes=tuple(config.hidden_sizes), activation=config.activation)
+    return MLPClassifier(hidden_sizes=tuple(config.hidden_sizes), activation=config.activation,
+                         precision=config.precision)
 
 
 def _epoch_indices(key: PRNGKey, n: int, total: int) -> Array:
@@ -84,15 +89,15 @@ class _Data(NamedTuple):
 
 
 @lru_cache(maxsize=32)
-def _training_loop(hidden_sizes: tuple[int, ...], activation: str, learning_rate: float, weight_decay: float,
-                   batch_size: int) -> TrainingLoop:
+def _training_loop(hidden_sizes: tuple[int, ...], activation: str, precision: str, learning_rate: float,
+                   weight_decay: float, batch_size: int) -> TrainingLoop:
     """The early-stopping loop of the classifier on :class:`_Data` (cached on what changes the program).
 
     Each epoch: steps = ceil(max(n_r, n_t) / half) balanced minibatches of half = batch_size // 2
     rows of each class (key split in three: next key, ref order, target order); the held-out score
     is the class-weighted ``classifier_loss`` on the held-out rows.
     """
-    module = MLPClassifier(hidden_sizes=hidden_sizes, activation=activation)
+    module = MLPClassifier(hidden_sizes=hidden_sizes, activation=activation, precision=precision)
     half = batch_size // 2
 
     def bce(params, d: _Data, a, b):
@@ -117,17 +122,17 @@ def _training_loop(hidden_sizes: tuple[int, ...], activation: str, learning_rate
     return TrainingLoop(loss=loss, score=score, draw=draw, optimizer=adam_l2(learning_rate, weight_decay))
 
 
-@partial(jax.jit, static_argnames=("hidden_sizes", "activation"))
-def _apply(params, xn, *, hidden_sizes, activation):
-    return MLPClassifier(hidden_sizes=hidden_sizes, activation=activation).apply(params, xn)
+@partial(jax.jit, static_argnames=("hidden_sizes", "activation", "precision"))
+def _apply(params, xn, *, hidden_sizes, activation, precision="float32"):
+    return MLPClassifier(hidden_sizes=hidden_sizes, activation=activation, precision=precision).apply(params, xn)
 
 
 def _make_score(config: RatioConfig):
-    hs, act = tuple(config.hidden_sizes), config.activation
+    hs, act, prec = tuple(config.hidden_sizes), config.activation, config.precision
 
     def score(params, normalizer, x):
         """x (n, D) -> (n,) logit."""
-        return _apply(params, normalizer.normalize(x), hidden_sizes=hs, activation=act)
+        return _apply(params, normalizer.normalize(x), hidden_sizes=hs, activation=act, precision=prec)
 
     return score
 
@@ -155,8 +160,8 @@ def fit_mlp(x_ref: np.ndarray, x_target: np.ndarray, config: RatioConfig, key: P
     n_r, n_t = len(tr_r), len(tr_t)
     w_ref, w_target = class_weights(n_r, n_t, config.balance_classes)
     data = _Data(xr[tr_r], xt[tr_t], xr[va_r], xt[va_t], jnp.float32(w_ref), jnp.float32(w_target))
-    loop = _training_loop(tuple(config.hidden_sizes), config.activation, float(config.learning_rate),
-                          float(config.weight_decay), int(config.batch_size))
+    loop = _training_loop(tuple(config.hidden_sizes), config.activation, config.precision,
+                          float(config.learning_rate), float(config.weight_decay), int(config.batch_size))
     res = fit_with_early_stopping(loop, params, k_train, data, max_epochs=config.max_epochs,
                                   patience=config.patience, epochs_per_chunk=config.epochs_per_chunk)
     keep = ~np.isnan(res.score)  # (an epoch with a NaN held-out loss is left out of the history)

@@ -27,6 +27,7 @@ import optax
 
 from wme.agents.sac.losses import make_losses
 from wme.agents.sac.networks import TanhGaussianActor, TwinCritic, sample_tanh_gaussian
+from wme.precision import check_precision, without_default_precision
 from wme.types import ParametricPolicy
 
 
@@ -54,6 +55,21 @@ class SACConfig:
     """entropy target; None means -action_dim"""
     auto_alpha: bool = True
     """tune alpha automatically; False keeps init_alpha fixed"""
+    precision: str = "float32"
+    """matrix products of the hidden-to-hidden layers of the actor and critics: float32, or bf16
+    (bfloat16 inputs, float32 accumulation; parameters, losses and optimiser states float32; wme.precision)"""
+
+    def __post_init__(self):
+        check_precision(self.precision)
+
+
+def sac_config_dict(config: SACConfig) -> dict:
+    """``SACConfig`` as a JSON-ready dict (hidden_sizes a list). ``precision`` is left out while it
+    is the default float32 (``wme.precision.without_default_precision``), so run configs written before
+    the field existed compare equal."""
+    d = dataclasses.asdict(config)
+    d["hidden_sizes"] = list(config.hidden_sizes)
+    return without_default_precision(d)
 
 
 class SACState(NamedTuple):
@@ -93,15 +109,15 @@ class SACSpec:
 
     @property
     def actor(self) -> TanhGaussianActor:
-        return TanhGaussianActor(tuple(self.config.hidden_sizes), self.action_dim)
+        return TanhGaussianActor(tuple(self.config.hidden_sizes), self.action_dim, self.config.precision)
 
     @property
     def critic(self) -> TwinCritic:
-        return TwinCritic(tuple(self.config.hidden_sizes))
+        return TwinCritic(tuple(self.config.hidden_sizes), precision=self.config.precision)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d["config"]["hidden_sizes"] = list(self.config.hidden_sizes)
+        d["config"] = sac_config_dict(self.config)
         return d
 
     @classmethod

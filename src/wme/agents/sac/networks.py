@@ -1,6 +1,8 @@
 """SAC networks: a tanh-squashed Gaussian actor and twin Q critics (Haarnoja et al., 2018).
 
-Shapes: B = batch, S = observation dim, A = action dim.
+Shapes: B = batch, S = observation dim, A = action dim. ``precision`` "bf16" computes the
+hidden-to-hidden matrix products in bfloat16 with float32 accumulation (``wme.precision``); the first
+hidden layer and the output layer stay float32, and parameter names and shapes do not depend on it.
 """
 
 from __future__ import annotations
@@ -11,18 +13,24 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from wme.precision import dense, hidden_precisions
+
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
 
 
 class MLP(nn.Module):
+    """x (B, I) -> (B, out_dim): relu hidden layers ``hidden_sizes``, a linear float32 output layer."""
+
     hidden_sizes: Sequence[int]
     out_dim: int
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, x):
-        for i, width in enumerate(self.hidden_sizes):
-            x = nn.relu(nn.Dense(width, name=f"hidden_{i}")(x))
+        precs = hidden_precisions(len(self.hidden_sizes), self.precision)
+        for i, (width, prec) in enumerate(zip(self.hidden_sizes, precs)):
+            x = nn.relu(dense(width, prec, name=f"hidden_{i}")(x))
         return nn.Dense(self.out_dim, name="out")(x)
 
 
@@ -35,10 +43,11 @@ class TanhGaussianActor(nn.Module):
 
     hidden_sizes: Sequence[int]
     action_dim: int
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, obs):
-        out = MLP(self.hidden_sizes, 2 * self.action_dim, name="mlp")(obs)
+        out = MLP(self.hidden_sizes, 2 * self.action_dim, self.precision, name="mlp")(obs)
         mean, raw = jnp.split(out, 2, axis=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(raw) + 1.0)
         return mean, log_std
@@ -49,6 +58,7 @@ class TwinCritic(nn.Module):
 
     hidden_sizes: Sequence[int]
     num_critics: int = 2
+    precision: str = "float32"
 
     @nn.compact
     def __call__(self, obs, act):
@@ -61,7 +71,7 @@ class TwinCritic(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden_sizes, 1, name="q")(x)[..., 0]
+        return ensemble(self.hidden_sizes, 1, self.precision, name="q")(x)[..., 0]
 
 
 def sample_tanh_gaussian(mean, log_std, key, action_scale, action_bias):

@@ -39,6 +39,7 @@ from wme.agents.sac.agent import (
     load_state,
     make_policy,
     make_update,
+    sac_config_dict,
     save_policy,
     spec_for_env,
     state_to_bytes,
@@ -101,7 +102,7 @@ def config_from_dict(d: dict) -> OnlineConfig:
 
 def _config_dict(cfg: OnlineConfig) -> dict:
     d = dataclasses.asdict(cfg)
-    d["sac"]["hidden_sizes"] = list(cfg.sac.hidden_sizes)
+    d["sac"] = sac_config_dict(cfg.sac)
     return d
 
 

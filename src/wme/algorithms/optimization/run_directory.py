@@ -53,6 +53,7 @@ from wme.checked_io import read_json_file, restore_msgpack
 from wme.jsonio import json_default, write_json_atomic
 from wme.loggers import row_step
 from wme.models import error_model as werr
+from wme.precision import without_default_precision
 from wme.rundir import CorruptRunError, JsonlLog, publish_stage, remove_temporaries, step_dirs, validate_stage
 
 KEEP_CHUNKS = 2
@@ -93,7 +94,7 @@ class _RunDir:
 
     def __init__(self, root: Optional[str], header: dict, sinks=None):
         self.root = None if root is None else Path(root)
-        self.header = _as_json(header)
+        self.header = without_default_precision(_as_json(header))
         self.run_id = hashlib.sha256(json.dumps(self.header, sort_keys=True).encode()).hexdigest()[:16]
         self.metrics = JsonlLog(None if root is None else os.path.join(root, "metrics.jsonl"), default=json_default,
                                 sinks=sinks)

@@ -1,0 +1,117 @@
+"""Mixed precision for the networks ``wme`` trains: the ``precision`` setting of the ensemble, the
+density-ratio MLP, the error model c_hat and SAC.
+
+``"float32"`` (default): every matrix product in float32 (flax's ``nn.Dense``).
+``"bf16"``: the products of the HIDDEN-TO-HIDDEN layers take bfloat16 inputs and accumulate in float32:
+
+    z = bf16(h) @ bf16(W) -> float32,    dh = bf16(g) @ bf16(W)^T -> float32,    dW = bf16(h)^T @ bf16(g) -> float32
+
+(g = dL/dz). Parameters, biases, activations, losses, gradients as stored and the optimiser state stay
+float32; only the matmul operands are rounded (8 significant bits). The first layer (its inputs are the
+data, e.g. 14 columns for Hopper's (s, a)) and the output layer (its outputs are means and
+log-variances, whose rounding the likelihood would feel) stay float32: they are a few per cent of the
+FLOPs of a 4 x 200 or 2 x 256 network and run no faster in bfloat16 on CPU (machine_peak.py).
+
+Why a custom VJP: on XLA's CPU backend a bfloat16 product runs on the fast (YNNPACK / AMX) path only
+when its left operand contracts over its last axis. The forward product and dh do; JAX's own transpose
+rule writes dW as a contraction over the batch axis of h, which XLA then silently computes in float32
+(and a plain transpose of h is folded back into the product). :func:`bf16_matmul` therefore gives dW
+a physically transposed h, built with a gather by a fixed permutation (which XLA does not fold), on
+CPU; other backends (GPU tensor cores) take the plain transpose.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+PRECISIONS = ("float32", "bf16")
+
+
+def check_precision(precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a ValueError naming them."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of {list(PRECISIONS)}")
+    return precision
+
+
+@functools.lru_cache(maxsize=64)
+def _transpose_permutation(rows: int, cols: int) -> np.ndarray:
+    """Flat indices p with x.reshape(-1)[p].reshape(cols, rows) == x.T for x of shape (rows, cols)."""
+    return np.arange(rows * cols, dtype=np.int32).reshape(rows, cols).T.reshape(-1)
+
+
+def _materialized_transpose(x):
+    """x.T (2-D) as a new array: a gather on CPU (see the module doc), ``x.T`` elsewhere."""
+    if jax.default_backend() != "cpu":
+        return x.T
+    rows, cols = x.shape
+    return x.reshape(-1)[_transpose_permutation(rows, cols)].reshape(cols, rows)
+
+
+@jax.custom_vjp
+def bf16_matmul(x, w):
+    """x (N, I) @ w (I, O) -> (N, O) float32, from bfloat16 operands (float32 accumulation)."""
+    return jnp.matmul(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+
+
+def _bf16_matmul_fwd(x, w):
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    return jnp.matmul(xb, wb, preferred_element_type=jnp.float32), (xb, wb)
+
+
+def _bf16_matmul_bwd(residuals, g):
+    xb, wb = residuals
+    gb = g.astype(jnp.bfloat16)
+    dx = jnp.einsum("no,io->ni", gb, wb, preferred_element_type=jnp.float32)
+    dw = jnp.matmul(_materialized_transpose(xb), gb, preferred_element_type=jnp.float32)
+    return dx, dw
+
+
+bf16_matmul.defvjp(_bf16_matmul_fwd, _bf16_matmul_bwd)
+
+
+def bf16_dot_general(inputs, kernel, dimension_numbers, precision=None, preferred_element_type=None):
+    """A ``dot_general`` for ``nn.Dense``: inputs (..., I) @ kernel (I, O) by :func:`bf16_matmul`.
+
+    Only Dense's own contraction (last axis of inputs with the first of kernel, no batch axes) is
+    accepted; ``precision`` and ``preferred_element_type`` are ignored (the result is float32).
+    """
+    (lhs_contract, rhs_contract), (lhs_batch, rhs_batch) = dimension_numbers
+    if tuple(lhs_contract) != (inputs.ndim - 1,) or tuple(rhs_contract) != (0,) or lhs_batch or rhs_batch:
+        raise ValueError(f"bf16_dot_general supports Dense's contraction only, got {dimension_numbers}")
+    lead = inputs.shape[:-1]
+    out = bf16_matmul(inputs.reshape(-1, inputs.shape[-1]), kernel)
+    return out.reshape(*lead, kernel.shape[-1])
+
+
+def dense(features: int, precision: str = "float32", name=None, **kwargs) -> nn.Dense:
+    """``nn.Dense(features)`` whose product is float32 or :func:`bf16_matmul` (parameters float32 either way)."""
+    check_precision(precision)
+    if precision == "bf16":
+        kwargs["dot_general"] = bf16_dot_general
+    return nn.Dense(features, name=name, **kwargs)
+
+
+def hidden_precisions(num_hidden: int, precision: str) -> Sequence[str]:
+    """The precision of each of ``num_hidden`` hidden Dense layers: the first (fed by the data) is
+    float32, the others ``precision`` (the output layer, not counted here, is always float32)."""
+    check_precision(precision)
+    return ["float32"] + [precision] * max(0, num_hidden - 1)
+
+
+def without_default_precision(obj):
+    """``obj`` (nested dicts / lists of a config's JSON form) with every ``"precision": "float32"`` entry
+    removed, for run ids, fingerprints and stored configs: a run written before the ``precision`` fields
+    existed holds no such entry, so at the default it still compares equal and resumes."""
+    if isinstance(obj, dict):
+        return {k: without_default_precision(v) for k, v in obj.items()
+                if not (k == "precision" and v == "float32")}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(without_default_precision(v) for v in obj)
+    return obj
