@@ -189,7 +189,8 @@ def main():
                    help="E-steps timed (the first includes compilation; later ones reuse the compiled code)")
     p.add_argument("--mopo", action="store_true",
                    help="the MOPO settings of issue 17's comparison table: 7 x (4 x 200) ensemble with batch 256 "
-                        "(mopo_model_config), branched rollouts of 50,000 x 5 steps every 1,000 iterations, "
+                        "(mopo_model_config), branched rollouts of 50,000 x 5 steps every 1,000 iterations into a "
+                        "1.25M-row buffer (5 rounds, MOPO's model_retain_epochs), "
                         "chunks of 1,000 iterations (the preset's SAC: 2 x 256, batch 256)")
     p.add_argument("--precision", default=None, choices=["float32", "bf16"],
                    help="matmul precision of the ensemble, c_hat, the ratio MLP and SAC (default: the preset's)")
@@ -217,7 +218,7 @@ def main():
     over = {"alpha": args.alpha}
     if args.mopo:
         over.update(model=wmodels.mopo_model_config(max_epochs=opt.optimization_preset(args.preset).model.max_epochs),
-                    rollout_mode="branched", branch_every=1000)
+                    rollout_mode="branched", branch_every=1000, buffer_size=1_250_000)
         args.chunk_iters = args.chunk_iters or 1000
     base = opt.optimization_preset(args.preset, **over)
     if args.precision:
@@ -333,7 +334,7 @@ def main():
     res = {
         "device": f"{dev.platform} ({getattr(dev, 'device_kind', '')}; host {platform.processor() or platform.machine()}, "
                   f"{os.cpu_count()} cpus)",
-        "jax": jax.__version__, "preset": args.preset, "alpha": float(cfg.alpha), "dataset": name, "task": task,
+        "jax": jax.__version__, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "preset": args.preset, "alpha": float(cfg.alpha), "dataset": name, "task": task,
         "rows": data.size, "rows_full": full.size, "episodes": data.num_episodes,
         "erm_fit": {"seconds": erm_s, "epochs": int(hist.epochs), "max_epochs": int(cfg.model.max_epochs),
                     "members": int(cfg.model.num_members), "hidden": list(cfg.model.hidden_sizes)},

@@ -132,6 +132,7 @@ def run_child(s: dict) -> dict:
     if s["ratio_epochs"]:
         over["ratio"] = dataclasses.replace(base.ratio, max_epochs=s["ratio_epochs"], patience=s["ratio_epochs"] + 1)
     cfg = opt.optimization_preset(s["preset"], **over)
+    cfg = a3.with_precision(cfg, s["precision"]) if s.get("precision") else cfg
     task = opt_loop._resolve_task(None, data, used[0]["dataset"])
     term = get_termination_fn(task) if cfg.use_termination else None
     low, high = task_action_bounds(task)
@@ -321,6 +322,7 @@ def main():
     p.add_argument("--estep-repeats", type=int, default=2, help="E-steps per size; the last is the measurement")
     p.add_argument("--mstep-iters", type=int, default=None, help="M-step iterations (default 10000; --quick: 200)")
     p.add_argument("--chunk-iters", type=int, default=None, help="M-step chunk (default eval_interval; --quick: 50)")
+    p.add_argument("--precision", default=None, choices=["float32", "bf16"], help="all networks (default: preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help=f"JSON path; .md and .png beside it (default {DEFAULT_OUT})")
     p.add_argument("--force", action="store_true", help="rerun (size, phase) records already in --out")
@@ -339,7 +341,8 @@ def main():
                 "erm_epochs": args.erm_epochs or (1 if q else 3), "refit_epochs": args.refit_epochs or (1 if q else 3),
                 "ratio_epochs": args.ratio_epochs, "sim_samples": args.sim_samples, "estep_repeats": args.estep_repeats,
                 "mstep_iters": args.mstep_iters or (200 if q else 10_000),
-                "chunk_iters": args.chunk_iters or (50 if q else None), "seed": args.seed}
+                "chunk_iters": args.chunk_iters or (50 if q else None), "seed": args.seed,
+                **({"precision": args.precision} if args.precision else {})}
     if min(settings["erm_epochs"], settings["refit_epochs"], settings["estep_repeats"], settings["mstep_iters"]) < 1:
         p.error("epochs, repeats and iterations must be >= 1")
     if args.sim_samples not in ("preset", "N") and not args.sim_samples.isdigit():

@@ -48,6 +48,7 @@ def main():
     p.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200], help="hidden widths")
     p.add_argument("--precision", default="float32", choices=["float32", "bf16"],
                    help="matmul precision of the hidden-to-hidden layers (wme.precision)")
+    p.add_argument("--json", default=None, help="also write the rates to this JSON file")
     p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
                    help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
     p.add_argument("--quick", action="store_true",
@@ -141,6 +142,12 @@ def main():
     print(bflops.rate_line("per-member jit loop", T * step_flops, min(t_loop), peak, shape_rate))
     if args.quick:
         print("(--quick: a functionality check; these numbers are not a measurement)")
+    if args.json:
+        machine_peak.write_result(args.json, {
+            "precision": args.precision, "members": E, "hidden": list(args.hidden), "batch": B, "steps": T,
+            "repeats": args.repeats, "vmapped_samples_per_second": vm, "loop_samples_per_second": lp,
+            "vmapped_rows_per_second": vm / E, "flops_per_step": step_flops, "peak_float32": peak,
+            "peak_source": source, "vmapped_fraction_of_peak": step_flops * T / min(t_vm) / 1e9 / peak})
 
 
 if __name__ == "__main__":

@@ -289,6 +289,19 @@ def command_line() -> str:
     return " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
 
 
+def write_result(path: str, payload: dict) -> dict:
+    """Write ``payload`` with the machine (:func:`machine_info`), the UTC date and the command line to
+    ``path`` (JSON, parent directories created); returns what was written."""
+    import datetime
+
+    out = {**payload, "machine": machine_info(), "command": command_line(),
+           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(out, f, indent=2, default=float)
+    return out
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--repeats", type=int, default=5, help="timed repeats per case (best reported)")

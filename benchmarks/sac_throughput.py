@@ -41,6 +41,9 @@ def main():
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--precision", default="float32", choices=["float32", "bf16"],
+                   help="matmul precision of the hidden-to-hidden layers (wme.precision)")
+    p.add_argument("--json", default=None, help="also write the rates to this JSON file")
     p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
                    help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
     p.add_argument("--quick", action="store_true",
@@ -50,7 +53,8 @@ def main():
         args.steps, args.repeats = 5, 1
 
     S, A, N = 11, 3, 100_000
-    spec = make_spec(S, [-1.0] * A, [1.0] * A, SACConfig(hidden_sizes=tuple(args.hidden), batch_size=args.batch))
+    spec = make_spec(S, [-1.0] * A, [1.0] * A, SACConfig(hidden_sizes=tuple(args.hidden), batch_size=args.batch,
+                                                      precision=args.precision))
     ks = jax.random.split(jax.random.PRNGKey(0), 5)
     data = {
         "observations": jax.random.normal(ks[0], (N, S)),
@@ -96,7 +100,7 @@ def main():
         scan_rates.append(args.steps / (time.perf_counter() - t0))
     loop, scan = max(loop_rates), max(scan_rates)
     print(f"device: {jax.devices()[0].platform} ({platform.processor() or platform.machine()}), jax {jax.__version__}")
-    print(f"SAC 2x{args.hidden} critics + actor, batch {args.batch}, {args.steps} steps x {args.repeats} repeats (best)")
+    print(f"SAC 2x{args.hidden} critics + actor, batch {args.batch}, precision {args.precision}, {args.steps} steps x {args.repeats} repeats (best)")
     print(f"one jitted call per step : {loop:8.1f} steps/s")
     print(f"lax.scan-fused steps     : {scan:8.1f} steps/s")
     print(f"ratio scan / per-step    : {scan / loop:8.2f}x")
@@ -114,6 +118,12 @@ def main():
     print(bflops.rate_line("lax.scan-fused steps    ", f["total"], 1.0 / scan, peak, shape_rate))
     if args.quick:
         print("(--quick: a functionality check; these numbers are not a measurement)")
+    if args.json:
+        machine_peak.write_result(args.json, {
+            "precision": args.precision, "hidden": h, "batch": args.batch, "steps": args.steps,
+            "repeats": args.repeats, "per_step_jit_updates_per_second": loop, "scan_fused_updates_per_second": scan,
+            "flops_per_update": f["total"], "peak_float32": peak, "peak_source": source,
+            "scan_fused_fraction_of_peak": f["total"] * scan / 1e9 / peak})
 
 
 if __name__ == "__main__":

@@ -135,8 +135,9 @@ def _x(n=64, d=5, seed=0):
 
 
 def test_ensemble_network_precision():
-    cfg32 = models.EnsembleConfig(num_members=3, num_elites=2, hidden_sizes=(32, 32, 32))
+    cfg32 = models.EnsembleConfig(num_members=3, num_elites=2, hidden_sizes=(32, 32, 32), precision="float32")
     cfg16 = dataclasses.replace(cfg32, precision="bf16")
+    assert models.EnsembleConfig().precision == "bf16"  # the default (docs/performance.md)
     m32 = models.init_ensemble(jax.random.PRNGKey(0), 3, 2, cfg32)
     m16 = models.init_ensemble(jax.random.PRNGKey(0), 3, 2, cfg16)
     obs, act = _x(d=3), _x(d=2, seed=1)
@@ -299,24 +300,29 @@ def test_sac_config_dicts_round_trip_and_omit_the_default_precision():
 
 
 def test_runs_written_before_the_precision_fields_still_resume(tmp_path):
-    """A run directory whose config.json predates the precision fields (no "precision" keys anywhere)
-    opens with today's default config; a bf16 config is a different run."""
+    """A run directory whose config.json predates the precision fields (no "precision" keys anywhere;
+    every network was float32) opens with the same config with all networks float32; a config with a
+    bf16 network (e.g. today's default ensemble) is a different run."""
     import json
 
     from wme.algorithms.optimization import optimization_preset
     from wme.algorithms.optimization.run_directory import _RunDir
-    from wme.precision import without_default_precision
+    from wme.precision import without_float32_precision
 
-    cfg = optimization_preset("smoke", alpha=0.2)
+    base = optimization_preset("smoke", alpha=0.2)
+    cfg = dataclasses.replace(  # every network float32, as every run before the fields existed was
+        base, model=dataclasses.replace(base.model, precision="float32"),
+        error_model=dataclasses.replace(base.error_model, precision="float32"),
+        ratio=dataclasses.replace(base.ratio, precision="float32"), sac=dataclasses.replace(base.sac, precision="float32"))
     header = {"config": cfg.to_dict(), "dataset": "x"}
     assert sum(json.dumps(header).count(f'"{k}"') for k in ("precision",)) == 4  # model, ratio, c_hat, sac
-    old = without_default_precision(header)
+    old = without_float32_precision(header)
     assert "precision" not in json.dumps(old)
     (tmp_path / "config.json").write_text(json.dumps(old))
     run = _RunDir(str(tmp_path), header)  # no "holds a run with other settings"
     assert run.run_id == _RunDir(None, old).run_id
-    bf16 = optimization_preset("smoke", alpha=0.2, model=dataclasses.replace(cfg.model, precision="bf16"))
+    bf16 = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, precision="bf16"))
     with pytest.raises(ValueError, match="config.model"):
         _RunDir(str(tmp_path), {"config": bf16.to_dict(), "dataset": "x"})
-    assert without_default_precision({"a": [{"precision": "bf16"}, {"precision": "float32", "b": 1}]}) == \
+    assert without_float32_precision({"a": [{"precision": "bf16"}, {"precision": "float32", "b": 1}]}) == \
         {"a": [{"precision": "bf16"}, {"b": 1}]}

@@ -105,13 +105,14 @@ def hidden_precisions(num_hidden: int, precision: str) -> Sequence[str]:
     return ["float32"] + [precision] * max(0, num_hidden - 1)
 
 
-def without_default_precision(obj):
+def without_float32_precision(obj):
     """``obj`` (nested dicts / lists of a config's JSON form) with every ``"precision": "float32"`` entry
-    removed, for run ids, fingerprints and stored configs: a run written before the ``precision`` fields
-    existed holds no such entry, so at the default it still compares equal and resumes."""
+    removed, for run ids, fingerprints and stored configs. Every run written before the ``precision``
+    fields existed was float32 and holds no such entry, so a float32 run still compares equal and resumes;
+    a bf16 one (the default of the D4RL-scale configs) is a different run."""
     if isinstance(obj, dict):
-        return {k: without_default_precision(v) for k, v in obj.items()
+        return {k: without_float32_precision(v) for k, v in obj.items()
                 if not (k == "precision" and v == "float32")}
     if isinstance(obj, (list, tuple)):
-        return type(obj)(without_default_precision(v) for v in obj)
+        return type(obj)(without_float32_precision(v) for v in obj)
     return obj

@@ -49,9 +49,11 @@ class EnsembleConfig(EarlyStoppingConfig):
     """Standardise (s, a) with statistics of the training rows."""
     normalize_targets: bool = True
     """Standardise targets; log_prob is still reported in original units (Jacobian added)."""
-    precision: str = "float32"
-    """Matrix products of the hidden-to-hidden layers: float32, or bf16 (bfloat16 inputs, float32
-    accumulation; parameters, losses and optimiser state float32; wme.precision)."""
+    precision: str = "bf16"
+    """Matrix products of the hidden-to-hidden layers: bf16 (bfloat16 inputs, float32 accumulation;
+    parameters, losses and optimiser state float32; wme.precision) or float32. bf16 by default: at the
+    D4RL sizes it trains 1.7x faster on this CPU with the same held-out NLL (docs/performance.md);
+    the pendulum preset, whose one hidden layer has nothing to round, says float32."""
 
     def __post_init__(self):
         check_precision(self.precision)
@@ -73,6 +75,7 @@ def pendulum_model_config(**overrides) -> EnsembleConfig:
         batch_size=32,
         max_epochs=50_000,
         patience=20,
+        precision="float32",
     )
     return dataclasses.replace(base, **overrides)
 

@@ -156,9 +156,10 @@ class ErrorModelConfig(EarlyStoppingConfig):
     """Upper bound on epochs."""
     max_holdout: int = 10_000
     """Cap on the held-out rows."""
-    precision: str = "float32"
-    """Matrix products of the hidden-to-hidden layers: float32, or bf16 (bfloat16 inputs, float32
-    accumulation; parameters, loss and optimiser state float32; wme.precision)."""
+    precision: str = "bf16"
+    """Matrix products of the hidden-to-hidden layers: bf16 (bfloat16 inputs, float32 accumulation;
+    parameters, loss and optimiser state float32; wme.precision) or float32. bf16 by default: the
+    held-out MSE is the same as float32's (docs/performance.md)."""
 
     def __post_init__(self):
         check_precision(self.precision)

@@ -27,7 +27,7 @@ import optax
 
 from wme.agents.sac.losses import make_losses
 from wme.agents.sac.networks import TanhGaussianActor, TwinCritic, sample_tanh_gaussian
-from wme.precision import check_precision, without_default_precision
+from wme.precision import check_precision, without_float32_precision
 from wme.types import ParametricPolicy
 
 
@@ -65,11 +65,11 @@ class SACConfig:
 
 def sac_config_dict(config: SACConfig) -> dict:
     """``SACConfig`` as a JSON-ready dict (hidden_sizes a list). ``precision`` is left out while it
-    is the default float32 (``wme.precision.without_default_precision``), so run configs written before
+    is the default float32 (``wme.precision.without_float32_precision``), so run configs written before
     the field existed compare equal."""
     d = dataclasses.asdict(config)
     d["hidden_sizes"] = list(config.hidden_sizes)
-    return without_default_precision(d)
+    return without_float32_precision(d)
 
 
 class SACState(NamedTuple):

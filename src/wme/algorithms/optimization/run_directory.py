@@ -53,7 +53,7 @@ from wme.checked_io import read_json_file, restore_msgpack
 from wme.jsonio import json_default, write_json_atomic
 from wme.loggers import row_step
 from wme.models import error_model as werr
-from wme.precision import without_default_precision
+from wme.precision import without_float32_precision
 from wme.rundir import CorruptRunError, JsonlLog, publish_stage, remove_temporaries, step_dirs, validate_stage
 
 KEEP_CHUNKS = 2
@@ -94,8 +94,10 @@ class _RunDir:
 
     def __init__(self, root: Optional[str], header: dict, sinks=None):
         self.root = None if root is None else Path(root)
-        self.header = without_default_precision(_as_json(header))
-        self.run_id = hashlib.sha256(json.dumps(self.header, sort_keys=True).encode()).hexdigest()[:16]
+        self.header = _as_json(header)
+        # the id and the resume check ignore float32 precision entries: runs from before the field existed match
+        self._identity = without_float32_precision(self.header)
+        self.run_id = hashlib.sha256(json.dumps(self._identity, sort_keys=True).encode()).hexdigest()[:16]
         self.metrics = JsonlLog(None if root is None else os.path.join(root, "metrics.jsonl"), default=json_default,
                                 sinks=sinks)
         if self.root is not None:
@@ -108,11 +110,11 @@ class _RunDir:
                                   f"iter0/stage/ directory); it cannot be resumed. Use a new out_dir or delete it.")
         cfg_path = self.root / "config.json"
         if cfg_path.is_file():
-            old = read_json_file(cfg_path, "the run's configuration")
-            diff = [k for k in self.header if old.get(k) != self.header[k]]
+            old = without_float32_precision(read_json_file(cfg_path, "the run's configuration"))
+            new = self._identity
+            diff = [k for k in new if old.get(k) != new[k]]
             if "config" in diff:
-                diff += [f"config.{k}" for k in self.header["config"]
-                         if (old.get("config") or {}).get(k) != self.header["config"][k]]
+                diff += [f"config.{k}" for k in new["config"] if (old.get("config") or {}).get(k) != new["config"][k]]
             if diff:
                 raise ValueError(f"{self.root} holds a run with other settings ({', '.join(diff)}); "
                                  "use a new out_dir or delete it")

@@ -15,6 +15,7 @@ from tqdm.auto import tqdm
 
 from wme.bench.common import _clean, _read_json, _write_json, start_ray
 from wme.bench.ope.config import OPEConfig
+from wme.precision import without_float32_precision
 
 
 def select_target_policies(index: list[dict], k: int) -> list[dict]:
@@ -46,6 +47,9 @@ class _Runner:
         self.part.mkdir(parents=True, exist_ok=True)
         fp_path = self.part / "config.json"
         fp = _clean({k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("datasets", "seeds", "methods", "alphas")})
+        # the resolved networks too, so a change of a library default (e.g. precision) is detected
+        fp.update(without_float32_precision(_clean({"model": dataclasses.asdict(cfg.model_config()),
+                                                    "ratio": dataclasses.asdict(cfg.ratio_config())})))
         if fp_path.exists() and _read_json(fp_path) != fp:
             raise ValueError(f"{self.part} holds results of another OPE configuration; use a new --out or delete it")
         _write_json(fp_path, fp)

@@ -22,7 +22,7 @@ from wme.algorithms.evaluation import estimate_stationarity, evaluate
 from wme.algorithms.model_rollouts import simulate_state_actions
 from wme.bench.common import _clean, _read_json, _write_json
 from wme.bench.pendulum.config import PendulumStudyConfig
-from wme.precision import without_default_precision
+from wme.precision import without_float32_precision
 from wme.rundir import publish_dir
 
 _STUDY_SALT = 2021
@@ -57,7 +57,7 @@ def _fingerprint(config: PendulumStudyConfig) -> dict:
         d.pop(k)
     ev = dataclasses.asdict(config.evaluation_config("full"))
     ev.pop("method")
-    return without_default_precision(_clean({"study": d, "evaluation": ev,
+    return without_float32_precision(_clean({"study": d, "evaluation": ev,
                                              "model": dataclasses.asdict(config.model_config()),
                                              "ratio": dataclasses.asdict(config.ratio_config())}))
 
