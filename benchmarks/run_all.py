@@ -13,7 +13,8 @@ disturbs another's timing; each writes a JSON into ``--out``):
   quality         precision_quality.py     float32 vs bf16: ensemble NLL, ratio accuracy, c_hat, SAC return
 
 A step whose JSON is already in ``--out`` is skipped (``--force`` reruns it), so a killed run resumes.
-Datasets come from ``$WME_DATA_DIR`` (hopper-medium etc.; ``wme data build``); with ``--quick`` every
+Datasets come from ``$WME_DATA_DIR`` (hopper-medium etc.; ``wme data build``), also with ``--quick`` for
+the mstep, cost_curves and quality steps (ensemble_epoch's quick check uses synthetic rows); with ``--quick`` every
 script runs its own functionality check on tiny or synthetic inputs (seconds to minutes; the numbers are
 not a measurement) and writes into a temporary folder unless ``--out`` is given. Tests never time anything:
 this is the place where speed is measured.

@@ -22,6 +22,8 @@ from wme.models import error_model as werr
 from wme.precision import PRECISIONS, bf16_dot_general, bf16_matmul, check_precision, dense, hidden_precisions
 from wme.ratio.mlp import MLPClassifier, _make_score
 
+from test_models import _toy  # (obs 2, action 1) toy transitions shared with the model tests
+
 BF16, F32 = jnp.bfloat16, jnp.float32
 
 
@@ -195,15 +197,6 @@ def test_error_model_network_precision():
 
 
 # ---------------------------------------------------------------------------------------------- bf16 training
-def _toy(n=300, seed=0):
-    rng = np.random.default_rng(seed)
-    obs = rng.normal(size=(n, 2)).astype(np.float32)
-    act = rng.uniform(-1, 1, size=(n, 1)).astype(np.float32)
-    nxt = (obs + 0.3 * np.tanh(obs) + 0.2 * act + 0.05 * rng.normal(size=obs.shape)).astype(np.float32)
-    rew = (-(obs[:, 0] ** 2) + 0.01 * rng.normal(size=n)).astype(np.float32)
-    return SimpleNamespace(observations=obs, actions=act, next_observations=nxt, rewards=rew)
-
-
 def test_ensemble_fit_in_bf16():
     cfg = models.EnsembleConfig(num_members=2, num_elites=2, hidden_sizes=(16, 16), batch_size=64, max_epochs=4,
                                 patience=5, precision="bf16")
@@ -215,6 +208,27 @@ def test_ensemble_fit_in_bf16():
     assert all(p.dtype == F32 for p in jax.tree_util.tree_leaves(model.params))
     lp = models.log_prob(model, data.observations, data.actions, data.next_observations, data.rewards)
     assert bool(jnp.all(jnp.isfinite(lp)))
+
+
+def test_bf16_fit_reaches_the_float32_held_out_nll():
+    """Same seed (split, initialisation, minibatches), same epochs: the bf16 ensemble's held-out NLL is within
+    noise of float32's. The noise scale is the spread over seeds of the float32 fit itself; a wrong bf16
+    gradient (e.g. a missing transpose in the custom VJP) leaves the NLL far above it."""
+    data = _toy(n=2000)
+    cfg = models.EnsembleConfig(num_members=3, num_elites=3, hidden_sizes=(64, 64, 64), batch_size=64,
+                                max_epochs=15, patience=100, precision="float32")
+
+    def final_nll(precision, seed):
+        _, hist = models.fit(jax.random.PRNGKey(seed), data, dataclasses.replace(cfg, precision=precision))
+        return float(np.mean(hist.holdout_loss[-1])), float(np.mean(hist.holdout_loss[0]))
+
+    f32 = [final_nll("float32", s) for s in range(3)]
+    b16 = [final_nll("bf16", s) for s in range(3)]
+    spread = np.ptp([v for v, _ in f32])
+    learned = np.mean([first - last for last, first in f32])  # what 15 epochs of training gained
+    diffs = [b - f for (b, _), (f, _) in zip(b16, f32)]
+    assert learned > 0.5, learned
+    assert abs(np.mean(diffs)) < max(spread, 0.02 * learned), (diffs, spread, learned)
 
 
 def test_ratio_mlp_fit_in_bf16(tmp_path):
