@@ -23,7 +23,7 @@ CPU; other backends (GPU tensor cores) take the plain transpose.
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+from typing import Literal, Sequence
 
 import flax.linen as nn
 import jax
@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 PRECISIONS = ("float32", "bf16")
+Precision = Literal["float32", "bf16"]
+"""The type of every config's ``precision`` field (the CLI lists the two choices)."""
 
 
 def check_precision(precision: str) -> str:

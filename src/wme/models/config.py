@@ -6,7 +6,7 @@ import dataclasses
 from typing import Optional
 
 from wme.early_stopping import EarlyStoppingConfig
-from wme.precision import check_precision
+from wme.precision import check_precision, Precision
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,10 +49,10 @@ class EnsembleConfig(EarlyStoppingConfig):
     """Standardise (s, a) with statistics of the training rows."""
     normalize_targets: bool = True
     """Standardise targets; log_prob is still reported in original units (Jacobian added)."""
-    precision: str = "bf16"
+    precision: Precision = "bf16"
     """Matrix products of the hidden-to-hidden layers: bf16 (bfloat16 inputs, float32 accumulation;
     parameters, losses and optimiser state float32; wme.precision) or float32. bf16 by default: at the
-    D4RL sizes it trains 1.7x faster on this CPU with the same held-out NLL (docs/performance.md);
+    D4RL sizes it trains 1.5-1.7x faster on this CPU with the same held-out NLL (docs/performance.md);
     the pendulum preset, whose one hidden layer has nothing to round, says float32."""
 
     def __post_init__(self):

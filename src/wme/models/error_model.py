@@ -45,7 +45,7 @@ from wme.early_stopping import (
     permutation_batches,
 )
 from wme.models.network import get_activation, model_inputs
-from wme.precision import check_precision, dense, hidden_precisions
+from wme.precision import check_precision, dense, hidden_precisions, Precision
 
 TARGETS = ("log", "nll")
 
@@ -156,7 +156,7 @@ class ErrorModelConfig(EarlyStoppingConfig):
     """Upper bound on epochs."""
     max_holdout: int = 10_000
     """Cap on the held-out rows."""
-    precision: str = "bf16"
+    precision: Precision = "bf16"
     """Matrix products of the hidden-to-hidden layers: bf16 (bfloat16 inputs, float32 accumulation;
     parameters, loss and optimiser state float32; wme.precision) or float32. bf16 by default: the
     held-out MSE is the same as float32's (docs/performance.md)."""
@@ -186,7 +186,7 @@ class _RegressionMLP(nn.Module):
 
     hidden_sizes: tuple[int, ...]
     activation: str
-    precision: str = "float32"
+    precision: Precision = "float32"
 
     @nn.compact
     def __call__(self, x):

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wme.early_stopping import EarlyStoppingConfig
-from wme.precision import PRECISIONS
+from wme.precision import PRECISIONS, Precision
 from wme.types import Array, Params
 
 METHODS = ("logistic", "rbf", "rff", "mlp", "ulsif")
@@ -87,7 +87,7 @@ class RatioConfig(EarlyStoppingConfig):
     """Minibatch size: batch_size // 2 ref rows + batch_size // 2 target rows (balanced)."""
     patience: int = 20
     """Stop after this many epochs without improvement of the held-out loss (best kept)."""
-    precision: str = "float32"
+    precision: Precision = "float32"
     """Matrix products of the hidden-to-hidden layers: float32, or bf16 (bfloat16 inputs, float32
     accumulation; parameters, loss and optimiser state float32; wme.precision)."""
 

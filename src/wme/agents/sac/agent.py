@@ -27,7 +27,7 @@ import optax
 
 from wme.agents.sac.losses import make_losses
 from wme.agents.sac.networks import TanhGaussianActor, TwinCritic, sample_tanh_gaussian
-from wme.precision import check_precision, without_float32_precision
+from wme.precision import check_precision, without_float32_precision, Precision
 from wme.types import ParametricPolicy
 
 
@@ -55,7 +55,7 @@ class SACConfig:
     """entropy target; None means -action_dim"""
     auto_alpha: bool = True
     """tune alpha automatically; False keeps init_alpha fixed"""
-    precision: str = "float32"
+    precision: Precision = "float32"
     """matrix products of the hidden-to-hidden layers of the actor and critics: float32, or bf16
     (bfloat16 inputs, float32 accumulation; parameters, losses and optimiser states float32; wme.precision)"""
 
