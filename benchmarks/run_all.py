@@ -109,8 +109,10 @@ def summary(out: str) -> str:
                 f"{pk['peak']['bfloat16']['gflops']:.1f} GFLOP/s.\n\n" + text) if "peak" in pk else text
     cc = os.path.join(out, "cost_curves.md")
     text += "\n\nCost curves: " + (f"see {cc}" if os.path.exists(cc) else "not run")
-    qj = j["precision_quality.json"]
-    text += "\n\nPrecision quality (precision_quality.json):\n\n" + (qj["table"] if qj else "not run")
+    parts = [j["precision_quality.json"]] if j["precision_quality.json"] else [
+        _load(os.path.join(out, f)) for f in sorted(os.listdir(out)) if f.startswith("precision_quality_")]
+    tables = [q["table"] for q in parts if q]  # one run (this script), or runs of some --parts each
+    text += "\n\nPrecision quality (precision_quality*.json):\n\n" + ("\n\n".join(tables) if tables else "not run")
     return text
 
 
