@@ -25,11 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import json
 import os
-import platform
-import shlex
 import sys
 import time
 
@@ -39,6 +35,9 @@ import numpy as np
 from wme import models
 from wme.data.dataset import Dataset
 from wme.models.config import mopo_model_config
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import machine_peak  # noqa: E402  (benchmarks/machine_peak.py: write_result)
 
 
 def first_episodes(data, rows: int):
@@ -136,15 +135,9 @@ def main():
               f"+- {s['holdout_nll_std']:.4f} over {len(args.seeds)} seed(s)")
     if args.quick:
         print("(--quick: a functionality check; these numbers are not a measurement)")
-    out = {"command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
-           "data_dir": os.environ.get("WME_DATA_DIR"), "data": source,
-           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "machine": f"{platform.machine()} {platform.processor()} {os.cpu_count()} cpus, jax {jax.__version__} "
-                      f"{jax.default_backend()}", "records": records, "summary": summary}
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)) or ".", exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+        machine_peak.write_result(args.json, {"data_dir": os.environ.get("WME_DATA_DIR"), "data": source,
+                                              "records": records, "summary": summary})
 
 
 if __name__ == "__main__":

@@ -8,30 +8,64 @@ and their ratio; interleaving cancels most of the machine's drift.
     WME_DATA_DIR=... .venv/bin/python benchmarks/ensemble_fit_vs_step.py
 """
 
-import time, sys, dataclasses, jax, jax.numpy as jnp, numpy as np
-sys.path.insert(0,"benchmarks")
-import ensemble_epoch as ee
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 from wme import models
-from wme.models import objective as obj
+from wme.data import load
+from wme.models import objective
 from wme.models.config import mopo_model_config
-import wme.data as wd
-data=ee.first_episodes(wd.load("hopper-medium"),100000)
-cfg=mopo_model_config(precision="bf16", max_epochs=3, patience=10**6, epochs_per_chunk=1)
-models.fit(jax.random.PRNGKey(0),data,dataclasses.replace(cfg,max_epochs=1))
-S,A,D=11,3,12; E,B,T=7,256,371
-model=models.init_ensemble(jax.random.PRNGKey(0),S,A,cfg)
-step,_,opt=obj._make_steps(model,cfg,None)
-rng=np.random.default_rng(0); Nn=95000
-x=jnp.asarray(rng.normal(size=(Nn,S+A)).astype(np.float32)); y=jnp.asarray(rng.normal(size=(Nn,D)).astype(np.float32)); w=jnp.ones((Nn,))
-idx=jnp.asarray(rng.integers(0,Nn,size=(T,E,B)))
-@jax.jit
-def run(p,s,idx):
-    def body(c,ib):
-        p,s=c; p,s,_=step(p,s,x[ib],y[ib],w[ib]); return (p,s),None
-    return jax.lax.scan(body,(p,s),idx)[0]
-p,s=run(model.params,opt.init(model.params),idx); jax.block_until_ready(p)
-for r in range(4):
-    t=time.perf_counter(); p,s=run(p,s,idx); jax.block_until_ready(p); st=T*B/(time.perf_counter()-t)
-    t=time.perf_counter(); m,h=models.fit(jax.random.PRNGKey(r),data,cfg); jax.block_until_ready(m.params); dt=time.perf_counter()-t
-    ft=h.num_train*h.epochs/dt
-    print(f"round {r}: step {st:,.0f} rows/s (one epoch-length scan), fit {ft:,.0f} rows/s, ratio {ft/st:.3f}", flush=True)
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import ensemble_epoch  # noqa: E402  (benchmarks/ensemble_epoch.py: first_episodes)
+
+ROUNDS, STEPS, ROWS = 4, 371, 95_000  # 371 steps of 7 x 256 rows = one epoch over 95,000 training rows
+
+
+def main():
+    data = ensemble_epoch.first_episodes(load("hopper-medium"), 100_000)
+    cfg = mopo_model_config(precision="bf16", max_epochs=3, patience=10 ** 6, epochs_per_chunk=1)
+    models.fit(jax.random.PRNGKey(0), data, dataclasses.replace(cfg, max_epochs=1))  # compiles the fit
+    S, A, D, E, B = 11, 3, 12, cfg.num_members, cfg.batch_size
+    model = models.init_ensemble(jax.random.PRNGKey(0), S, A, cfg)
+    step, _, opt = objective._make_steps(model, cfg, None)
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(ROWS, S + A)).astype(np.float32))
+    y = jnp.asarray(rng.normal(size=(ROWS, D)).astype(np.float32))
+    w = jnp.ones((ROWS,))
+    idx = jnp.asarray(rng.integers(0, ROWS, size=(STEPS, E, B)))
+
+    @jax.jit
+    def run(p, s, idx):
+        def body(c, ib):
+            p, s = c
+            p, s, _ = step(p, s, x[ib], y[ib], w[ib])
+            return (p, s), None
+
+        return jax.lax.scan(body, (p, s), idx)[0]
+
+    p, s = run(model.params, opt.init(model.params), idx)
+    jax.block_until_ready(p)
+    for r in range(ROUNDS):
+        t = time.perf_counter()
+        p, s = run(p, s, idx)
+        jax.block_until_ready(p)
+        step_rate = STEPS * B / (time.perf_counter() - t)
+        t = time.perf_counter()
+        m, h = models.fit(jax.random.PRNGKey(r), data, cfg)
+        jax.block_until_ready(m.params)
+        fit_rate = h.num_train * h.epochs / (time.perf_counter() - t)
+        print(f"round {r}: step {step_rate:,.0f} rows/s (one epoch-length scan), fit {fit_rate:,.0f} rows/s, "
+              f"ratio {fit_rate / step_rate:.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

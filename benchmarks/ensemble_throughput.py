@@ -46,11 +46,7 @@ def main():
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--hidden", type=int, nargs="+", default=[200, 200, 200, 200], help="hidden widths")
-    p.add_argument("--precision", default="float32", choices=["float32", "bf16"],
-                   help="matmul precision of the hidden-to-hidden layers (wme.precision)")
-    p.add_argument("--json", default=None, help="also write the rates to this JSON file")
-    p.add_argument("--peak", default=machine_peak.DEFAULT_OUT,
-                   help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
+    machine_peak.add_rate_arguments(p)
     p.add_argument("--quick", action="store_true",
                    help="functionality check: --steps 3 --repeats 1 (numbers are not a measurement)")
     args = p.parse_args()

@@ -289,11 +289,18 @@ def command_line() -> str:
     return " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv])
 
 
+def add_rate_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every throughput script shares: --precision, --json, --peak."""
+    p.add_argument("--precision", default="float32", choices=["float32", "bf16"],
+                   help="matmul precision of the hidden-to-hidden layers (wme.precision)")
+    p.add_argument("--json", default=None, help="also write the rates to this JSON file")
+    p.add_argument("--peak", default=DEFAULT_OUT,
+                   help="machine_peak.py JSON with the float32 peak (if missing: a quick in-process estimate)")
+
+
 def write_result(path: str, payload: dict) -> dict:
     """Write ``payload`` with the machine (:func:`machine_info`), the UTC date and the command line to
     ``path`` (JSON, parent directories created); returns what was written."""
-    import datetime
-
     out = {**payload, "machine": machine_info(), "command": command_line(),
            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)

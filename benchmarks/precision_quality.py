@@ -26,11 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import json
 import os
-import platform
-import shlex
 import sys
 import tempfile
 import time
@@ -45,6 +41,7 @@ from wme.models.config import mopo_model_config
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import ensemble_epoch  # noqa: E402  (benchmarks/ensemble_epoch.py: first_episodes, synthetic)
+import machine_peak  # noqa: E402  (benchmarks/machine_peak.py: write_result)
 
 PRECISIONS = ("float32", "bf16")
 
@@ -185,14 +182,8 @@ def main():
     if args.quick:
         print("(--quick: a functionality check; these numbers are not a measurement)")
     if args.json:
-        out = {"command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
-               "data_dir": os.environ.get("WME_DATA_DIR"),
-               "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               "machine": f"{platform.machine()} {os.cpu_count()} cpus, jax {jax.__version__} {jax.default_backend()}",
-               "seeds": args.seeds, "results": results, "table": md}
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)) or ".", exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+        machine_peak.write_result(args.json, {"data_dir": os.environ.get("WME_DATA_DIR"), "seeds": args.seeds,
+                                              "results": results, "table": md})
 
 
 if __name__ == "__main__":

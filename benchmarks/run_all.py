@@ -90,12 +90,14 @@ def summary(out: str) -> str:
     ee = j["ensemble_epoch.json"]
     row("ensemble training (wme.models.fit), rows/s, median over seeds",
         lambda p: f"{ee['summary'][p]['rows_per_second_median']:,.0f}")
+    def rate(name, key, fraction, p, digits=1):
+        d = j[name.format(p=p)]
+        return f"{d[key]:,.{digits}f} ({100 * d[fraction]:.1f} %)"
+
     row("ensemble training step, member-samples/s (fraction of float32 peak)",
-        lambda p: (lambda d: f"{d['vmapped_samples_per_second']:,.0f} ({100 * d['vmapped_fraction_of_peak']:.1f} %)")(
-            j[f"ensemble_throughput_{p}.json"]))
+        lambda p: rate("ensemble_throughput_{p}.json", "vmapped_samples_per_second", "vmapped_fraction_of_peak", p, 0))
     row("SAC only, updates/s scan-fused (fraction of float32 peak)",
-        lambda p: (lambda d: f"{d['scan_fused_updates_per_second']:,.1f} ({100 * d['scan_fused_fraction_of_peak']:.1f} %)")(
-            j[f"sac_throughput_{p}.json"]))
+        lambda p: rate("sac_throughput_{p}.json", "scan_fused_updates_per_second", "scan_fused_fraction_of_peak", p))
     row("policy learning incl. rollouts (M-step, MOPO settings), SAC updates/s, median",
         lambda p: f"{j[f'algorithm3_mopo_{p}.json']['mstep']['sac_steps_per_second_median']:,.1f}")
     row("M-step fraction of float32 peak, median",
