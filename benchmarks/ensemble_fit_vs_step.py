@@ -26,6 +26,7 @@ from wme.models.config import mopo_model_config
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import ensemble_epoch  # noqa: E402  (benchmarks/ensemble_epoch.py: first_episodes)
+import ensemble_throughput  # noqa: E402  (benchmarks/ensemble_throughput.py: scanned_steps)
 
 ROUNDS, STEPS, ROWS = 4, 371, 95_000  # 371 steps of 7 x 256 rows = one epoch over 95,000 training rows
 
@@ -43,14 +44,7 @@ def main():
     w = jnp.ones((ROWS,))
     idx = jnp.asarray(rng.integers(0, ROWS, size=(STEPS, E, B)))
 
-    @jax.jit
-    def run(p, s, idx):
-        def body(c, ib):
-            p, s = c
-            p, s, _ = step(p, s, x[ib], y[ib], w[ib])
-            return (p, s), None
-
-        return jax.lax.scan(body, (p, s), idx)[0]
+    run = ensemble_throughput.scanned_steps(step, x, y, w)
 
     p, s = run(model.params, opt.init(model.params), idx)
     jax.block_until_ready(p)

@@ -39,6 +39,22 @@ import flops as bflops  # noqa: E402  (benchmarks/flops.py)
 import machine_peak  # noqa: E402  (benchmarks/machine_peak.py)
 
 
+def scanned_steps(train_step, x, y, w):
+    """Jitted ``run(params, opt_state, idx (T, E, B)) -> (params, opt_state)``: T ensemble steps in one
+    ``lax.scan``, step t on rows idx[t] (E members x B rows) of x (N, I), y (N, D), w (N,)."""
+
+    @jax.jit
+    def run(params, opt_state, idx):
+        def body(c, ib):
+            p, s = c
+            p, s, _ = train_step(p, s, x[ib], y[ib], w[ib])
+            return (p, s), None
+
+        return jax.lax.scan(body, (params, opt_state), idx)[0]
+
+    return run
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=200, help="gradient steps timed per variant")
@@ -68,14 +84,7 @@ def main():
     # --- vmapped + scanned: all members, T steps, one call
     train_step, _, opt = _make_steps(model, cfg, None)
 
-    @jax.jit
-    def run_vmapped(params, opt_state, idx):
-        def body(c, ib):
-            p, s = c
-            p, s, _ = train_step(p, s, x[ib], y[ib], w[ib])
-            return (p, s), None
-
-        return jax.lax.scan(body, (params, opt_state), idx)[0]
+    run_vmapped = scanned_steps(train_step, x, y, w)
 
     # --- baseline: one jitted single-member step per member per gradient step
     net = model.network()
