@@ -158,7 +158,7 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
     summary = ope.run_ope_benchmark(cfg, str(tmp_path / "out"), progress=False, command="test")
     d = summary["datasets"]["hopper-medium"]
     assert len(d["true_returns"]) == cfg.num_policies
-    assert set(d["methods"]) == {"erm", "simplified_alpha0.2", "simplified_alpha1"}
+    assert set(d["methods"]) == {"erm", "simplified_alpha0.2", "simplified_alpha1", "fqe"}
     tru = np.asarray(d["true_returns"], np.float64)
     span = tru.max() - tru.min()
     assert span > 0
@@ -174,7 +174,12 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
             assert m[k]["n"] == len(cfg.seeds), k
             assert m[k]["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12), k
             assert m[k]["std"] == pytest.approx(v.std(), rel=1e-9, abs=1e-12), k
-        assert 0.0 <= m["diverged_fraction"]["mean"] <= 1.0 and "diverged_fraction" in m["per_seed"][0]
+        assert m["seconds"]["n"] == len(cfg.seeds) and m["seconds"]["mean"] > 0
+    for name, m in d["methods"].items():
+        if name == "fqe":  # no model episodes
+            assert m["diverged_fraction"]["mean"] is None
+        else:
+            assert 0.0 <= m["diverged_fraction"]["mean"] <= 1.0 and "diverged_fraction" in m["per_seed"][0]
     for f in ("summary.json", "report.md", "scatter.png"):
         assert (tmp_path / "out" / f).is_file()
     # resumable: a second run reads the partial results and gives the same summary
@@ -232,3 +237,26 @@ def test_ope_summary_diverged_fraction_and_factor_check(tmp_path):
     from wme.cli import main
 
     assert main(["bench", "ope", "--divergence-factor", "abc", "--out", str(tmp_path)]) == 2
+
+
+def test_paired_difference_and_the_goal_against_fqe_by_hand():
+    from wme.bench.stats import paired_difference
+
+    d = paired_difference([1.0, 2.0, 4.0], [0.0, 0.0, 1.0])  # d = 1, 2, 3: mean 2, std 1, t_{0.975, 2} = 4.3027
+    assert d["mean"] == 2.0 and d["std"] == pytest.approx(1.0) and d["n"] == 3
+    assert d["ci"] == pytest.approx([2 - 4.302653 / 3 ** 0.5, 2 + 4.302653 / 3 ** 0.5], rel=1e-6)
+    assert paired_difference([1.0, None], [0.0, 2.0])["ci"] is None  # one pair left
+    with pytest.raises(ValueError, match="equal lengths"):
+        paired_difference([1.0], [1.0, 2.0])
+
+    def method(errs, rhos):
+        return {"abs_error": {"mean": float(np.mean(errs))}, "spearman": {"mean": float(np.mean(rhos))},
+                "per_seed": [{"abs_error": e, "spearman": r} for e, r in zip(errs, rhos)]}
+
+    ds = {"methods": {"erm": method([5, 5], [0.1, 0.1]), "simplified_alpha0.2": method([4, 6], [0.5, 0.7]),
+                      "simplified_alpha1": method([3, 4], [0.2, 0.4]), "fqe": method([4, 5], [0.4, 0.2])}}
+    vs = ope.versus_fqe(ds)
+    assert vs["best_weighted"] == "simplified_alpha1"  # mean error 3.5 < 5.0
+    assert vs["abs_error"]["per_seed"] == [-1.0, -1.0] and vs["spearman"]["per_seed"] == pytest.approx([-0.2, 0.2])
+    assert vs["lower_abs_error"] and not vs["higher_spearman"] and not vs["goal_met"]  # 0.3 vs 0.3: not higher
+    assert ope.versus_fqe({"methods": {"erm": method([1, 1], [0, 0])}}) is None

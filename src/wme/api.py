@@ -8,7 +8,8 @@
     res.summary["normalized_score"], res.policy()
 
 ``evaluate_policy`` wraps :func:`wme.algorithms.evaluation.evaluate` (ERM, Algorithm 2, Algorithm 1; SPEC
-3.4, 3.5) with the choices a logged-data user would otherwise have to make: the start
+3.4, 3.5), or with ``method="fqe"`` d3rlpy's Fitted Q-Evaluation (:mod:`wme.baselines.fqe`, the optional
+extra ``wme[fqe]``), with the choices a logged-data user would otherwise have to make: the start
 states (the dataset's episode starts, our sample of rho), the task's termination rule in
 model rollouts (from the dataset name or ``task=``), and a model size. ``train`` is ``wme train``
 from Python: :func:`wme.algorithms.optimization.optimize` with a named preset and field overrides.
@@ -42,12 +43,17 @@ class PolicyEvaluation:
 
     estimate / standard_error: the model's Monte-Carlo estimate of eta^pi = E[sum_t gamma^t r_t]
       (start states drawn from the dataset's episode starts) and its standard error.
-    diagnostics: ``ess`` (effective sample size / N of the selected weights), ``max_weight``,
+    diagnostics (model-based methods): ``ess`` (effective sample size / N of the selected weights), ``max_weight``,
       ``selected_iteration``, ``diverged_fraction`` (fraction of the estimate's model episodes
       ended by the divergence rule; a RuntimeWarning is raised above 5 %), ``divergence_factor``
       (the rule's factor, EvaluationConfig.divergence_factor), ``history`` (per iteration:
       estimate, diverged fraction, weighted loss, NLL, ESS, epochs), ``num_params_per_member``.
     result: the full :class:`~wme.algorithms.evaluation.EvaluationResult` (models, weights).
+
+    For ``method="fqe"``: standard_error is that of the mean of Q(s0, pi(s0)) over the episode starts,
+    diagnostics hold ``losses`` (FQE's TD loss per logging epoch), ``estimate_curve`` (the estimate after each
+    of the 10 epochs), ``seconds``, ``fqe_config`` and ``task``,
+    and result is the :class:`~wme.baselines.fqe.FQEResult` (with the fitted d3rlpy object).
     """
 
     method: str
@@ -56,7 +62,7 @@ class PolicyEvaluation:
     estimate: float
     standard_error: float
     diagnostics: dict
-    result: EvaluationResult
+    result: "EvaluationResult | FQEResult"
 
     def to_dict(self) -> dict:
         return {"method": self.method, "alpha": self.alpha, "gamma": self.gamma, "estimate": self.estimate,
@@ -140,8 +146,10 @@ def evaluate_policy(
       dataset: a :class:`Dataset`, a path (D4RL HDF5, Minari dir, .npz) or a cached name.
       policy: JAX-traceable ``(obs (..., S), key) -> action (..., A)``, or a directory written
         by :func:`wme.agents.sac.save_policy` (loaded ``deterministic`` by default).
-      method: "erm", "simplified" (Algorithm 2) or "full" (Algorithm 1; one-member models with a
-        known reward and at most ``max_full_params`` parameters, refused otherwise).
+      method: "erm", "simplified" (Algorithm 2), "full" (Algorithm 1; one-member models with a
+        known reward and at most ``max_full_params`` parameters, refused otherwise) or "fqe" (d3rlpy's
+        FQE; needs ``pip install 'wme[fqe]'``; ``fqe_config=`` a :class:`~wme.baselines.fqe.FQEConfig`,
+        the model and ratio arguments unused).
       alpha: power of the artificial weight w^alpha (finite, >= 0; 0 = ERM). gamma: discount in (0, 1).
       task: "hopper" | "walker2d" | "halfcheetah" selects the termination rule of model rollouts
         (default: read from the dataset's metadata or name; None = never terminate).
@@ -157,12 +165,14 @@ def evaluate_policy(
     shape, non-finite actions, or (for the MuJoCo tasks) actions outside the task's action
     bounds raise ValueError (refused, not clipped).
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if method not in METHODS + ("fqe",):
+        raise ValueError(f"unknown method {method!r}; choose one of {METHODS + ('fqe',)}")
     alpha, gamma = check_alpha_gamma(alpha, gamma)
     data = load(dataset)
     pol = resolve_policy(policy, deterministic=deterministic)
     task = task or _task_from(data, dataset)
+    if method == "fqe":
+        return _evaluate_fqe(data, pol, gamma, seed, task, progress, config_overrides)
     termination_fn = action_bounds = None
     if task is not None:
         from wme.envs.termination import get_termination_fn
@@ -191,6 +201,21 @@ def evaluate_policy(
         "task": task,
     }
     return PolicyEvaluation(method, float(alpha), float(gamma), res.estimate, res.standard_error, diagnostics, res)
+
+
+def _evaluate_fqe(data: Dataset, pol, gamma: float, seed: int, task, progress: bool, over: dict) -> PolicyEvaluation:
+    """evaluate_policy's ``method="fqe"``: d3rlpy's FQE on ``data`` (only ``fqe_config=`` may be passed)."""
+    from wme.baselines.fqe import FQEConfig, fqe_evaluate
+
+    bad = sorted(set(over) - {"fqe_config"})
+    if bad:
+        raise ValueError(f"method 'fqe' takes fqe_config= (a wme.baselines.FQEConfig), not {bad}")
+    cfg = over.get("fqe_config") or FQEConfig()
+    if not isinstance(cfg, FQEConfig):
+        raise ValueError(f"fqe_config must be a wme.baselines.FQEConfig, got {type(cfg).__name__}")
+    r = fqe_evaluate(data, pol, gamma=gamma, seed=seed, config=cfg, progress=progress)
+    diagnostics = {"losses": r.losses, "estimate_curve": r.estimate_curve, "seconds": r.seconds, "fqe_config": dataclasses.asdict(cfg), "task": task}
+    return PolicyEvaluation("fqe", 0.0, float(gamma), r.estimate, r.standard_error, diagnostics, r)
 
 
 def _train_config(preset: str, alpha: float, overrides: dict):

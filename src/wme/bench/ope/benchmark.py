@@ -17,9 +17,10 @@ import numpy as np
 from wme import rollout as wrollout
 from wme.bench.common import _clean, _write_json, machine_info
 from wme.bench.ope.cells import _run_ray, _Runner
-from wme.bench.ope.config import OPEConfig
+from wme.bench.ope.config import OPE_METHODS, OPEConfig
 from wme.bench.ope.metrics import _diverged_mean, _mean_std, ope_metrics
 from wme.bench.ope.report import format_report, plot_scatter
+from wme.bench.stats import paired_difference
 
 _METRICS = ("abs_error", "abs_error_normalized", "spearman", "regret_at_1", "diverged_fraction")
 """The per-seed numbers summarised (mean, std over seeds) per dataset and method."""
@@ -29,8 +30,16 @@ def _check_arguments(cfg: OPEConfig, backend: str) -> None:
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be local or ray, got {backend!r}")
     for m in cfg.methods:
-        if m not in ("erm", "simplified"):
-            raise ValueError(f"OPE methods are erm and simplified (Algorithm 1 is limited to tiny models), got {m!r}")
+        if m not in OPE_METHODS:
+            raise ValueError(f"OPE methods are {', '.join(OPE_METHODS)} (Algorithm 1 is limited to tiny models), "
+                             f"got {m!r}")
+    if "fqe" in cfg.methods:  # before any work: the optional extra must be there
+        from wme.baselines.fqe import _import_d3rlpy
+
+        try:
+            _import_d3rlpy()
+        except ImportError as e:
+            raise ImportError(f"{e}; or leave fqe out of --methods") from None
     f = cfg.divergence_factor
     if f is not None and not (isinstance(f, (int, float)) and np.isfinite(f) and f >= 0):
         raise ValueError(f"divergence_factor must be a finite number >= 0 or None, got {f!r}")
@@ -45,7 +54,7 @@ def _dataset_jobs(runner: _Runner, cfg: OPEConfig) -> list[tuple]:
         task, _ = parse_name(name)
         path, card = runner.dataset(name)
         pols = runner.policies(card)
-        trues = [runner.true_return(name, task, p) for p in pols]
+        trues = runner.true_returns(name, task, pols)
         jobs.append((name, task, path, card, pols, trues))
     return jobs
 
@@ -62,6 +71,35 @@ def _run_local(runner: _Runner, cfg: OPEConfig, jobs) -> dict:
     return seed_records
 
 
+def _se_over_range(trues: list[dict]):
+    """max over the target policies of (standard error of the true return) / (range of the true returns)."""
+    vals = [t["true_return"] for t in trues]
+    ses = [t.get("true_return_se") for t in trues]
+    rng = max(vals) - min(vals)
+    return None if rng <= 0 or any(s is None for s in ses) else float(max(ses) / rng)
+
+
+def versus_fqe(dataset_summary: dict) -> Optional[dict]:
+    """The issue's goal on one dataset: does the best weighted method (lowest mean absolute error among
+    ``simplified_alpha*``) have a lower absolute error and a higher Spearman than FQE? With the paired
+    per-seed differences (weighted - FQE) and their 95 % t-intervals. None without FQE or a weighted method."""
+    methods = dataset_summary["methods"]
+    weighted = [m for m in methods if m.startswith("simplified_alpha")]
+    if "fqe" not in methods or not weighted:
+        return None
+    best = min(weighted, key=lambda m: methods[m]["abs_error"]["mean"])
+    out = {"best_weighted": best}
+    for k in ("abs_error", "spearman"):
+        w = [p[k] for p in methods[best]["per_seed"]]
+        f = [p[k] for p in methods["fqe"]["per_seed"]]
+        out[k] = paired_difference(w, f)
+    out["lower_abs_error"] = methods[best]["abs_error"]["mean"] < methods["fqe"]["abs_error"]["mean"]
+    ws, fs = methods[best]["spearman"]["mean"], methods["fqe"]["spearman"]["mean"]
+    out["higher_spearman"] = None if ws is None or fs is None else ws > fs
+    out["goal_met"] = bool(out["lower_abs_error"] and out["higher_spearman"])
+    return out
+
+
 def _method_summary(cfg: OPEConfig, name: str, method: str, true_vals: list, seed_records: dict) -> dict:
     """One method on one dataset: the DOPE metrics per seed, their mean / std over seeds, the estimates."""
     per_seed = []
@@ -70,7 +108,10 @@ def _method_summary(cfg: OPEConfig, name: str, method: str, true_vals: list, see
         e = seed_records[(name, s)]["estimates"][method]
         ests.append(e)
         per_seed.append(dict(ope_metrics(e, true_vals), diverged_fraction=_diverged_mean(seed_records[(name, s)], method)))
-    return {**{k: _mean_std([p[k] for p in per_seed]) for k in _METRICS}, "estimates": ests, "per_seed": per_seed}
+    secs = [seed_records[(name, s)].get("method_seconds", {}).get(method) for s in cfg.seeds]
+    seconds = _mean_std([float(np.sum(x)) if x is not None else None for x in secs])
+    return {**{k: _mean_std([p[k] for p in per_seed]) for k in _METRICS}, "seconds": seconds, "estimates": ests,
+            "per_seed": per_seed}
 
 
 def _dataset_summary(cfg: OPEConfig, job: tuple, seed_records: dict) -> dict:
@@ -79,10 +120,12 @@ def _dataset_summary(cfg: OPEConfig, job: tuple, seed_records: dict) -> dict:
     methods = {m: _method_summary(cfg, name, m, true_vals, seed_records) for m in cfg.method_names()}
     return {
         "task": task, "card": {k: card.get(k) for k in ("size", "episodes", "return_mean", "normalized_score_mean")},
-        "policies": [{"name": p["name"], "step": p["step"], "eval_return": p["eval_return"], **t}
+        "policies": [{"name": p["name"], "step": p["step"], "eval_return": p["eval_return"], "source": p.get("source"),
+                      **{k: v for k, v in t.items() if k not in ("discounted_returns", "undiscounted_returns")}}
                      for p, t in zip(pols, trues)],
         "true_returns": true_vals, "methods": methods,
         "seconds_per_seed": [seed_records[(name, s)]["seconds"] for s in cfg.seeds],
+        "true_se_over_range_max": _se_over_range(trues),
     }
 
 
@@ -109,6 +152,11 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
                                       f"the {name} {m} model episodes (mean over seeds and policies)",
                                       cfg.divergence_factor, "OPEConfig.divergence_factor / wme bench ope "
                                       "--divergence-factor (larger widens the box; none: only non-finite / |s| > 1e10)")
+        summary["datasets"][name]["versus_fqe"] = versus_fqe(summary["datasets"][name])
+    wins = [d["versus_fqe"]["goal_met"] for d in summary["datasets"].values() if d.get("versus_fqe")]
+    if wins:
+        summary["goal_vs_fqe"] = {"datasets_won": int(sum(wins)), "datasets": len(wins),
+                                  "met": sum(wins) >= min(2, len(wins))}
     summary["wall_time_s"] = time.perf_counter() - t0
     _write_json(out / "summary.json", summary)
     (out / "report.md").write_text(format_report(summary))
@@ -116,4 +164,4 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
     return summary
 
 
-__all__ = ["run_ope_benchmark"]
+__all__ = ["run_ope_benchmark", "versus_fqe"]

@@ -1,6 +1,7 @@
 """The cells of the OPE benchmark: the inputs of a dataset (its build, its target policies and their true
-returns) and one (dataset, seed) cell, the ERM and Algorithm 2 estimates of every target policy, each
-cached under ``out_dir/partial``; cells run in this process or as Ray tasks."""
+returns) and one (dataset, seed) cell, the ERM, Algorithm 2 and FQE estimates of every target policy, each
+cached under ``out_dir/partial`` (the model-based ones per cell, FQE's per policy); cells run in this
+process or as Ray tasks."""
 
 from __future__ import annotations
 
@@ -46,7 +47,8 @@ class _Runner:
         self.part = out / "partial"
         self.part.mkdir(parents=True, exist_ok=True)
         fp_path = self.part / "config.json"
-        fp = _clean({k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("datasets", "seeds", "methods", "alphas")})
+        skip = ("datasets", "seeds", "methods", "alphas", "fqe")  # FQE's cells carry their own settings
+        fp = _clean({k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip})
         # the resolved networks too, so a change of a library default (e.g. precision) is detected
         fp.update(without_float32_precision(_clean({"model": dataclasses.asdict(cfg.model_config()),
                                                     "ratio": dataclasses.asdict(cfg.ratio_config())})))
@@ -57,33 +59,71 @@ class _Runner:
     def dataset(self, name: str):
         from wme.datasets import build_dataset
 
-        path, card = build_dataset(name, size=self.cfg.dataset_size, source="train",
-                                   behaviour_steps=self.cfg.behaviour_steps,
-                                   behaviour_preset=self.cfg.behaviour_preset, progress=self.progress)
-        return path, card
+        if self.cfg.policy_set == "shipped":  # the datasets of the shipped behaviour policies
+            return build_dataset(name, size=self.cfg.dataset_size, source="shipped", progress=self.progress)
+        return build_dataset(name, size=self.cfg.dataset_size, source="train", behaviour_steps=self.cfg.behaviour_steps,
+                             behaviour_preset=self.cfg.behaviour_preset, progress=self.progress)
 
     def policies(self, card) -> list[dict]:
+        if self.cfg.policy_set == "shipped":
+            from wme.bench.ope.targets import shipped_targets, spread_over_values
+
+            pols = shipped_targets(card["task"])
+            if self.cfg.num_policies > len(pols):
+                raise ValueError(f"asked for {self.cfg.num_policies} target policies but the shipped {card['task']} "
+                                 f"set has {len(pols)}")
+            keep = spread_over_values([p["screen_value"] for p in pols], self.cfg.num_policies)
+            return [dict(pols[i], source="shipped") for i in keep]
         run = Path(card["behaviour"]["run_dir"])
         index = json.loads((run / "checkpoints.json").read_text())
         chosen = select_target_policies(index, self.cfg.num_policies)
-        return [dict(c, path=str(run / "checkpoints" / c["name"])) for c in chosen]
+        return [dict(c, path=str(run / "checkpoints" / c["name"]), source=f"behaviour run {run.name}") for c in chosen]
 
-    def true_return(self, name: str, task: str, pol: dict) -> dict:
+    def _real_episodes(self, name: str, task: str, pol: dict, episodes: int) -> dict:
+        """The real-episode record of ``pol`` with at least ``episodes`` episodes (cached; extended in place:
+        episode i always has env seed 123456 + i)."""
         from wme.agents.sac import load_policy
         from wme.eval import GYM_IDS, evaluate_policy_returns
 
         path = self.part / f"true_{name}_{pol['name']}.json"
-        if path.exists():
-            return _read_json(path)
-        policy = load_policy(pol["path"], deterministic=True)[0]
-        ev = evaluate_policy_returns(GYM_IDS[task], policy, episodes=self.cfg.true_episodes, seed=123_456,
-                                     gamma=self.cfg.gamma, max_episode_steps=self.cfg.horizon)
-        rec = {"policy": pol["name"], "step": pol["step"], "true_return": ev["discounted_mean"],
-               "true_return_se": float(np.std(ev["discounted_returns"], ddof=1) / np.sqrt(len(ev["returns"])))
-               if len(ev["returns"]) > 1 else None,
-               "undiscounted_return": ev["mean"], "episodes": ev["episodes"]}
+        rec = _read_json(path) if path.exists() else None
+        if rec is not None and "discounted_returns" not in rec:  # a record of before the extension
+            rec = None if rec["episodes"] < episodes else rec
+            if rec is not None:
+                return rec
+        have = [] if rec is None else list(rec["discounted_returns"])
+        und = [] if rec is None else list(rec["undiscounted_returns"])
+        if len(have) < episodes:
+            policy = load_policy(pol["path"], deterministic=True)[0]
+            ev = evaluate_policy_returns(GYM_IDS[task], policy, episodes=episodes - len(have), seed=123_456 + len(have),
+                                         gamma=self.cfg.gamma, max_episode_steps=self.cfg.horizon)
+            have += list(ev["discounted_returns"])
+            und += list(ev["returns"])
+        d = np.asarray(have, np.float64)
+        rec = {"policy": pol["name"], "step": pol["step"], "true_return": float(d.mean()),
+               "true_return_se": float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else None,
+               "undiscounted_return": float(np.mean(und)), "episodes": int(d.size),
+               "discounted_returns": have, "undiscounted_returns": und}
         _write_json(path, rec)
         return rec
+
+    def true_returns(self, name: str, task: str, pols: list[dict]) -> list[dict]:
+        """Every target policy's true discounted return from ``true_episodes`` real episodes, then (with
+        ``true_se_fraction``) doubled episode counts for those whose standard error exceeds that fraction of
+        the range of the true returns, until none does or ``max_true_episodes`` is reached."""
+        cfg = self.cfg
+        recs = [self._real_episodes(name, task, p, cfg.true_episodes) for p in pols]
+        if cfg.true_se_fraction is None:
+            return recs
+        while True:
+            vals = [r["true_return"] for r in recs]
+            limit = cfg.true_se_fraction * (max(vals) - min(vals))
+            more = [j for j, r in enumerate(recs) if r["true_return_se"] is not None and r["true_return_se"] > limit
+                    and r["episodes"] < cfg.max_true_episodes]
+            if not more or limit <= 0:
+                return recs
+            for j in more:
+                recs[j] = self._real_episodes(name, task, pols[j], min(2 * recs[j]["episodes"], cfg.max_true_episodes))
 
     def _evaluation_kwargs(self, task: str) -> dict:
         """The keywords of :func:`wme.api.evaluate_policy` shared by every estimate of a cell."""
@@ -95,13 +135,17 @@ class _Runner:
                     divergence_factor=cfg.divergence_factor)  # the box of the seed's subsample
 
     def _estimate_policy(self, sub, pol, seed: int, key_seed: int, erm_model, common: dict, rows: dict,
-                         diag: dict):
+                         diag: dict, secs: dict):
         """ERM (``seed``; the one ERM fit of the cell, reused once made) and, if run, Algorithm 2 for each
-        alpha (``key_seed``) of one target policy, appended to ``rows`` / ``diag``; returns the ERM model."""
+        alpha (``key_seed``) of one target policy, appended to ``rows`` / ``diag``, their wall times to
+        ``secs`` (ERM's first call includes the ERM fit; Algorithm 2's start from that fit); returns the ERM
+        model."""
         from wme.api import evaluate_policy
 
         cfg = self.cfg
+        t0 = time.perf_counter()
         erm = evaluate_policy(sub, pol, "erm", seed=seed, erm_model=erm_model, **common)
+        secs["erm"].append(time.perf_counter() - t0)
         erm_model = erm.result.erm_model
         if "erm" in rows:
             rows["erm"].append(erm.estimate)
@@ -109,8 +153,10 @@ class _Runner:
                                 "diverged_fraction": erm.diagnostics["diverged_fraction"]})
         if "simplified" in cfg.methods:
             for a in cfg.alphas:
+                t0 = time.perf_counter()
                 r = evaluate_policy(sub, pol, "simplified", alpha=a, seed=key_seed, erm_model=erm_model, **common)
                 m = f"simplified_alpha{a:g}"
+                secs[m].append(time.perf_counter() - t0)
                 rows[m].append(r.estimate)
                 diag[m].append({"standard_error": r.standard_error, "ess": r.diagnostics["ess"],
                                 "diverged_fraction": r.diagnostics["diverged_fraction"],
@@ -119,28 +165,73 @@ class _Runner:
                                 "estimates": [h["estimate"] for h in r.diagnostics["history"]]})
         return erm_model
 
-    def seed_run(self, name: str, task: str, data, pols: list[dict], seed: int) -> dict:
-        """The (dataset, seed) cell: every target policy's estimates on the seed's subsample of ``data``
-        (policy j's Algorithm 2 fits use the seed ``seed * 1000 + j``); cached in
-        ``partial/<dataset>_seed<s>.json``."""
+    def model_cell(self, name: str, task: str, data, pols: list[dict], seed: int) -> dict:
+        """The model-based estimates of the (dataset, seed) cell: every target policy on the seed's
+        subsample of ``data`` (policy j's Algorithm 2 fits use the seed ``seed * 1000 + j``); cached in
+        ``partial/<dataset>_seed<s>.json`` (re-run if it lacks one of the methods asked for)."""
         from wme.agents.sac import load_policy
 
+        cfg = self.cfg
         path = self.part / f"{name}_seed{seed}.json"
         if path.exists():
-            return _read_json(path)
-        cfg = self.cfg
+            rec = _read_json(path)
+            if all(m in rec["estimates"] for m in cfg.model_methods()):
+                return rec
         sub = subsample_episodes(data, cfg.max_transitions, seed)
         t0 = time.perf_counter()
         common = self._evaluation_kwargs(task)
         policies = [load_policy(p["path"], deterministic=True)[0] for p in pols]
         erm_model = None
-        rows = {m: [] for m in cfg.method_names()}
-        diag = {m: [] for m in cfg.method_names()}
+        methods = ["erm"] + [f"simplified_alpha{a:g}" for a in cfg.alphas] if "simplified" in cfg.methods else ["erm"]
+        rows, diag, secs = ({m: [] for m in methods} for _ in range(3))
         for j, pol in enumerate(tqdm(policies, desc=f"{name} seed {seed}", disable=not self.progress, leave=False)):
-            erm_model = self._estimate_policy(sub, pol, seed, seed * 1000 + j, erm_model, common, rows, diag)
+            erm_model = self._estimate_policy(sub, pol, seed, seed * 1000 + j, erm_model, common, rows, diag, secs)
         rec = {"dataset": name, "seed": seed, "rows": sub.size, "episodes": sub.num_episodes,
-               "estimates": rows, "diagnostics": diag, "seconds": time.perf_counter() - t0}
+               "estimates": rows, "diagnostics": diag, "method_seconds": secs, "seconds": time.perf_counter() - t0}
         _write_json(path, rec)
+        return rec
+
+    def fqe_cell(self, name: str, data, pols: list[dict], seed: int) -> dict:
+        """d3rlpy FQE's estimate of every target policy from the seed's subsample (the model-based methods'
+        rows), torch seeded by ``seed * 1000 + j``; cached per policy in
+        ``partial/fqe_<dataset>_seed<s>_<policy>.json`` with the FQE settings (a change of them re-runs)."""
+        from wme.agents.sac import load_policy
+        from wme.baselines.fqe import fqe_evaluate
+
+        cfg = self.cfg
+        want = _clean(dataclasses.asdict(cfg.fqe))
+        sub = subsample_episodes(data, cfg.max_transitions, seed)
+        est, diag, secs = [], [], []
+        for j, p in enumerate(tqdm(pols, desc=f"{name} seed {seed} FQE", disable=not self.progress, leave=False)):
+            path = self.part / f"fqe_{name}_seed{seed}_{p['name']}.json"
+            rec = _read_json(path) if path.exists() else None
+            if rec is None or rec.get("fqe_config") != want:
+                policy = load_policy(p["path"], deterministic=True)[0]
+                r = fqe_evaluate(sub, policy, gamma=cfg.gamma, seed=seed * 1000 + j, config=cfg.fqe)
+                rec = {"policy": p["name"], "estimate": r.estimate, "standard_error": r.standard_error,
+                       "seconds": r.seconds, "losses": r.losses, "estimate_curve": r.estimate_curve,
+                       "fqe_config": want, "rows": sub.size}
+                _write_json(path, rec)
+            est.append(rec["estimate"])
+            diag.append({"standard_error": rec["standard_error"], "final_loss": rec["losses"][-1] if rec["losses"] else None})
+            secs.append(rec["seconds"])
+        return {"estimates": est, "diagnostics": diag, "seconds": secs}
+
+    def seed_run(self, name: str, task: str, data, pols: list[dict], seed: int) -> dict:
+        """The (dataset, seed) cell: :meth:`model_cell` for the model-based methods asked for and
+        :meth:`fqe_cell` if fqe is, merged into one record."""
+        cfg = self.cfg
+        rec = {"dataset": name, "seed": seed, "estimates": {}, "diagnostics": {}, "method_seconds": {}, "seconds": 0.0}
+        if cfg.model_methods():
+            m = self.model_cell(name, task, data, pols, seed)
+            rec.update({k: v for k, v in m.items() if k not in ("estimates", "diagnostics", "method_seconds")})
+            for key in ("estimates", "diagnostics", "method_seconds"):
+                rec[key].update({k: v for k, v in m.get(key, {}).items() if k in cfg.model_methods()})
+        if "fqe" in cfg.methods:
+            f = self.fqe_cell(name, data, pols, seed)
+            rec["estimates"]["fqe"], rec["diagnostics"]["fqe"] = f["estimates"], f["diagnostics"]
+            rec["method_seconds"]["fqe"] = f["seconds"]
+            rec["seconds"] += float(np.sum(f["seconds"]))
         return rec
 
 

@@ -12,10 +12,17 @@ import tyro
 from wme import models as wmodels
 from wme import ratio as wratio
 from wme import rollout as wrollout
+from wme.baselines.fqe import FQEConfig
 
 
-OPE_METHODS = ("erm", "simplified")
-"""The OPE benchmark's estimators: the ERM model, and Algorithm 2 once per alpha."""
+OPE_METHODS = ("erm", "simplified", "fqe")
+"""The OPE benchmark's estimators: the ERM model, Algorithm 2 once per alpha, and d3rlpy's FQE (the
+optional extra ``wme[fqe]``)."""
+
+POLICY_SETS = ("shipped", "behaviour")
+"""Where the target policies come from: the shipped DOPE-sized set of each task
+(:mod:`wme.bench.ope.targets`, datasets built from the shipped behaviour policies), or the checkpoints of a
+behaviour run trained in the cache (``behaviour_preset``; the smoke preset's tiny run)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,10 +31,14 @@ class OPEConfig:
 
     datasets: tuple[str, ...] = ("hopper-medium", "walker2d-medium", "halfcheetah-medium")
     """cached dataset names (built with ``wme data build`` if missing)"""
-    num_policies: Annotated[int, tyro.conf.arg(aliases=("--policies",))] = 5
-    """K target policies per dataset (behaviour checkpoints spread over the return ranks)"""
-    methods: tuple[str, ...] = ("erm", "simplified")
-    """erm and/or simplified (Algorithm 2); one of OPE_METHODS each"""
+    num_policies: Annotated[int, tyro.conf.arg(aliases=("--policies",))] = 11
+    """K target policies per dataset (shipped set: K of its 11 spread over their values; behaviour set:
+    checkpoints spread over the return ranks)"""
+    policy_set: str = "shipped"
+    """shipped (the package's 11 target policies per task, datasets from the shipped behaviour policies) or
+    behaviour (checkpoints of a behaviour run trained in the cache); one of POLICY_SETS"""
+    methods: tuple[str, ...] = ("erm", "simplified", "fqe")
+    """erm, simplified (Algorithm 2) and/or fqe (d3rlpy's FQE; needs pip install 'wme[fqe]')"""
     alphas: tuple[float, ...] = (0.2, 1.0)
     """powers of the weight for the simplified method"""
     seeds: Annotated[tuple[int, ...], tyro.conf.Suppress] = (0, 1, 2)
@@ -37,7 +48,12 @@ class OPEConfig:
     horizon: int = 1000
     """steps of the real and the model episodes"""
     true_episodes: int = 20
-    """real episodes per target policy for its true return"""
+    """real episodes per target policy for its true return (at least; see true_se_fraction)"""
+    true_se_fraction: Optional[float] = 0.02
+    """more real episodes (doubling, up to max_true_episodes) for each policy whose true return's standard
+    error exceeds this fraction of the range of the true returns; None: exactly true_episodes"""
+    max_true_episodes: int = 320
+    """cap of those extra episodes"""
     model_episodes: int = 50
     """Monte-Carlo episodes in the model per estimate"""
     max_transitions: Optional[int] = 20_000
@@ -73,11 +89,22 @@ class OPEConfig:
     """SAC steps of the behaviour run whose checkpoints are the target policies (None: the preset's)"""
     behaviour_preset: str = "d4rl"
     """preset of that behaviour run (wme.datasets.behaviour); it is trained in the cache if missing"""
+    fqe: FQEConfig = FQEConfig(n_steps=20_000)
+    """d3rlpy FQE's settings (its defaults; the budget: 20,000 gradient steps, about the wall time of the
+    model-based methods per policy on 2 CPU cores)"""
 
     def __post_init__(self):
         bad = [m for m in self.methods if m not in OPE_METHODS]
         if bad or not self.methods:
             raise ValueError(f"methods must be a non-empty subset of {', '.join(OPE_METHODS)}, got {list(self.methods)}")
+        if self.policy_set not in POLICY_SETS:
+            raise ValueError(f"unknown policy_set {self.policy_set!r}; choose one of {list(POLICY_SETS)}")
+        if self.true_se_fraction is not None and not (math.isfinite(self.true_se_fraction)
+                                                      and self.true_se_fraction > 0):
+            raise ValueError(f"true_se_fraction must be a positive number or None, got {self.true_se_fraction}")
+        if self.max_true_episodes < self.true_episodes:
+            raise ValueError(f"max_true_episodes ({self.max_true_episodes}) must be >= true_episodes "
+                             f"({self.true_episodes})")
         if not self.datasets:
             raise ValueError("datasets must name at least one dataset")
         if not self.seeds:
@@ -106,25 +133,35 @@ class OPEConfig:
         names = ["erm"] if "erm" in self.methods else []
         if "simplified" in self.methods:
             names += [f"simplified_alpha{a:g}" for a in self.alphas]
+        if "fqe" in self.methods:
+            names.append("fqe")
         return names
+
+    def model_methods(self) -> list[str]:
+        """The method names whose estimates come from a learned model (all but fqe)."""
+        return [m for m in self.method_names() if m != "fqe"]
 
 
 def ope_preset(name: str, **overrides) -> OPEConfig:
-    """smoke: < 1 min (tests; a smoke-built hopper dataset); cpu: the CPU study; paper: full data."""
+    """smoke: < 1 min (tests; a smoke-built hopper dataset, a tiny behaviour run's checkpoints); cpu: the CPU
+    study (the shipped 11-policy sets); paper: full data."""
     presets = {
         "smoke": dict(datasets=("hopper-medium",), num_policies=3, seeds=(0,), horizon=100, true_episodes=3,
                       model_episodes=20, max_transitions=None, num_iterations=1, refit_max_epochs=3,
                       num_sim_samples=200, sim_burn_in=50, members=2, elites=1, hidden=(32, 32), model_max_epochs=10,
-                      ratio_hidden=(16,), dataset_size=400, behaviour_steps=None, behaviour_preset="smoke"),
+                      ratio_hidden=(16,), dataset_size=400, behaviour_steps=None, behaviour_preset="smoke",
+                      policy_set="behaviour", true_se_fraction=None,
+                      fqe=FQEConfig(n_steps=300, hidden_sizes=(32, 32), target_update_interval=20)),
         "cpu": dict(),
         "paper": dict(max_transitions=None, members=7, elites=5,
                       model_max_epochs=1000, num_iterations=5, num_sim_samples=2000, sim_burn_in=None, refit_max_epochs=100, true_episodes=100,
                       model_episodes=1000, hidden=(200, 200, 200, 200), dataset_size=1_000_000, behaviour_steps=1_000_000,
-                      behaviour_preset="paper", ratio_hidden=(256, 256, 256, 256)),
+                      behaviour_preset="paper", ratio_hidden=(256, 256, 256, 256),
+                      fqe=FQEConfig(n_steps=100_000)),
     }
     if name not in presets:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
     return OPEConfig(**{**presets[name], **overrides})
 
 
-__all__ = ["OPE_METHODS", "OPEConfig", "ope_preset"]
+__all__ = ["OPE_METHODS", "OPEConfig", "POLICY_SETS", "ope_preset"]

@@ -14,8 +14,9 @@ def _fmt(m: dict, digits: int = 2) -> str:
 
 def format_report(summary: dict) -> str:
     cfg = summary["config"]
+    fqe = cfg.get("fqe") or {}
     lines = [
-        "# Model-based off-policy evaluation (DOPE-style)", "",
+        "# Off-policy evaluation (DOPE-style): wme's model-based estimators and FQE", "",
         f"- command: `{summary['command']}`",
         f"- date: {summary['date']}; machine: {summary['machine']['platform']}, {summary['machine']['cpu_count']} CPUs, "
         f"JAX {summary['machine']['jax']} ({summary['machine']['jax_backend']})",
@@ -25,29 +26,51 @@ def format_report(summary: dict) -> str:
         f"- model: {cfg['members']} members ({cfg['elites']} elites) x {cfg['hidden']}; data subsample "
         f"{cfg['max_transitions']} rows per seed; Algorithm 2: {cfg['num_iterations']} iterations, "
         f"{cfg['refit_max_epochs']} epochs per re-fit",
+        f"- FQE (d3rlpy): {fqe.get('n_steps')} gradient steps, batch {fqe.get('batch_size')}, lr "
+        f"{fqe.get('learning_rate')}, target copy every {fqe.get('target_update_interval')} steps, Q network "
+        f"{fqe.get('hidden_sizes')}; on the same subsample as the models" if "fqe" in cfg["methods"] else
+        "- FQE not run",
+        f"- target policies: {cfg.get('policy_set', 'behaviour')} set",
         f"- wall time: {summary['wall_time_s']:.0f} s", "",
         "Metrics are mean ± std over seeds. |err|/range divides by max - min of the true returns; "
-        "regret@1 is normalised the same way (0 = the best policy is ranked first). diverged: fraction of "
+        "regret@1 is normalised the same way (0 = the best policy is ranked first). compute: wall seconds per "
+        "seed for all target policies (ERM's include its one model fit; Algorithm 2's start from that fit). "
+        "diverged: fraction of "
         "the model episodes ended by the divergence rule (a state outside the data's per-dimension range "
         f"widened by {cfg.get('divergence_factor')} x that range; None: only non-finite / |s| > 1e10).", "",
     ]
     for name, d in summary["datasets"].items():
+        se = d.get("true_se_over_range_max")
         lines += [f"## {name}", "",
-                  "| policy | steps | true discounted return | " + " | ".join(d["methods"]) + " |",
+                  f"true returns: max standard error / range = {se:.3f}" if se is not None else "", "",
+                  "| policy | steps | true discounted return (episodes) | " + " | ".join(d["methods"]) + " |",
                   "|---|---|---|" + "---|" * len(d["methods"])]
         for j, p in enumerate(d["policies"]):
             cells = []
             for m, md in d["methods"].items():
                 vals = [e[j] for e in md["estimates"]]
                 cells.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}")
-            lines.append(f"| {p['name']} | {p['step']} | {p['true_return']:.1f} | " + " | ".join(cells) + " |")
-        lines += ["", "| method | abs error | abs error / range | Spearman | regret@1 | diverged |",
-                  "|---|---|---|---|---|---|"]
+            lines.append(f"| {p['name']} | {p['step']} | {p['true_return']:.1f} ({p.get('episodes')}) | "
+                         + " | ".join(cells) + " |")
+        lines += ["", "| method | abs error | abs error / range | Spearman | regret@1 | compute s | diverged |",
+                  "|---|---|---|---|---|---|---|"]
         for m, md in d["methods"].items():
             div = md.get("diverged_fraction", {"mean": None})
+            secs = md.get("seconds", {"mean": None})
             lines.append(f"| {m} | {_fmt(md['abs_error'], 1)} | {_fmt(md['abs_error_normalized'])} | "
-                         f"{_fmt(md['spearman'])} | {_fmt(md['regret_at_1'])} | {_fmt(div, 3)} |")
+                         f"{_fmt(md['spearman'])} | {_fmt(md['regret_at_1'])} | {_fmt(secs, 0)} | {_fmt(div, 3)} |")
+        vs = d.get("versus_fqe")
+        if vs:
+            def ci(x):
+                return "n/a" if x["ci"] is None else f"{x['mean']:+.2f} [{x['ci'][0]:+.2f}, {x['ci'][1]:+.2f}]"
+            lines += ["", f"Best weighted method {vs['best_weighted']} vs FQE (paired over seeds, weighted - FQE, "
+                          f"95 % t-interval): abs error {ci(vs['abs_error'])}, Spearman {ci(vs['spearman'])}; "
+                          f"lower error: {vs['lower_abs_error']}, higher Spearman: {vs['higher_spearman']}."]
         lines.append("")
+    g = summary.get("goal_vs_fqe")
+    if g:
+        lines += [f"Goal (the best weighted method has lower error and higher Spearman than FQE on at least two "
+                  f"datasets): met on {g['datasets_won']} of {g['datasets']} -> {'met' if g['met'] else 'not met'}.", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -70,7 +93,7 @@ def plot_scatter(summary: dict, path: str) -> str:
         ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="estimate = true")
         ax.set_title(name)
         ax.set_xlabel("true discounted return")
-        ax.set_ylabel("model estimate")
+        ax.set_ylabel("estimate")
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

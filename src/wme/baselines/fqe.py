@@ -1,0 +1,204 @@
+"""Fitted Q-Evaluation by d3rlpy (``d3rlpy.ope.FQE``; Le et al., ICML 2019; among the strongest OPE methods
+in DOPE, Fu et al., ICLR 2021), run on a wme :class:`~wme.data.Dataset` with a wme (JAX) target policy.
+
+FQE fits Q^pi by repeated regression on the Bellman target: with the target network Q' (copied every
+``target_update_interval`` gradient steps),
+
+    min_Q  E_(s,a,r,s',d)~D [ (Q(s, a) - r - gamma (1 - d) Q'(s', pi(s')))^2 ],
+
+and estimates eta^pi = E_{s0 ~ rho}[Q(s0, pi(s0))], the mean over the dataset's episode starts (the same
+sample of rho that wme's model-based methods start their model episodes from). d3rlpy does the fitting
+(its defaults unless :class:`FQEConfig` says otherwise); this module converts the data, wraps the JAX policy
+as the target d3rlpy's FQE asks actions of (``predict_best_action`` on a batch of next states) and reads the
+estimate. Needs the optional extra ``pip install 'wme[fqe]'`` (d3rlpy 2.8.0 and the CPU build of torch).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import time
+from typing import Callable, Optional
+
+import jax
+import numpy as np
+
+from wme.data import Dataset
+
+FQE_EXTRA_HINT = "FQE needs the optional extra: pip install 'wme[fqe]' (d3rlpy and torch)"
+
+
+@dataclasses.dataclass(frozen=True)
+class FQEConfig:
+    """Settings of d3rlpy's FQE (defaults: d3rlpy 2.8's ``FQEConfig``, except the budget, which d3rlpy
+    leaves to the caller)."""
+
+    n_steps: int = 30_000
+    """gradient steps (300 target-network updates at the default interval: enough for gamma = 0.99's
+    ~100-step horizon to propagate; wme's choice, d3rlpy has no default)"""
+    batch_size: int = 100
+    """minibatch size (d3rlpy's default)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate (d3rlpy's default)"""
+    target_update_interval: int = 100
+    """gradient steps between hard target-network copies (d3rlpy's default)"""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """ReLU widths of the Q network (d3rlpy's default encoder)"""
+    n_critics: int = 1
+    """Q networks averaged (d3rlpy's default)"""
+    device: str = "cpu:0"
+    """torch device"""
+
+    def __post_init__(self):
+        for name in ("n_steps", "batch_size", "target_update_interval", "n_critics"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"FQEConfig.{name} must be a positive integer, got {v!r}")
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"FQEConfig.learning_rate must be a positive number, got {self.learning_rate!r}")
+        if not self.hidden_sizes or any(int(h) < 1 for h in self.hidden_sizes):
+            raise ValueError(f"FQEConfig.hidden_sizes must be positive widths, got {self.hidden_sizes!r}")
+
+
+@dataclasses.dataclass
+class FQEResult:
+    """What :func:`fqe_evaluate` returns: the estimate, Q(s0, pi(s0)) per episode start (M,), the TD loss
+    d3rlpy logged per epoch and the estimate after each epoch (10 epochs: its convergence), the training's
+    wall time and the settings."""
+
+    estimate: float
+    standard_error: float
+    initial_values: np.ndarray
+    losses: list
+    estimate_curve: list
+    seconds: float
+    config: FQEConfig
+    gamma: float
+    fqe: object = dataclasses.field(repr=False, default=None)
+
+
+def _import_d3rlpy():
+    """(d3rlpy, torch), imported once: the notice that d3rlpy's dependency gym prints on import is
+    swallowed, and d3rlpy's per-epoch info lines are filtered (structlog, process-wide: warnings only)."""
+    import sys
+
+    fresh = "d3rlpy" not in sys.modules
+    try:
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+            import d3rlpy
+            import torch
+    except ImportError as e:  # the optional extra is absent
+        raise ImportError(f"{FQE_EXTRA_HINT} ({e})") from None
+    if fresh:
+        import logging
+
+        import structlog
+
+        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    return d3rlpy, torch
+
+
+def to_mdp_dataset(data: Dataset):
+    """The d3rlpy ``MDPDataset`` of ``data``: episodes split at wme's episode ends (terminal rows end as
+    terminated; every other end as a timeout, whose last row d3rlpy drops since it has no next state)."""
+    d3rlpy, _ = _import_d3rlpy()
+    ends = np.asarray(data.episode_ends, bool)
+    terminals = np.asarray(data.terminals, bool) & ends
+    timeouts = ends & ~terminals
+    return d3rlpy.dataset.MDPDataset(
+        observations=np.asarray(data.observations, np.float32), actions=np.asarray(data.actions, np.float32),
+        rewards=np.asarray(data.rewards, np.float32).reshape(-1, 1), terminals=terminals.astype(np.float32),
+        timeouts=timeouts.astype(np.float32), action_space=d3rlpy.constants.ActionSpace.CONTINUOUS)
+
+
+class _TargetImpl:
+    """What d3rlpy's FQE asks of the evaluated algorithm's implementation: actions for a batch of states."""
+
+    def __init__(self, act: Callable, torch):
+        self._act, self._torch = act, torch
+
+    def predict_best_action(self, x):
+        a = self._act(np.asarray(x.detach().cpu().numpy(), np.float32))
+        return self._torch.from_numpy(np.array(a, np.float32)).to(x.device)  # a copy: JAX arrays are read-only
+
+
+class _Target:
+    """A stand-in for a d3rlpy algorithm: FQE only uses ``impl.predict_best_action`` and ``predict``."""
+
+    def __init__(self, act: Callable, torch):
+        self.impl = _TargetImpl(act, torch)
+        self._act = act
+
+    def predict(self, x):
+        return np.asarray(self._act(np.asarray(x, np.float32)))
+
+
+def batched_actions(policy: Callable, seed: int = 0) -> Callable:
+    """A jitted ``(B, S) numpy -> (B, A)`` of a wme policy ``(obs, key) -> action`` (one fixed key: the
+    target policies of OPE are deterministic; a stochastic one is sampled with fresh keys per call)."""
+    base = jax.random.PRNGKey(seed)
+    counter = [0]
+
+    @jax.jit
+    def act(obs, i):
+        return policy(obs, jax.random.fold_in(base, i))
+
+    def call(obs):
+        counter[0] += 1
+        return np.asarray(act(obs, counter[0]))
+
+    return call
+
+
+def _check_policy(act: Callable, data: Dataset) -> None:
+    a = act(np.asarray(data.observations[: min(8, data.size)], np.float32))
+    want = (min(8, data.size), data.act_dim)
+    if a.shape != want:
+        raise ValueError(f"the policy returned actions of shape {a.shape} for {want[0]} states; expected {want}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("the policy returned non-finite actions on dataset states")
+
+
+def fqe_evaluate(data: Dataset, policy: Callable, *, gamma: float = 0.99, seed: int = 0,
+                 config: Optional[FQEConfig] = None, progress: bool = False) -> FQEResult:
+    """FQE's estimate of eta^pi for ``policy`` (``(obs, key) -> action``) from ``data``.
+
+    Seeds numpy, torch and Python's ``random`` by ``d3rlpy.seed(seed)`` (process-wide, as d3rlpy does).
+    """
+    d3rlpy, torch = _import_d3rlpy()
+    cfg = config or FQEConfig()
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f"gamma must be in (0, 1), got {gamma}")
+    if data.size < 2 or data.num_episodes < 1:
+        raise ValueError(f"FQE needs a dataset of at least 2 rows, got {data.size}")
+    act = batched_actions(policy, seed)
+    _check_policy(act, data)
+    d3rlpy.seed(int(seed))
+    mdp = to_mdp_dataset(data)
+    fqe_cfg = d3rlpy.ope.FQEConfig(
+        batch_size=cfg.batch_size, gamma=float(gamma), learning_rate=cfg.learning_rate,
+        target_update_interval=cfg.target_update_interval, n_critics=cfg.n_critics,
+        encoder_factory=d3rlpy.models.encoders.VectorEncoderFactory(hidden_units=list(cfg.hidden_sizes)))
+    fqe = d3rlpy.ope.FQE(algo=_Target(act, torch), config=fqe_cfg, device=cfg.device)
+    s0 = np.asarray(data.initial_observations, np.float32)
+    a0 = act(s0)
+    epochs = max(1, min(cfg.n_steps, 10))  # d3rlpy logs once per epoch; the estimate is read after each
+    losses, curve, fit_seconds = [], [], 0.0
+    t0 = time.perf_counter()
+    for epoch, metrics in fqe.fitter(mdp, n_steps=cfg.n_steps, n_steps_per_epoch=max(1, cfg.n_steps // epochs),
+                                     show_progress=progress, save_interval=10**9,
+                                     logger_adapter=d3rlpy.logging.NoopAdapterFactory()):
+        fit_seconds += time.perf_counter() - t0
+        losses.append(float(metrics.get("loss", np.nan)))
+        curve.append(float(np.mean(fqe.predict_value(s0, a0))))
+        t0 = time.perf_counter()
+    seconds = fit_seconds
+    values = np.asarray(fqe.predict_value(s0, a0), np.float64).reshape(-1)
+    if not np.all(np.isfinite(values)):
+        raise FloatingPointError("FQE's Q values at the start states are not finite (the fit diverged)")
+    se = float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else 0.0
+    return FQEResult(float(values.mean()), se, values, losses, curve, seconds, cfg, float(gamma), fqe)
+
+
+__all__ = ["FQEConfig", "FQEResult", "fqe_evaluate", "to_mdp_dataset"]

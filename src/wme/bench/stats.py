@@ -1,0 +1,27 @@
+"""Paired comparisons over seeds for the benchmark reports: the per-seed difference of two methods' numbers,
+its mean, standard deviation and a 95 % Student-t interval (with n seeds, n - 1 degrees of freedom)."""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+
+
+def paired_difference(a: Sequence[Optional[float]], b: Sequence[Optional[float]], level: float = 0.95) -> dict:
+    """d_i = a_i - b_i over the seeds where both are numbers: ``mean``, ``std`` (ddof 1), ``n``, ``ci``
+    = mean -+ t_{(1+level)/2, n-1} std / sqrt(n) (None below 2 pairs), ``per_seed`` (the d_i)."""
+    from scipy import stats
+
+    if len(a) != len(b):
+        raise ValueError(f"paired values need equal lengths, got {len(a)} and {len(b)}")
+    d = np.array([x - y for x, y in zip(a, b) if x is not None and y is not None], np.float64)
+    out = {"n": int(d.size), "per_seed": d.tolist(), "mean": float(d.mean()) if d.size else None,
+           "std": float(d.std(ddof=1)) if d.size > 1 else None, "ci": None, "level": level}
+    if d.size > 1:
+        half = float(stats.t.ppf(0.5 + level / 2, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
+        out["ci"] = [out["mean"] - half, out["mean"] + half]
+    return out
+
+
+__all__ = ["paired_difference"]
