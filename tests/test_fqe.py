@@ -107,6 +107,9 @@ def test_shipped_target_sets_are_eleven_policies_spread_over_their_values(task):
     assert np.all(np.diff(vals) >= 0)
     gaps = np.diff(vals) / (vals.max() - vals.min())
     assert gaps.max() < 0.25  # no hole of a quarter of the range (10 even gaps would be 0.1 each)
+    root = T.shipped_root() / task / T.TARGETS_DIR
+    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    assert size < 3_500_000, f"{root} holds {size} bytes"
     from wme.agents.sac import load_policy
 
     act = load_policy(pols[-1]["path"], deterministic=True)[0]

@@ -32,8 +32,8 @@ def test_shipped_run_is_complete_and_small(task):
     first = next(c for c in run["checkpoints"] if c["eval_return"] >= BH.medium_threshold(task))
     assert sel["medium"]["step"] == first["step"]
     assert run["medium_replay"]["rows"] == sel["medium"]["step"]
-    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
-    assert size < 1_000_000, f"{root} holds {size} bytes"
+    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and "targets" not in p.relative_to(root).parts)
+    assert size < 1_000_000, f"{root} holds {size} bytes (the OPE target set in targets/ not counted)"
 
 
 @pytest.mark.parametrize("task", TASKS)

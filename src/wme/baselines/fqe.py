@@ -49,6 +49,9 @@ class FQEConfig:
     """Q networks averaged (d3rlpy's default)"""
     device: str = "cpu:0"
     """torch device"""
+    torch_threads: Optional[int] = None
+    """torch's intra-op threads (process-wide; None: torch's default, one per core). 1 when another job
+    shares the cores: two thread pools on 2 cores slowed FQE about 5x here"""
 
     def __post_init__(self):
         for name in ("n_steps", "batch_size", "target_update_interval", "n_critics"):
@@ -57,6 +60,8 @@ class FQEConfig:
                 raise ValueError(f"FQEConfig.{name} must be a positive integer, got {v!r}")
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"FQEConfig.learning_rate must be a positive number, got {self.learning_rate!r}")
+        if self.torch_threads is not None and (isinstance(self.torch_threads, bool) or int(self.torch_threads) < 1):
+            raise ValueError(f"FQEConfig.torch_threads must be a positive integer or None, got {self.torch_threads!r}")
         if not self.hidden_sizes or any(int(h) < 1 for h in self.hidden_sizes):
             raise ValueError(f"FQEConfig.hidden_sizes must be positive widths, got {self.hidden_sizes!r}")
 
@@ -172,6 +177,8 @@ def fqe_evaluate(data: Dataset, policy: Callable, *, gamma: float = 0.99, seed: 
         raise ValueError(f"gamma must be in (0, 1), got {gamma}")
     if data.size < 2 or data.num_episodes < 1:
         raise ValueError(f"FQE needs a dataset of at least 2 rows, got {data.size}")
+    if cfg.torch_threads is not None:
+        torch.set_num_threads(int(cfg.torch_threads))
     act = batched_actions(policy, seed)
     _check_policy(act, data)
     d3rlpy.seed(int(seed))

@@ -194,12 +194,13 @@ class _Runner:
     def fqe_cell(self, name: str, data, pols: list[dict], seed: int) -> dict:
         """d3rlpy FQE's estimate of every target policy from the seed's subsample (the model-based methods'
         rows), torch seeded by ``seed * 1000 + j``; cached per policy in
-        ``partial/fqe_<dataset>_seed<s>_<policy>.json`` with the FQE settings (a change of them re-runs)."""
+        ``partial/fqe_<dataset>_seed<s>_<policy>.json`` with the FQE settings (a change of them re-runs; the
+        thread count and device do not count)."""
         from wme.agents.sac import load_policy
         from wme.baselines.fqe import fqe_evaluate
 
         cfg = self.cfg
-        want = _clean(dataclasses.asdict(cfg.fqe))
+        want = _clean({k: v for k, v in dataclasses.asdict(cfg.fqe).items() if k not in ("torch_threads", "device")})
         sub = subsample_episodes(data, cfg.max_transitions, seed)
         est, diag, secs = [], [], []
         for j, p in enumerate(tqdm(pols, desc=f"{name} seed {seed} FQE", disable=not self.progress, leave=False)):
