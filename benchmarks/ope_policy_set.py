@@ -65,7 +65,7 @@ def main(argv=None) -> None:
             raise FileNotFoundError(f"{run_dir}: not a finished behaviour run (no checkpoints.json)")
         runs = [run_dir] + ([early_run(task, Path(a.runs))] if task in a.early_tasks else [])
         screened = screen_checkpoints(runs, task, episodes=a.episodes, gamma=a.gamma,
-                                      cache=scratch / f"{task}_screen.json")
+                                      cache=scratch / f"{task}_screen_e{a.episodes}_g{a.gamma:g}.json")
         dest = export_target_set(a.runs, task, screened, a.k, a.dest, command=command,
                                  screen_settings={"episodes": a.episodes, "gamma": a.gamma, "seed": 777,
                                                   "deterministic": True, "horizon": 1000})

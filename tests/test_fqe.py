@@ -45,11 +45,30 @@ def test_mdp_dataset_keeps_episodes_terminals_and_drops_the_last_row_of_truncate
     data = Dataset(data.observations, data.actions, data.rewards, data.next_observations, term, data.timeouts)
     mdp = to_mdp_dataset(data)
     sizes = [e.size() for e in mdp.episodes]
-    assert sizes == [10, 5, 5, 10]
+    assert sizes == [11, 5, 6, 11]  # a truncated episode carries its last s' as an extra row
     assert [bool(e.terminated) for e in mdp.episodes] == [False, True, False, False]
-    # a terminated episode keeps all its rows; a truncated one loses its last (no next state to bootstrap)
-    assert mdp.transition_count == 9 + 5 + 4 + 9
+    assert mdp.transition_count == data.size  # every row is a transition, none dropped
     np.testing.assert_array_equal(mdp.episodes[1].observations, data.observations[10:15])
+    np.testing.assert_array_equal(mdp.episodes[2].observations[-1], data.next_observations[19])
+    picker = d3rlpy_transition_picker()
+    for e, rows in ((mdp.episodes[0], range(0, 10)), (mdp.episodes[2], range(15, 20))):
+        for i, n in enumerate(rows):  # d3rlpy's (s, a, r, s', terminal) = wme's row
+            t = picker(e, i)
+            np.testing.assert_array_equal(t.observation, data.observations[n])
+            np.testing.assert_array_equal(t.action, data.actions[n])
+            np.testing.assert_array_equal(t.next_observation, data.next_observations[n])
+            assert float(t.reward[0]) == float(data.rewards[n]) and t.terminal == 0.0
+    assert picker(mdp.episodes[1], 4).terminal == 1.0
+    # episodes of one row each (e.g. shuffled rows): still every row
+    shuffled = Dataset(data.observations, data.actions, data.rewards, data.next_observations,
+                       np.zeros(data.size, bool), np.ones(data.size, bool))
+    assert to_mdp_dataset(shuffled).transition_count == data.size
+
+
+def d3rlpy_transition_picker():
+    import d3rlpy
+
+    return d3rlpy.dataset.BasicTransitionPicker()
 
 
 @pytest.mark.slow
@@ -63,7 +82,7 @@ def test_fqe_matches_the_closed_form_and_moves_with_the_policy():
     assert got[0.9].estimate == pytest.approx(-0.81 / 0.5, abs=0.15)
     r = got[0.9]
     assert r.initial_values.shape == (data.num_episodes,) and np.all(np.isfinite(r.initial_values))
-    assert len(r.losses) == len(r.estimate_curve) == 10 and r.seconds > 0
+    assert len(r.losses) == len(r.estimate_curve) == 10 and r.seconds > 0 and r.steps == 3000
     assert r.estimate_curve[-1] == pytest.approx(r.estimate, abs=1e-6)
 
 
@@ -83,6 +102,12 @@ def test_evaluate_policy_fqe_api_and_errors():
         wme.evaluate_policy(data, lambda o, k: jnp.zeros(o.shape[:-1] + (3,)), "fqe", fqe_config=cfg)
     with pytest.raises(ValueError, match="positive integer"):
         FQEConfig(n_steps=0)
+    with pytest.raises(ValueError, match="positive number"):
+        FQEConfig(learning_rate="x")
+    with pytest.raises(ValueError, match="do not apply"):
+        wme.evaluate_policy(data, _constant(0.5), "fqe", horizon=10, fqe_config=cfg)
+    odd = wme.evaluate_policy(data, _constant(0.5), "fqe", gamma=0.9, fqe_config=FQEConfig(n_steps=25, hidden_sizes=(8,)))
+    assert odd.diagnostics["steps"] == 30 and len(odd.diagnostics["estimate_curve"]) == 10  # 10 epochs of 3
     with pytest.raises(ValueError, match="unknown method"):
         wme.evaluate_policy(data, _constant(0.5), "fqe2")
 

@@ -257,6 +257,8 @@ def test_paired_difference_and_the_goal_against_fqe_by_hand():
                       "simplified_alpha1": method([3, 4], [0.2, 0.4]), "fqe": method([4, 5], [0.4, 0.2])}}
     vs = ope.versus_fqe(ds)
     assert vs["best_weighted"] == "simplified_alpha1"  # mean error 3.5 < 5.0
+    assert set(vs["per_alpha"]) == {"simplified_alpha0.2", "simplified_alpha1"}
+    assert vs["per_alpha"]["simplified_alpha0.2"]["higher_spearman"]  # 0.6 > 0.3
     assert vs["abs_error"]["per_seed"] == [-1.0, -1.0] and vs["spearman"]["per_seed"] == pytest.approx([-0.2, 0.2])
     assert vs["lower_abs_error"] and not vs["higher_spearman"] and not vs["goal_met"]  # 0.3 vs 0.3: not higher
     assert ope.versus_fqe({"methods": {"erm": method([1, 1], [0, 0])}}) is None

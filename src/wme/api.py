@@ -148,8 +148,9 @@ def evaluate_policy(
         by :func:`wme.agents.sac.save_policy` (loaded ``deterministic`` by default).
       method: "erm", "simplified" (Algorithm 2), "full" (Algorithm 1; one-member models with a
         known reward and at most ``max_full_params`` parameters, refused otherwise) or "fqe" (d3rlpy's
-        FQE; needs ``pip install 'wme[fqe]'``; ``fqe_config=`` a :class:`~wme.baselines.fqe.FQEConfig`,
-        the model and ratio arguments unused).
+        FQE; needs ``pip install 'wme[fqe]'``; ``fqe_config=`` a :class:`~wme.baselines.fqe.FQEConfig`;
+        alpha is not used (the result says 0) and horizon, model_config, ratio_config, erm_model are
+        refused).
       alpha: power of the artificial weight w^alpha (finite, >= 0; 0 = ERM). gamma: discount in (0, 1).
       task: "hopper" | "walker2d" | "halfcheetah" selects the termination rule of model rollouts
         (default: read from the dataset's metadata or name; None = never terminate).
@@ -172,6 +173,10 @@ def evaluate_policy(
     pol = resolve_policy(policy, deterministic=deterministic)
     task = task or _task_from(data, dataset)
     if method == "fqe":
+        unused = [n for n, v in (("horizon", horizon), ("model_config", model_config), ("ratio_config", ratio_config),
+                                 ("erm_model", erm_model)) if v is not None]
+        if unused:
+            raise ValueError(f"method 'fqe' has no model: {unused} do not apply (FQE's settings: fqe_config=)")
         return _evaluate_fqe(data, pol, gamma, seed, task, progress, config_overrides)
     termination_fn = action_bounds = None
     if task is not None:
@@ -213,8 +218,9 @@ def _evaluate_fqe(data: Dataset, pol, gamma: float, seed: int, task, progress: b
     cfg = over.get("fqe_config") or FQEConfig()
     if not isinstance(cfg, FQEConfig):
         raise ValueError(f"fqe_config must be a wme.baselines.FQEConfig, got {type(cfg).__name__}")
-    r = fqe_evaluate(data, pol, gamma=gamma, seed=seed, config=cfg, progress=progress)
-    diagnostics = {"losses": r.losses, "estimate_curve": r.estimate_curve, "seconds": r.seconds, "fqe_config": dataclasses.asdict(cfg), "task": task}
+    bounds = task_action_bounds(task) if task in MUJOCO_TASKS else None
+    r = fqe_evaluate(data, pol, gamma=gamma, seed=seed, config=cfg, progress=progress, action_bounds=bounds)
+    diagnostics = {"losses": r.losses, "estimate_curve": r.estimate_curve, "steps": r.steps, "seconds": r.seconds, "fqe_config": dataclasses.asdict(cfg), "task": task}
     return PolicyEvaluation("fqe", 0.0, float(gamma), r.estimate, r.standard_error, diagnostics, r)
 
 

@@ -35,8 +35,9 @@ class FQEConfig:
     leaves to the caller)."""
 
     n_steps: int = 30_000
-    """gradient steps (300 target-network updates at the default interval: enough for gamma = 0.99's
-    ~100-step horizon to propagate; wme's choice, d3rlpy has no default)"""
+    """gradient steps, rounded up to 10 equal epochs (wme's choice; d3rlpy has no default, its documentation's
+    example uses 100,000). At the default copy interval, n_steps / 100 Bellman backups: the part of the
+    value beyond that many steps is missing, gamma^300 = 5 % at gamma 0.99"""
     batch_size: int = 100
     """minibatch size (d3rlpy's default)"""
     learning_rate: float = 1e-4
@@ -46,7 +47,7 @@ class FQEConfig:
     hidden_sizes: tuple[int, ...] = (256, 256)
     """ReLU widths of the Q network (d3rlpy's default encoder)"""
     n_critics: int = 1
-    """Q networks averaged (d3rlpy's default)"""
+    """Q networks (d3rlpy's default; with more, targets take their minimum, estimates their mean)"""
     device: str = "cpu:0"
     """torch device"""
     torch_threads: Optional[int] = None
@@ -58,7 +59,8 @@ class FQEConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"FQEConfig.{name} must be a positive integer, got {v!r}")
-        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+        if isinstance(self.learning_rate, bool) or not isinstance(self.learning_rate, (int, float)) or not (
+                np.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"FQEConfig.learning_rate must be a positive number, got {self.learning_rate!r}")
         if self.torch_threads is not None and (isinstance(self.torch_threads, bool) or int(self.torch_threads) < 1):
             raise ValueError(f"FQEConfig.torch_threads must be a positive integer or None, got {self.torch_threads!r}")
@@ -69,8 +71,8 @@ class FQEConfig:
 @dataclasses.dataclass
 class FQEResult:
     """What :func:`fqe_evaluate` returns: the estimate, Q(s0, pi(s0)) per episode start (M,), the TD loss
-    d3rlpy logged per epoch and the estimate after each epoch (10 epochs: its convergence), the training's
-    wall time and the settings."""
+    d3rlpy logged per epoch and the estimate after each epoch (10 epochs: its convergence), the wall time
+    of the whole call (conversion, the policy's compilation, training, estimate) and the settings."""
 
     estimate: float
     standard_error: float
@@ -80,6 +82,8 @@ class FQEResult:
     seconds: float
     config: FQEConfig
     gamma: float
+    steps: int
+    """gradient steps done (n_steps rounded up to a multiple of the 10 epochs)"""
     fqe: object = dataclasses.field(repr=False, default=None)
 
 
@@ -105,16 +109,33 @@ def _import_d3rlpy():
 
 
 def to_mdp_dataset(data: Dataset):
-    """The d3rlpy ``MDPDataset`` of ``data``: episodes split at wme's episode ends (terminal rows end as
-    terminated; every other end as a timeout, whose last row d3rlpy drops since it has no next state)."""
+    """The d3rlpy ``MDPDataset`` of ``data`` with every one of its N transitions.
+
+    d3rlpy stores episodes as state sequences and takes a transition's next state from the following row,
+    so the last row of an episode that is not terminated would have none and is dropped. wme has
+    ``next_observations``: after each such row an extra row holding s' (action 0, reward 0) ends the
+    episode as a timeout; d3rlpy never trains on that row itself (a truncated episode of L + 1 rows
+    gives L transitions), so the transitions are exactly wme's rows. Terminal rows end their episode as
+    terminated (no bootstrap)."""
     d3rlpy, _ = _import_d3rlpy()
     ends = np.asarray(data.episode_ends, bool)
-    terminals = np.asarray(data.terminals, bool) & ends
-    timeouts = ends & ~terminals
-    return d3rlpy.dataset.MDPDataset(
-        observations=np.asarray(data.observations, np.float32), actions=np.asarray(data.actions, np.float32),
-        rewards=np.asarray(data.rewards, np.float32).reshape(-1, 1), terminals=terminals.astype(np.float32),
-        timeouts=timeouts.astype(np.float32), action_space=d3rlpy.constants.ActionSpace.CONTINUOUS)
+    terminal = np.asarray(data.terminals, bool) & ends
+    open_end = ends & ~terminal  # truncated episodes (or jumps in the data): append s' as a row
+    n, extra = data.size, int(open_end.sum())
+    pos = np.arange(n) + np.concatenate([[0], np.cumsum(open_end)[:-1]])  # row n's index after the insertions
+    m = n + extra
+    obs = np.zeros((m, data.obs_dim), np.float32)
+    act = np.zeros((m, data.act_dim), np.float32)
+    rew = np.zeros((m, 1), np.float32)
+    term = np.zeros(m, np.float32)
+    tout = np.zeros(m, np.float32)
+    obs[pos], act[pos], rew[pos, 0] = data.observations, data.actions, data.rewards
+    term[pos[terminal]] = 1.0
+    ins = pos[open_end] + 1
+    obs[ins] = np.asarray(data.next_observations, np.float32)[open_end]
+    tout[ins] = 1.0
+    return d3rlpy.dataset.MDPDataset(observations=obs, actions=act, rewards=rew, terminals=term, timeouts=tout,
+                                     action_space=d3rlpy.constants.ActionSpace.CONTINUOUS)
 
 
 class _TargetImpl:
@@ -156,21 +177,31 @@ def batched_actions(policy: Callable, seed: int = 0) -> Callable:
     return call
 
 
-def _check_policy(act: Callable, data: Dataset) -> None:
+def _check_policy(act: Callable, data: Dataset, action_bounds=None) -> None:
+    """The policy's actions on a few dataset states: shape (B, A), finite, inside ``action_bounds``."""
     a = act(np.asarray(data.observations[: min(8, data.size)], np.float32))
     want = (min(8, data.size), data.act_dim)
     if a.shape != want:
         raise ValueError(f"the policy returned actions of shape {a.shape} for {want[0]} states; expected {want}")
     if not np.all(np.isfinite(a)):
         raise ValueError("the policy returned non-finite actions on dataset states")
+    if action_bounds is not None:
+        low, high = (np.asarray(b, np.float32) for b in action_bounds)
+        if np.any(a < low - 1e-6) or np.any(a > high + 1e-6):
+            raise ValueError(f"the policy returned actions outside the task's bounds [{low.tolist()}, {high.tolist()}] "
+                             f"(refused, not clipped)")
 
 
 def fqe_evaluate(data: Dataset, policy: Callable, *, gamma: float = 0.99, seed: int = 0,
-                 config: Optional[FQEConfig] = None, progress: bool = False) -> FQEResult:
+                 config: Optional[FQEConfig] = None, progress: bool = False, action_bounds=None) -> FQEResult:
     """FQE's estimate of eta^pi for ``policy`` (``(obs, key) -> action``) from ``data``.
 
-    Seeds numpy, torch and Python's ``random`` by ``d3rlpy.seed(seed)`` (process-wide, as d3rlpy does).
+    Training: ``config.n_steps`` rounded up to 10 epochs of equal length (``FQEResult.steps``); the estimate
+    is read after each epoch (``estimate_curve``). Side effects, process-wide as in d3rlpy: numpy's, torch's
+    and Python's global random states are seeded by ``d3rlpy.seed(seed)``; ``config.torch_threads`` sets
+    torch's thread count. ``action_bounds`` = (low, high): actions outside are refused (ValueError).
     """
+    t_start = time.perf_counter()
     d3rlpy, torch = _import_d3rlpy()
     cfg = config or FQEConfig()
     if not 0.0 < gamma < 1.0:
@@ -180,9 +211,11 @@ def fqe_evaluate(data: Dataset, policy: Callable, *, gamma: float = 0.99, seed: 
     if cfg.torch_threads is not None:
         torch.set_num_threads(int(cfg.torch_threads))
     act = batched_actions(policy, seed)
-    _check_policy(act, data)
+    _check_policy(act, data, action_bounds)
     d3rlpy.seed(int(seed))
     mdp = to_mdp_dataset(data)
+    if mdp.transition_count < 1:
+        raise ValueError("FQE got no transitions from the dataset")
     fqe_cfg = d3rlpy.ope.FQEConfig(
         batch_size=cfg.batch_size, gamma=float(gamma), learning_rate=cfg.learning_rate,
         target_update_interval=cfg.target_update_interval, n_critics=cfg.n_critics,
@@ -190,22 +223,21 @@ def fqe_evaluate(data: Dataset, policy: Callable, *, gamma: float = 0.99, seed: 
     fqe = d3rlpy.ope.FQE(algo=_Target(act, torch), config=fqe_cfg, device=cfg.device)
     s0 = np.asarray(data.initial_observations, np.float32)
     a0 = act(s0)
-    epochs = max(1, min(cfg.n_steps, 10))  # d3rlpy logs once per epoch; the estimate is read after each
-    losses, curve, fit_seconds = [], [], 0.0
-    t0 = time.perf_counter()
-    for epoch, metrics in fqe.fitter(mdp, n_steps=cfg.n_steps, n_steps_per_epoch=max(1, cfg.n_steps // epochs),
+    epochs = min(cfg.n_steps, 10)  # d3rlpy logs once per epoch; the estimate is read after each
+    per_epoch = -(-cfg.n_steps // epochs)
+    losses, curve = [], []
+    for epoch, metrics in fqe.fitter(mdp, n_steps=per_epoch * epochs, n_steps_per_epoch=per_epoch,
                                      show_progress=progress, save_interval=10**9,
                                      logger_adapter=d3rlpy.logging.NoopAdapterFactory()):
-        fit_seconds += time.perf_counter() - t0
         losses.append(float(metrics.get("loss", np.nan)))
         curve.append(float(np.mean(fqe.predict_value(s0, a0))))
-        t0 = time.perf_counter()
-    seconds = fit_seconds
     values = np.asarray(fqe.predict_value(s0, a0), np.float64).reshape(-1)
     if not np.all(np.isfinite(values)):
         raise FloatingPointError("FQE's Q values at the start states are not finite (the fit diverged)")
     se = float(values.std(ddof=1) / np.sqrt(values.size)) if values.size > 1 else 0.0
-    return FQEResult(float(values.mean()), se, values, losses, curve, seconds, cfg, float(gamma), fqe)
+    seconds = time.perf_counter() - t_start  # all of it: conversion, the policy's compilation, fit, estimate
+    return FQEResult(float(values.mean()), se, values, losses, curve, seconds, cfg, float(gamma),
+                     per_epoch * epochs, fqe)
 
 
 __all__ = ["FQEConfig", "FQEResult", "fqe_evaluate", "to_mdp_dataset"]

@@ -1,5 +1,6 @@
 """Paired comparisons over seeds for the benchmark reports: the per-seed difference of two methods' numbers,
-its mean, standard deviation and a 95 % Student-t interval (with n seeds, n - 1 degrees of freedom)."""
+its mean, standard deviation and a 95 % interval: Student-t (n - 1 degrees of freedom, :func:`paired_difference`)
+or percentile bootstrap (:func:`paired_bootstrap`)."""
 
 from __future__ import annotations
 
@@ -24,4 +25,21 @@ def paired_difference(a: Sequence[Optional[float]], b: Sequence[Optional[float]]
     return out
 
 
-__all__ = ["paired_difference"]
+
+def paired_bootstrap(a: Sequence[float], b: Sequence[float], level: float = 0.95, reps: int = 10_000,
+                     seed: int = 0) -> dict:
+    """d_i = a_i - b_i (paired by position): ``mean``, ``std`` (ddof 1), ``n``, ``ci`` = the percentile
+    bootstrap interval of the mean of d (``reps`` resamples of the n pairs with replacement, numpy's
+    generator seeded by ``seed``), ``per_seed`` (the d_i)."""
+    if len(a) != len(b) or len(a) < 1:
+        raise ValueError(f"paired values need equal, non-zero lengths, got {len(a)} and {len(b)}")
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, size=(int(reps), d.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [0.5 - level / 2, 0.5 + level / 2])
+    return {"n": int(d.size), "per_seed": d.tolist(), "mean": float(d.mean()),
+            "std": float(d.std(ddof=1)) if d.size > 1 else None, "ci": [float(lo), float(hi)], "level": level,
+            "method": f"percentile bootstrap, {int(reps)} resamples"}
+
+
+__all__ = ["paired_bootstrap", "paired_difference"]

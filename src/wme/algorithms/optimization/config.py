@@ -189,8 +189,6 @@ class OptimizationConfig:
             raise ValueError(
                 f"buffer_size ({self.buffer_size}) must hold one rollout round ({per_round} transitions); "
                 "raise buffer_size or lower num_envs / branch_batch_size")
-        if not self.model.learn_reward:
-            raise ValueError("Algorithm 3 on D4RL data needs a model that learns the reward (model.learn_reward=True)")
 
     @property
     def resolved_real_ratio(self) -> float:

@@ -20,19 +20,20 @@ from wme.rundir import fault_point
 
 def estimate_weights(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_obs,
                      config: OptimizationConfig, *, termination_fn=None, reward_clip: float = np.inf,
-                     ratio_init=None) -> tuple[np.ndarray, Any, dict]:
+                     ratio_init=None, reward_fn=None) -> tuple[np.ndarray, Any, dict]:
     """w^alpha on the offline rows for (theta, pi) (method.md [M8], 3.6): simulate D_hat(theta, pi), fit the
     ratio d^pi_theta / d^D on (s, a), clip log w, power alpha, renormalise to mean 1.
 
     Returns (weights (N,), fitted ratio estimator, info). alpha = 0 gives exactly ones (same path).
-    ``key`` is split into (simulation key, ratio key).
+    ``key`` is split into (simulation key, ratio key). ``reward_fn``: the known reward of a model that
+    does not learn it (:func:`~wme.algorithms.optimization.tasks.known_reward_fn`).
     """
     k_sim, k_ratio = jax.random.split(key)
     x_off = data.inputs()
     n_sim = int(config.num_sim_samples or data.size)
     x_sim = simulate_sac_state_actions(k_sim, model, actor_params, spec, init_obs, config, num_samples=n_sim,
                                    termination_fn=termination_fn, reward_clip=reward_clip,
-                                   state_bounds=data_state_bounds(data, config))
+                                   state_bounds=data_state_bounds(data, config), reward_fn=reward_fn)
     est = wratio.fit(x_off, x_sim, config.ratio_method, key=k_ratio, config=config.ratio, init=ratio_init)
     w = np.asarray(wratio.compute_weights(est, x_off, alpha=config.alpha,
                                           clip=(-config.log_weight_clip, config.log_weight_clip)), np.float32)
@@ -64,7 +65,7 @@ class EStepResult:
 
 
 def e_step(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_obs, config: OptimizationConfig, *,
-           termination_fn=None, reward_clip: float = np.inf, ratio_init=None) -> EStepResult:
+           termination_fn=None, reward_clip: float = np.inf, ratio_init=None, reward_fn=None) -> EStepResult:
     """E-step of Algorithm 3 (method.md [M12], paper Eq. 9 with a learned reward = the weighted NLL of Eq. 7).
 
     ``key`` is split into (weights key, fit key): weights = :func:`estimate_weights` of
@@ -82,7 +83,8 @@ def e_step(key, model: EnsembleModel, actor_params, spec: SACSpec, data, init_ob
         return EStepResult(model, np.ones(n, np.float32), ratio_init, None, info, skipped=True)
     k_w, k_fit = jax.random.split(key)
     w, est, info = estimate_weights(k_w, model, actor_params, spec, data, init_obs, config,
-                                    termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_init)
+                                    termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_init,
+                                    reward_fn=reward_fn)
     fault_point("estep")  # between the weights and the weighted re-fit
     new_model, hist = wmodels.fit(k_fit, data, refit_model_config(config, model.config), weights=w, init=model,
                                   max_epochs=config.refit_max_epochs)

@@ -28,8 +28,8 @@ from wme.algorithms.optimization.penalty import (
 )
 from wme.algorithms.optimization.returns import plot_curves, real_returns
 from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256, metrics_step
+from wme.algorithms.optimization.tasks import action_bounds, known_reward_fn, normalized_score, resolve_task
 from wme.checked_io import read_json_file
-from wme.eval.scores import task_action_bounds
 from wme.jsonio import write_json_atomic
 from wme.loggers import open_sinks
 from wme.models import error_model as werr
@@ -70,17 +70,6 @@ def _resolve_data(data):
     raise ValueError(f"data must be a wme.data.Dataset or a dataset name / path, got {type(data).__name__}")
 
 
-def _resolve_task(task, data, name) -> str:
-    from wme.eval.scores import task_of
-
-    cand = task or data.metadata.get("task") or name
-    try:
-        return task_of(os.path.basename(str(cand)))
-    except ValueError:
-        raise ValueError(
-            f"cannot tell the task of dataset {name!r}; pass task='hopper' / 'walker2d' / 'halfcheetah'") from None
-
-
 def _key_and_seed(key, seed):
     if isinstance(key, (int, np.integer)):
         return jax.random.PRNGKey(int(key)), int(key) if seed is None else int(seed)
@@ -110,8 +99,10 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     Args:
       key: PRNG key, or an int seed (then ``PRNGKey(seed)`` and summary["seed"] = seed).
       data: a :class:`wme.data.Dataset` or a dataset name / path for :func:`wme.data.load`.
-      task: hopper / walker2d / halfcheetah (None: from the dataset's metadata or name); the real
-        evaluation env is ``wme.eval.GYM_IDS[task]``, the termination rule that task's.
+      task: hopper / walker2d / halfcheetah / pendulum (None: from the dataset's metadata or name); the
+        real evaluation env, action box and termination rule are the task's
+        (:mod:`~wme.algorithms.optimization.tasks`). A model with ``learn_reward=False`` is refused except
+        on the pendulum, whose known reward then replaces r_hat in every model rollout.
       config: :class:`~wme.algorithms.optimization.OptimizationConfig` (default: the paper preset).
       out_dir: run directory (see the module docstring); re-running resumes. None: nothing written.
       seed: recorded in the summary when ``key`` is a key.
@@ -138,12 +129,14 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     open_sinks(logger, out_dir).close()  # a bad logger name, a missing package or no out_dir: before any work
     key, seed = _key_and_seed(key, seed)
     data, name = _resolve_data(data)
-    task = _resolve_task(task, data, name)
+    task = resolve_task(task, data.metadata, name)
     from wme.envs.termination import get_termination_fn
-    from wme.eval.scores import normalized_score
 
     termination_fn = get_termination_fn(task) if cfg.use_termination else None
-    low, high = task_action_bounds(task)
+    reward_fn = None if cfg.model.learn_reward else known_reward_fn(task)
+    if not cfg.model.learn_reward and reward_fn is None:
+        raise ValueError(f"model.learn_reward=False needs a task with a known reward (pendulum); {task} has none")
+    low, high = action_bounds(task)
     if data.act_dim != low.shape[0]:
         raise ValueError(f"dataset has actions of dim {data.act_dim} but {task} has {low.shape[0]}")
     spec = make_spec(data.obs_dim, low, high, dataclasses.replace(cfg.sac, gamma=float(cfg.gamma)))
@@ -187,7 +180,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 else:
                     prev_nll = werr.dataset_nll(model, data)
                     es = e_step(k_model, model, sac_state.actor_params, spec, data, init_obs, cfg,
-                                  termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_est)
+                                  termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_est,
+                                  reward_fn=reward_fn)
                     ratio_est = es.ratio
                     loss_before = werr.weighted_loss(prev_nll, es.weights)
                     stage["b_hat_before_estep"] = penalty_scale(cfg.penalty_formula, cfg.bprime, prev_nll, es.weights)
@@ -208,7 +202,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 elif cfg.recompute_weights:
                     w_b, ratio_est, winfo = estimate_weights(k_w, model, sac_state.actor_params, spec, data, init_obs,
                                                                cfg, termination_fn=termination_fn,
-                                                               reward_clip=reward_clip, ratio_init=ratio_est)
+                                                               reward_clip=reward_clip, ratio_init=ratio_est,
+                                                               reward_fn=reward_fn)
                     stage["bhat_weights"] = winfo
                 else:
                     w_b = weights
@@ -254,7 +249,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                               termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
                               on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
                               resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve),
-                              uniform_warmup=cfg.uniform_warmup and fresh)
+                              uniform_warmup=cfg.uniform_warmup and fresh, reward_fn=reward_fn)
                 sac_state, curve = mr.sac_state, _as_json(mr.curve)
                 run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,
                                                                            "alpha": cfg.alpha})
@@ -279,8 +274,9 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
         last_stage = history[-1]
         summary = {
             "dataset": name, "task": task, "alpha": float(cfg.alpha), "seed": seed, "bprime": float(cfg.bprime),
-            "normalized_score": float(normalized_score(task, final["mean"])),
+            "normalized_score": normalized_score(task, final["mean"]),
             "return_mean": float(final["mean"]), "return_std": float(final["std"]),
+            "discounted_return_mean": float(final["discounted_mean"]),
             "final_eval_episodes": int(cfg.final_eval_episodes),
             "last_curve_normalized": curves[-1]["real_normalized"][-1],
             "b_hat": float(last_stage["b_hat"]), "h_min": float(last_stage["h_min"]),

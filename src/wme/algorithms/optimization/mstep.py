@@ -89,6 +89,8 @@ class _Static:
     n_model: int
     termination_fn: Optional[Callable]
     uniform_warmup: bool = False
+    reward_fn: Optional[Callable] = None
+    """the known reward of a model that does not learn it (the pendulum's); None: the model's r_hat"""
 
 
 def _zero_metrics():
@@ -110,7 +112,7 @@ def _chunk_fn(static: _Static, length: int):
         if static.uniform_warmup and static.learning_starts > 0:
             policy = _warmup_policy(policy, carry.it < static.learning_starts, np.asarray(spec.action_low),
                                     np.asarray(spec.action_high))
-        step_fn = wmodels.make_step_fn(inp.model)
+        step_fn = wmodels.make_step_fn(inp.model, reward_fn=static.reward_fn)
         penalty_fn = functools.partial(werr.error_penalty, inp.error_model)
         zero = jnp.zeros((), jnp.float32)
         if static.mode == "episodes":
@@ -212,7 +214,8 @@ def init_mstep_carry(key, sac_state: SACState, spec: SACSpec, init_obs, config: 
                       env_penalized=jnp.zeros((p,), jnp.float32), it=jnp.zeros((), jnp.int32), key=k_loop)
 
 
-def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, uniform_warmup: bool = False) -> _Static:
+def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, uniform_warmup: bool = False,
+                reward_fn=None) -> _Static:
     batch = int(spec.config.batch_size)
     n_real = int(round(config.resolved_real_ratio * batch))
     return _Static(spec=spec, mode=config.rollout_mode, num_envs=int(config.num_envs),
@@ -220,7 +223,7 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    branch_batch_size=int(config.branch_batch_size), branch_every=int(config.branch_every),
                    learning_starts=int(config.learning_starts), updates_per_iteration=int(config.updates_per_iteration),
                    n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn,
-                   uniform_warmup=bool(uniform_warmup))
+                   uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn)
 
 
 def mstep_inputs(model: EnsembleModel, error_model: ErrorModel, coef: float, data, config: OptimizationConfig, *,
@@ -282,7 +285,7 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
            eval_seed: int = 0, on_eval: Optional[Callable[[dict], None]] = None, progress: bool = False,
            desc: str = "M-step", resume_from: Optional[tuple] = None,
            on_chunk: Optional[Callable[[MStepCarry, list], None]] = None,
-           uniform_warmup: Optional[bool] = None) -> MStepResult:
+           uniform_warmup: Optional[bool] = None, reward_fn=None) -> MStepResult:
     """M-step of Algorithm 3 (method.md [M12]): ``config.mstep_steps`` iterations of model rollouts + SAC
     updates with r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip), run as jitted lax.scan
     chunks of ``eval_interval`` iterations. After each chunk the deterministic policy is evaluated
@@ -311,7 +314,7 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     """
     k_loop, k_eval = jax.random.split(key)
     warm = config.uniform_warmup if uniform_warmup is None else bool(uniform_warmup)
-    static = _static_for(spec, config, termination_fn, uniform_warmup=warm)
+    static = _static_for(spec, config, termination_fn, uniform_warmup=warm, reward_fn=reward_fn)
     carry = init_mstep_carry(k_loop, sac_state, spec, data.initial_observations, config)
     inp = mstep_inputs(model, error_model, coef, data, config, reward_clip=reward_clip)
     init_obs, low, high = inp.init_obs, inp.state_low, inp.state_high
@@ -336,7 +339,7 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
         params = carry.sac.actor_params
         ev = simulated_evaluation(jax.random.fold_in(k_eval, n_eval), model, params, spec, init_obs, config,
                                   error_model=error_model, coef=coef, termination_fn=termination_fn,
-                                  reward_clip=reward_clip, state_bounds=(low, high))
+                                  reward_clip=reward_clip, state_bounds=(low, high), reward_fn=reward_fn)
         sim, psim = ev["returns"], ev["penalized_returns"]
         point = {"step": done, "simulated_return": float(sim.mean()), "simulated_return_std": float(sim.std()),
                  "simulated_penalized_return": float(psim.mean()),

@@ -21,14 +21,14 @@ from wme.models import error_model as werr
 
 
 @functools.lru_cache(maxsize=16)
-def _sim_eval_fn(spec: SACSpec, num_episodes: int, horizon: int, termination_fn, deterministic: bool):
+def _sim_eval_fn(spec: SACSpec, num_episodes: int, horizon: int, termination_fn, deterministic: bool, reward_fn=None):
     """Jitted model episodes of the SAC actor that sum r_hat and r_tilde over the same steps. The keys
     and the divergence / termination rule are those of ``wme.rollout.discounted_returns`` (its
     ``undiscounted_returns`` equal ``returns`` here)."""
 
     @jax.jit
     def run(model, actor_params, error_model, coef, init_obs, key, low, high, max_abs_state, reward_clip):
-        step_fn = wmodels.make_step_fn(model)
+        step_fn = wmodels.make_step_fn(model, reward_fn=reward_fn)
         policy = make_policy(spec, actor_params, deterministic=deterministic)
         low = jnp.maximum(low, -max_abs_state)
         high = jnp.minimum(high, max_abs_state)
@@ -64,7 +64,8 @@ def _sim_eval_fn(spec: SACSpec, num_episodes: int, horizon: int, termination_fn,
 
 
 def simulated_evaluation(key, model, actor_params, spec, init_obs, config: OptimizationConfig, *, error_model=None,
-                         coef: float = 0.0, termination_fn=None, reward_clip=np.inf, state_bounds=None) -> dict:
+                         coef: float = 0.0, termination_fn=None, reward_clip=np.inf, state_bounds=None,
+                         reward_fn=None) -> dict:
     """``config.sim_eval_episodes`` model episodes of the actor (deterministic with
     ``config.deterministic_eval``) from init_obs rows, at most eval_max_episode_steps steps each: numpy
     dict of (n,) arrays ``returns`` (undiscounted sum of the predicted reward r_hat), ``penalized_returns``
@@ -76,7 +77,7 @@ def simulated_evaluation(key, model, actor_params, spec, init_obs, config: Optim
     |r_hat| > reward_clip. Since a counted step has |r_hat| <= reward_clip, r_tilde <= r_hat wherever the
     penalty coef (c_hat - h_min) is >= 0, so penalized_returns <= returns for a penalty >= 0."""
     fn = _sim_eval_fn(spec, int(config.sim_eval_episodes), int(config.eval_max_episode_steps), termination_fn,
-                      bool(config.deterministic_eval))
+                      bool(config.deterministic_eval), reward_fn)
     init_obs = jnp.asarray(init_obs, jnp.float32)
     low, high = wrollout.state_bound_arrays(state_bounds, init_obs.shape[1])
     r, pr, lengths, div = fn(model, actor_params, error_model, jnp.float32(coef), init_obs, key, low, high,
@@ -86,21 +87,22 @@ def simulated_evaluation(key, model, actor_params, spec, init_obs, config: Optim
 
 
 def simulated_returns(key, model, actor_params, spec, init_obs, config: OptimizationConfig, *, termination_fn=None,
-                      reward_clip=np.inf, state_bounds=None, return_diverged: bool = False):
+                      reward_clip=np.inf, state_bounds=None, return_diverged: bool = False, reward_fn=None):
     """Undiscounted predicted-reward returns of ``config.sim_eval_episodes`` model episodes from
     init_obs rows (at most eval_max_episode_steps steps): (n,) numpy; with ``return_diverged`` the pair
     (returns (n,), diverged (n,) bool). :func:`simulated_evaluation` without a penalty."""
     ev = simulated_evaluation(key, model, actor_params, spec, init_obs, config, termination_fn=termination_fn,
-                              reward_clip=reward_clip, state_bounds=state_bounds)
+                              reward_clip=reward_clip, state_bounds=state_bounds, reward_fn=reward_fn)
     return (ev["returns"], ev["diverged"]) if return_diverged else ev["returns"]
 
 
 def real_returns(task: str, actor_params, spec: SACSpec, config: OptimizationConfig, episodes: int, seed: int) -> dict:
-    """``wme.eval.evaluate_policy_returns`` in the gymnasium task (GYM_IDS[task])."""
-    from wme.eval import GYM_IDS, evaluate_policy_returns
+    """``wme.eval.evaluate_policy_returns`` in the gymnasium task (:func:`~wme.algorithms.optimization.tasks.gym_id`)."""
+    from wme.algorithms.optimization.tasks import gym_id
+    from wme.eval import evaluate_policy_returns
 
     policy = make_policy(spec, actor_params, deterministic=config.deterministic_eval)
-    return evaluate_policy_returns(GYM_IDS[task], policy, episodes=int(episodes), seed=int(seed),
+    return evaluate_policy_returns(gym_id(task), policy, episodes=int(episodes), seed=int(seed),
                                    gamma=float(config.gamma), max_episode_steps=int(config.eval_max_episode_steps))
 
 

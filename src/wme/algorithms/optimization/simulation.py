@@ -30,11 +30,12 @@ def data_state_bounds(data, config: OptimizationConfig) -> tuple[jax.Array, jax.
     return jnp.asarray(low), jnp.asarray(high)
 
 
-@functools.partial(jax.jit, static_argnames=("spec", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in"))
+@functools.partial(jax.jit, static_argnames=("spec", "termination_fn", "gamma", "num_chains", "num_steps", "burn_in",
+                                             "reward_fn"))
 def _simulate(model, actor_params, init_obs, key, low, high, max_abs_state, max_abs_reward, *, spec, termination_fn,
-              gamma, num_chains, num_steps, burn_in):
+              gamma, num_chains, num_steps, burn_in, reward_fn=None):
     cs = wrollout.restart_chain(
-        key, wmodels.make_step_fn(model), make_policy(spec, actor_params), wrollout.uniform_start_sampler(init_obs), gamma=gamma,
+        key, wmodels.make_step_fn(model, reward_fn=reward_fn), make_policy(spec, actor_params), wrollout.uniform_start_sampler(init_obs), gamma=gamma,
         num_chains=num_chains, num_steps=num_steps, burn_in=burn_in, termination_fn=termination_fn,
         max_abs_state=max_abs_state, max_abs_reward=max_abs_reward, state_bounds=(low, high))
     flat = cs.flatten()
@@ -43,7 +44,7 @@ def _simulate(model, actor_params, init_obs, key, low, high, max_abs_state, max_
 
 def simulate_sac_state_actions(key, model: EnsembleModel, actor_params, spec: SACSpec, init_obs,
                                config: OptimizationConfig, *, num_samples: int, termination_fn=None,
-                               reward_clip: float = np.inf, state_bounds=None) -> np.ndarray:
+                               reward_clip: float = np.inf, state_bounds=None, reward_fn=None) -> np.ndarray:
     """(num_samples, S + A) samples of d^pi_theta for Algorithm 3's E-step: ``config.sim_num_chains``
     restart chains of the stochastic SAC actor (``spec``, ``actor_params``) in the model (its learned
     reward) from rows of ``init_obs`` (M, S) (method.md [M2]), after ``config.sim_burn_in`` steps, each
@@ -64,7 +65,7 @@ def simulate_sac_state_actions(key, model: EnsembleModel, actor_params, spec: SA
     low, high = wrollout.state_bound_arrays(state_bounds, init_obs.shape[1])
     x = _simulate(model, actor_params, init_obs, key, low, high, jnp.float32(config.max_abs_state),
                   jnp.float32(reward_clip), spec=spec, termination_fn=termination_fn, gamma=float(config.gamma),
-                  num_chains=chains, num_steps=steps, burn_in=burn)
+                  num_chains=chains, num_steps=steps, burn_in=burn, reward_fn=reward_fn)
     return np.asarray(x)[:num_samples]
 
 

@@ -79,25 +79,30 @@ def _se_over_range(trues: list[dict]):
     return None if rng <= 0 or any(s is None for s in ses) else float(max(ses) / rng)
 
 
+def _versus(methods: dict, m: str) -> dict:
+    """Method ``m`` against FQE on one dataset: paired per-seed differences (m - FQE) of the absolute error
+    and of Spearman with 95 % t-intervals, and whether m's means are lower / higher."""
+    out = {k: paired_difference([p[k] for p in methods[m]["per_seed"]], [p[k] for p in methods["fqe"]["per_seed"]])
+           for k in ("abs_error", "spearman")}
+    out["lower_abs_error"] = methods[m]["abs_error"]["mean"] < methods["fqe"]["abs_error"]["mean"]
+    ws, fs = methods[m]["spearman"]["mean"], methods["fqe"]["spearman"]["mean"]
+    out["higher_spearman"] = None if ws is None or fs is None else ws > fs
+    out["goal_met"] = bool(out["lower_abs_error"] and out["higher_spearman"])
+    return out
+
+
 def versus_fqe(dataset_summary: dict) -> Optional[dict]:
     """The issue's goal on one dataset: does the best weighted method (lowest mean absolute error among
-    ``simplified_alpha*``) have a lower absolute error and a higher Spearman than FQE? With the paired
-    per-seed differences (weighted - FQE) and their 95 % t-intervals. None without FQE or a weighted method."""
+    ``simplified_alpha*``, chosen on these same seeds, which favours it) have a lower absolute error and a
+    higher Spearman than FQE? ``per_alpha`` holds every weighted method against FQE. None without FQE or
+    a weighted method."""
     methods = dataset_summary["methods"]
     weighted = [m for m in methods if m.startswith("simplified_alpha")]
     if "fqe" not in methods or not weighted:
         return None
     best = min(weighted, key=lambda m: methods[m]["abs_error"]["mean"])
-    out = {"best_weighted": best}
-    for k in ("abs_error", "spearman"):
-        w = [p[k] for p in methods[best]["per_seed"]]
-        f = [p[k] for p in methods["fqe"]["per_seed"]]
-        out[k] = paired_difference(w, f)
-    out["lower_abs_error"] = methods[best]["abs_error"]["mean"] < methods["fqe"]["abs_error"]["mean"]
-    ws, fs = methods[best]["spearman"]["mean"], methods["fqe"]["spearman"]["mean"]
-    out["higher_spearman"] = None if ws is None or fs is None else ws > fs
-    out["goal_met"] = bool(out["lower_abs_error"] and out["higher_spearman"])
-    return out
+    per = {m: _versus(methods, m) for m in weighted}
+    return {"best_weighted": best, **per[best], "per_alpha": per}
 
 
 def _method_summary(cfg: OPEConfig, name: str, method: str, true_vals: list, seed_records: dict) -> dict:
@@ -108,10 +113,22 @@ def _method_summary(cfg: OPEConfig, name: str, method: str, true_vals: list, see
         e = seed_records[(name, s)]["estimates"][method]
         ests.append(e)
         per_seed.append(dict(ope_metrics(e, true_vals), diverged_fraction=_diverged_mean(seed_records[(name, s)], method)))
-    secs = [seed_records[(name, s)].get("method_seconds", {}).get(method) for s in cfg.seeds]
-    seconds = _mean_std([float(np.sum(x)) if x is not None else None for x in secs])
+    secs = []
+    for s in cfg.seeds:  # Algorithm 2's time includes the ERM fit it starts from
+        rec = seed_records[(name, s)]
+        own = rec.get("method_seconds", {}).get(method)
+        fit = rec.get("erm_fit_seconds", 0.0) if method.startswith("simplified") else 0.0
+        secs.append(None if own is None else float(np.sum(own)) + float(fit or 0.0))
+    seconds = _mean_std(secs)
+    if method == "fqe":
+        changes = [d.get("last_tenth_change") for s in cfg.seeds for d in seed_records[(name, s)]["diagnostics"]["fqe"]]
+        changes = [c for c in changes if c is not None]
+        extra = {"last_tenth_change": {"mean": float(np.mean(changes)) if changes else None,
+                                       "max": float(np.max(changes)) if changes else None}}
+    else:
+        extra = {}
     return {**{k: _mean_std([p[k] for p in per_seed]) for k in _METRICS}, "seconds": seconds, "estimates": ests,
-            "per_seed": per_seed}
+            "per_seed": per_seed, **extra}
 
 
 def _dataset_summary(cfg: OPEConfig, job: tuple, seed_records: dict) -> dict:
@@ -155,8 +172,7 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
         summary["datasets"][name]["versus_fqe"] = versus_fqe(summary["datasets"][name])
     wins = [d["versus_fqe"]["goal_met"] for d in summary["datasets"].values() if d.get("versus_fqe")]
     if wins:
-        summary["goal_vs_fqe"] = {"datasets_won": int(sum(wins)), "datasets": len(wins),
-                                  "met": sum(wins) >= min(2, len(wins))}
+        summary["goal_vs_fqe"] = {"datasets_won": int(sum(wins)), "datasets": len(wins), "met": sum(wins) >= 2}
     summary["wall_time_s"] = time.perf_counter() - t0
     _write_json(out / "summary.json", summary)
     (out / "report.md").write_text(format_report(summary))

@@ -47,7 +47,8 @@ class _Runner:
         self.part = out / "partial"
         self.part.mkdir(parents=True, exist_ok=True)
         fp_path = self.part / "config.json"
-        skip = ("datasets", "seeds", "methods", "alphas", "fqe")  # FQE's cells carry their own settings
+        # FQE's cells carry their own settings; the true returns are extended in place (episode i: seed 123456 + i)
+        skip = ("datasets", "seeds", "methods", "alphas", "fqe", "true_episodes", "true_se_fraction", "max_true_episodes")
         fp = _clean({k: v for k, v in dataclasses.asdict(cfg).items() if k not in skip})
         # the resolved networks too, so a change of a library default (e.g. precision) is detected
         fp.update(without_float32_precision(_clean({"model": dataclasses.asdict(cfg.model_config()),
@@ -87,10 +88,6 @@ class _Runner:
 
         path = self.part / f"true_{name}_{pol['name']}.json"
         rec = _read_json(path) if path.exists() else None
-        if rec is not None and "discounted_returns" not in rec:  # a record of before the extension
-            rec = None if rec["episodes"] < episodes else rec
-            if rec is not None:
-                return rec
         have = [] if rec is None else list(rec["discounted_returns"])
         und = [] if rec is None else list(rec["undiscounted_returns"])
         if len(have) < episodes:
@@ -121,6 +118,14 @@ class _Runner:
             more = [j for j, r in enumerate(recs) if r["true_return_se"] is not None and r["true_return_se"] > limit
                     and r["episodes"] < cfg.max_true_episodes]
             if not more or limit <= 0:
+                capped = [pols[j]["name"] for j, r in enumerate(recs)
+                          if r["true_return_se"] is not None and r["true_return_se"] > limit]
+                if capped:
+                    import warnings
+
+                    warnings.warn(f"{name}: the true returns of {capped} still have a standard error above "
+                                  f"{cfg.true_se_fraction:g} x the range after {cfg.max_true_episodes} episodes "
+                                  f"(raise --max-true-episodes)", RuntimeWarning, stacklevel=2)
                 return recs
             for j in more:
                 recs[j] = self._real_episodes(name, task, pols[j], min(2 * recs[j]["episodes"], cfg.max_true_episodes))
@@ -187,7 +192,9 @@ class _Runner:
         for j, pol in enumerate(tqdm(policies, desc=f"{name} seed {seed}", disable=not self.progress, leave=False)):
             erm_model = self._estimate_policy(sub, pol, seed, seed * 1000 + j, erm_model, common, rows, diag, secs)
         rec = {"dataset": name, "seed": seed, "rows": sub.size, "episodes": sub.num_episodes,
-               "estimates": rows, "diagnostics": diag, "method_seconds": secs, "seconds": time.perf_counter() - t0}
+               "estimates": rows, "diagnostics": diag, "method_seconds": secs,
+               "erm_fit_seconds": secs["erm"][0],  # the first ERM call: the one fit + one estimate
+               "seconds": time.perf_counter() - t0}
         _write_json(path, rec)
         return rec
 
@@ -210,11 +217,14 @@ class _Runner:
                 policy = load_policy(p["path"], deterministic=True)[0]
                 r = fqe_evaluate(sub, policy, gamma=cfg.gamma, seed=seed * 1000 + j, config=cfg.fqe)
                 rec = {"policy": p["name"], "estimate": r.estimate, "standard_error": r.standard_error,
-                       "seconds": r.seconds, "losses": r.losses, "estimate_curve": r.estimate_curve,
+                       "seconds": r.seconds, "losses": r.losses, "estimate_curve": r.estimate_curve, "steps": r.steps,
                        "fqe_config": want, "rows": sub.size}
                 _write_json(path, rec)
             est.append(rec["estimate"])
-            diag.append({"standard_error": rec["standard_error"], "final_loss": rec["losses"][-1] if rec["losses"] else None})
+            c = rec["estimate_curve"]
+            change = abs(c[-1] - c[-2]) / max(abs(c[-1]), 1e-6) if len(c) > 1 else None
+            diag.append({"standard_error": rec["standard_error"], "final_loss": rec["losses"][-1] if rec["losses"] else None,
+                         "last_tenth_change": change})
             secs.append(rec["seconds"])
         return {"estimates": est, "diagnostics": diag, "seconds": secs}
 

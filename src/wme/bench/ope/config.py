@@ -89,9 +89,10 @@ class OPEConfig:
     """SAC steps of the behaviour run whose checkpoints are the target policies (None: the preset's)"""
     behaviour_preset: str = "d4rl"
     """preset of that behaviour run (wme.datasets.behaviour); it is trained in the cache if missing"""
-    fqe: FQEConfig = FQEConfig(n_steps=10_000)
-    """d3rlpy FQE's settings (its defaults; the budget: 10,000 gradient steps, about 30 s per policy on 2
-    CPU cores, like one Algorithm 2 estimate; its estimate after each tenth of the steps is recorded)"""
+    fqe: FQEConfig = FQEConfig()
+    """d3rlpy FQE's settings (its defaults; the budget, d3rlpy's to choose: 30,000 gradient steps = 300
+    target copies, which leaves gamma^300 = 5 % of a 0.99-discounted value unpropagated; 10,000 left 27 %
+    on a closed-form test; the estimate after each tenth of the steps is recorded)"""
 
     def __post_init__(self):
         bad = [m for m in self.methods if m not in OPE_METHODS]

@@ -21,7 +21,8 @@ def format_report(summary: dict) -> str:
         f"- date: {summary['date']}; machine: {summary['machine']['platform']}, {summary['machine']['cpu_count']} CPUs, "
         f"JAX {summary['machine']['jax']} ({summary['machine']['jax_backend']})",
         f"- seeds {cfg['seeds']}, {cfg['num_policies']} target policies per dataset, gamma {cfg['gamma']}, "
-        f"horizon {cfg['horizon']}, true returns from {cfg['true_episodes']} real episodes, "
+        f"horizon {cfg['horizon']}, true returns from at least {cfg['true_episodes']} real episodes "
+        f"(more where the standard error exceeded {cfg.get('true_se_fraction')} x the range; count per policy below), "
         f"model estimates from {cfg['model_episodes']} model episodes",
         f"- model: {cfg['members']} members ({cfg['elites']} elites) x {cfg['hidden']}; data subsample "
         f"{cfg['max_transitions']} rows per seed; Algorithm 2: {cfg['num_iterations']} iterations, "
@@ -34,7 +35,8 @@ def format_report(summary: dict) -> str:
         f"- wall time: {summary['wall_time_s']:.0f} s", "",
         "Metrics are mean ± std over seeds. |err|/range divides by max - min of the true returns; "
         "regret@1 is normalised the same way (0 = the best policy is ranked first). compute: wall seconds per "
-        "seed for all target policies (ERM's include its one model fit; Algorithm 2's start from that fit). "
+        "seed for all target policies (ERM's and Algorithm 2's both include the one ERM model fit of the seed, "
+        "which Algorithm 2 starts from; FQE's include its data conversion). "
         "diverged: fraction of "
         "the model episodes ended by the divergence rule (a state outside the data's per-dimension range "
         f"widened by {cfg.get('divergence_factor')} x that range; None: only non-finite / |s| > 1e10).", "",
@@ -59,13 +61,22 @@ def format_report(summary: dict) -> str:
             secs = md.get("seconds", {"mean": None})
             lines.append(f"| {m} | {_fmt(md['abs_error'], 1)} | {_fmt(md['abs_error_normalized'])} | "
                          f"{_fmt(md['spearman'])} | {_fmt(md['regret_at_1'])} | {_fmt(secs, 0)} | {_fmt(div, 3)} |")
+        fq = d["methods"].get("fqe", {}).get("last_tenth_change")
+        if fq and fq["mean"] is not None:
+            lines += ["", f"FQE convergence: the estimate moved by {100 * fq['mean']:.1f} % on average (at most "
+                          f"{100 * fq['max']:.1f} %) over the last tenth of its steps."]
         vs = d.get("versus_fqe")
         if vs:
             def ci(x):
                 return "n/a" if x["ci"] is None else f"{x['mean']:+.2f} [{x['ci'][0]:+.2f}, {x['ci'][1]:+.2f}]"
-            lines += ["", f"Best weighted method {vs['best_weighted']} vs FQE (paired over seeds, weighted - FQE, "
-                          f"95 % t-interval): abs error {ci(vs['abs_error'])}, Spearman {ci(vs['spearman'])}; "
-                          f"lower error: {vs['lower_abs_error']}, higher Spearman: {vs['higher_spearman']}."]
+            lines += ["", "Weighted methods vs FQE (paired over seeds, weighted - FQE, 95 % t-interval; the best one "
+                          "is chosen on these seeds, which favours it):", "",
+                      "| method | abs error difference | Spearman difference | lower error | higher Spearman |",
+                      "|---|---|---|---|---|"]
+            for m, v in vs["per_alpha"].items():
+                star = " (best)" if m == vs["best_weighted"] else ""
+                lines.append(f"| {m}{star} | {ci(v['abs_error'])} | {ci(v['spearman'])} | {v['lower_abs_error']} | "
+                             f"{v['higher_spearman']} |")
         lines.append("")
     g = summary.get("goal_vs_fqe")
     if g:
