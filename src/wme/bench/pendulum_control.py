@@ -1,11 +1,11 @@
 """Policy optimisation on the paper's pendulum (``wme bench pendulum-control``): Algorithm 3 on random-torque
-offline data (SPEC 4.0: 5 episodes of 200 steps; also 10 or 20), the pendulum study's model (one hidden
+offline data (docs/experiments.md [E0]: 5 episodes of 200 steps; also 10 or 20), the pendulum study's model (one hidden
 layer of 8 tanh units, the known reward r(s) = -(1 - exp(-th^2))) and density ratio (MLP 2 x 16), SAC
 sized for the task; each final policy evaluated in the real pendulum by the paper's true value (discounted
 return, gamma 0.99, 200 steps, starts around the hanging position: :func:`wme.envs.pendulum.true_return`),
 beside the swing-up controller (about -13.97) and a uniformly random policy.
 
-The question it answers (SPEC 3.6, 4.2): does alpha > 0 (the weighted E-step) learn better policies than
+The question it answers (docs/method.md [M12], docs/experiments.md [E2]): does alpha > 0 (the weighted E-step) learn better policies than
 alpha = 0? Per alpha: the real returns of the final policies per seed, mean, std, and the paired difference
 to alpha = 0 over the same seeds (same data, same ERM stage) with a bootstrap 95 % interval.
 
@@ -65,7 +65,7 @@ class PendulumControlConfig:
     seeds: tuple[int, ...] = tuple(range(10))
     """seeds of the offline data and of the runs (alpha runs of one seed share the data and the ERM stage)"""
     num_offline_episodes: int = 5
-    """random-torque offline episodes of 200 steps (SPEC 4.0: 5; also 10, 20)"""
+    """random-torque offline episodes of 200 steps (docs/experiments.md [E0]: 5; also 10, 20)"""
     true_return_episodes: int = 100
     """real episodes of the true value of each final policy"""
     optimization: OptimizationConfig = _pendulum_optimization()

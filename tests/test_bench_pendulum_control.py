@@ -1,0 +1,55 @@
+"""``wme bench pendulum-control``: the paired bootstrap by hand, and a smoke grid (resumable, the summary's
+numbers recomputed from the cells)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from wme.bench import pendulum_control as PC
+from wme.bench.stats import paired_bootstrap
+
+
+def test_paired_bootstrap_by_hand():
+    d = paired_bootstrap([3.0, 5.0, 4.0], [1.0, 2.0, 2.0])  # d = 2, 3, 2
+    assert d["per_seed"] == [2.0, 3.0, 2.0] and d["mean"] == pytest.approx(7 / 3) and d["n"] == 3
+    lo, hi = d["ci"]
+    assert 2.0 <= lo <= d["mean"] <= hi <= 3.0  # resampled means of {2, 3, 2} lie in [2, 3]
+    assert paired_bootstrap([1.0, 1.0], [0.0, 0.0])["ci"] == [1.0, 1.0]  # constant differences
+    assert paired_bootstrap([1.0, 2.0, 7.0], [0.0, 0.0, 0.0], seed=1) == paired_bootstrap([1.0, 2.0, 7.0], [0.0] * 3, seed=1)
+    with pytest.raises(ValueError, match="equal, non-zero lengths"):
+        paired_bootstrap([1.0], [])
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="alphas"):
+        PC.PendulumControlConfig(alphas=(-1.0,))
+    with pytest.raises(ValueError, match="distinct"):
+        PC.PendulumControlConfig(seeds=(0, 0))
+    with pytest.raises(ValueError, match="unknown preset"):
+        PC.pendulum_control_preset("huge")
+
+
+@pytest.mark.slow
+def test_pendulum_control_smoke_grid(tmp_path):
+    cfg = PC.pendulum_control_preset("smoke")
+    out = tmp_path / "pc"
+    s = PC.run_pendulum_control(cfg, str(out), progress=False, command="test")
+    res = s["results"]
+    assert set(res["alphas"]) == {"0", "0.2"}
+    cells = {(c["seed"], c["alpha"]): c for c in (json.loads(p.read_text()) for p in (out / "cells").glob("*.json"))}
+    assert len(cells) == 4
+    for a, row in res["alphas"].items():
+        vals = [cells[(sd, float(a))]["true_return"] for sd in cfg.seeds]
+        assert row["returns"] == vals and row["mean"] == pytest.approx(np.mean(vals))
+        assert all(-200.0 < v <= 0.0 for v in vals)  # reward in (-1, 0], 200 discounted steps
+    d = res["alphas"]["0.2"]["vs_alpha0"]
+    base = [cells[(sd, 0.0)]["true_return"] for sd in cfg.seeds]
+    assert d["per_seed"] == pytest.approx(list(np.subtract(res["alphas"]["0.2"]["returns"], base)))
+    assert res["references"]["controller"]["mean"] > res["references"]["random"]["mean"]
+    for f in ("summary.json", "report.md", "learning_curves.png"):
+        assert (out / f).is_file()
+    again = PC.run_pendulum_control(cfg, str(out), progress=False, command="test")  # resumes from the cells
+    assert again["results"]["alphas"] == res["alphas"]
+    with pytest.raises(ValueError, match="another pendulum-control configuration"):
+        PC.run_pendulum_control(PC.pendulum_control_preset("smoke", num_offline_episodes=3), str(out), progress=False)
