@@ -141,6 +141,7 @@ def run_cell(cfg: PendulumControlConfig, out: Path, seed: int, alpha: float, pro
     ret, se, _ = true_return(res.policy(), jax.random.PRNGKey(10_000 + seed), num_episodes=cfg.true_return_episodes)
     curve = [{"iteration": c["iteration"], "steps": c["steps"], "real_return": c["real_return"]}
              for c in res.summary["curves"]]
+    path.parent.mkdir(parents=True, exist_ok=True)
     rec = {"seed": seed, "alpha": float(alpha), "true_return": ret, "true_return_se": se,
            "seconds": time.perf_counter() - t0, "curves": curve, "b_hat": res.summary["b_hat"],
            "penalty_relative": res.summary["penalty_relative"]}

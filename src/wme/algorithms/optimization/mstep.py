@@ -280,6 +280,41 @@ def _summarize_chunk(ys) -> dict:
     return out
 
 
+def evaluation_point(key, step: int, actor_params, spec: SACSpec, model: EnsembleModel, error_model: ErrorModel,
+                     coef: float, init_obs, config: OptimizationConfig, *, task: Optional[str], termination_fn,
+                     reward_clip: float, state_bounds, eval_seed: int, reward_fn=None) -> dict:
+    """One point of the M-step's curve after ``step`` iterations: the deterministic actor's simulated
+    returns (r_hat and r_tilde, :func:`simulated_evaluation` with ``key``) and its real return in ``task``
+    (None: skipped) with ``eval_seed``."""
+    ev = simulated_evaluation(key, model, actor_params, spec, init_obs, config, error_model=error_model, coef=coef,
+                              termination_fn=termination_fn, reward_clip=reward_clip, state_bounds=state_bounds,
+                              reward_fn=reward_fn)
+    sim, psim = ev["returns"], ev["penalized_returns"]
+    point = {"step": step, "simulated_return": float(sim.mean()), "simulated_return_std": float(sim.std()),
+             "simulated_penalized_return": float(psim.mean()), "simulated_penalized_return_std": float(psim.std()),
+             "simulated_diverged_fraction": wrollout.diverged_fraction(ev["diverged"])}
+    if task is not None:
+        real = real_returns(task, actor_params, spec, config, config.eval_episodes, eval_seed)
+        point.update(real_return=real["mean"], real_return_std=real["std"], real_normalized=real.get("normalized_mean"))
+    else:
+        point.update(real_return=None, real_return_std=None, real_normalized=None)
+    return point
+
+
+def warn_diverged(curve: list, desc: str, config: OptimizationConfig) -> None:
+    """A RuntimeWarning when more than 5 % of an M-step's simulated-return episodes, or of its ended training
+    episodes (episodes mode), diverged."""
+    how = "OptimizationConfig.divergence_factor (larger widens the box; None: only non-finite / |s| > max_abs_state)"
+    sim_fr = [p["simulated_diverged_fraction"] for p in curve if p.get("simulated_diverged_fraction") is not None]
+    if sim_fr:
+        wrollout.warn_if_diverged(float(np.mean(sim_fr)), f"{desc}'s simulated-return evaluation episodes",
+                                  config.divergence_factor, how)
+    n_ep = sum(p.get("episodes") or 0.0 for p in curve)
+    if config.rollout_mode == "episodes" and n_ep:
+        wrollout.warn_if_diverged(sum(p.get("diverged") or 0.0 for p in curve) / n_ep,
+                                  f"{desc}'s ended model training episodes", config.divergence_factor, how)
+
+
 def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_model: ErrorModel, coef: float,
            data, task: Optional[str], config: OptimizationConfig, *, termination_fn=None, reward_clip: float,
            eval_seed: int = 0, on_eval: Optional[Callable[[dict], None]] = None, progress: bool = False,
@@ -336,21 +371,10 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
         done += length
         bar.update(length)
         te = time.perf_counter()
-        params = carry.sac.actor_params
-        ev = simulated_evaluation(jax.random.fold_in(k_eval, n_eval), model, params, spec, init_obs, config,
-                                  error_model=error_model, coef=coef, termination_fn=termination_fn,
-                                  reward_clip=reward_clip, state_bounds=(low, high), reward_fn=reward_fn)
-        sim, psim = ev["returns"], ev["penalized_returns"]
-        point = {"step": done, "simulated_return": float(sim.mean()), "simulated_return_std": float(sim.std()),
-                 "simulated_penalized_return": float(psim.mean()),
-                 "simulated_penalized_return_std": float(psim.std()),
-                 "simulated_diverged_fraction": wrollout.diverged_fraction(ev["diverged"])}
-        if task is not None:
-            real = real_returns(task, params, spec, config, config.eval_episodes, eval_seed)
-            point.update(real_return=real["mean"], real_return_std=real["std"],
-                         real_normalized=real.get("normalized_mean"))
-        else:
-            point.update(real_return=None, real_return_std=None, real_normalized=None)
+        point = evaluation_point(jax.random.fold_in(k_eval, n_eval), done, carry.sac.actor_params, spec, model,
+                                 error_model, coef, init_obs, config, task=task, termination_fn=termination_fn,
+                                 reward_clip=reward_clip, state_bounds=(low, high), eval_seed=eval_seed,
+                                 reward_fn=reward_fn)
         point.update(stats, chunk_seconds=chunk_s, eval_seconds=time.perf_counter() - te,
                      iterations_per_second=length / max(chunk_s, 1e-9),
                      episode_diverged_fraction=stats["diverged"] / stats["episodes"] if stats["episodes"] else None)
@@ -362,13 +386,5 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
             on_chunk(carry, curve)
         bar.set_postfix(real=f"{point['real_return'] or float('nan'):.1f}", sim=f"{point['simulated_return']:.1f}")
     bar.close()
-    how = "OptimizationConfig.divergence_factor (larger widens the box; None: only non-finite / |s| > max_abs_state)"
-    sim_fr = [p["simulated_diverged_fraction"] for p in curve if p.get("simulated_diverged_fraction") is not None]
-    if sim_fr:
-        wrollout.warn_if_diverged(float(np.mean(sim_fr)), f"{desc}'s simulated-return evaluation episodes",
-                                  config.divergence_factor, how)
-    n_ep = sum(p.get("episodes") or 0.0 for p in curve)
-    if config.rollout_mode == "episodes" and n_ep:
-        wrollout.warn_if_diverged(sum(p.get("diverged") or 0.0 for p in curve) / n_ep,
-                                  f"{desc}'s ended model training episodes", config.divergence_factor, how)
+    warn_diverged(curve, desc, config)
     return MStepResult(sac_state=carry.sac, curve=curve, seconds=time.perf_counter() - t0)
