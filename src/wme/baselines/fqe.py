@@ -159,6 +159,11 @@ class _Target:
     def predict(self, x):
         return np.asarray(self._act(np.asarray(x, np.float32)))
 
+    sample_action = predict  # the target policies of OPE are deterministic
+
+    def save_policy(self, fname):
+        raise NotImplementedError("the evaluated policy is a wme (JAX) policy: save it with wme.agents.sac.save_policy")
+
 
 def batched_actions(policy: Callable, seed: int = 0) -> Callable:
     """A jitted ``(B, S) numpy -> (B, A)`` of a wme policy ``(obs, key) -> action`` (one fixed key: the

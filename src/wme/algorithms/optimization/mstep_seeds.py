@@ -2,10 +2,14 @@
 (model rollouts + SAC updates in one ``lax.scan``) vmapped over a leading seed axis of its carry and inputs.
 
 For small runs (the pendulum; smoke settings) one seed's M-step keeps the CPU's cores idle between tiny
-matmuls; S seeds in one program do S times the arithmetic per dispatch. Each seed keeps its own keys, SAC
-state, buffer, model, c_hat and data, and its result equals its own :func:`m_step` up to floating-point
-reordering (tested): the only difference is that ``lax.cond`` on a per-seed predicate becomes a select, so
-before ``learning_starts`` the SAC updates are computed and discarded. The evaluations after each chunk
+matmuls; S seeds in one program do S times the arithmetic per step of the scan. Whether that is faster on a
+given machine is what ``benchmarks/mstep_seeds.py`` measures (a first probe on a busy 2-core CPU, 4 seeds x
+2,000 iterations: 0.80x, i.e. slower; the M-step is already one scan without host round trips). Each seed
+keeps its own keys, SAC state, buffer, model, c_hat and data, and its result equals its own :func:`m_step`
+up to floating-point reordering: equal to 1e-5 after 120 iterations (tested); over thousands of SAC updates
+the reordering differences grow as any perturbation of SAC's training does (largest parameter difference
+0.47 after 2,000 iterations in that probe). The only other difference: ``lax.cond`` on a per-seed predicate
+becomes a select, so before ``learning_starts`` the SAC updates are computed and discarded. The evaluations after each chunk
 (simulated and real returns) run per seed, as in :func:`m_step`. No chunk checkpoints: a batch is re-run
 as a whole (the callers checkpoint finished M-steps).
 
