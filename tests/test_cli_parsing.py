@@ -49,6 +49,7 @@ def _shown(value) -> str:
 @pytest.mark.parametrize("words,attr,preset", [
     (("train",), "config", "smoke"), (("train",), "config", "paper"), (("bench", "d4rl"), "config", "cpu"),
     (("model", "fit"), "model", "mopo"), (("evaluate", "pendulum"), "study", "quick"), (("bench", "ope"), "config", "cpu"),
+    (("bench", "pendulum-control"), "config", "smoke"), (("bench", "pendulum-control"), "config", "quick"),
 ])
 def test_help_lists_every_config_field_with_the_presets_default(words, attr, preset, capsys):
     text = _help(capsys, *words, "--preset", preset)
