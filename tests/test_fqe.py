@@ -104,6 +104,11 @@ def test_evaluate_policy_fqe_api_and_errors():
         FQEConfig(n_steps=0)
     with pytest.raises(ValueError, match="positive number"):
         FQEConfig(learning_rate="x")
+    with pytest.raises(ValueError, match="observation_scaler"):
+        FQEConfig(observation_scaler="minmax")
+    scaled = wme.evaluate_policy(data, _constant(0.5), "fqe", gamma=0.9,
+                                 fqe_config=FQEConfig(n_steps=50, hidden_sizes=(8,), observation_scaler="standard"))
+    assert np.isfinite(scaled.estimate) and scaled.estimate != out.estimate
     with pytest.raises(ValueError, match="do not apply"):
         wme.evaluate_policy(data, _constant(0.5), "fqe", horizon=10, fqe_config=cfg)
     odd = wme.evaluate_policy(data, _constant(0.5), "fqe", gamma=0.9, fqe_config=FQEConfig(n_steps=25, hidden_sizes=(8,)))

@@ -48,6 +48,9 @@ class FQEConfig:
     """ReLU widths of the Q network (d3rlpy's default encoder)"""
     n_critics: int = 1
     """Q networks (d3rlpy's default; with more, targets take their minimum, estimates their mean)"""
+    observation_scaler: Optional[str] = None
+    """None (d3rlpy's default: raw states) or "standard" (d3rlpy's StandardObservationScaler: states
+    standardised by the dataset's mean and std)"""
     device: str = "cpu:0"
     """torch device"""
     torch_threads: Optional[int] = None
@@ -64,6 +67,8 @@ class FQEConfig:
             raise ValueError(f"FQEConfig.learning_rate must be a positive number, got {self.learning_rate!r}")
         if self.torch_threads is not None and (isinstance(self.torch_threads, bool) or int(self.torch_threads) < 1):
             raise ValueError(f"FQEConfig.torch_threads must be a positive integer or None, got {self.torch_threads!r}")
+        if self.observation_scaler not in (None, "standard"):
+            raise ValueError(f"FQEConfig.observation_scaler must be None or 'standard', got {self.observation_scaler!r}")
         if not self.hidden_sizes or any(int(h) < 1 for h in self.hidden_sizes):
             raise ValueError(f"FQEConfig.hidden_sizes must be positive widths, got {self.hidden_sizes!r}")
 
@@ -224,6 +229,7 @@ def fqe_evaluate(data: Dataset, policy: Callable, *, gamma: float = 0.99, seed: 
     fqe_cfg = d3rlpy.ope.FQEConfig(
         batch_size=cfg.batch_size, gamma=float(gamma), learning_rate=cfg.learning_rate,
         target_update_interval=cfg.target_update_interval, n_critics=cfg.n_critics,
+        observation_scaler=d3rlpy.preprocessing.StandardObservationScaler() if cfg.observation_scaler == "standard" else None,
         encoder_factory=d3rlpy.models.encoders.VectorEncoderFactory(hidden_units=list(cfg.hidden_sizes)))
     fqe = d3rlpy.ope.FQE(algo=_Target(act, torch), config=fqe_cfg, device=cfg.device)
     s0 = np.asarray(data.initial_observations, np.float32)

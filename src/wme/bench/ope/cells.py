@@ -6,6 +6,7 @@ process or as Ray tasks."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -201,8 +202,8 @@ class _Runner:
     def fqe_cell(self, name: str, data, pols: list[dict], seed: int) -> dict:
         """d3rlpy FQE's estimate of every target policy from the seed's subsample (the model-based methods'
         rows), torch seeded by ``seed * 1000 + j``; cached per policy in
-        ``partial/fqe_<dataset>_seed<s>_<policy>.json`` with the FQE settings (a change of them re-runs; the
-        thread count and device do not count)."""
+        ``partial/fqe_<dataset>_seed<s>_<policy>_<tag>.json``, the tag a hash of the FQE settings (the thread
+        count and device do not count), so runs with other FQE settings sit beside each other."""
         from wme.agents.sac import load_policy
         from wme.baselines.fqe import fqe_evaluate
 
@@ -210,9 +211,11 @@ class _Runner:
         want = _clean({k: v for k, v in dataclasses.asdict(cfg.fqe).items() if k not in ("torch_threads", "device")})
         sub = subsample_episodes(data, cfg.max_transitions, seed)
         est, diag, secs = [], [], []
+        tag = hashlib.sha256(json.dumps(want, sort_keys=True).encode()).hexdigest()[:8]  # FQE settings in the name
         for j, p in enumerate(tqdm(pols, desc=f"{name} seed {seed} FQE", disable=not self.progress, leave=False)):
-            path = self.part / f"fqe_{name}_seed{seed}_{p['name']}.json"
-            rec = _read_json(path) if path.exists() else None
+            path = self.part / f"fqe_{name}_seed{seed}_{p['name']}_{tag}.json"
+            old = self.part / f"fqe_{name}_seed{seed}_{p['name']}.json"  # written before the tag
+            rec = _read_json(path) if path.exists() else (_read_json(old) if old.exists() else None)
             if rec is None or rec.get("fqe_config") != want:
                 policy = load_policy(p["path"], deterministic=True)[0]
                 r = fqe_evaluate(sub, policy, gamma=cfg.gamma, seed=seed * 1000 + j, config=cfg.fqe)
