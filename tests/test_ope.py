@@ -262,3 +262,38 @@ def test_paired_difference_and_the_goal_against_fqe_by_hand():
     assert vs["abs_error"]["per_seed"] == [-1.0, -1.0] and vs["spearman"]["per_seed"] == pytest.approx([-0.2, 0.2])
     assert vs["lower_abs_error"] and not vs["higher_spearman"] and not vs["goal_met"]  # 0.3 vs 0.3: not higher
     assert ope.versus_fqe({"methods": {"erm": method([1, 1], [0, 0])}}) is None
+
+
+def test_shipped_policy_set_in_the_runner_and_true_returns_to_the_se_rule(tmp_path, monkeypatch):
+    """The cpu preset's targets are the shipped 11 (or K of them spread over their values); true returns get
+    more episodes (doubling, from seed 123456 + the episodes already run) until SE <= 2 % of the range."""
+    from wme.bench.ope import cells
+
+    runner = cells._Runner(ope.ope_preset("cpu"), tmp_path, progress=False)
+    pols = runner.policies({"task": "hopper"})
+    assert len(pols) == 11 and {p["source"] for p in pols} == {"shipped"}
+    five = cells._Runner(ope.ope_preset("cpu", num_policies=5), tmp_path / "b", progress=False).policies({"task": "hopper"})
+    assert len(five) == 5 and five[0]["name"] == pols[0]["name"] and five[-1]["name"] == pols[-1]["name"]
+
+    calls = []
+
+    def fake_returns(env_id, policy, episodes, seed, gamma, max_episode_steps):
+        calls.append((policy, episodes, seed))
+        rng = np.random.default_rng(seed)  # policy "a": value 0, sd 1; "b": 100, sd 30; "c": 50, sd 0
+        mu, sd = {"a": (0.0, 1.0), "b": (100.0, 30.0), "c": (50.0, 0.0)}[policy]
+        d = mu + sd * rng.standard_normal(episodes)
+        return {"discounted_returns": d.tolist(), "returns": d.tolist(), "discounted_mean": float(d.mean())}
+
+    monkeypatch.setattr("wme.eval.evaluate_policy_returns", fake_returns)
+    monkeypatch.setattr("wme.agents.sac.load_policy", lambda path, deterministic: (path, None))
+    runner.cfg = ope.ope_preset("cpu", true_episodes=4, max_true_episodes=64)
+    fake = [{"name": n, "step": 0, "path": n} for n in ("a", "b", "c")]
+    with pytest.warns(RuntimeWarning, match=r"\['b'\] still have a standard error above 0.02 x the range after 64"):
+        recs = runner.true_returns("hopper-medium", "hopper", fake)
+    # b (sd 30, range about 100): SE 30 / sqrt(n) <= 2 -> n >= 225 > 64: doubled 4 -> 8 -> 16 -> 32 -> 64, then a warning
+    assert [r["episodes"] for r in recs] == [4, 64, 4]
+    b_calls = [(e, s) for p, e, s in calls if p == "b"]
+    assert b_calls == [(4, 123456), (4, 123460), (8, 123464), (16, 123472), (32, 123488)]
+    with pytest.warns(RuntimeWarning, match="still have a standard error above"):
+        again = runner.true_returns("hopper-medium", "hopper", fake)  # cached: no new episodes
+    assert [r["episodes"] for r in again] == [4, 64, 4] and len(calls) == 7
