@@ -161,3 +161,21 @@ def test_shipped_targets_detect_a_corrupt_or_missing_policy(tmp_path, monkeypatc
         T.shipped_targets("hopper")
     with pytest.raises(FileNotFoundError, match="no shipped OPE target set"):
         T.shipped_targets("walker2d")
+
+
+def test_without_the_extra_fqe_says_how_to_get_it_and_the_model_methods_do_not_need_it(monkeypatch, tmp_path):
+    import sys
+
+    from wme.baselines import fqe as F
+    from wme.bench import ope
+
+    monkeypatch.setitem(sys.modules, "d3rlpy", None)  # import d3rlpy -> ImportError, as without the extra
+    with pytest.raises(ImportError, match=r"pip install 'wme\[fqe\]'"):
+        F._import_d3rlpy()
+    with pytest.raises(ImportError, match="or leave fqe out of --methods"):
+        ope.run_ope_benchmark(ope.ope_preset("smoke"), str(tmp_path), progress=False)
+    data = _cost_of_action_data(n_episodes=2, length=30)
+    out = wme.evaluate_policy(data, _constant(0.5), "erm", gamma=0.9, horizon=20, eval_episodes=4, divergence_factor=None,
+                              model_config=wme.models.mopo_model_config(num_members=2, num_elites=1, hidden_sizes=(8,),
+                                                                        max_epochs=2))
+    assert np.isfinite(out.estimate)
