@@ -16,6 +16,9 @@ def test_paired_bootstrap_by_hand():
     lo, hi = d["ci"]
     assert 2.0 <= lo <= d["mean"] <= hi <= 3.0  # resampled means of {2, 3, 2} lie in [2, 3]
     assert paired_bootstrap([1.0, 1.0], [0.0, 0.0])["ci"] == [1.0, 1.0]  # constant differences
+    assert paired_bootstrap([1.0], [0.0])["ci"] is None  # one pair: no interval
+    with pytest.raises(ValueError, match="finite"):
+        paired_bootstrap([1.0, float("nan")], [0.0, 0.0])
     assert paired_bootstrap([1.0, 2.0, 7.0], [0.0, 0.0, 0.0], seed=1) == paired_bootstrap([1.0, 2.0, 7.0], [0.0] * 3, seed=1)
     with pytest.raises(ValueError, match="equal, non-zero lengths"):
         paired_bootstrap([1.0], [])
@@ -26,6 +29,8 @@ def test_config_checks():
         PC.PendulumControlConfig(alphas=(-1.0,))
     with pytest.raises(ValueError, match="distinct"):
         PC.PendulumControlConfig(seeds=(0, 0))
+    with pytest.raises(ValueError, match="alphas must be distinct"):
+        PC.PendulumControlConfig(alphas=(0.1234561, 0.1234564))
     with pytest.raises(ValueError, match="unknown preset"):
         PC.pendulum_control_preset("huge")
 

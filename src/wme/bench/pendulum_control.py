@@ -63,7 +63,8 @@ class PendulumControlConfig:
     alphas: tuple[float, ...] = (0.0, 0.2, 1.0)
     """powers of the weight in the E-step; 0 (the MOPO-like baseline) is the reference of the paired differences"""
     seeds: tuple[int, ...] = tuple(range(10))
-    """seeds of the offline data and of the runs (alpha runs of one seed share the data and the ERM stage)"""
+    """seeds of the offline data and of the runs (the alpha runs of one seed have the same data and the same,
+    recomputed, ERM stage)"""
     num_offline_episodes: int = 5
     """random-torque offline episodes of 200 steps (docs/experiments.md [E0]: 5; also 10, 20)"""
     true_return_episodes: int = 100
@@ -74,6 +75,8 @@ class PendulumControlConfig:
     def __post_init__(self):
         if not self.alphas or any(not (math.isfinite(a) and a >= 0) for a in self.alphas):
             raise ValueError(f"alphas must be finite numbers >= 0, got {list(self.alphas)}")
+        if len({_cell_name(0, a) for a in self.alphas}) != len(self.alphas):
+            raise ValueError(f"alphas must be distinct (to 6 significant digits), got {list(self.alphas)}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds must be distinct and non-empty, got {list(self.seeds)}")
         if self.num_offline_episodes < 1 or self.true_return_episodes < 2:
@@ -107,7 +110,8 @@ def _cell_name(seed: int, alpha: float) -> str:
 
 
 def _reference_returns(cfg: PendulumControlConfig) -> dict:
-    """True values of the swing-up controller and of a uniformly random torque (same episodes' seed)."""
+    """True values of the swing-up controller and of a uniformly random torque (the same start states as
+    every final policy's: key PRNGKey(0))."""
     import jax
     import jax.numpy as jnp
 
@@ -138,7 +142,9 @@ def run_cell(cfg: PendulumControlConfig, out: Path, seed: int, alpha: float, pro
     t0 = time.perf_counter()
     res = optimize(seed, data, task="pendulum", config=dataclasses.replace(cfg.optimization, alpha=float(alpha)),
                    out_dir=str(out / "runs" / _cell_name(seed, alpha)), progress=progress)
-    ret, se, _ = true_return(res.policy(), jax.random.PRNGKey(10_000 + seed), num_episodes=cfg.true_return_episodes)
+    ret, se, _ = true_return(res.policy(), jax.random.PRNGKey(0), num_episodes=cfg.true_return_episodes)
+    if not np.isfinite(ret):
+        raise FloatingPointError(f"seed {seed}, alpha {alpha:g}: the final policy's true value is not finite")
     curve = [{"iteration": c["iteration"], "steps": c["steps"], "real_return": c["real_return"]}
              for c in res.summary["curves"]]
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -161,7 +167,7 @@ def summarize(cfg: PendulumControlConfig, cells: dict, refs: dict) -> dict:
             row["vs_alpha0"] = paired_bootstrap(vals, [base[s]["true_return"] for s in cfg.seeds])
         out[f"{a:g}"] = row
     best = max(out.values(), key=lambda r: r["mean"])["mean"]
-    return {"alphas": out, "references": refs,
+    return {"alphas": out, "references": refs, "baseline": 0.0 if base is not None else None,
             "beats_random": all(r["mean"] > refs["random"]["mean"] for r in out.values()),
             "best_mean_gap_to_controller": best - refs["controller"]["mean"]}
 
@@ -180,11 +186,14 @@ def format_report(summary: dict) -> str:
              "|---|---|---|---|"]
     for a, r in res["alphas"].items():
         d = r.get("vs_alpha0")
-        diff = "–" if d is None else f"{d['mean']:+.2f} [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]"
+        diff = "–" if d is None else f"{d['mean']:+.2f}" + ("" if d["ci"] is None else
+                                                             f" [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]")
         std = "n/a" if r["std"] is None else f"{r['std']:.2f}"
         lines.append(f"| {a} | {r['mean']:.2f} ± {std} | {diff} | {r['seconds']:.0f} |")
     lines += ["", f"Every alpha's mean beats the random policy: {res['beats_random']}; the best mean is "
                   f"{res['best_mean_gap_to_controller']:+.2f} from the controller's."]
+    if res.get("baseline") is None:
+        lines += ["", "alpha 0 was not run: no paired differences."]
     return "\n".join(lines) + "\n"
 
 
@@ -197,6 +206,9 @@ def plot_learning_curves(cfg: PendulumControlConfig, cells: dict, path: str) -> 
 
     fig, ax = plt.subplots(figsize=(6, 3.8))
     steps_per = cfg.optimization.mstep_steps
+    lengths = {tuple(len(c["steps"]) for c in cells[a][s]["curves"]) for a in cfg.alphas for s in cfg.seeds}
+    if len(lengths) != 1:
+        raise ValueError(f"the cells' learning curves differ in length ({sorted(lengths)}); one configuration expected")
     for a in cfg.alphas:
         runs = []
         for s in cfg.seeds:
@@ -235,7 +247,7 @@ def run_pendulum_control(cfg: PendulumControlConfig, out_dir: str, *, progress: 
     todo = [(s, a) for s in cfg.seeds for a in cfg.alphas]
     cells: dict = {a: {} for a in cfg.alphas}
     for s, a in tqdm(todo, desc="pendulum-control cells", disable=not progress):
-        cells[a][s] = run_cell(cfg, out, s, a)
+        cells[a][s] = run_cell(cfg, out, s, a, progress=progress)
     summary = {"config": _clean(dataclasses.asdict(cfg)), "machine": machine_info(),
                "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                "command": command or "wme " + " ".join(shlex.quote(x) for x in sys.argv[1:]),

@@ -25,20 +25,23 @@ def paired_difference(a: Sequence[Optional[float]], b: Sequence[Optional[float]]
     return out
 
 
-
 def paired_bootstrap(a: Sequence[float], b: Sequence[float], level: float = 0.95, reps: int = 10_000,
                      seed: int = 0) -> dict:
     """d_i = a_i - b_i (paired by position): ``mean``, ``std`` (ddof 1), ``n``, ``ci`` = the percentile
     bootstrap interval of the mean of d (``reps`` resamples of the n pairs with replacement, numpy's
-    generator seeded by ``seed``), ``per_seed`` (the d_i)."""
+    generator seeded by ``seed``; None below 2 pairs), ``per_seed`` (the d_i)."""
     if len(a) != len(b) or len(a) < 1:
         raise ValueError(f"paired values need equal, non-zero lengths, got {len(a)} and {len(b)}")
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, d.size, size=(int(reps), d.size))].mean(axis=1)
-    lo, hi = np.quantile(means, [0.5 - level / 2, 0.5 + level / 2])
+    if not np.all(np.isfinite(d)):
+        raise ValueError("paired values must be finite numbers")
+    ci = None
+    if d.size > 1:
+        rng = np.random.default_rng(seed)
+        means = d[rng.integers(0, d.size, size=(int(reps), d.size))].mean(axis=1)
+        ci = [float(q) for q in np.quantile(means, [0.5 - level / 2, 0.5 + level / 2])]
     return {"n": int(d.size), "per_seed": d.tolist(), "mean": float(d.mean()),
-            "std": float(d.std(ddof=1)) if d.size > 1 else None, "ci": [float(lo), float(hi)], "level": level,
+            "std": float(d.std(ddof=1)) if d.size > 1 else None, "ci": ci, "level": level,
             "method": f"percentile bootstrap, {int(reps)} resamples"}
 
 

@@ -1,0 +1,54 @@
+"""``wme bench pendulum-control``: Algorithm 3 on the paper's pendulum, alpha 0 vs alpha > 0 over seeds
+(:mod:`wme.bench.pendulum_control`). Every field of its config is an option; the Algorithm 3 settings are
+``--optimization.FIELD``."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Annotated, Literal, Optional
+
+import tyro
+
+from wme.bench.pendulum_control import PendulumControlConfig, pendulum_control_preset
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchPendulumControl:
+    """Algorithm 3 on the paper's pendulum (random-torque offline data), every (seed, alpha) cell
+    resumable; writes summary.json (real returns of the final policies per alpha, the paired difference
+    to alpha 0 with a bootstrap 95 % interval), report.md and learning_curves.png. Fields of the
+    Algorithm 3 settings are --optimization.FIELD."""
+
+    PRESETS = ("smoke", "quick", "paper")
+    DEFAULT_PRESET = "quick"
+
+    preset: Literal["smoke", "quick", "paper"] = "quick"
+    """smoke (seconds), quick (10 seeds at the pendulum's scale), paper (longer M-steps, the study's epochs)."""
+    out: Optional[str] = None
+    """Output directory (default runs/pendulum-control-PRESET); re-running resumes."""
+    no_progress: bool = False
+    """No progress bars."""
+    config: Annotated[PendulumControlConfig, tyro.conf.arg(name=""), tyro.conf.FlagConversionOff] = PendulumControlConfig()
+
+    @classmethod
+    def with_preset(cls, preset: str) -> "BenchPendulumControl":
+        return cls(preset=preset, config=pendulum_control_preset(preset))
+
+    def run(self, command: str) -> int:
+        from wme.bench.pendulum_control import run_pendulum_control
+
+        out = self.out or os.path.join("runs", f"pendulum-control-{self.preset}")
+        summary = run_pendulum_control(self.config, out, progress=not self.no_progress, command=command)
+        refs = summary["results"]["references"]
+        print(f"swing-up controller {refs['controller']['mean']:.2f}, random policy {refs['random']['mean']:.2f}")
+        for a, r in summary["results"]["alphas"].items():
+            d = r.get("vs_alpha0")
+            diff = "" if d is None else f"  vs alpha 0: {d['mean']:+.2f}" + (
+                "" if d["ci"] is None else f" [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]")
+            print(f"alpha {a:>4}: real return {r['mean']:8.2f}{diff}")
+        print(f"wrote {os.path.join(out, 'summary.json')}, report.md and learning_curves.png")
+        return 0
+
+
+__all__ = ["BenchPendulumControl"]
