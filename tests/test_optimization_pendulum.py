@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from wme import models as wmodels
+from wme.models import error_model as werr
 from wme.agents.sac import init_state, make_spec
 from wme.algorithms import optimization as O
+from wme.algorithms.optimization import mstep as ms
 from wme.algorithms.optimization import tasks
 from wme.algorithms.optimization.returns import simulated_evaluation
 from wme.envs.pendulum import ENV_ID, MAX_TORQUE, generate_offline_dataset, pendulum_reward
@@ -44,6 +46,45 @@ def test_model_rollouts_use_the_known_reward_exactly():
         simulated_evaluation(jax.random.PRNGKey(2), model, params, spec, data.initial_observations, cfg)
 
 
+def test_start_states_of_the_task_or_of_the_data():
+    """start_states="task" on the pendulum: TASK_START_SAMPLES fixed draws of (pi, 0) + N(0, 0.5^2) (not the
+    random-torque logs' starts, th ~ U[-2pi, 4pi]); "data": the episode starts; refused where wme has no
+    start distribution, and unknown rules refused by the config."""
+    data = generate_offline_dataset(seed=0, num_episodes=3)
+    np.testing.assert_array_equal(tasks.start_observations("pendulum", data, "data"), data.initial_observations)
+    s0 = tasks.start_observations("pendulum", data, "task")
+    assert s0.shape == (tasks.TASK_START_SAMPLES, 2) and s0.dtype == np.float32
+    np.testing.assert_allclose(s0.mean(0), [np.pi, 0.0], atol=0.05)
+    np.testing.assert_allclose(s0.std(0), [0.5, 0.5], rtol=0.08)
+    np.testing.assert_array_equal(s0, tasks.start_observations("pendulum", data, "task"))  # fixed sample
+    with pytest.raises(ValueError, match="start distribution"):
+        tasks.start_observations("hopper", data, "task")
+    with pytest.raises(ValueError, match="start_states must be one of"):
+        O.optimization_preset("smoke", start_states="random")
+
+
+def test_mstep_episodes_start_from_the_given_start_states():
+    """m_step's model episodes start from rows of init_obs: with one start state every episode's first
+    stored transition starts there."""
+    data = generate_offline_dataset(seed=0, num_episodes=2)
+    cfg = O.optimization_preset("smoke", model=wmodels.pendulum_model_config(max_epochs=3), mstep_steps=8,
+                                learning_starts=4, eval_interval=8, num_envs=3, max_episode_steps=50,
+                                divergence_factor=None, sim_eval_episodes=2)
+    model, _ = wmodels.fit(jax.random.PRNGKey(0), data, cfg.model)
+    nll = werr.dataset_nll(model, data)
+    em, _ = werr.fit_error_model(jax.random.PRNGKey(1), data.inputs(), nll, cfg.error_model)
+    spec = make_spec(2, *tasks.action_bounds("pendulum"), cfg.sac)
+    start = np.array([[0.25, -1.5]], np.float32)
+    inp = ms.mstep_inputs(model, em, 0.0, data, cfg, reward_clip=10.0, init_obs=start)
+    np.testing.assert_array_equal(np.asarray(inp.init_obs), start)
+    carry = ms.init_mstep_carry(jax.random.PRNGKey(2), init_state(jax.random.PRNGKey(3), spec), spec,
+                                     inp.init_obs, cfg)
+    np.testing.assert_array_equal(np.asarray(carry.env_obs), np.repeat(start, 3, axis=0))
+    res = O.m_step(jax.random.PRNGKey(4), init_state(jax.random.PRNGKey(3), spec), spec, model, em, 0.0, data,
+                   None, cfg, reward_clip=10.0, reward_fn=pendulum_reward, init_obs=start)
+    assert res.curve[-1]["step"] == 8
+
+
 @pytest.mark.slow
 def test_algorithm3_smoke_run_on_the_pendulum(tmp_path):
     data = generate_offline_dataset(seed=0, num_episodes=2)
@@ -58,3 +99,45 @@ def test_algorithm3_smoke_run_on_the_pendulum(tmp_path):
     hopper_cfg = O.optimization_preset("smoke", model=wmodels.pendulum_model_config(max_epochs=2))
     with pytest.raises(ValueError, match="needs a task with a known reward"):
         O.optimize(0, data, task="hopper", config=hopper_cfg, progress=False)
+
+
+def _without_clock(obj):
+    """``obj`` without wall-clock fields and the iteration-0 source (what a shared iteration 0 may change)."""
+    if isinstance(obj, dict):
+        return {k: _without_clock(v) for k, v in obj.items()
+                if "seconds" not in k and k not in ("iterations_per_second", "iteration0_from")}
+    if isinstance(obj, list):
+        return [_without_clock(v) for v in obj]
+    return obj
+
+
+@pytest.mark.slow
+def test_a_shared_iteration0_gives_the_run_that_computes_it(tmp_path):
+    """optimize(iteration0_from=...) copies a finished run's iteration 0 when the runs differ only in alpha:
+    the alpha 0.2 run that copies it from an alpha 0 run has the summary of the alpha 0.2 run that computes
+    it; a source with other settings is refused; a source without a finished iteration 0 is not used."""
+    data = generate_offline_dataset(seed=0, num_episodes=2)
+    cfg = O.optimization_preset("smoke", gamma=0.99, model=wmodels.pendulum_model_config(max_epochs=20),
+                                max_episode_steps=50, eval_max_episode_steps=50, divergence_factor=None,
+                                start_states="task")
+    import dataclasses
+
+    O.optimize(0, data, task="pendulum", config=cfg, out_dir=str(tmp_path / "a0"), progress=False)
+    cfg2 = dataclasses.replace(cfg, alpha=0.2)
+    shared = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_shared"), progress=False,
+                        iteration0_from=str(tmp_path / "a0"))
+    own = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_own"), progress=False)
+    assert shared.summary["iteration0_from"] == str(tmp_path / "a0") and own.summary["iteration0_from"] is None
+    assert _without_clock(shared.summary) == _without_clock(own.summary)
+    assert (tmp_path / "a2_shared" / "iter1" / "stage" / "ratio.msgpack").is_file()  # its own E-step ran
+    # resuming the finished shared run reads it back, with its source still recorded
+    again = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_shared"), progress=False,
+                       iteration0_from=str(tmp_path / "a0"))
+    assert again.summary["iteration0_from"] == str(tmp_path / "a0")
+    with pytest.raises(ValueError, match="differs in more than alpha"):
+        O.optimize(1, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "other_seed"), progress=False,
+                   iteration0_from=str(tmp_path / "a0"))
+    lone = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "lone"), progress=False,
+                      iteration0_from=str(tmp_path / "missing"))
+    assert lone.summary["iteration0_from"] is None
+    assert _without_clock(lone.summary) == _without_clock(own.summary)

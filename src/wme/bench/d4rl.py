@@ -80,10 +80,12 @@ def cell_dir(out_dir, dataset: str, alpha: float, seed: int) -> Path:
 
 
 def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overrides: Optional[dict] = None,
-             progress: bool = False, logger: str = "none") -> dict:
+             progress: bool = False, logger: str = "none", iteration0_from: Optional[str] = None) -> dict:
     """One (dataset, alpha, seed) cell: :func:`optimize` with ``optimization_preset(preset, alpha=alpha,
     **overrides)`` and ``key = PRNGKey(seed)``; returns its summary (finished cells are read back, or,
-    with a ``logger`` other than "none", resumed so that their metrics reach it)."""
+    with a ``logger`` other than "none", resumed so that their metrics reach it). ``iteration0_from``: the
+    cell of the same dataset and seed with another alpha, whose finished iteration 0 (alpha-independent)
+    is copied instead of recomputed (``optimize(iteration0_from=...)``)."""
     from wme.algorithms.optimization import optimization_preset, optimize
 
     summary_path = Path(out) / "summary.json"
@@ -93,14 +95,15 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
         cfg_path = Path(out) / "config.json"
         if cfg_path.is_file() and _read_json(cfg_path).get("config") == cfg.to_dict() and logger == "none":
             return s
-    res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger)
+    res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger,
+                   iteration0_from=None if iteration0_from is None else str(iteration0_from))
     return res.summary
 
 
-def _cell_or_error(ds, a, s, preset, out, overrides, progress, logger="none") -> dict:
+def _cell_or_error(ds, a, s, preset, out, overrides, progress, logger="none", share=None) -> dict:
     """run_cell, with a failure returned as {"error": ...} so the other cells still run."""
     try:
-        return run_cell(ds, a, s, preset, str(out), overrides, progress, logger)
+        return run_cell(ds, a, s, preset, str(out), overrides, progress, logger, share)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         return {"error": f"{type(e).__name__}: {e}"}
 
@@ -114,9 +117,9 @@ def _run_local(cells, preset, overrides, progress, workers: int = 1, logger: str
     """Cells in turn in this process (workers = 1) or in a pool of ``workers`` spawned processes."""
     results = {}
     if workers <= 1:
-        for i, (ds, a, s, out) in enumerate(cells):
+        for i, (ds, a, s, out, share) in enumerate(cells):
             t0 = time.perf_counter()
-            results[(ds, a, s)] = _cell_or_error(ds, a, s, preset, out, overrides, progress, logger)
+            results[(ds, a, s)] = _cell_or_error(ds, a, s, preset, out, overrides, progress, logger, share)
             if progress or "error" in results[(ds, a, s)]:  # a failure is always said
                 _report_cell(i + 1, len(cells), ds, a, s, results[(ds, a, s)], time.perf_counter() - t0)
         return results
@@ -126,8 +129,8 @@ def _run_local(cells, preset, overrides, progress, workers: int = 1, logger: str
     t0 = time.perf_counter()
     # spawn, not fork: a forked child of a process that has started JAX's thread pools can deadlock
     with cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn")) as pool:
-        futs = {pool.submit(_cell_or_error, ds, a, s, preset, str(out), overrides, False, logger): (ds, a, s)
-                for ds, a, s, out in cells}
+        futs = {pool.submit(_cell_or_error, ds, a, s, preset, str(out), overrides, False, logger, share): (ds, a, s)
+                for ds, a, s, out, share in cells}
         for i, fut in enumerate(cf.as_completed(futs)):
             key = futs[fut]
             try:
@@ -147,7 +150,8 @@ def _run_ray(cells, preset, overrides, address, num_cpus, num_gpus, logger="none
     remote = ray.remote(num_cpus=num_cpus, num_gpus=num_gpus)(run_cell)
     if env_vars:
         remote = remote.options(runtime_env={"env_vars": env_vars})
-    refs = {(ds, a, s): remote.remote(ds, a, s, preset, str(out), overrides, False, logger) for ds, a, s, out in cells}
+    refs = {(ds, a, s): remote.remote(ds, a, s, preset, str(out), overrides, False, logger, share)
+            for ds, a, s, out, share in cells}
     results = {}
     for k, ref in refs.items():
         try:
@@ -293,7 +297,10 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                                     "preset": preset, "backend": backend,
                                     "overrides": {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
                                                   for k, v in (overrides or {}).items()}})
-    cells = [(ds, a, s, cell_dir(out, ds, a, s)) for ds in datasets for a in alphas for s in seeds]
+    # iteration 0 does not depend on alpha: a cell copies it from the first alpha's cell of its (dataset, seed)
+    # when that one has finished it (in turn: always; in a pool or on Ray: when it is done first)
+    cells = [(ds, a, s, cell_dir(out, ds, a, s), None if a == alphas[0] else str(cell_dir(out, ds, alphas[0], s)))
+             for ds in datasets for a in alphas for s in seeds]
     if backend == "local":
         results = _run_local(cells, preset, overrides, progress, workers, logger)
     else:

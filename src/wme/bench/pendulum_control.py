@@ -50,7 +50,7 @@ def _pendulum_optimization(**kw) -> OptimizationConfig:
                       init_alpha=0.2, auto_alpha=True),
         num_envs=8, max_episode_steps=200, mstep_steps=10_000, learning_starts=1_000, eval_interval=2_000,
         buffer_size=100_000, eval_episodes=5, sim_eval_episodes=5, final_eval_episodes=10,
-        eval_max_episode_steps=200, divergence_factor=None,
+        eval_max_episode_steps=200, divergence_factor=None, start_states="task",
     )
     base.update(kw)
     return optimization_preset("paper", **base)
@@ -129,7 +129,8 @@ def _reference_returns(cfg: PendulumControlConfig) -> dict:
 
 def run_cell(cfg: PendulumControlConfig, out: Path, seed: int, alpha: float, progress: bool = False) -> dict:
     """One (seed, alpha) run: Algorithm 3 on seed's offline data, then the final policy's true value;
-    cached in ``cells/``."""
+    cached in ``cells/``. Iteration 0 (ERM stage and first M-step: alpha-independent) is copied from the
+    seed's run with the first of ``cfg.alphas`` when that one has finished it."""
     import jax
 
     from wme.algorithms.optimization import optimize
@@ -141,7 +142,8 @@ def run_cell(cfg: PendulumControlConfig, out: Path, seed: int, alpha: float, pro
     data = generate_offline_dataset(seed=seed, num_episodes=cfg.num_offline_episodes)
     t0 = time.perf_counter()
     res = optimize(seed, data, task="pendulum", config=dataclasses.replace(cfg.optimization, alpha=float(alpha)),
-                   out_dir=str(out / "runs" / _cell_name(seed, alpha)), progress=progress)
+                   out_dir=str(out / "runs" / _cell_name(seed, alpha)), progress=progress,
+                   iteration0_from=None if alpha == cfg.alphas[0] else str(out / "runs" / _cell_name(seed, cfg.alphas[0])))
     ret, se, _ = true_return(res.policy(), jax.random.PRNGKey(0), num_episodes=cfg.true_return_episodes)
     if not np.isfinite(ret):
         raise FloatingPointError(f"seed {seed}, alpha {alpha:g}: the final policy's true value is not finite")
@@ -150,7 +152,7 @@ def run_cell(cfg: PendulumControlConfig, out: Path, seed: int, alpha: float, pro
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = {"seed": seed, "alpha": float(alpha), "true_return": ret, "true_return_se": se,
            "seconds": time.perf_counter() - t0, "curves": curve, "b_hat": res.summary["b_hat"],
-           "penalty_relative": res.summary["penalty_relative"]}
+           "penalty_relative": res.summary["penalty_relative"], "iteration0_from": res.summary["iteration0_from"]}
     _write_json(path, rec)
     return rec
 

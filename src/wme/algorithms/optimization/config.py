@@ -16,6 +16,7 @@ from wme.agents.sac import SACConfig
 from wme.models.error_model import ErrorModelConfig
 
 ROLLOUT_MODES = ("episodes", "branched")
+START_STATES = ("data", "task")
 PENALTY_FORMULAS = ("paper", "authors")
 
 
@@ -122,6 +123,12 @@ class OptimizationConfig:
     """Capacity of the model-rollout replay buffer (circular; fresh for each M-step; authors: 1M)."""
     warm_start_policy: bool = True
     """M-steps i >= 1 continue from the previous SAC state (actor, critics, optimisers)."""
+    start_states: str = "data"
+    """Start states of every model episode (E-step simulation, M-step episodes, simulated returns): "data":
+    the dataset's episode starts (the authors' D4RL code: real initial states); "task": a fixed sample of
+    :data:`~wme.algorithms.optimization.tasks.TASK_START_SAMPLES` states from the task's own start
+    distribution, where wme has it in closed form (the pendulum: (pi, 0) + N(0, 0.5^2), the pendulum
+    study's and the real evaluation's; random-torque logs start anywhere in th in [-2pi, 4pi])."""
     use_termination: bool = True
     """End simulated episodes by the task's termination rule (wme.envs.termination)."""
     divergence_factor: Optional[float] = wrollout.DEFAULT_DIVERGENCE_FACTOR
@@ -172,6 +179,8 @@ class OptimizationConfig:
             raise ValueError(f"reward_clip_factor must be > 0, got {self.reward_clip_factor}")
         if self.rollout_mode not in ROLLOUT_MODES:
             raise ValueError(f"rollout_mode must be one of {ROLLOUT_MODES}, got {self.rollout_mode!r}")
+        if self.start_states not in START_STATES:
+            raise ValueError(f"start_states must be one of {START_STATES}, got {self.start_states!r}")
         if self.ratio_method not in wratio.METHODS:
             raise ValueError(f"ratio_method must be one of {wratio.METHODS}, got {self.ratio_method!r}")
         if self.real_ratio is not None and not 0.0 <= self.real_ratio <= 1.0:

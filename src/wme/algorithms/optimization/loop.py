@@ -28,7 +28,13 @@ from wme.algorithms.optimization.penalty import (
 )
 from wme.algorithms.optimization.returns import plot_curves, real_returns
 from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256, metrics_step
-from wme.algorithms.optimization.tasks import action_bounds, known_reward_fn, normalized_score, resolve_task
+from wme.algorithms.optimization.tasks import (
+    action_bounds,
+    known_reward_fn,
+    normalized_score,
+    resolve_task,
+    start_observations,
+)
 from wme.checked_io import read_json_file
 from wme.jsonio import write_json_atomic
 from wme.loggers import open_sinks
@@ -93,7 +99,7 @@ def _penalty_size(rewards, nll, coef: float, h_min: float, reward_clip: float) -
 
 def optimize(key, data, task: Optional[str] = None, config: Optional[OptimizationConfig] = None,
              out_dir: Optional[str] = None, progress: bool = True, *, seed: Optional[int] = None,
-             logger: str = "none") -> OptimizationResult:
+             logger: str = "none", iteration0_from: Optional[str] = None) -> OptimizationResult:
     """Algorithm 3 (method.md [M12]): weighted-model-estimation policy optimisation on offline ``data``.
 
     Args:
@@ -110,6 +116,11 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
         the same names (:mod:`wme.loggers`; TensorBoard files in ``out_dir/tensorboard/``), at step
         :func:`~wme.algorithms.optimization.run_directory.metrics_step`. Needs ``out_dir``; no part
         of the run id, so a run may be resumed with another logger.
+      iteration0_from: the run directory of a run that differs from this one only in alpha: its finished
+        iteration 0 (ERM stage and first M-step, which do not depend on alpha) is copied instead of
+        recomputed (:meth:`~wme.algorithms.optimization.run_directory._RunDir.adopt_iteration0`; nothing
+        is copied while it has none, and this run computes its own). Needs ``out_dir``. The summary's
+        ``iteration0_from`` says where iteration 0 came from (None: computed here).
     Returns:
       :class:`OptimizationResult`; ``summary`` has dataset, task, alpha, seed, normalized_score
       (final real evaluation), return_mean, return_std, b_hat, h_min, the penalty's formula and size
@@ -142,7 +153,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     spec = make_spec(data.obs_dim, low, high, dataclasses.replace(cfg.sac, gamma=float(cfg.gamma)))
     max_abs_r = float(np.max(np.abs(data.rewards)))
     reward_clip = cfg.reward_clip_factor * max(max_abs_r, 1e-6)
-    init_obs = data.initial_observations
+    init_obs = start_observations(task, data, cfg.start_states)
     key_data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     header = {"config": cfg.to_dict(), "dataset": name, "task": task, "seed": seed,
               "key": np.asarray(key_data).tolist(), "dataset_size": data.size,
@@ -153,6 +164,11 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     try:
         run = _RunDir(out_dir, header, sinks=sinks)
         log = (lambda msg: tqdm.write(msg)) if progress else (lambda msg: None)
+        if iteration0_from is not None:
+            if out_dir is None:
+                raise ValueError("iteration0_from needs out_dir (the shared iteration 0 is copied into it)")
+            if run.adopt_iteration0(iteration0_from, spec):
+                log(f"[iter 0] copied from {iteration0_from} (a run that differs only in alpha)")
 
         iter_keys = jax.random.split(key, cfg.num_iterations + 1)
         model: Optional[EnsembleModel] = None
@@ -249,7 +265,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                               termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
                               on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
                               resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve),
-                              uniform_warmup=cfg.uniform_warmup and fresh, reward_fn=reward_fn)
+                              uniform_warmup=cfg.uniform_warmup and fresh, reward_fn=reward_fn, init_obs=init_obs)
                 sac_state, curve = mr.sac_state, _as_json(mr.curve)
                 run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,
                                                                            "alpha": cfg.alpha})
@@ -290,6 +306,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
             "penalty_relative": float(last_stage["penalty_relative"]),
             "penalty_relative_per_iteration": [float(h["penalty_relative"]) for h in history],
             "curves": curves, "history": history, "dataset_size": data.size,
+            "iteration0_from": run.iteration0_source(),
             "seconds": time.perf_counter() - t_run,
         }
         if run.root is not None:

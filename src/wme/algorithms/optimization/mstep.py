@@ -227,13 +227,14 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
 
 
 def mstep_inputs(model: EnsembleModel, error_model: ErrorModel, coef: float, data, config: OptimizationConfig, *,
-                 reward_clip: float) -> MStepInputs:
+                 reward_clip: float, init_obs=None) -> MStepInputs:
     """The arrays the jitted M-step reads (:class:`MStepInputs`). The offline rows' rewards: with
     ``config.penalise_offline_rows`` (the authors' code) clip(r_n - coef (nll_n - h_min), +-reward_clip)
     (:func:`~wme.algorithms.optimization.penalty.offline_rewards`), nll_n the per-sample NLL of ``model``
     (``wme.models.error_model.dataset_nll``, batched and jitted: once per M-step) and h_min the error
     model's (= min_n nll_n when c_hat was fitted on this model's NLLs), i.e. the model rows' coef, h_min
-    and clip with the exact nll in place of c_hat; else the recorded r_n."""
+    and clip with the exact nll in place of c_hat; else the recorded r_n. ``init_obs`` (M, S): the model
+    episodes' start states (None: the dataset's episode starts)."""
     rewards = np.asarray(data.rewards, np.float32)
     if config.penalise_offline_rows:
         nll = werr.dataset_nll(model, data)
@@ -245,7 +246,7 @@ def mstep_inputs(model: EnsembleModel, error_model: ErrorModel, coef: float, dat
     return MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
                        reward_clip=jnp.float32(reward_clip), max_abs_state=jnp.float32(config.max_abs_state),
                        state_low=low, state_high=high, data=d,
-                       init_obs=jnp.asarray(data.initial_observations, jnp.float32))
+                       init_obs=jnp.asarray(data.initial_observations if init_obs is None else init_obs, jnp.float32))
 
 
 @dataclasses.dataclass
@@ -320,7 +321,7 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
            eval_seed: int = 0, on_eval: Optional[Callable[[dict], None]] = None, progress: bool = False,
            desc: str = "M-step", resume_from: Optional[tuple] = None,
            on_chunk: Optional[Callable[[MStepCarry, list], None]] = None,
-           uniform_warmup: Optional[bool] = None, reward_fn=None) -> MStepResult:
+           uniform_warmup: Optional[bool] = None, reward_fn=None, init_obs=None) -> MStepResult:
     """M-step of Algorithm 3 (method.md [M12]): ``config.mstep_steps`` iterations of model rollouts + SAC
     updates with r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip), run as jitted lax.scan
     chunks of ``eval_interval`` iterations. After each chunk the deterministic policy is evaluated
@@ -336,7 +337,9 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     Actions: before ``config.learning_starts`` iterations, with ``uniform_warmup`` (None:
     ``config.uniform_warmup``; :func:`optimize` passes it for the M-steps that start from a fresh SAC
     state), uniform draws from the action box (:func:`_warmup_policy`), after it (or without) the
-    stochastic SAC policy. SAC minibatches: :func:`mstep_inputs` (penalised offline rows).
+    stochastic SAC policy. SAC minibatches: :func:`mstep_inputs` (penalised offline rows). Model episodes
+    start from rows of ``init_obs`` (M, S) (None: the dataset's episode starts; :func:`optimize` passes
+    :func:`~wme.algorithms.optimization.tasks.start_observations` of ``config.start_states``).
 
     Simulated returns (the Fig. 2 curve): ``simulated_return`` sums r_hat, ``simulated_penalized_return``
     sums r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip) over the same episodes
@@ -350,8 +353,8 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     k_loop, k_eval = jax.random.split(key)
     warm = config.uniform_warmup if uniform_warmup is None else bool(uniform_warmup)
     static = _static_for(spec, config, termination_fn, uniform_warmup=warm, reward_fn=reward_fn)
-    carry = init_mstep_carry(k_loop, sac_state, spec, data.initial_observations, config)
-    inp = mstep_inputs(model, error_model, coef, data, config, reward_clip=reward_clip)
+    inp = mstep_inputs(model, error_model, coef, data, config, reward_clip=reward_clip, init_obs=init_obs)
+    carry = init_mstep_carry(k_loop, sac_state, spec, inp.init_obs, config)
     init_obs, low, high = inp.init_obs, inp.state_low, inp.state_high
     total = int(config.mstep_steps)
     done, curve, n_eval = 0, [], 0

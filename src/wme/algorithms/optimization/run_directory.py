@@ -21,6 +21,11 @@ Run directory (``out_dir``)::
   iter{i}/mstep/                    the finished M-step: policy/, sac_state.msgpack, mstep.json, manifest.json
   final_eval.json  policy/  fig2.png  summary.json (written last: marks the run finished)
 
+Iteration 0 (the ERM fit, c_hat, b_hat with unit weights, the first M-step) does not depend on alpha, so
+runs that differ only in alpha may share it: :meth:`_RunDir.adopt_iteration0` copies a finished run's
+``iter0/`` (validated against that run's manifests, re-published under this run's id) instead of
+recomputing it (``optimize(..., iteration0_from=DIR)``).
+
 Every directory is written under a temporary name and renamed into place
 (``wme.rundir.publish_stage``), single files via a temporary file and ``os.replace``. On a
 re-run with the same ``out_dir`` the published stages are validated against their manifests
@@ -149,6 +154,7 @@ class _RunDir:
         remove_temporaries(idir)
         for p in [idir / "mstep", idir / "mstep_resume", self.root / "policy"]:
             shutil.rmtree(p, ignore_errors=True)
+        (idir / "adopted_from.json").unlink(missing_ok=True)
         for n, p in step_dirs(self.root, "iter"):
             if n > i:
                 shutil.rmtree(p, ignore_errors=True)
@@ -174,6 +180,55 @@ class _RunDir:
 
         publish_stage(self.root / f"iter{i}" / "stage", write, run=self.run_id, iteration=i)
         self.metrics.add({"stage": "model", **stage})
+
+    def adopt_iteration0(self, source, spec: SACSpec) -> bool:
+        """Copy iteration 0 (model stage and finished M-step) of the run in ``source`` into this run, when
+        this run has no iteration 0 yet and ``source`` has a finished one; True if copied. ``source`` must
+        hold a run whose configuration, dataset, task and key equal this run's except ``config.alpha``
+        (iteration 0 is computed from the same keys with unit weights, so it is the same), else ValueError.
+        Its files are validated against its own manifests (a bad file raises CorruptRunError) and
+        published again under this run's id; its iteration-0 M-step metrics rows are copied."""
+        if self.root is None or (self.root / "iter0" / "stage").is_dir():
+            return False
+        src_root = Path(source)
+        if src_root.resolve() == self.root.resolve() or not (src_root / "config.json").is_file():
+            return False
+        other = without_float32_precision(read_json_file(src_root / "config.json", "the source run's configuration"))
+        other.pop("run_id", None)
+
+        def strip(h: dict) -> dict:
+            return {**h, "config": {k: v for k, v in (h.get("config") or {}).items() if k != "alpha"}}
+
+        mine, theirs = strip(self._identity), strip(other)
+        diff = [k for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
+        if "config" in diff:
+            diff += [f"config.{k}" for k in sorted(set(mine["config"]) | set(theirs["config"]))
+                     if mine["config"].get(k) != theirs["config"].get(k)]
+        if diff:
+            raise ValueError(f"cannot share iteration 0 with {src_root}: its run differs in more than alpha "
+                             f"({', '.join(diff)})")
+        src = _RunDir(str(src_root), other)
+        loaded, finished = src.load_stage(0), src.load_mstep(0, spec)
+        if loaded is None or finished is None:
+            return False
+        stage, model, em, ratio = loaded
+        sac_state, curve = finished
+        seconds = read_json_file(src_root / "iter0" / "mstep" / "mstep.json", "a finished M-step record")["seconds"]
+        self.begin_stage(0)
+        self.publish_stage(0, stage, model, em, ratio, None, None)
+        for row in src.metrics.rows():
+            if row.get("stage") == "mstep" and row.get("iteration") == 0:
+                self.metrics.add(row)
+        self.publish_mstep(0, spec, sac_state, curve, seconds,
+                           {"iteration": 0, "dataset": self.header.get("dataset"),
+                            "alpha": (self.header.get("config") or {}).get("alpha")})
+        write_json_atomic(self.root / "iter0" / "adopted_from.json", {"source": os.fspath(source)})
+        return True
+
+    def iteration0_source(self) -> Optional[str]:
+        """The run directory iteration 0 was copied from (:meth:`adopt_iteration0`), or None."""
+        p = self.path("iter0", "adopted_from.json")
+        return None if p is None or not p.is_file() else read_json_file(p, "a shared iteration-0 record")["source"]
 
     # -------------------------------------------------------------- the M-step of iteration i
     def load_mstep(self, i: int, spec: SACSpec):
