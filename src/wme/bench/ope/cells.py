@@ -15,6 +15,7 @@ from typing import Optional
 import numpy as np
 from tqdm.auto import tqdm
 
+from wme.bench.claims import compute_claimed
 from wme.bench.common import _clean, _read_json, _write_json, start_ray
 from wme.bench.ope.config import OPEConfig
 from wme.precision import without_float32_precision
@@ -203,26 +204,40 @@ class _Runner:
         """d3rlpy FQE's estimate of every target policy from the seed's subsample (the model-based methods'
         rows), torch seeded by ``seed * 1000 + j``; cached per policy in
         ``partial/fqe_<dataset>_seed<s>_<policy>_<tag>.json``, the tag a hash of the FQE settings (the thread
-        count and device do not count), so runs with other FQE settings sit beside each other."""
+        count and device do not count), so runs with other FQE settings sit beside each other. Jobs sharing
+        an out dir split the fits (:mod:`wme.bench.claims`): each skips the policies another live job is
+        fitting and waits for them at the end."""
         from wme.agents.sac import load_policy
         from wme.baselines.fqe import fqe_evaluate
 
         cfg = self.cfg
         want = _clean({k: v for k, v in dataclasses.asdict(cfg.fqe).items() if k not in ("torch_threads", "device")})
         sub = subsample_episodes(data, cfg.max_transitions, seed)
-        est, diag, secs = [], [], []
         tag = hashlib.sha256(json.dumps(want, sort_keys=True).encode()).hexdigest()[:8]  # FQE settings in the name
-        for j, p in enumerate(tqdm(pols, desc=f"{name} seed {seed} FQE", disable=not self.progress, leave=False)):
-            path = self.part / f"fqe_{name}_seed{seed}_{p['name']}_{tag}.json"
+        paths = [self.part / f"fqe_{name}_seed{seed}_{p['name']}_{tag}.json" for p in pols]
+        for p, path in zip(pols, paths):
             old = self.part / f"fqe_{name}_seed{seed}_{p['name']}.json"  # written before the tag
-            rec = _read_json(path) if path.exists() else (_read_json(old) if old.exists() else None)
-            if rec is None or rec.get("fqe_config") != want:
-                policy = load_policy(p["path"], deterministic=True)[0]
-                r = fqe_evaluate(sub, policy, gamma=cfg.gamma, seed=seed * 1000 + j, config=cfg.fqe)
-                rec = {"policy": p["name"], "estimate": r.estimate, "standard_error": r.standard_error,
-                       "seconds": r.seconds, "losses": r.losses, "estimate_curve": r.estimate_curve, "steps": r.steps,
-                       "fqe_config": want, "rows": sub.size}
-                _write_json(path, rec)
+            if path.exists() and _read_json(path).get("fqe_config") != want:
+                path.unlink()  # not these settings after all: redo
+            if not path.exists() and old.exists() and _read_json(old).get("fqe_config") == want:
+                _write_json(path, _read_json(old))
+        bar = tqdm(total=len(pols), initial=sum(p.exists() for p in paths), desc=f"{name} seed {seed} FQE",
+                   disable=not self.progress, leave=False)
+
+        def compute(j: int) -> None:
+            policy = load_policy(pols[j]["path"], deterministic=True)[0]
+            r = fqe_evaluate(sub, policy, gamma=cfg.gamma, seed=seed * 1000 + j, config=cfg.fqe)
+            _write_json(paths[j], {"policy": pols[j]["name"], "estimate": r.estimate, "standard_error": r.standard_error,
+                                   "seconds": r.seconds, "losses": r.losses, "estimate_curve": r.estimate_curve,
+                                   "steps": r.steps, "fqe_config": want, "rows": sub.size})
+            bar.update(1)
+
+        # several jobs on one out dir split the policies (claim files) instead of fitting the same ones
+        compute_claimed(paths, compute, on_wait=lambda r: bar.set_postfix_str(f"waiting for {r.name}"))
+        bar.close()
+        est, diag, secs = [], [], []
+        for path in paths:
+            rec = _read_json(path)
             est.append(rec["estimate"])
             c = rec["estimate_curve"]
             change = abs(c[-1] - c[-2]) / max(abs(c[-1]), 1e-6) if len(c) > 1 else None
