@@ -36,13 +36,26 @@ from wme.bench.stats import paired_bootstrap
 from wme.models.error_model import ErrorModelConfig
 
 
+QUICK_MODEL_HIDDEN = (64, 64)
+"""The ``quick`` preset's model: the study's (tanh, state-independent variance, Adam 5e-4, batch 32) with two
+hidden layers of 64 units instead of one of 8: the 8-unit model cannot follow sin(th) over the logs' angle
+range [-4pi, 4pi], and the policies learned in it scored like a random policy in 4 of 5 probe runs (docs/
+experiments.md [E2b] has the numbers)."""
+QUICK_MODEL_PATIENCE = 100
+"""Early-stopping patience of the ``quick`` model (the study's: 20 epochs). With 20 a 2 x 64 fit on 10 episodes
+stopped on a plateau in 1 of 3 probe seeds (held-out NLL 0.94 at epoch 146; with 100: -0.07 at epoch 660)."""
+
+
 def _pendulum_optimization(**kw) -> OptimizationConfig:
-    """Algorithm 3 for the pendulum (the ``quick`` scale): the study's model and ratio, c_hat 2 x 32, SAC
-    2 x 64 with automatic temperature, 8 model episodes of 200 steps in parallel, two M-steps of 10,000
-    iterations, gamma 0.99 (the task's), the study's divergence rule (None: only non-finite / |s| > 1e10)."""
+    """Algorithm 3 for the pendulum (the ``quick`` scale): the study's model family with 2 x 64 hidden units
+    (:data:`QUICK_MODEL_HIDDEN`) and the study's ratio, c_hat 2 x 32, SAC 2 x 64 with automatic temperature,
+    8 model episodes of 200 steps in parallel started from the task's start distribution ((pi, 0) + N(0,
+    0.5^2): ``start_states="task"``, not the random logs' episode starts), two M-steps of 10,000 iterations,
+    gamma 0.99 (the task's), the study's divergence rule (None: only non-finite / |s| > 1e10)."""
     base = dict(
         gamma=0.99,
-        model=wmodels.pendulum_model_config(max_epochs=5_000), refit_max_epochs=1_000,
+        model=wmodels.pendulum_model_config(max_epochs=5_000, hidden_sizes=QUICK_MODEL_HIDDEN, patience=QUICK_MODEL_PATIENCE),
+        refit_max_epochs=1_000,
         ratio=wratio.pendulum_ratio_config(max_epochs=1_000), num_sim_samples=1_000, sim_num_chains=100,
         error_model=ErrorModelConfig(hidden_sizes=(32, 32), learning_rate=1e-3, batch_size=64, max_epochs=500,
                                      precision="float32"),
@@ -65,8 +78,10 @@ class PendulumControlConfig:
     seeds: tuple[int, ...] = tuple(range(10))
     """seeds of the offline data and of the runs (the alpha runs of one seed have the same data and the same,
     recomputed, ERM stage)"""
-    num_offline_episodes: int = 5
-    """random-torque offline episodes of 200 steps (docs/experiments.md [E0]: 5; also 10, 20)"""
+    num_offline_episodes: int = 10
+    """random-torque offline episodes of 200 steps (docs/experiments.md [E0]: 5 (the ``paper`` preset); the
+    ``quick`` preset's 10 sit between 5, where no policy learned here beat a random one, and 20, where alpha 0
+    comes close to the controller: where a better model can still matter)"""
     true_return_episodes: int = 100
     """real episodes of the true value of each final policy"""
     optimization: OptimizationConfig = _pendulum_optimization()
@@ -84,10 +99,11 @@ class PendulumControlConfig:
 
 
 def pendulum_control_preset(name: str, **overrides) -> PendulumControlConfig:
-    """smoke: seconds (tests; numbers meaningless); quick: 10 seeds at the pendulum scale above; paper: 10
-    seeds, M-steps of 50,000 iterations and the study's epoch caps."""
+    """smoke: seconds (tests; numbers meaningless); quick: 10 seeds at the pendulum scale above (10 offline
+    episodes, the 2 x 64 model); paper: 10 seeds on the authors' pendulum data and model (5 episodes, one
+    hidden layer of 8 tanh units, the study's epoch caps), M-steps of 50,000 iterations."""
     presets = {
-        "smoke": dict(seeds=(0, 1), alphas=(0.0, 0.2), true_return_episodes=10,
+        "smoke": dict(seeds=(0, 1), alphas=(0.0, 0.2), true_return_episodes=10, num_offline_episodes=5,
                       optimization=_pendulum_optimization(
                           model=wmodels.pendulum_model_config(max_epochs=30), refit_max_epochs=5,
                           ratio=wratio.pendulum_ratio_config(max_epochs=10), num_sim_samples=200, sim_num_chains=40,
@@ -97,7 +113,8 @@ def pendulum_control_preset(name: str, **overrides) -> PendulumControlConfig:
                           mstep_steps=120, learning_starts=20, eval_interval=60, buffer_size=2_000, eval_episodes=1,
                           sim_eval_episodes=2, final_eval_episodes=2, eval_max_episode_steps=50)),
         "quick": dict(),
-        "paper": dict(optimization=_pendulum_optimization(model=wmodels.pendulum_model_config(), refit_max_epochs=10_000,
+        "paper": dict(num_offline_episodes=5,
+                      optimization=_pendulum_optimization(model=wmodels.pendulum_model_config(), refit_max_epochs=10_000,
                                                           mstep_steps=50_000, eval_interval=5_000)),
     }
     if name not in presets:
