@@ -32,11 +32,17 @@ def test_ope_metrics_exact():
     m = ope.ope_metrics(est, true)
     assert m["abs_error"] == pytest.approx((5 + 20 + 10) / 3)
     assert m["abs_error_normalized"] == pytest.approx(35 / 3 / 20)
+    assert m["median_abs_error"] == pytest.approx(10.0)
     assert m["regret_at_1_raw"] == pytest.approx(10.0)
     assert m["regret_at_1"] == pytest.approx(0.5)
     assert m["spearman"] == pytest.approx(0.5)
     with pytest.raises(ValueError, match="at least 2 policies"):
         ope.ope_metrics([1.0], [1.0])
+    from wme.bench.ope.metrics import value_bounds
+
+    assert value_bounds([-1.0, 0.5, 3.0], 0.9) == pytest.approx((-10.0, 30.0))
+    with pytest.raises(ValueError, match="finite rewards"):
+        value_bounds([np.nan], 0.9)
 
 
 def test_select_target_policies_spreads_over_ranks():
@@ -169,8 +175,9 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
         abs_err = np.abs(est - tru[None]).mean(axis=1)
         regret = (tru.max() - tru[np.argmax(est, axis=1)]) / span
         rho = np.array([scipy.stats.spearmanr(e, tru)[0] for e in est])
+        med_err = np.median(np.abs(est - tru[None]), axis=1)
         for k, v in (("abs_error", abs_err), ("abs_error_normalized", abs_err / span), ("regret_at_1", regret),
-                     ("spearman", rho)):
+                     ("spearman", rho), ("median_abs_error", med_err)):
             assert m[k]["n"] == len(cfg.seeds), k
             assert m[k]["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12), k
             assert m[k]["std"] == pytest.approx(v.std(), rel=1e-9, abs=1e-12), k
@@ -178,6 +185,10 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
     for name, m in d["methods"].items():
         if name == "fqe":  # no model episodes
             assert m["diverged_fraction"]["mean"] is None
+            # estimates beyond [min r, max r] / (1 - gamma) of each seed's subsample, counted
+            recs = [json.loads(p.read_text()) for p in sorted((tmp_path / "out" / "partial").glob("fqe_*.json"))]
+            assert m["outside_value_bounds"]["of"] == len(recs) == len(cfg.seeds) * cfg.num_policies
+            assert 0 <= m["outside_value_bounds"]["count"] <= len(recs)
         else:
             assert 0.0 <= m["diverged_fraction"]["mean"] <= 1.0 and "diverged_fraction" in m["per_seed"][0]
     for f in ("summary.json", "report.md", "scatter.png"):

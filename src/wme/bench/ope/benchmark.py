@@ -22,7 +22,7 @@ from wme.bench.ope.metrics import _diverged_mean, _mean_std, ope_metrics
 from wme.bench.ope.report import format_report, plot_scatter
 from wme.bench.stats import paired_difference
 
-_METRICS = ("abs_error", "abs_error_normalized", "spearman", "regret_at_1", "diverged_fraction")
+_METRICS = ("abs_error", "abs_error_normalized", "median_abs_error", "spearman", "regret_at_1", "diverged_fraction")
 """The per-seed numbers summarised (mean, std over seeds) per dataset and method."""
 
 
@@ -123,8 +123,11 @@ def _method_summary(cfg: OPEConfig, name: str, method: str, true_vals: list, see
     if method == "fqe":
         changes = [d.get("last_tenth_change") for s in cfg.seeds for d in seed_records[(name, s)]["diagnostics"]["fqe"]]
         changes = [c for c in changes if c is not None]
+        outside = [d.get("outside_value_bounds") for s in cfg.seeds for d in seed_records[(name, s)]["diagnostics"]["fqe"]]
         extra = {"last_tenth_change": {"mean": float(np.mean(changes)) if changes else None,
-                                       "max": float(np.max(changes)) if changes else None}}
+                                       "max": float(np.max(changes)) if changes else None},
+                 "outside_value_bounds": {"count": int(sum(bool(o) for o in outside if o is not None)),
+                                          "of": int(sum(o is not None for o in outside))}}
     else:
         extra = {}
     return {**{k: _mean_std([p[k] for p in per_seed]) for k in _METRICS}, "seconds": seconds, "estimates": ests,

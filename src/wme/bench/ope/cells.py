@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from wme.bench.claims import compute_claimed
 from wme.bench.common import _clean, _read_json, _write_json, start_ray
 from wme.bench.ope.config import OPEConfig
+from wme.bench.ope.metrics import value_bounds
 from wme.precision import without_float32_precision
 
 
@@ -236,13 +237,16 @@ class _Runner:
         compute_claimed(paths, compute, on_wait=lambda r: bar.set_postfix_str(f"waiting for {r.name}"))
         bar.close()
         est, diag, secs = [], [], []
+        # no policy's discounted value can leave [min r, max r] / (1 - gamma) of the data's rewards
+        lo, hi = value_bounds(sub.rewards, cfg.gamma)
         for path in paths:
             rec = _read_json(path)
             est.append(rec["estimate"])
             c = rec["estimate_curve"]
             change = abs(c[-1] - c[-2]) / max(abs(c[-1]), 1e-6) if len(c) > 1 else None
             diag.append({"standard_error": rec["standard_error"], "final_loss": rec["losses"][-1] if rec["losses"] else None,
-                         "last_tenth_change": change})
+                         "last_tenth_change": change, "value_bounds": [lo, hi],
+                         "outside_value_bounds": not lo <= rec["estimate"] <= hi})
             secs.append(rec["seconds"])
         return {"estimates": est, "diagnostics": diag, "seconds": secs}
 

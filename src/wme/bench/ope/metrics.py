@@ -1,6 +1,7 @@
 """The DOPE metrics (Fu et al., ICLR 2021, Sec. 5) of one seed's estimates against the true returns, and
 their aggregation over seeds: mean absolute error (also over the range of the true returns), Spearman
-rank correlation and regret@1."""
+rank correlation and regret@1; beside them the median absolute error over the policies, which one estimate
+gone astray (FQE's divergence on a policy far from the data) cannot dominate."""
 
 from __future__ import annotations
 
@@ -17,14 +18,25 @@ def ope_metrics(estimates, true_returns) -> dict:
         raise ValueError(f"need matching 1-D arrays of at least 2 policies, got {est.shape} and {tru.shape}")
     rng = float(tru.max() - tru.min())
     abs_err = float(np.mean(np.abs(est - tru)))
+    med_err = float(np.median(np.abs(est - tru)))
     regret = float(tru.max() - tru[int(np.argmax(est))])
     return {
         "abs_error": abs_err,
         "abs_error_normalized": abs_err / rng if rng > 0 else None,
+        "median_abs_error": med_err,
         "spearman": spearman(est, tru),
         "regret_at_1": regret / rng if rng > 0 else None,
         "regret_at_1_raw": regret,
     }
+
+
+def value_bounds(rewards, gamma: float) -> tuple[float, float]:
+    """[min_n r_n, max_n r_n] / (1 - gamma): no policy's discounted value under rewards in the data's range
+    can lie outside it (sum_t gamma^t r_t with r_t in [a, b] lies in [a, b] / (1 - gamma))."""
+    r = np.asarray(rewards, np.float64)
+    if r.size == 0 or not np.all(np.isfinite(r)) or not 0.0 < gamma < 1.0:
+        raise ValueError("value_bounds needs finite rewards and gamma in (0, 1)")
+    return float(r.min()) / (1.0 - gamma), float(r.max()) / (1.0 - gamma)
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -62,4 +74,4 @@ def _mean_std(values):
     return {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "n": len(vals)}
 
 
-__all__ = ["ope_metrics", "spearman"]
+__all__ = ["ope_metrics", "spearman", "value_bounds"]

@@ -54,17 +54,22 @@ def format_report(summary: dict) -> str:
                 cells.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}")
             lines.append(f"| {p['name']} | {p['step']} | {p['true_return']:.1f} ({p.get('episodes')}) | "
                          + " | ".join(cells) + " |")
-        lines += ["", "| method | abs error | abs error / range | Spearman | regret@1 | compute s | diverged |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["", "| method | abs error | abs error / range | median abs error | Spearman | regret@1 | compute s | "
+                      "diverged |", "|---|---|---|---|---|---|---|---|"]
         for m, md in d["methods"].items():
             div = md.get("diverged_fraction", {"mean": None})
             secs = md.get("seconds", {"mean": None})
-            lines.append(f"| {m} | {_fmt(md['abs_error'], 1)} | {_fmt(md['abs_error_normalized'])} | "
+            med = md.get("median_abs_error", {"mean": None})
+            lines.append(f"| {m} | {_fmt(md['abs_error'], 1)} | {_fmt(md['abs_error_normalized'])} | {_fmt(med, 1)} | "
                          f"{_fmt(md['spearman'])} | {_fmt(md['regret_at_1'])} | {_fmt(secs, 0)} | {_fmt(div, 3)} |")
         fq = d["methods"].get("fqe", {}).get("last_tenth_change")
         if fq and fq["mean"] is not None:
             lines += ["", f"FQE convergence: the estimate moved by {100 * fq['mean']:.1f} % on average (at most "
                           f"{100 * fq['max']:.1f} %) over the last tenth of its steps."]
+        ob = d["methods"].get("fqe", {}).get("outside_value_bounds")
+        if ob and ob["of"]:
+            lines += ["", f"FQE estimates outside every policy's possible values ([min r, max r] / (1 - gamma) of the "
+                          f"data): {ob['count']} of {ob['of']}."]
         vs = d.get("versus_fqe")
         if vs:
             def ci(x):
