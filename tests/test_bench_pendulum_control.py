@@ -54,7 +54,7 @@ def test_pendulum_control_smoke_grid(tmp_path):
     assert res["references"]["controller"]["mean"] > res["references"]["random"]["mean"]
     for sd in cfg.seeds:  # iteration 0 is alpha-independent: the alpha 0.2 run copied it from the alpha 0 run
         assert cells[(sd, 0.0)]["iteration0_from"] is None
-        assert cells[(sd, 0.2)]["iteration0_from"] == str(out / "runs" / f"seed{sd}_alpha0")
+        assert cells[(sd, 0.2)]["iteration0_from"] == str((out / "runs" / f"seed{sd}_alpha0").resolve())
     for f in ("summary.json", "report.md", "learning_curves.png"):
         assert (out / f).is_file()
     again = PC.run_pendulum_control(cfg, str(out), progress=False, command="test")  # resumes from the cells

@@ -116,7 +116,7 @@ def test_alpha_only_changes_the_estep_weights(grid):
     assert s0["b_hat_per_iteration"][0] == s2["b_hat_per_iteration"][0]
     assert s0["curves"][0] == s2["curves"][0]
     # the grid computes it once per (dataset, seed): the alpha 0.2 cell copied the alpha 0 cell's
-    assert s0["iteration0_from"] is None and s2["iteration0_from"] == str(_cell(grid, 0.0))
+    assert s0["iteration0_from"] is None and s2["iteration0_from"] == str(_cell(grid, 0.0).resolve())
     # the E-step weights: exactly ones for alpha = 0, not for alpha = 0.2 (both of mean 1)
     w0 = np.load(_cell(grid, 0.0) / "iter1" / "stage" / "weights.npy")
     w2 = np.load(_cell(grid, 0.2) / "iter1" / "stage" / "weights.npy")

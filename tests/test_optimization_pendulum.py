@@ -14,6 +14,7 @@ from wme.algorithms.optimization import mstep as ms
 from wme.algorithms.optimization import tasks
 from wme.algorithms.optimization.returns import simulated_evaluation
 from wme.envs.pendulum import ENV_ID, MAX_TORQUE, generate_offline_dataset, pendulum_reward
+from wme.envs.start_states import TASK_START_SAMPLES
 
 
 def test_task_facts():
@@ -53,7 +54,7 @@ def test_start_states_of_the_task_or_of_the_data():
     data = generate_offline_dataset(seed=0, num_episodes=3)
     np.testing.assert_array_equal(tasks.start_observations("pendulum", data, "data"), data.initial_observations)
     s0 = tasks.start_observations("pendulum", data, "task")
-    assert s0.shape == (tasks.TASK_START_SAMPLES, 2) and s0.dtype == np.float32
+    assert s0.shape == (TASK_START_SAMPLES, 2) and s0.dtype == np.float32
     np.testing.assert_allclose(s0.mean(0), [np.pi, 0.0], atol=0.05)
     np.testing.assert_allclose(s0.std(0), [0.5, 0.5], rtol=0.08)
     np.testing.assert_array_equal(s0, tasks.start_observations("pendulum", data, "task"))  # fixed sample
@@ -83,6 +84,31 @@ def test_mstep_episodes_start_from_the_given_start_states():
     res = O.m_step(jax.random.PRNGKey(4), init_state(jax.random.PRNGKey(3), spec), spec, model, em, 0.0, data,
                    None, cfg, reward_clip=10.0, reward_fn=pendulum_reward, init_obs=start)
     assert res.curve[-1]["step"] == 8
+
+
+def test_optimize_starts_every_model_episode_from_the_start_states_of_its_setting(monkeypatch):
+    """optimize hands the E-step, the weights and the M-step the start states of ``start_states``: the
+    dataset's episode starts ("data") or the task's sample ("task")."""
+    from wme.algorithms.optimization import loop
+
+    data = generate_offline_dataset(seed=0, num_episodes=2)
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_m_step(*args, init_obs=None, **kwargs):
+        seen["m_step"] = np.asarray(init_obs)
+        raise Stop
+
+    monkeypatch.setattr(loop, "m_step", fake_m_step)
+    task_starts = tasks.start_observations("pendulum", data, "task")
+    for rule, want in (("data", data.initial_observations), ("task", task_starts)):
+        cfg = O.optimization_preset("smoke", model=wmodels.pendulum_model_config(max_epochs=3), start_states=rule,
+                                    divergence_factor=None)
+        with pytest.raises(Stop):
+            O.optimize(0, data, task="pendulum", config=cfg, progress=False)
+        np.testing.assert_array_equal(seen["m_step"], want)
 
 
 @pytest.mark.slow
@@ -127,13 +153,25 @@ def test_a_shared_iteration0_gives_the_run_that_computes_it(tmp_path):
     shared = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_shared"), progress=False,
                         iteration0_from=str(tmp_path / "a0"))
     own = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_own"), progress=False)
-    assert shared.summary["iteration0_from"] == str(tmp_path / "a0") and own.summary["iteration0_from"] is None
+    src = str((tmp_path / "a0").resolve())
+    assert shared.summary["iteration0_from"] == src and own.summary["iteration0_from"] is None
     assert _without_clock(shared.summary) == _without_clock(own.summary)
     assert (tmp_path / "a2_shared" / "iter1" / "stage" / "ratio.msgpack").is_file()  # its own E-step ran
     # resuming the finished shared run reads it back, with its source still recorded
     again = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_shared"), progress=False,
                        iteration0_from=str(tmp_path / "a0"))
-    assert again.summary["iteration0_from"] == str(tmp_path / "a0")
+    assert again.summary["iteration0_from"] == src
+    # killed after copying the stage, before the M-step: the next call finishes the copy
+    import shutil
+
+    shutil.copytree(tmp_path / "a2_shared", tmp_path / "a2_killed")
+    for p in ("iter0/mstep", "iter1", "summary.json", "final_eval.json", "policy"):
+        q = tmp_path / "a2_killed" / p
+        shutil.rmtree(q) if q.is_dir() else q.unlink()
+    resumed = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_killed"), progress=False,
+                         iteration0_from=str(tmp_path / "a0"))
+    assert resumed.summary["iteration0_from"] == src
+    assert _without_clock(resumed.summary) == _without_clock(own.summary)
     with pytest.raises(ValueError, match="differs in more than alpha"):
         O.optimize(1, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "other_seed"), progress=False,
                    iteration0_from=str(tmp_path / "a0"))

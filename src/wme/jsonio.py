@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import uuid
 
 import numpy as np
 
@@ -25,10 +26,14 @@ def write_json_atomic(path, obj, *, allow_nan: bool = True) -> None:
     """Write ``obj`` as indented JSON to ``path`` via a temporary file and ``os.replace``,
     so the file either exists completely or not at all."""
     path = os.fspath(path)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=json_default, allow_nan=allow_nan)
-    os.replace(tmp, path)
+    tmp = f"{path}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"  # unique: two writers of one file never share it
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, default=json_default, allow_nan=allow_nan)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def read_json(path):

@@ -1,27 +1,46 @@
 """Claim files: several jobs working through the same cached cells split the work instead of repeating it.
 
-A job about to compute a cell whose result file ``R`` is missing first creates ``R.claim`` exclusively
-(``O_CREAT | O_EXCL``: of two jobs racing, one wins) holding its host and pid; another job that finds the
-claim skips that cell for now and comes back to it at the end, when it is either done (its result file is
-there) or abandoned (the claim is gone, or it names a process of this host that no longer runs: a killed
-job), and then computes it itself. The claim is removed once the result is published.
+A job about to compute a cell whose result file ``R`` is missing first claims it: ``R.claim`` appears
+atomically with its content (written to a private file, then ``os.link``-ed into place, which fails if a
+claim is there) naming the job's host, pid and a random token. While the job computes, a heartbeat thread
+touches the claim every :data:`HEARTBEAT_S` seconds. Another job that finds the claim skips that cell for
+now and comes back to it at the end; it takes the cell over when the claim is abandoned: its heartbeat is
+older than :data:`STALE_S` (any host), or it names a process of this host that no longer runs (a killed
+job), or a process of this host whose token is not its own (a pid reused after a kill). A takeover renames
+the old claim to a private name first, so of two jobs taking over only one succeeds. A job removes only
+its own claim, once its result is published.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
+import threading
 import time
+import uuid
 from pathlib import Path
 from typing import Callable, Optional
+
+HEARTBEAT_S = 30.0
+"""Seconds between touches of a claim whose cell is being computed."""
+STALE_S = 600.0
+"""A claim not touched for this long is abandoned (its job died on another host, or hangs)."""
+_TOKEN = uuid.uuid4().hex  # this process's claims
 
 
 def claim_path(result: Path) -> Path:
     return Path(str(result) + ".claim")
 
 
+def _me() -> dict:
+    return {"host": socket.gethostname(), "pid": os.getpid(), "token": _TOKEN}
+
+
 def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -31,50 +50,106 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def claimed_by_another(result: Path) -> bool:
-    """Whether a live job other than this one holds the claim of ``result`` (a dead one's claim, on this host,
-    is removed)."""
-    p = claim_path(result)
+def _holder(result: Path) -> Optional[dict]:
+    """The claim's content ({} when unreadable or not a dict), or None without a claim."""
     try:
-        who = json.loads(p.read_text())
+        who = json.loads(claim_path(result).read_text())
     except FileNotFoundError:
-        return False
-    except (OSError, ValueError):  # half-written by a job being killed: treat as abandoned
-        p.unlink(missing_ok=True)
-        return False
-    if who.get("host") == socket.gethostname() and who.get("pid") == os.getpid():
-        return False
-    if who.get("host") == socket.gethostname() and not _alive(int(who.get("pid", -1))):
-        p.unlink(missing_ok=True)
-        return False
-    return True
+        return None
+    except (OSError, ValueError):
+        return {}
+    return who if isinstance(who, dict) else {}
 
 
-def try_claim(result: Path) -> bool:
-    """Claim ``result`` for this process: True if it now holds the claim, False if a live other job does."""
-    p = claim_path(result)
-    for _ in range(2):
-        try:
-            fd = os.open(p, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            if claimed_by_another(result):
-                return False
-            continue  # a stale claim was removed: try again
-        with os.fdopen(fd, "w") as f:
-            json.dump({"host": socket.gethostname(), "pid": os.getpid(), "time": time.time()}, f)
+def _is_mine(who: Optional[dict]) -> bool:
+    return bool(who) and who.get("token") == _TOKEN and who.get("pid") == os.getpid()
+
+
+def _abandoned(result: Path, who: dict) -> bool:
+    try:
+        age = time.time() - claim_path(result).stat().st_mtime
+    except FileNotFoundError:
         return True
+    if age > STALE_S:
+        return True
+    if who.get("host") == socket.gethostname():
+        pid = who.get("pid")
+        if not isinstance(pid, int) or not _alive(pid):
+            return True
+        if pid == os.getpid() and who.get("token") != _TOKEN:  # our pid, an earlier process's claim
+            return True
     return False
 
 
+def claimed_by_another(result: Path) -> bool:
+    """Whether another job holds a live claim of ``result``."""
+    who = _holder(result)
+    return who is not None and not _is_mine(who) and not _abandoned(result, who)
+
+
+def _remove_abandoned(result: Path) -> None:
+    """Move an abandoned claim out of the way (rename first: of two jobs only one gets it)."""
+    p = claim_path(result)
+    grave = Path(f"{p}.{_TOKEN}.stale")
+    with contextlib.suppress(FileNotFoundError):
+        os.rename(p, grave)
+        grave.unlink(missing_ok=True)
+
+
+def try_claim(result: Path) -> bool:
+    """Claim ``result`` for this process: True if it holds the claim now, False if another live job does."""
+    p = claim_path(result)
+    mine = Path(f"{p}.{_TOKEN}.new")
+    mine.write_text(json.dumps({**_me(), "time": time.time()}))
+    try:
+        for _ in range(3):
+            try:
+                os.link(mine, p)
+                return True
+            except FileExistsError:
+                who = _holder(result)
+                if who is None:
+                    continue  # released meanwhile: try again
+                if _is_mine(who):
+                    return True
+                if not _abandoned(result, who):
+                    return False
+                _remove_abandoned(result)
+        return False
+    finally:
+        mine.unlink(missing_ok=True)
+
+
 def release(result: Path) -> None:
-    claim_path(result).unlink(missing_ok=True)
+    """Remove the claim of ``result`` if it is this process's."""
+    if _is_mine(_holder(result)):
+        claim_path(result).unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def _heartbeat(result: Path):
+    stop = threading.Event()
+
+    def beat():
+        while not stop.wait(HEARTBEAT_S):
+            with contextlib.suppress(OSError):
+                if _is_mine(_holder(result)):
+                    os.utime(claim_path(result))
+
+    t = threading.Thread(target=beat, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join()
 
 
 def compute_claimed(results: list[Path], compute: Callable[[int], None], *, poll_seconds: float = 10.0,
                     on_wait: Optional[Callable[[Path], None]] = None) -> None:
-    """Make every file of ``results`` exist: ``compute(i)`` writes ``results[i]``; cells with a result are
-    skipped, cells claimed by another live job are left to it and waited for at the end (polling every
-    ``poll_seconds``; taken over if that job dies)."""
+    """Make every file of ``results`` exist: ``compute(i)`` writes ``results[i]``. Cells with a result are
+    skipped; cells another live job has claimed are left to it and waited for at the end (polling every
+    ``poll_seconds``), and taken over if their claim is abandoned (see the module docstring)."""
     pending = list(range(len(results)))
     while pending:
         deferred = []
@@ -87,7 +162,8 @@ def compute_claimed(results: list[Path], compute: Callable[[int], None], *, poll
                 continue
             try:
                 if not r.exists():
-                    compute(i)
+                    with _heartbeat(r):
+                        compute(i)
             finally:
                 release(r)
         if deferred:
@@ -97,4 +173,4 @@ def compute_claimed(results: list[Path], compute: Callable[[int], None], *, poll
         pending = deferred
 
 
-__all__ = ["claim_path", "claimed_by_another", "compute_claimed", "release", "try_claim"]
+__all__ = ["HEARTBEAT_S", "STALE_S", "claim_path", "claimed_by_another", "compute_claimed", "release", "try_claim"]

@@ -93,7 +93,11 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
     if summary_path.is_file():
         s = _read_json(summary_path)
         cfg_path = Path(out) / "config.json"
-        if cfg_path.is_file() and _read_json(cfg_path).get("config") == cfg.to_dict() and logger == "none":
+        from wme.algorithms.optimization.run_directory import run_identity
+
+        same = cfg_path.is_file() and (run_identity(_read_json(cfg_path)).get("config")
+                                       == run_identity({"config": cfg.to_dict()})["config"])
+        if same and logger == "none":
             return s
     res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger,
                    iteration0_from=None if iteration0_from is None else str(iteration0_from))

@@ -1,13 +1,15 @@
 """Policy optimisation on the paper's pendulum (``wme bench pendulum-control``): Algorithm 3 on random-torque
-offline data (docs/experiments.md [E0]: 5 episodes of 200 steps; also 10 or 20), the pendulum study's model (one hidden
-layer of 8 tanh units, the known reward r(s) = -(1 - exp(-th^2))) and density ratio (MLP 2 x 16), SAC
-sized for the task; each final policy evaluated in the real pendulum by the paper's true value (discounted
+offline data (docs/experiments.md [E0]: 5 episodes of 200 steps, the ``paper`` preset; the ``quick`` preset: 10),
+the pendulum study's model family (``paper``: one hidden layer of 8 tanh units; ``quick``: 2 x 64), the known
+reward r(s) = -(1 - exp(-th^2)), the study's density ratio (MLP 2 x 16), SAC sized for the task, model
+episodes from the task's start distribution; each final policy evaluated in the real pendulum by the paper's true value (discounted
 return, gamma 0.99, 200 steps, starts around the hanging position: :func:`wme.envs.pendulum.true_return`),
 beside the swing-up controller (about -13.97) and a uniformly random policy.
 
-The question it answers (docs/method.md [M12], docs/experiments.md [E2]): does alpha > 0 (the weighted E-step) learn better policies than
-alpha = 0? Per alpha: the real returns of the final policies per seed, mean, std, and the paired difference
-to alpha = 0 over the same seeds (same data, same ERM stage) with a bootstrap 95 % interval.
+The question it answers (docs/method.md [M12], docs/experiments.md [E2]): does alpha > 0 (the weighted
+E-step) learn better policies than alpha = 0? Per alpha: the real returns of the final policies per seed, mean, std, and the paired difference
+to alpha = 0 over the same seeds (same data, same iteration 0: the ERM stage and first M-step, computed once
+per seed and copied into the other alphas' runs) with a bootstrap 95 % interval.
 
 Output in ``out``: ``runs/seed<s>_alpha<a>/`` (each an Algorithm 3 run directory: resumable, killed runs go
 on where they stopped), ``cells/seed<s>_alpha<a>.json`` (the finished cell), ``summary.json``, ``report.md``
@@ -54,7 +56,8 @@ def _pendulum_optimization(**kw) -> OptimizationConfig:
     gamma 0.99 (the task's), the study's divergence rule (None: only non-finite / |s| > 1e10)."""
     base = dict(
         gamma=0.99,
-        model=wmodels.pendulum_model_config(max_epochs=5_000, hidden_sizes=QUICK_MODEL_HIDDEN, patience=QUICK_MODEL_PATIENCE),
+        model=wmodels.pendulum_model_config(max_epochs=5_000, hidden_sizes=QUICK_MODEL_HIDDEN,
+                                            patience=QUICK_MODEL_PATIENCE),
         refit_max_epochs=1_000,
         ratio=wratio.pendulum_ratio_config(max_epochs=1_000), num_sim_samples=1_000, sim_num_chains=100,
         error_model=ErrorModelConfig(hidden_sizes=(32, 32), learning_rate=1e-3, batch_size=64, max_epochs=500,
@@ -76,12 +79,12 @@ class PendulumControlConfig:
     alphas: tuple[float, ...] = (0.0, 0.2, 1.0)
     """powers of the weight in the E-step; 0 (the MOPO-like baseline) is the reference of the paired differences"""
     seeds: tuple[int, ...] = tuple(range(10))
-    """seeds of the offline data and of the runs (the alpha runs of one seed have the same data and the same,
-    recomputed, ERM stage)"""
+    """seeds of the offline data and of the runs (the alpha runs of one seed have the same data and the same
+    iteration 0, computed once and shared)"""
     num_offline_episodes: int = 10
     """random-torque offline episodes of 200 steps (docs/experiments.md [E0]: 5 (the ``paper`` preset); the
-    ``quick`` preset's 10 sit between 5, where no policy learned here beat a random one, and 20, where alpha 0
-    comes close to the controller: where a better model can still matter)"""
+    ``quick`` preset's 10 sit between 5, where 1 of 9 probe runs beat a random policy, and 20, where alpha 0
+    came within 3 of the controller on seed 0: where a better model can still matter)"""
     true_return_episodes: int = 100
     """real episodes of the true value of each final policy"""
     optimization: OptimizationConfig = _pendulum_optimization()
@@ -160,7 +163,8 @@ def run_cell(cfg: PendulumControlConfig, out: Path, seed: int, alpha: float, pro
     t0 = time.perf_counter()
     res = optimize(seed, data, task="pendulum", config=dataclasses.replace(cfg.optimization, alpha=float(alpha)),
                    out_dir=str(out / "runs" / _cell_name(seed, alpha)), progress=progress,
-                   iteration0_from=None if alpha == cfg.alphas[0] else str(out / "runs" / _cell_name(seed, cfg.alphas[0])))
+                   iteration0_from=None if alpha == cfg.alphas[0] else str(out / "runs" / _cell_name(seed,
+                                                                                                     cfg.alphas[0])))
     ret, se, _ = true_return(res.policy(), jax.random.PRNGKey(0), num_episodes=cfg.true_return_episodes)
     if not np.isfinite(ret):
         raise FloatingPointError(f"seed {seed}, alpha {alpha:g}: the final policy's true value is not finite")

@@ -28,6 +28,7 @@ class _RunModel(NamedTuple):
     dataset_name: Optional[str]
     task: Optional[str]
     dataset_size: Optional[int]
+    start_states: str = "data"
 
 
 def _train_stage_model(root: Path, stages, iteration, penalized: bool, max_episode_steps, kwargs: dict) -> _RunModel:
@@ -55,7 +56,7 @@ def _train_stage_model(root: Path, stages, iteration, penalized: bool, max_episo
         kwargs.setdefault("reward_clip", float(stage["reward_clip"]))
         kwargs.setdefault("error_model", error_model)
     return _RunModel(model, factor, max_abs_state, use_termination, max_episode_steps, header.get("dataset"),
-                     header.get("task"), header.get("dataset_size"))
+                     header.get("task"), header.get("dataset_size"), str(cfg.get("start_states", "data")))
 
 
 def _model_dir_model(root: Path, iteration, max_episode_steps) -> _RunModel:
@@ -146,7 +147,16 @@ def model_env_arguments(path, dataset=None, *, penalized: bool = True, iteration
                                                                  next_observations=data.next_observations))
     kwargs.setdefault("max_abs_state", run.max_abs_state)
     kwargs["max_episode_steps"] = run.max_episode_steps or 1000
-    return (run.model, data.initial_observations, action_low, action_high), kwargs
+    if run.start_states == "data":
+        init_obs = data.initial_observations
+    else:  # the run's model episodes started from the task's start distribution: so do these
+        from wme.envs.start_states import task_start_states
+
+        init_obs = task_start_states(task_key) if task_key is not None else None
+        if init_obs is None:
+            raise ValueError(f"{root} started its model episodes from the task's start distribution "
+                             f"(start_states={run.start_states!r}), which wme does not know for task {task_key!r}")
+    return (run.model, init_obs, action_low, action_high), kwargs
 
 
 def task_action_bounds(task: str) -> tuple[np.ndarray, np.ndarray]:

@@ -126,7 +126,7 @@ class OptimizationConfig:
     start_states: str = "data"
     """Start states of every model episode (E-step simulation, M-step episodes, simulated returns): "data":
     the dataset's episode starts (the authors' D4RL code: real initial states); "task": a fixed sample of
-    :data:`~wme.algorithms.optimization.tasks.TASK_START_SAMPLES` states from the task's own start
+    :data:`~wme.envs.start_states.TASK_START_SAMPLES` states from the task's own start
     distribution, where wme has it in closed form (the pendulum: (pi, 0) + N(0, 0.5^2), the pendulum
     study's and the real evaluation's; random-torque logs start anywhere in th in [-2pi, 4pi])."""
     use_termination: bool = True

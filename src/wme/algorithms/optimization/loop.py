@@ -250,6 +250,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 sac_state, curve = finished
                 log(f"[iter {i}] loaded finished M-step from {run.path(f'iter{i}', 'mstep')}")
             else:
+                run.computed_mstep(i)
                 fresh = sac_state is None or not cfg.warm_start_policy
                 if fresh:
                     sac_state = init_state(k_init, spec)

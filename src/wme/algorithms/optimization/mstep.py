@@ -71,7 +71,8 @@ class MStepInputs(NamedTuple):
     the penalised ones of :func:`~wme.algorithms.optimization.penalty.offline_rewards` with
     ``penalise_offline_rows`` (:func:`mstep_inputs`)."""
     init_obs: jax.Array
-    """(M, S) episode starts of the data (the empirical rho)."""
+    """(M, S) start states of the model episodes: the data's episode starts (the empirical rho) or a sample
+    of the task's start distribution (:func:`start_states_for`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,6 +227,20 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn)
 
 
+def start_states_for(task: Optional[str], data, config: OptimizationConfig, init_obs=None):
+    """``init_obs`` if given, else the model episodes' start states of ``config.start_states``
+    (:func:`~wme.algorithms.optimization.tasks.start_observations`; "task" needs ``task``)."""
+    if init_obs is not None:
+        return init_obs
+    if config.start_states == "data":
+        return data.initial_observations
+    if task is None:
+        raise ValueError(f"start_states={config.start_states!r} needs the task (got task=None)")
+    from wme.algorithms.optimization.tasks import start_observations
+
+    return start_observations(task, data, config.start_states)
+
+
 def mstep_inputs(model: EnsembleModel, error_model: ErrorModel, coef: float, data, config: OptimizationConfig, *,
                  reward_clip: float, init_obs=None) -> MStepInputs:
     """The arrays the jitted M-step reads (:class:`MStepInputs`). The offline rows' rewards: with
@@ -338,8 +353,8 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     ``config.uniform_warmup``; :func:`optimize` passes it for the M-steps that start from a fresh SAC
     state), uniform draws from the action box (:func:`_warmup_policy`), after it (or without) the
     stochastic SAC policy. SAC minibatches: :func:`mstep_inputs` (penalised offline rows). Model episodes
-    start from rows of ``init_obs`` (M, S) (None: the dataset's episode starts; :func:`optimize` passes
-    :func:`~wme.algorithms.optimization.tasks.start_observations` of ``config.start_states``).
+    start from rows of ``init_obs`` (M, S) (None: :func:`start_states_for` ``config.start_states``: the
+    dataset's episode starts, or a sample of the task's start distribution).
 
     Simulated returns (the Fig. 2 curve): ``simulated_return`` sums r_hat, ``simulated_penalized_return``
     sums r_tilde = clip(r_hat - coef (c_hat - h_min), +-reward_clip) over the same episodes
@@ -353,7 +368,8 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     k_loop, k_eval = jax.random.split(key)
     warm = config.uniform_warmup if uniform_warmup is None else bool(uniform_warmup)
     static = _static_for(spec, config, termination_fn, uniform_warmup=warm, reward_fn=reward_fn)
-    inp = mstep_inputs(model, error_model, coef, data, config, reward_clip=reward_clip, init_obs=init_obs)
+    inp = mstep_inputs(model, error_model, coef, data, config, reward_clip=reward_clip,
+                       init_obs=start_states_for(task, data, config, init_obs))
     carry = init_mstep_carry(k_loop, sac_state, spec, inp.init_obs, config)
     init_obs, low, high = inp.init_obs, inp.state_low, inp.state_high
     total = int(config.mstep_steps)

@@ -37,6 +37,7 @@ from wme.algorithms.optimization.mstep import (
     evaluation_point,
     init_mstep_carry,
     mstep_inputs,
+    start_states_for,
     warn_diverged,
 )
 
@@ -76,10 +77,10 @@ def m_step_seeds(keys: Sequence, sac_states: Sequence, spec: SACSpec, models: Se
     warm = config.uniform_warmup if uniform_warmup is None else bool(uniform_warmup)
     static = _static_for(spec, config, termination_fn, uniform_warmup=warm, reward_fn=reward_fn)
     split = [jax.random.split(k) for k in keys]  # (loop key, evaluation key), as m_step
-    carry = stack_trees([init_mstep_carry(kl, s, spec, d.initial_observations, config)
-                         for (kl, _), s, d in zip(split, sac_states, datas)])
-    inps = [mstep_inputs(m, em, c, d, config, reward_clip=rc)
+    inps = [mstep_inputs(m, em, c, d, config, reward_clip=rc, init_obs=start_states_for(task, d, config))
             for m, em, c, d, rc in zip(models, error_models, coefs, datas, reward_clips)]
+    carry = stack_trees([init_mstep_carry(kl, s, spec, pi.init_obs, config)
+                         for (kl, _), s, pi in zip(split, sac_states, inps)])
     inp = stack_trees(inps)
     total, done, n_eval = int(config.mstep_steps), 0, 0
     curves: list[list] = [[] for _ in range(n)]

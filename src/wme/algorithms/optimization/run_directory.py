@@ -63,6 +63,20 @@ from wme.rundir import CorruptRunError, JsonlLog, publish_stage, remove_temporar
 
 KEEP_CHUNKS = 2
 
+ADDED_LATER = {"start_states": "data"}
+"""OptimizationConfig fields added after runs were written, with the value those runs had: left out of the run
+id and the resume check while at that value, so an older run directory still resumes."""
+
+
+def run_identity(header: dict) -> dict:
+    """The part of a run's header that identifies it: without float32 precision entries and without the
+    :data:`ADDED_LATER` fields at their old values."""
+    h = without_float32_precision(header)
+    cfg = h.get("config")
+    if isinstance(cfg, dict):
+        h = {**h, "config": {k: v for k, v in cfg.items() if not (k in ADDED_LATER and v == ADDED_LATER[k])}}
+    return h
+
 
 def dataset_sha256(data) -> str:
     """sha256 over the dataset's arrays (observations, actions, rewards, next_observations, terminals,
@@ -89,6 +103,20 @@ def metrics_step(row: dict, index: int, mstep_steps: int) -> int:
     return int(row["iteration"]) * int(mstep_steps) + int(row.get("step", 0))
 
 
+def _read_rows(path: Path) -> list[dict]:
+    """The rows of a metrics.jsonl another process may be appending to (read only; a partial last line is
+    skipped, not repaired)."""
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue
+    return rows
+
+
 # ---------------------------------------------------------------------------------------------- run directory
 
 
@@ -101,7 +129,7 @@ class _RunDir:
         self.root = None if root is None else Path(root)
         self.header = _as_json(header)
         # the id and the resume check ignore float32 precision entries: runs from before the field existed match
-        self._identity = without_float32_precision(self.header)
+        self._identity = run_identity(self.header)
         self.run_id = hashlib.sha256(json.dumps(self._identity, sort_keys=True).encode()).hexdigest()[:16]
         self.metrics = JsonlLog(None if root is None else os.path.join(root, "metrics.jsonl"), default=json_default,
                                 sinks=sinks)
@@ -115,7 +143,7 @@ class _RunDir:
                                   f"iter0/stage/ directory); it cannot be resumed. Use a new out_dir or delete it.")
         cfg_path = self.root / "config.json"
         if cfg_path.is_file():
-            old = without_float32_precision(read_json_file(cfg_path, "the run's configuration"))
+            old = run_identity(read_json_file(cfg_path, "the run's configuration"))
             new = self._identity
             diff = [k for k in new if old.get(k) != new[k]]
             if "config" in diff:
@@ -182,19 +210,25 @@ class _RunDir:
         self.metrics.add({"stage": "model", **stage})
 
     def adopt_iteration0(self, source, spec: SACSpec) -> bool:
-        """Copy iteration 0 (model stage and finished M-step) of the run in ``source`` into this run, when
-        this run has no iteration 0 yet and ``source`` has a finished one; True if copied. ``source`` must
-        hold a run whose configuration, dataset, task and key equal this run's except ``config.alpha``
-        (iteration 0 is computed from the same keys with unit weights, so it is the same), else ValueError.
-        Its files are validated against its own manifests (a bad file raises CorruptRunError) and
-        published again under this run's id; its iteration-0 M-step metrics rows are copied."""
-        if self.root is None or (self.root / "iter0" / "stage").is_dir():
+        """Copy iteration 0 (model stage and finished M-step) of the run in ``source`` into this run; True if
+        copied. ``source`` must hold a run whose configuration, dataset, task and key equal this run's except
+        ``config.alpha`` (iteration 0 is computed from the same keys with unit weights, so it is the same),
+        else ValueError. Nothing is copied (False) when this run has its own iteration 0 or ``source`` has no
+        finished one (or an unreadable one: a warning). ``source`` is only read (it may be a live run): its
+        published directories are validated against its manifests, its metrics rows parsed without repair.
+        The copy is marked first (``iter0/adopted_from.json``), so a kill between the stage and the M-step is
+        finished by the next call."""
+        if self.root is None:
             return False
-        src_root = Path(source)
-        if src_root.resolve() == self.root.resolve() or not (src_root / "config.json").is_file():
+        src_root = Path(source).resolve()
+        marker = self.root / "iter0" / "adopted_from.json"
+        have_stage, have_mstep = (self.root / "iter0" / "stage").is_dir(), (self.root / "iter0" / "mstep").is_dir()
+        if src_root == self.root.resolve() or have_mstep or (have_stage and not marker.is_file()):
             return False
-        other = without_float32_precision(read_json_file(src_root / "config.json", "the source run's configuration"))
-        other.pop("run_id", None)
+        if not (src_root / "config.json").is_file():
+            return False
+        other = run_identity(read_json_file(src_root / "config.json", "the source run's configuration"))
+        src_id = other.pop("run_id", None)
 
         def strip(h: dict) -> dict:
             return {**h, "config": {k: v for k, v in (h.get("config") or {}).items() if k != "alpha"}}
@@ -207,23 +241,40 @@ class _RunDir:
         if diff:
             raise ValueError(f"cannot share iteration 0 with {src_root}: its run differs in more than alpha "
                              f"({', '.join(diff)})")
-        src = _RunDir(str(src_root), other)
-        loaded, finished = src.load_stage(0), src.load_mstep(0, spec)
-        if loaded is None or finished is None:
+        sd, md = src_root / "iter0" / "stage", src_root / "iter0" / "mstep"
+        if not (sd.is_dir() and md.is_dir()):
             return False
-        stage, model, em, ratio = loaded
-        sac_state, curve = finished
-        seconds = read_json_file(src_root / "iter0" / "mstep" / "mstep.json", "a finished M-step record")["seconds"]
-        self.begin_stage(0)
-        self.publish_stage(0, stage, model, em, ratio, None, None)
-        for row in src.metrics.rows():
+        try:
+            validate_stage(sd, run=src_id, iteration=0)
+            validate_stage(md, run=src_id, iteration=0)
+            stage = read_json_file(sd / "stage.json", "a model-stage record")
+            mres = read_json_file(md / "mstep.json", "a finished M-step record")
+            with open(md / "sac_state.msgpack", "rb") as f:
+                sac_state = state_from_bytes(spec, f.read())
+            rows = _read_rows(src_root / "metrics.jsonl")
+            model = None if have_stage else wmodels.load_model(str(sd / "model"))
+            em = None if have_stage else werr.load_error_model(str(sd / "error_model"))
+        except (CorruptRunError, ValueError, OSError) as e:
+            warnings.warn(f"not sharing iteration 0 with {src_root} (unreadable: {e}); computing it here", stacklevel=3)
+            return False
+        if not have_stage:
+            self.begin_stage(0)
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(marker, {"source": os.fspath(src_root)})
+            self.publish_stage(0, stage, model, em, None, None, None)
+        self.metrics.drop(lambda r: r.get("stage") == "mstep" and r.get("iteration") == 0)
+        for row in rows:
             if row.get("stage") == "mstep" and row.get("iteration") == 0:
                 self.metrics.add(row)
-        self.publish_mstep(0, spec, sac_state, curve, seconds,
+        self.publish_mstep(0, spec, sac_state, mres["curve"], mres["seconds"],
                            {"iteration": 0, "dataset": self.header.get("dataset"),
                             "alpha": (self.header.get("config") or {}).get("alpha")})
-        write_json_atomic(self.root / "iter0" / "adopted_from.json", {"source": os.fspath(source)})
         return True
+
+    def computed_mstep(self, i: int) -> None:
+        """Iteration ``i``'s M-step is computed here: iteration 0 is then no longer a copy."""
+        if self.root is not None and i == 0:
+            (self.root / "iter0" / "adopted_from.json").unlink(missing_ok=True)
 
     def iteration0_source(self) -> Optional[str]:
         """The run directory iteration 0 was copied from (:meth:`adopt_iteration0`), or None."""

@@ -53,29 +53,23 @@ def known_reward_fn(task: str) -> Optional[Callable]:
     return None
 
 
-TASK_START_SAMPLES = 1000
-"""States drawn (key PRNGKey(0)) from a task's start distribution for ``start_states="task"``."""
-
-
 def start_observations(task: str, data, rule: str = "data") -> np.ndarray:
     """(M, S) float32 start states of model episodes: ``rule="data"``: the dataset's episode starts
-    (``data.initial_observations``); ``rule="task"``: :data:`TASK_START_SAMPLES` draws (key PRNGKey(0)) from
-    the task's start distribution where wme has it (pendulum: (pi, 0) + N(0, 0.5^2) per coordinate,
-    :func:`wme.envs.pendulum.evaluation_initial_states`); ValueError for a task without one."""
+    (``data.initial_observations``); ``rule="task"``: :data:`~wme.envs.start_states.TASK_START_SAMPLES` draws
+    (key PRNGKey(0)) from the task's start distribution where wme has it (pendulum: (pi, 0) + N(0, 0.5^2)
+    per coordinate; :func:`wme.envs.start_states.task_start_states`); ValueError for a task without one."""
     if rule == "data":
         return np.asarray(data.initial_observations, np.float32)
     if rule != "task":
         raise ValueError(f"start_states must be 'data' or 'task', got {rule!r}")
-    if task != "pendulum":
+    from wme.envs.start_states import task_start_states
+
+    obs = task_start_states(task)
+    if obs is None:
         raise ValueError(f"start_states='task' needs a task whose start distribution wme knows (pendulum); {task} "
                          "has none: use start_states='data' (the dataset's episode starts)")
-    import jax
-
-    from wme.envs.pendulum import evaluation_initial_states
-
-    obs = np.asarray(evaluation_initial_states(jax.random.PRNGKey(0), TASK_START_SAMPLES), np.float32)
     if obs.shape[1] != data.obs_dim:
-        raise ValueError(f"the {task} start states have dim {obs.shape[1]} but the dataset's observations {data.obs_dim}")
+        raise ValueError(f"the {task} start states have dim {obs.shape[1]}, the dataset's observations {data.obs_dim}")
     return obs
 
 
@@ -88,5 +82,5 @@ def normalized_score(task: str, undiscounted_return) -> Optional[float]:
     return float(d4rl_score(task, undiscounted_return))
 
 
-__all__ = ["MUJOCO_TASKS", "TASKS", "TASK_START_SAMPLES", "action_bounds", "gym_id", "known_reward_fn",
+__all__ = ["MUJOCO_TASKS", "TASKS", "action_bounds", "gym_id", "known_reward_fn",
            "normalized_score", "resolve_task", "start_observations"]

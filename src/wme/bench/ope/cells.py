@@ -219,7 +219,7 @@ class _Runner:
         for p, path in zip(pols, paths):
             old = self.part / f"fqe_{name}_seed{seed}_{p['name']}.json"  # written before the tag
             if path.exists() and _read_json(path).get("fqe_config") != want:
-                path.unlink()  # not these settings after all: redo
+                path.unlink(missing_ok=True)  # not these settings after all: redo
             if not path.exists() and old.exists() and _read_json(old).get("fqe_config") == want:
                 _write_json(path, _read_json(old))
         bar = tqdm(total=len(pols), initial=sum(p.exists() for p in paths), desc=f"{name} seed {seed} FQE",
@@ -228,7 +228,8 @@ class _Runner:
         def compute(j: int) -> None:
             policy = load_policy(pols[j]["path"], deterministic=True)[0]
             r = fqe_evaluate(sub, policy, gamma=cfg.gamma, seed=seed * 1000 + j, config=cfg.fqe)
-            _write_json(paths[j], {"policy": pols[j]["name"], "estimate": r.estimate, "standard_error": r.standard_error,
+            _write_json(paths[j], {"policy": pols[j]["name"], "estimate": r.estimate,
+                                   "standard_error": r.standard_error,
                                    "seconds": r.seconds, "losses": r.losses, "estimate_curve": r.estimate_curve,
                                    "steps": r.steps, "fqe_config": want, "rows": sub.size})
             bar.update(1)
@@ -244,7 +245,8 @@ class _Runner:
             est.append(rec["estimate"])
             c = rec["estimate_curve"]
             change = abs(c[-1] - c[-2]) / max(abs(c[-1]), 1e-6) if len(c) > 1 else None
-            diag.append({"standard_error": rec["standard_error"], "final_loss": rec["losses"][-1] if rec["losses"] else None,
+            diag.append({"standard_error": rec["standard_error"],
+                         "final_loss": rec["losses"][-1] if rec["losses"] else None,
                          "last_tenth_change": change, "value_bounds": [lo, hi],
                          "outside_value_bounds": not lo <= rec["estimate"] <= hi})
             secs.append(rec["seconds"])

@@ -1,7 +1,8 @@
 """The DOPE metrics (Fu et al., ICLR 2021, Sec. 5) of one seed's estimates against the true returns, and
 their aggregation over seeds: mean absolute error (also over the range of the true returns), Spearman
-rank correlation and regret@1; beside them the median absolute error over the policies, which one estimate
-gone astray (FQE's divergence on a policy far from the data) cannot dominate."""
+rank correlation and regret@1; beside them the median absolute error over the policies, which one finite
+estimate gone astray (FQE's divergence on a policy far from the data) cannot dominate when there are at
+least 3 policies."""
 
 from __future__ import annotations
 

@@ -33,7 +33,8 @@ def format_report(summary: dict) -> str:
         "- FQE not run",
         f"- target policies: {cfg.get('policy_set', 'behaviour')} set",
         f"- wall time: {summary['wall_time_s']:.0f} s", "",
-        "Metrics are mean ± std over seeds. |err|/range divides by max - min of the true returns; "
+        "Metrics are mean ± std over seeds. |err|/range divides by max - min of the true returns; median abs "
+        "error: the median over the policies of one seed (robust to one estimate gone astray), then mean ± std; "
         "regret@1 is normalised the same way (0 = the best policy is ranked first). compute: wall seconds per "
         "seed for all target policies (ERM's and Algorithm 2's both include the one ERM model fit of the seed, "
         "which Algorithm 2 starts from; FQE's include its data conversion). "
