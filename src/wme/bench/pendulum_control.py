@@ -213,8 +213,9 @@ def format_report(summary: dict) -> str:
                                                              f" [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]")
         std = "n/a" if r["std"] is None else f"{r['std']:.2f}"
         lines.append(f"| {a} | {r['mean']:.2f} ± {std} | {diff} | {r['seconds']:.0f} |")
+    gap = res["best_mean_gap_to_controller"]
     lines += ["", f"Every alpha's mean beats the random policy: {res['beats_random']}; the best mean is "
-                  f"{res['best_mean_gap_to_controller']:+.2f} from the controller's."]
+                  f"{abs(gap):.2f} {'below' if gap < 0 else 'above'} the controller's."]
     if res.get("baseline") is None:
         lines += ["", "alpha 0 was not run: no paired differences."]
     return "\n".join(lines) + "\n"
