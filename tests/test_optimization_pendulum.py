@@ -65,11 +65,11 @@ def test_start_states_of_the_task_or_of_the_data():
 
 
 def test_mstep_episodes_start_from_the_given_start_states():
-    """m_step's model episodes start from rows of init_obs: with one start state every episode's first
-    stored transition starts there."""
+    """m_step's model episodes start (and restart) from rows of init_obs: with one start state and episodes
+    of 2 steps, every other stored transition starts there."""
     data = generate_offline_dataset(seed=0, num_episodes=2)
     cfg = O.optimization_preset("smoke", model=wmodels.pendulum_model_config(max_epochs=3), mstep_steps=8,
-                                learning_starts=4, eval_interval=8, num_envs=3, max_episode_steps=50,
+                                learning_starts=4, eval_interval=8, num_envs=3, max_episode_steps=2,
                                 divergence_factor=None, sim_eval_episodes=2)
     model, _ = wmodels.fit(jax.random.PRNGKey(0), data, cfg.model)
     nll = werr.dataset_nll(model, data)
@@ -81,9 +81,16 @@ def test_mstep_episodes_start_from_the_given_start_states():
     carry = ms.init_mstep_carry(jax.random.PRNGKey(2), init_state(jax.random.PRNGKey(3), spec), spec,
                                      inp.init_obs, cfg)
     np.testing.assert_array_equal(np.asarray(carry.env_obs), np.repeat(start, 3, axis=0))
+    chunks = []
     res = O.m_step(jax.random.PRNGKey(4), init_state(jax.random.PRNGKey(3), spec), spec, model, em, 0.0, data,
-                   None, cfg, reward_clip=10.0, reward_fn=pendulum_reward, init_obs=start)
+                   None, cfg, reward_clip=10.0, reward_fn=pendulum_reward, init_obs=start,
+                   on_chunk=lambda carry, curve: chunks.append(carry))
     assert res.curve[-1]["step"] == 8
+    buf, size = chunks[-1].buffer, int(chunks[-1].size)
+    assert size == 8 * 3  # 8 iterations x 3 envs, none diverged
+    obs = np.asarray(buf["observations"][:size]).reshape(8, 3, 2)
+    np.testing.assert_array_equal(obs[0::2], np.broadcast_to(start, (4, 3, 2)))  # steps 0, 2, 4, 6: (re)starts
+    assert not np.any(np.all(obs[1::2] == start, axis=-1))  # steps 1, 3, ...: moved on
 
 
 def test_optimize_starts_every_model_episode_from_the_start_states_of_its_setting(monkeypatch):
