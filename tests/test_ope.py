@@ -41,6 +41,8 @@ def test_ope_metrics_exact():
     from wme.bench.ope.metrics import value_bounds
 
     assert value_bounds([-1.0, 0.5, 3.0], 0.9) == pytest.approx((-10.0, 30.0))
+    assert value_bounds([1.0, 2.0], 0.9) == pytest.approx((0.0, 20.0))  # an episode may end at once: 0 inside
+    assert value_bounds([-2.0, -1.0], 0.5) == pytest.approx((-4.0, 0.0))
     with pytest.raises(ValueError, match="finite rewards"):
         value_bounds([np.nan], 0.9)
 

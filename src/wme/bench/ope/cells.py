@@ -238,7 +238,7 @@ class _Runner:
         compute_claimed(paths, compute, on_wait=lambda r: bar.set_postfix_str(f"waiting for {r.name}"))
         bar.close()
         est, diag, secs = [], [], []
-        # no policy's discounted value can leave [min r, max r] / (1 - gamma) of the data's rewards
+        # no policy's discounted value can leave [min(0, min r), max(0, max r)] / (1 - gamma) of the data's rewards
         lo, hi = value_bounds(sub.rewards, cfg.gamma)
         for path in paths:
             rec = _read_json(path)

@@ -32,12 +32,14 @@ def ope_metrics(estimates, true_returns) -> dict:
 
 
 def value_bounds(rewards, gamma: float) -> tuple[float, float]:
-    """[min_n r_n, max_n r_n] / (1 - gamma): no policy's discounted value under rewards in the data's range
-    can lie outside it (sum_t gamma^t r_t with r_t in [a, b] lies in [a, b] / (1 - gamma))."""
+    """[min(0, min_n r_n), max(0, max_n r_n)] / (1 - gamma): no policy's discounted value under rewards in
+    the data's range can lie outside it, whatever its episodes' lengths (sum_{t<T} gamma^t r_t with r_t in
+    [a, b] lies in [min(0, a), max(0, b)] / (1 - gamma) for every T, since an episode may end (a terminal,
+    the horizon) after any step)."""
     r = np.asarray(rewards, np.float64)
     if r.size == 0 or not np.all(np.isfinite(r)) or not 0.0 < gamma < 1.0:
         raise ValueError("value_bounds needs finite rewards and gamma in (0, 1)")
-    return float(r.min()) / (1.0 - gamma), float(r.max()) / (1.0 - gamma)
+    return min(0.0, float(r.min())) / (1.0 - gamma), max(0.0, float(r.max())) / (1.0 - gamma)
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:

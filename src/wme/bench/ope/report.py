@@ -69,8 +69,8 @@ def format_report(summary: dict) -> str:
                           f"{100 * fq['max']:.1f} %) over the last tenth of its steps."]
         ob = d["methods"].get("fqe", {}).get("outside_value_bounds")
         if ob and ob["of"]:
-            lines += ["", f"FQE estimates outside every policy's possible values ([min r, max r] / (1 - gamma) of the "
-                          f"data): {ob['count']} of {ob['of']}."]
+            lines += ["", f"FQE estimates outside every policy's possible values ([min(0, min r), max(0, max r)] / "
+                          f"(1 - gamma) of the data): {ob['count']} of {ob['of']}."]
         vs = d.get("versus_fqe")
         if vs:
             def ci(x):
@@ -102,13 +102,25 @@ def plot_scatter(summary: dict, path: str) -> str:
     for ax, name in zip(axes[0], names):
         d = summary["datasets"][name]
         tru = np.asarray(d["true_returns"])
-        for m, md in d["methods"].items():
-            est = np.asarray(md["estimates"])  # (seeds, K)
-            ax.scatter(np.tile(tru, est.shape[0]), est.ravel(), label=m, alpha=0.7, s=22)
-        lo = min(tru.min(), min(np.min(md["estimates"]) for md in d["methods"].values()))
-        hi = max(tru.max(), max(np.max(md["estimates"]) for md in d["methods"].values()))
+        span = max(float(tru.max() - tru.min()), 1e-6)
+        # the window: the true range widened by one range on each side; estimates beyond it are drawn on
+        # its edge as triangles (and counted in the title), so one diverged estimate cannot hide the rest
+        lo, hi = float(tru.min()) - span, float(tru.max()) + span
+        outside = 0
+        for k, (m, md) in enumerate(d["methods"].items()):
+            est = np.asarray(md["estimates"], np.float64).ravel()  # (seeds * K,)
+            x = np.tile(tru, len(est) // len(tru))
+            inside = (est >= lo) & (est <= hi)
+            colour = f"C{k}"
+            ax.scatter(x[inside], est[inside], label=m, alpha=0.7, s=22, color=colour)
+            above, below = est > hi, est < lo
+            ax.scatter(x[above], np.full(above.sum(), hi), marker="^", s=40, color=colour, alpha=0.9)
+            ax.scatter(x[below], np.full(below.sum(), lo), marker="v", s=40, color=colour, alpha=0.9)
+            outside += int(above.sum() + below.sum())
         ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="estimate = true")
-        ax.set_title(name)
+        ax.set_ylim(lo - 0.03 * (hi - lo), hi + 0.03 * (hi - lo))
+        ax.set_title(name if not outside else f"{name} ({outside} estimates beyond the window: triangles)",
+                     fontsize=9 if outside else None)
         ax.set_xlabel("true discounted return")
         ax.set_ylabel("estimate")
     axes[0][0].legend(fontsize=8)
