@@ -232,10 +232,6 @@ def start_states_for(task: Optional[str], data, config: OptimizationConfig, init
     (:func:`~wme.algorithms.optimization.tasks.start_observations`; "task" needs ``task``)."""
     if init_obs is not None:
         return init_obs
-    if config.start_states == "data":
-        return data.initial_observations
-    if task is None:
-        raise ValueError(f"start_states={config.start_states!r} needs the task (got task=None)")
     from wme.algorithms.optimization.tasks import start_observations
 
     return start_observations(task, data, config.start_states)

@@ -103,6 +103,19 @@ def metrics_step(row: dict, index: int, mstep_steps: int) -> int:
     return int(row["iteration"]) * int(mstep_steps) + int(row.get("step", 0))
 
 
+def _differing_fields(new: dict, old: dict, *, both_sides: bool) -> list[str]:
+    """The header fields where ``new`` and ``old`` differ, ``config.<field>`` for those inside config; over
+    ``new``'s keys only, or (``both_sides``) over the keys of either."""
+    def keys(a: dict, b: dict):
+        return sorted(set(a) | set(b)) if both_sides else list(a)
+
+    diff = [k for k in keys(new, old) if old.get(k) != new.get(k)]
+    if "config" in diff:
+        cn, co = new.get("config") or {}, old.get("config") or {}
+        diff += [f"config.{k}" for k in keys(cn, co) if co.get(k) != cn.get(k)]
+    return diff
+
+
 def _read_rows(path: Path) -> list[dict]:
     """The rows of a metrics.jsonl another process may be appending to (read only; a partial last line is
     skipped, not repaired)."""
@@ -145,9 +158,7 @@ class _RunDir:
         if cfg_path.is_file():
             old = run_identity(read_json_file(cfg_path, "the run's configuration"))
             new = self._identity
-            diff = [k for k in new if old.get(k) != new[k]]
-            if "config" in diff:
-                diff += [f"config.{k}" for k in new["config"] if (old.get("config") or {}).get(k) != new["config"][k]]
+            diff = _differing_fields(new, old, both_sides=False)
             if diff:
                 raise ValueError(f"{self.root} holds a run with other settings ({', '.join(diff)}); "
                                  "use a new out_dir or delete it")
@@ -233,11 +244,7 @@ class _RunDir:
         def strip(h: dict) -> dict:
             return {**h, "config": {k: v for k, v in (h.get("config") or {}).items() if k != "alpha"}}
 
-        mine, theirs = strip(self._identity), strip(other)
-        diff = [k for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
-        if "config" in diff:
-            diff += [f"config.{k}" for k in sorted(set(mine["config"]) | set(theirs["config"]))
-                     if mine["config"].get(k) != theirs["config"].get(k)]
+        diff = _differing_fields(strip(self._identity), strip(other), both_sides=True)
         if diff:
             raise ValueError(f"cannot share iteration 0 with {src_root}: its run differs in more than alpha "
                              f"({', '.join(diff)})")
