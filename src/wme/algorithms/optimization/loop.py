@@ -15,19 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from wme import models as wmodels
 from wme.agents.sac import SACSpec, init_state, make_policy, make_spec, save_policy
 from wme.algorithms.optimization.config import OptimizationConfig, optimization_preset
-from wme.algorithms.optimization.estep import e_step, estimate_weights
 from wme.algorithms.optimization.mstep import init_mstep_carry, m_step
-from wme.algorithms.optimization.penalty import (
-    b_hat_authors,
-    b_hat_paper,
-    penalty_coefficient,
-    penalty_scale,
-)
 from wme.algorithms.optimization.returns import plot_curves, real_returns
 from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256, metrics_step
+from wme.algorithms.optimization.stage import model_stage
 from wme.algorithms.optimization.tasks import (
     action_bounds,
     known_reward_fn,
@@ -38,7 +31,6 @@ from wme.algorithms.optimization.tasks import (
 from wme.checked_io import read_json_file
 from wme.jsonio import write_json_atomic
 from wme.loggers import open_sinks
-from wme.models import error_model as werr
 from wme.models.ensemble import EnsembleModel
 from wme.models.error_model import ErrorModel
 from wme.rundir import publish_dir
@@ -80,18 +72,6 @@ def _key_and_seed(key, seed):
     if isinstance(key, (int, np.integer)):
         return jax.random.PRNGKey(int(key)), int(key) if seed is None else int(seed)
     return key, seed
-
-
-def _penalty_size(rewards, nll, coef: float, h_min: float, reward_clip: float) -> dict:
-    """The penalty's size on the offline rows: ``offline_penalty_mean`` = mean_n |r_tilde_n - r_n| with
-    r_tilde_n = clip(r_n - coef (nll_n - h_min), +-reward_clip) (what the penalised offline rows of the
-    M-step lose, whether or not ``penalise_offline_rows`` is on), ``reward_abs_mean`` = mean_n |r_n| and
-    ``penalty_relative`` = their ratio."""
-    r = np.asarray(rewards, np.float64)
-    r_tilde = np.clip(r - float(coef) * (np.asarray(nll, np.float64) - float(h_min)), -reward_clip, reward_clip)
-    pen = float(np.mean(np.abs(r_tilde - r)))
-    mean_abs = float(np.mean(np.abs(r)))
-    return {"offline_penalty_mean": pen, "reward_abs_mean": mean_abs, "penalty_relative": pen / max(mean_abs, 1e-12)}
 
 
 # ---------------------------------------------------------------------------------------------- Algorithm 3
@@ -187,63 +167,17 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 log(f"[iter {i}] loaded model stage from {run.path(f'iter{i}', 'stage')}")
             else:
                 run.begin_stage(i)
-                t0 = time.perf_counter()
-                stage = {"iteration": i}
-                if i == 0:
-                    model, hist = wmodels.fit(k_model, data, cfg.model, progress=progress, desc="ERM fit")
-                    weights = None
-                    stage["fit"] = hist.to_dict()
-                else:
-                    prev_nll = werr.dataset_nll(model, data)
-                    es = e_step(k_model, model, sac_state.actor_params, spec, data, init_obs, cfg,
-                                  termination_fn=termination_fn, reward_clip=reward_clip, ratio_init=ratio_est,
-                                  reward_fn=reward_fn)
-                    ratio_est = es.ratio
-                    loss_before = werr.weighted_loss(prev_nll, es.weights)
-                    stage["b_hat_before_estep"] = penalty_scale(cfg.penalty_formula, cfg.bprime, prev_nll, es.weights)
-                    stage["weighted_loss_before_estep"] = loss_before
-                    stage["estep_weights"] = es.info
-                    stage["estep_skipped"] = es.skipped
-                    if es.history is not None:
-                        stage["fit"] = es.history.to_dict()
-                    model = es.model
-                    weights = es.weights
-                keep_chat = i > 0 and cfg.alpha == 0  # theta_{i+1} = theta_i: its c_hat too (the authors' code)
-                nll = werr.dataset_nll(model, data)
-                h_min = werr.h_hat_min(nll)
-                if i == 0:
-                    w_b = None
-                elif cfg.alpha == 0:
-                    w_b = np.ones(data.size, np.float32)  # w^0 = 1 exactly: no simulation, no ratio fit
-                elif cfg.recompute_weights:
-                    w_b, ratio_est, winfo = estimate_weights(k_w, model, sac_state.actor_params, spec, data, init_obs,
-                                                               cfg, termination_fn=termination_fn,
-                                                               reward_clip=reward_clip, ratio_init=ratio_est,
-                                                               reward_fn=reward_fn)
-                    stage["bhat_weights"] = winfo
-                else:
-                    w_b = weights
-                loss = werr.weighted_loss(nll, w_b)
-                b_paper, b_authors = b_hat_paper(cfg.bprime, nll, w_b), b_hat_authors(cfg.bprime, nll, w_b)
-                b = b_paper if cfg.penalty_formula == "paper" else b_authors
-                if keep_chat:
-                    einfo = None
-                    err_info = {"kept_from_iteration": i - 1}
-                else:
-                    em, einfo = werr.fit_error_model(k_c, data.inputs(), nll, cfg.error_model)
-                    err_info = einfo.to_dict()
-                b_used = b if cfg.penalty_coef is None else float(cfg.penalty_coef)
-                coef = penalty_coefficient(b_used, cfg.gamma, cfg.resolved_penalty_one_minus_gamma)
-                stage.update(h_min=h_min, weighted_loss=loss, nll_mean=float(nll.mean()), b_hat=b,
-                             b_hat_paper=b_paper, b_hat_authors=b_authors, penalty_formula=cfg.penalty_formula,
-                             b_used=b_used, penalty_coef=coef, reward_clip=reward_clip,
-                             **_penalty_size(data.rewards, nll, coef, float(em.h_min), reward_clip),
-                             error_model=err_info, seconds=time.perf_counter() - t0)
-                stage = _as_json(stage)
-                run.publish_stage(i, stage, model, em, ratio_est, weights, w_b)
-                r2 = "kept" if einfo is None else f"{einfo.r2:.3f}"
-                log(f"[iter {i}] model stage: h_min {h_min:.3f}  L_hat {loss:.3f}  b_hat {b:.4g} "
-                    f"({cfg.penalty_formula})  penalty/|r| {stage['penalty_relative']:.3g}  c_hat R^2 {r2}")
+                res = model_stage(i, (k_model, k_w, k_c), data, cfg, spec, model=model, error_model=em,
+                                  actor_params=None if sac_state is None else sac_state.actor_params,
+                                  ratio_init=ratio_est, init_obs=init_obs, termination_fn=termination_fn,
+                                  reward_clip=reward_clip, reward_fn=reward_fn, progress=progress)
+                model, em, ratio_est = res.model, res.error_model, res.ratio
+                stage = _as_json(res.stage)
+                run.publish_stage(i, stage, model, em, ratio_est, res.weights, res.bhat_weights)
+                r2 = stage["error_model"].get("r2")
+                log(f"[iter {i}] model stage: h_min {stage['h_min']:.3f}  L_hat {stage['weighted_loss']:.3f}  "
+                    f"b_hat {stage['b_hat']:.4g} ({cfg.penalty_formula})  penalty/|r| {stage['penalty_relative']:.3g}"
+                    f"  c_hat R^2 {'kept' if r2 is None else f'{r2:.3f}'}")
             # ---------------------------------------------------------------- M-step
             finished = run.load_mstep(i, spec)
             if finished is not None:
