@@ -68,24 +68,38 @@ def main(argv=None) -> None:
         return m_step_seeds(keys, states, spec, models, ems, coefs, datas, "pendulum", cfg, reward_clips=clips,
                             eval_seeds=evals, **kw)
 
-    times, results = {}, {}
+    def scan_seconds(name, res):
+        # the jitted chunks alone (model rollouts + SAC updates), without the per-seed evaluations between them
+        if name == "batched":
+            return sum(p["chunk_seconds"] for p in res[0].curve)
+        return sum(p["chunk_seconds"] for r in res for p in r.curve)
+
+    times, chunk_times, results = {}, {}, {}
     for name, fn in (("sequential", sequential), ("batched", batched)):
         results[name] = fn()  # compiles
-        best = float("inf")
+        best, best_chunks = float("inf"), float("inf")
         for _ in range(a.repeats):
             t0 = time.perf_counter()
             results[name] = fn()
             best = min(best, time.perf_counter() - t0)
-        times[name] = best
-        print(f"{name:>10}: {best:7.2f} s for {a.seeds} seeds x {a.steps} iterations")
+            best_chunks = min(best_chunks, scan_seconds(name, results[name]))
+        times[name], chunk_times[name] = best, best_chunks
+        print(f"{name:>10}: {best:7.2f} s for {a.seeds} seeds x {a.steps} iterations "
+              f"({best_chunks:.2f} s of it in the jitted chunks)")
     diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
                for r, q in zip(results["sequential"], results["batched"])
                for x, y in zip(jax.tree_util.tree_leaves(r.sac_state), jax.tree_util.tree_leaves(q.sac_state)))
     speedup = times["sequential"] / times["batched"]
-    print(f"speed-up {speedup:.2f}x; largest SAC parameter difference {diff:.2e}")
+    chunk_speedup = chunk_times["sequential"] / chunk_times["batched"]
+    print(f"speed-up {speedup:.2f}x (jitted chunks alone {chunk_speedup:.2f}x); largest SAC parameter difference "
+          f"{diff:.2e}")
+    m = cfg.model
     write_result(a.out, {"seeds": a.seeds, "steps": a.steps, "repeats": a.repeats, "quick": a.quick,
-                         "seconds": times, "speedup": speedup, "max_param_abs_diff": diff,
-                         "settings": "pendulum-control quick preset: SAC 2x64, 8 envs, 1x8 tanh model, known reward"})
+                         "seconds": times, "chunk_seconds": chunk_times, "speedup": speedup,
+                         "chunk_speedup": chunk_speedup, "max_param_abs_diff": diff,
+                         "settings": f"pendulum-control quick preset: SAC {'x'.join(map(str, cfg.sac.hidden_sizes))}, "
+                                     f"{cfg.num_envs} envs, {m.num_members} x {'x'.join(map(str, m.hidden_sizes))} "
+                                     f"{m.activation} model, known reward"})
 
 
 if __name__ == "__main__":
