@@ -8,7 +8,7 @@ largest difference of the resulting SAC parameters.
 Settings: ``wme bench pendulum-control``'s quick preset (SAC 2 x 64, 8 model episodes in parallel, the
 pendulum study's 1 x 8 tanh model with the known reward), ``--steps`` M-step iterations each, evaluations
 every ``--steps / 2`` (real and simulated, per seed in both variants). Each variant is run once to compile,
-then timed ``--repeats`` times (best reported). Models and c_hat are fitted once per seed beforehand.
+then timed ``--repeats`` times, the two variants alternating (best of each reported). Models and c_hat are fitted once per seed beforehand.
 """
 
 from __future__ import annotations
@@ -74,18 +74,19 @@ def main(argv=None) -> None:
             return sum(p["chunk_seconds"] for p in res[0].curve)
         return sum(p["chunk_seconds"] for r in res for p in r.curve)
 
-    times, chunk_times, results = {}, {}, {}
-    for name, fn in (("sequential", sequential), ("batched", batched)):
-        results[name] = fn()  # compiles
-        best, best_chunks = float("inf"), float("inf")
-        for _ in range(a.repeats):
+    variants = (("sequential", sequential), ("batched", batched))
+    times = {name: float("inf") for name, _ in variants}
+    chunk_times = dict(times)
+    results = {name: fn() for name, fn in variants}  # compiles both
+    for _ in range(a.repeats):  # interleaved, so that the machine's drift hits both variants alike
+        for name, fn in variants:
             t0 = time.perf_counter()
             results[name] = fn()
-            best = min(best, time.perf_counter() - t0)
-            best_chunks = min(best_chunks, scan_seconds(name, results[name]))
-        times[name], chunk_times[name] = best, best_chunks
-        print(f"{name:>10}: {best:7.2f} s for {a.seeds} seeds x {a.steps} iterations "
-              f"({best_chunks:.2f} s of it in the jitted chunks)")
+            times[name] = min(times[name], time.perf_counter() - t0)
+            chunk_times[name] = min(chunk_times[name], scan_seconds(name, results[name]))
+    for name, _ in variants:
+        print(f"{name:>10}: {times[name]:7.2f} s for {a.seeds} seeds x {a.steps} iterations "
+              f"({chunk_times[name]:.2f} s of it in the jitted chunks)")
     diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
                for r, q in zip(results["sequential"], results["batched"])
                for x, y in zip(jax.tree_util.tree_leaves(r.sac_state), jax.tree_util.tree_leaves(q.sac_state)))
