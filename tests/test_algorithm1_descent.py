@@ -337,8 +337,9 @@ def test_weighted_fit_centred_scheme_is_not_stationary(which, rho, full, shared,
     wfit = pb.fit(th, pb.weights(th))  # theta_wfit* of the fixed point, recomputed
     np.testing.assert_allclose(np.asarray(wfit), np.asarray(old.extra["theta_wfit"]), atol=1e-9)
     g = pb.grad(th)
-    # the fixed-point identity grad L_hat(theta*) = -rho (theta* - theta_wfit*)
-    np.testing.assert_allclose(np.asarray(g), np.asarray(-rho * (th - wfit)), rtol=1e-7, atol=1e-12)
+    # the fixed-point identity grad L_hat(theta*) = -rho (theta* - theta_wfit*), to the precision theta_wfit* is
+    # recomputed with (1e-9 above, times rho); 1e-12 alone failed on an AVX2-only CPU (4.4e-11 at rho 10)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(-rho * (th - wfit)), rtol=1e-7, atol=rho * 1e-9)
     np.testing.assert_allclose(float(jnp.linalg.norm(g)), rho * float(jnp.linalg.norm(th - wfit)), rtol=1e-7)
     assert float(jnp.linalg.norm(g)) > 100 * pb.tol
     assert float(pb.loss(results[which][0].theta)) < float(pb.loss(th)) - 1e-5
