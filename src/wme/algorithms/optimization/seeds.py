@@ -84,9 +84,11 @@ def optimize_seeds(seeds: Sequence[int], data, config: OptimizationConfig, *, al
     iter_keys = {s: jax.random.split(jax.random.PRNGKey(s), config.num_iterations + 1) for s in seeds}
     timings: dict = {}
 
+    def keys_of(s, i):  # optimize's (k_model, k_w, k_c, k_init, k_m) of seed s, iteration i
+        return jax.random.split(iter_keys[s][i], 5)
+
     def stage_for(cfg, i, s, st: Optional[_SeedState]):
-        k_model, k_w, k_c, _, _ = jax.random.split(iter_keys[s][i], 5)
-        return model_stage(i, (k_model, k_w, k_c), data, cfg, spec, model=None if st is None else st.model,
+        return model_stage(i, tuple(keys_of(s, i)[:3]), data, cfg, spec, model=None if st is None else st.model,
                            error_model=None if st is None else st.error_model,
                            actor_params=None if st is None else st.sac_state.actor_params,
                            ratio_init=None if st is None else st.ratio, init_obs=init_obs,
@@ -94,7 +96,7 @@ def optimize_seeds(seeds: Sequence[int], data, config: OptimizationConfig, *, al
                            progress=progress)
 
     def msteps(cfg, i, states: list, fresh: bool):
-        res = m_step_seeds([jax.random.split(iter_keys[s][i], 5)[4] for s in seeds], [st.sac_state for st in states],
+        res = m_step_seeds([keys_of(s, i)[4] for s in seeds], [st.sac_state for st in states],
                            spec, [st.model for st in states], [st.error_model for st in states],
                            [st.stages[-1]["penalty_coef"] for st in states], [data] * len(seeds), task, cfg,
                            reward_clips=[reward_clip] * len(seeds), eval_seeds=[10_000 + s for s in seeds],
@@ -110,8 +112,7 @@ def optimize_seeds(seeds: Sequence[int], data, config: OptimizationConfig, *, al
     base = []
     for s in seeds:
         r = stage_for(cfg0, 0, s, None)
-        k_init = jax.random.split(iter_keys[s][0], 5)[3]
-        base.append(_SeedState(r.model, r.error_model, r.ratio, init_state(k_init, spec), [_as_json(r.stage)], []))
+        base.append(_SeedState(r.model, r.error_model, r.ratio, init_state(keys_of(s, 0)[3], spec), [_as_json(r.stage)], []))
         log(f"[seed {s}] iteration 0 model stage: {r.stage['seconds']:.1f} s")
     timings["iteration0_model_stages"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -133,7 +134,7 @@ def optimize_seeds(seeds: Sequence[int], data, config: OptimizationConfig, *, al
             t_stage += time.perf_counter() - t0
             if not cfg.warm_start_policy:
                 for s, st in zip(seeds, states):
-                    st.sac_state = init_state(jax.random.split(iter_keys[s][i], 5)[3], spec)
+                    st.sac_state = init_state(keys_of(s, i)[3], spec)
             t0 = time.perf_counter()
             msteps(cfg, i, states, fresh=not cfg.warm_start_policy)
             t_m += time.perf_counter() - t0
