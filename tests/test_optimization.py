@@ -438,6 +438,40 @@ def test_grid_report_beside_the_paper(grid):
     assert D.paper_row("hopper-medium-v2") == D.PAPER_TABLE1["hopper-medium"]
 
 
+def test_grid_report_data_column_and_paired_difference(grid):
+    """The report's data column is the dataset's own normalised mean episode return; the paired column is
+    the per-seed difference alpha 0.2 - alpha 0 of the cells' final scores; the figure is written."""
+    from wme.eval import normalized_score as ns
+
+    row = grid["report"]["rows"]["hopper-medium"]
+    data = grid["data"]
+    assert row["data"]["normalized_score"] == pytest.approx(ns("hopper", float(np.mean(data.episode_returns()))))
+    assert row["data"]["episodes"] == data.num_episodes
+    a0, a2 = _summary(grid, 0.0)["normalized_score"], _summary(grid, 0.2)["normalized_score"]
+    d = row["paired"]["alpha=0.2"]
+    assert d["n"] == 1 and d["seeds"] == [SEED] and d["per_seed"] == [pytest.approx(a2 - a0)] and d["ci"] is None
+    for alpha, v in ((0.0, a0), (0.2, a2)):
+        assert row["ours"][f"alpha={alpha:g}"]["beats_data"] == ([SEED] if v > row["data"]["normalized_score"] else [])
+    md = (grid["out"] / "report.md").read_text()
+    assert "| dataset | data | ours alpha=0 | ours alpha=0.2 | ours alpha=0.2 − alpha=0 |" in md
+    assert f"| hopper-medium | {row['data']['normalized_score']:.1f} |" in md and f"{a2 - a0:+.1f} (n=1)" in md
+    assert (grid["out"] / "report.png").stat().st_size > 1000
+
+    # two seeds with a missing cell: the pairs are the seeds where both finished, with a bootstrap interval
+    fake = {("x", 0.0, 1): {"normalized_score": 10.0}, ("x", 0.2, 1): {"normalized_score": 14.0},
+            ("x", 0.0, 2): {"normalized_score": 20.0}, ("x", 0.2, 2): {"normalized_score": 22.0},
+            ("x", 0.0, 3): {"normalized_score": 5.0}, ("x", 0.2, 3): {"error": "boom"}}
+    for c in fake.values():
+        c.setdefault("return_mean", 0.0)
+    rep = D.build_report(fake, ["x"], (0.0, 0.2), (1, 2, 3), "cpu", data_scores={"x": {"normalized_score": 12.0}})
+    d = rep["rows"]["x"]["paired"]["alpha=0.2"]
+    assert d["seeds"] == [1, 2] and d["per_seed"] == [4.0, 2.0] and d["mean"] == 3.0 and 2.0 <= d["ci"][0] <= d["ci"][1] <= 4.0
+    assert rep["rows"]["x"]["ours"]["alpha=0"]["beats_data"] == [2]
+    assert rep["rows"]["x"]["ours"]["alpha=0.2"]["beats_data"] == [1, 2]
+    assert "[1/3 > data]" in D.report_markdown(rep) and "[2/2 > data]" in D.report_markdown(rep)
+    assert D.data_score("no-such-dataset") is None
+
+
 def test_cli_train_and_bench_resume_finished_cells(grid):
     """``wme train`` and ``wme bench d4rl``, the installed console script in subprocesses (their bad
     inputs: tests/test_cli_commands.py), on the finished smoke cells: train resumes its cell and
@@ -475,7 +509,7 @@ def test_cli_train_and_bench_resume_finished_cells(grid):
     res = subprocess.run([exe, "bench", "d4rl", "--datasets", "hopper-medium", "--seeds", "1", "--preset", "smoke",
                           "--out", str(grid["out"]), "--no-progress"], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
-    assert "| hopper-medium |" in res.stdout and f"wrote {grid['out'] / 'report.md'} and report.json" in res.stdout
+    assert "| hopper-medium |" in res.stdout and f"wrote {grid['out'] / 'report.md'}, report.json and report.png" in res.stdout
     assert json.loads((grid["out"] / "report.json").read_text())["rows"] == grid["report"]["rows"]
     assert (grid["out"] / "report.md").read_text() in res.stdout
 

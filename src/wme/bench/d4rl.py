@@ -12,7 +12,7 @@ by side, clearly labelled, not as a like-for-like comparison.
 
 Layout of ``out_dir``: ``cells/<dataset>/alpha<a>/seed<s>/`` (an :func:`optimize` run directory,
 resumable: a re-run skips finished stages and finished cells), ``grid.json`` (the grid and preset),
-``report.md``, ``report.json``.
+``report.md``, ``report.json``, ``report.png`` (:func:`wme.bench.d4rl_plot.plot_grid_scores`).
 """
 
 from __future__ import annotations
@@ -178,11 +178,51 @@ def _fmt(mean, std) -> str:
     return f"{mean:.1f}" if std is None else f"{mean:.1f} ± {std:.1f}"
 
 
+def data_score(dataset: str) -> Optional[dict]:
+    """The dataset's own score: ``return_mean`` (mean undiscounted return of its episodes, the last one
+    possibly cut by the dataset's end), ``normalized_score`` (D4RL-normalised, its task from the dataset's
+    name) and ``episodes``; None when the dataset cannot be read or its task is unknown."""
+    from wme.data import load
+    from wme.eval.scores import normalized_score, task_of
+
+    try:
+        data = load(dataset)
+        task = task_of(str(data.metadata.get("name") or os.path.basename(str(dataset))))
+        ret = float(np.mean(data.episode_returns()))
+        return {"return_mean": ret, "normalized_score": float(normalized_score(task, ret)),
+                "episodes": int(data.num_episodes)}
+    except (ValueError, FileNotFoundError, KeyError, OSError):
+        return None
+
+
+def _paired_to_first(results: dict, ds: str, alphas: Sequence[float], seeds: Sequence[int]) -> dict:
+    """Per alpha after the first: the paired difference of the final scores to ``alphas[0]`` over the seeds
+    where both cells finished (:func:`wme.bench.stats.paired_bootstrap`, with their ``seeds``; None without
+    a finished pair)."""
+    from wme.bench.stats import paired_bootstrap
+
+    def score(a, s):
+        return results.get((ds, a, s), {}).get("normalized_score")
+
+    out = {}
+    for a in alphas[1:]:
+        both = [s for s in seeds if score(a, s) is not None and score(alphas[0], s) is not None]
+        d = None
+        if both:
+            d = {**paired_bootstrap([score(a, s) for s in both], [score(alphas[0], s) for s in both]), "seeds": both}
+        out[f"alpha={float(a):g}"] = d
+    return out
+
+
 def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float], seeds: Sequence[int],
-                 preset: str) -> dict:
-    """Table-1 report dict from cell summaries ``results[(dataset, alpha, seed)]``."""
+                 preset: str, data_scores: Optional[dict] = None) -> dict:
+    """Table-1 report dict from cell summaries ``results[(dataset, alpha, seed)]``; ``data_scores[dataset]``:
+    :func:`data_score` of each dataset (computed here when not given). Per dataset: ``data`` (the data's own
+    score), ``ours`` (per alpha: mean, std, values ...; ``beats_data``: the seeds whose score exceeds the
+    data's), ``paired`` (per later alpha: the paired bootstrap difference to the first alpha) and ``paper``."""
     rows = {}
     for ds in datasets:
+        data = data_scores.get(ds) if data_scores is not None else data_score(ds)
         ours = {}
         for a in alphas:
             cells = [results.get((ds, a, s), {}) for s in seeds]
@@ -195,9 +235,12 @@ def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float]
             st["b_hat"] = [c.get("b_hat") for c in ok]
             st["last_curve_normalized"] = _stats([c["last_curve_normalized"] for c in ok
                                                   if c.get("last_curve_normalized") is not None])
+            if data is not None:
+                st["beats_data"] = [s for s, c in zip(seeds, cells)
+                                    if c.get("normalized_score", -np.inf) > data["normalized_score"]]
             ours[f"alpha={float(a):g}"] = st
         paper = paper_row(ds)
-        rows[ds] = {"ours": ours,
+        rows[ds] = {"data": data, "ours": ours, "paired": _paired_to_first(results, ds, alphas, seeds),
                     "paper": None if paper is None else {k: {"mean": v[0], "std": v[1]} for k, v in paper.items()}}
     return {
         "title": "Policy optimisation by weighted model estimation (Algorithm 3): D4RL-normalised scores",
@@ -207,6 +250,9 @@ def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float]
         "preset": preset, "alphas": [float(a) for a in alphas], "seeds": [int(s) for s in seeds],
         "score": "final real-environment evaluation of the last M-step, D4RL-normalised; mean ± std "
                  "(population std) over seeds",
+        "data_column": "the dataset's own score: mean return of its episodes, D4RL-normalised",
+        "paired_column": "paired difference to the first alpha over the seeds where both finished: mean "
+                         "[percentile bootstrap 95 % interval, 10,000 resamples]",
         "rows": rows,
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": machine_info(),
@@ -216,24 +262,38 @@ def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float]
 def report_markdown(report: dict) -> str:
     """The report as a Markdown table."""
     alphas = [f"alpha={a:g}" for a in report["alphas"]]
-    head = ["dataset"] + [f"ours {a}" for a in alphas] + [f"paper {c}" for c in PAPER_COLUMNS]
+    diffs = [f"{a} − {alphas[0]}" for a in alphas[1:]]
+    head = (["dataset", "data"] + [f"ours {a}" for a in alphas] + [f"ours {d}" for d in diffs]
+            + [f"paper {c}" for c in PAPER_COLUMNS])
     lines = [f"# {report['title']}", "",
              f"- **ours**: {report['ours_label']}; preset `{report['preset']}`, seeds {report['seeds']}.",
              f"- **paper**: {report['paper_label']}. Source: {report['paper_source']}",
-             f"- Score: {report['score']}.",
+             f"- Score: {report['score']}; [k/n > data]: k of the n finished seeds score above the data.",
+             f"- data: {report.get('data_column', '-')}.",
+             f"- ours {diffs[0] if diffs else 'difference'}: {report.get('paired_column', '-')}.",
              "- The two halves use different data (ours are built locally), so they are shown side by side, "
              "not as a like-for-like comparison.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for ds, row in report["rows"].items():
-        cells = [ds]
+        data = row.get("data")
+        cells = [ds, "-" if data is None else f"{data['normalized_score']:.1f}"]
         for a in alphas:
             o = row["ours"][a]
             txt = _fmt(o["mean"], o["std"] if o["n"] > 1 else None)
             if o["n"]:
                 txt += f" (n={o['n']})"
+                if "beats_data" in o:
+                    txt += f" [{len(o['beats_data'])}/{o['n']} > data]"
             if o["failed"]:
                 txt += f" [failed seeds {o['failed']}]"
             cells.append(txt)
+        for a in alphas[1:]:
+            d = (row.get("paired") or {}).get(a)
+            if d is None:
+                cells.append("-")
+            else:
+                ci = "" if d["ci"] is None else f" [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}]"
+                cells.append(f"{d['mean']:+.1f}{ci} (n={d['n']})")
         p = row["paper"]
         cells += ([_fmt(p[c]["mean"], p[c]["std"]) for c in PAPER_COLUMNS] if p else ["-"] * len(PAPER_COLUMNS))
         lines.append("| " + " | ".join(cells) + " |")
@@ -290,7 +350,8 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
         WME_DATA_DIR is forwarded to the workers, which must see the same paths).
       logger: "none", "tensorboard" or "wandb": every cell's metrics also go there
         (:func:`wme.algorithms.optimization.optimize`; TensorBoard files in each cell's directory).
-    Returns the report dict (also ``out_dir/report.json``; ``report.md`` beside it). A failing cell
+    Returns the report dict (also ``out_dir/report.json``; ``report.md`` and the per-seed figure ``report.png``
+    beside it). A failing cell
     is recorded (its seeds listed under "failed") and the other cells still run.
     """
     datasets, alphas, seeds = _checked_grid(datasets, alphas, seeds, preset, backend, workers)
@@ -313,10 +374,13 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
     _write_json(out / "report.json", report)
     with open(out / "report.md", "w") as f:
         f.write(report_markdown(report))
+    from wme.bench.d4rl_plot import plot_grid_scores
+
+    plot_grid_scores(report, str(out / "report.png"))
     return report
 
 
 __all__ = [
     "DEFAULT_ALPHAS", "DEFAULT_DATASETS", "PAPER_COLUMNS", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "build_report",
-    "cell_dir", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
+    "cell_dir", "data_score", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
 ]

@@ -134,6 +134,6 @@ class BenchD4RL:
                                out, backend=self.backend, ray_address=self.ray_address, overrides=self.overrides(),
                                progress=not self.no_progress, workers=self.workers, logger=self.logger)
         sys.stdout.write(report_markdown(report))
-        print(f"wrote {os.path.join(out, 'report.md')} and report.json")
+        print(f"wrote {os.path.join(out, 'report.md')}, report.json and report.png")
         failed = any(o["failed"] for r in report["rows"].values() for o in r["ours"].values())
         return 1 if failed else 0
