@@ -7,10 +7,10 @@ Drawn with matplotlib's object-oriented API on an Agg canvas (no pyplot, nothing
 from __future__ import annotations
 
 import math
-import os
 
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+
+from wme.bench.plots import _save
 
 
 def plot_grid_scores(report: dict, path: str) -> str:
@@ -49,10 +49,7 @@ def plot_grid_scores(report: dict, path: str) -> str:
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle(f"preset {report['preset']}: final score per seed (dots), mean (bar), data (dashed)", fontsize=10)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    return path
+    return _save(fig, path)
 
 
 __all__ = ["plot_grid_scores"]
