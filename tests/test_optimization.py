@@ -126,6 +126,33 @@ def test_alpha_only_changes_the_estep_weights(grid):
     assert np.all(np.load(_cell(grid, 0.0) / "iter1" / "stage" / "bhat_weights.npy") == 1.0)
 
 
+def test_grid_first_alpha_copies_iteration0_from_a_later_alphas_finished_cell(grid, tmp_path):
+    """A later alpha's finished cell (here: the grid's alpha 0.2 cell copied into a fresh grid directory, as a
+    probe run placed there would be) lends its iteration 0 to the first alpha's cell, which then ends as the
+    cell that computed everything itself (up to wall-clock fields)."""
+    out = tmp_path / "grid2"
+    shutil.copytree(_cell(grid, 0.2), D.cell_dir(out, "hopper-medium", 0.2, SEED))
+    assert D._finished_iteration0(None) is None
+    assert D._finished_iteration0([str(D.cell_dir(out, "hopper-medium", 0.0, SEED))]) is None
+    src = D.cell_dir(out, "hopper-medium", 0.2, SEED)
+    assert D._finished_iteration0(str(src)) == D._finished_iteration0((str(tmp_path / "none"), str(src))) == str(src)
+    D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(out), progress=False)
+    with open(D.cell_dir(out, "hopper-medium", 0.0, SEED) / "summary.json") as f:
+        s = json.load(f)
+    assert s["iteration0_from"] == str(src.resolve())
+    assert _without_clock(s) == _without_clock(_summary(grid, 0.0))
+
+
+def _without_clock(obj):
+    """``obj`` without wall-clock fields and the iteration-0 source (what a shared iteration 0 may change)."""
+    if isinstance(obj, dict):
+        return {k: _without_clock(v) for k, v in obj.items()
+                if "seconds" not in k and k not in ("iterations_per_second", "iteration0_from")}
+    if isinstance(obj, list):
+        return [_without_clock(v) for v in obj]
+    return obj
+
+
 def test_alpha_zero_estep_keeps_the_erm_model(grid):
     """alpha = 0 (the paper's remark, the authors' code): no simulation, ratio fit or re-fit; the
     E-step returns theta_i itself with weights exactly one. alpha > 0 re-fits."""

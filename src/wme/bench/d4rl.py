@@ -79,13 +79,25 @@ def cell_dir(out_dir, dataset: str, alpha: float, seed: int) -> Path:
     return Path(out_dir) / "cells" / name / _alpha_tag(alpha) / f"seed{int(seed)}"
 
 
+def _finished_iteration0(candidates) -> Optional[str]:
+    """The first of ``candidates`` (run directories; one path or a sequence) whose iteration 0 is finished
+    (``iter0/mstep`` published), else None."""
+    if candidates is None:
+        return None
+    for d in ([candidates] if isinstance(candidates, (str, os.PathLike)) else candidates):
+        if (Path(d) / "iter0" / "mstep").is_dir() and (Path(d) / "config.json").is_file():
+            return str(d)
+    return None
+
+
 def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overrides: Optional[dict] = None,
-             progress: bool = False, logger: str = "none", iteration0_from: Optional[str] = None) -> dict:
+             progress: bool = False, logger: str = "none", iteration0_from=None) -> dict:
     """One (dataset, alpha, seed) cell: :func:`optimize` with ``optimization_preset(preset, alpha=alpha,
     **overrides)`` and ``key = PRNGKey(seed)``; returns its summary (finished cells are read back, or,
     with a ``logger`` other than "none", resumed so that their metrics reach it). ``iteration0_from``: the
-    cell of the same dataset and seed with another alpha, whose finished iteration 0 (alpha-independent)
-    is copied instead of recomputed (``optimize(iteration0_from=...)``)."""
+    cell(s) of the same dataset and seed with other alphas (one path or a sequence, tried in order); the
+    first whose iteration 0 (alpha-independent) is finished has it copied instead of recomputed
+    (``optimize(iteration0_from=...)``)."""
     from wme.algorithms.optimization import optimization_preset, optimize
 
     summary_path = Path(out) / "summary.json"
@@ -100,7 +112,7 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
         if same and logger == "none":
             return s
     res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger,
-                   iteration0_from=None if iteration0_from is None else str(iteration0_from))
+                   iteration0_from=_finished_iteration0(iteration0_from))
     return res.summary
 
 
@@ -362,9 +374,10 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                                     "preset": preset, "backend": backend,
                                     "overrides": {k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
                                                   for k, v in (overrides or {}).items()}})
-    # iteration 0 does not depend on alpha: a cell copies it from the first alpha's cell of its (dataset, seed)
-    # when that one has finished it (in turn: always; in a pool or on Ray: when it is done first)
-    cells = [(ds, a, s, cell_dir(out, ds, a, s), None if a == alphas[0] else str(cell_dir(out, ds, alphas[0], s)))
+    # iteration 0 does not depend on alpha: a cell copies it from another alpha's cell of its (dataset, seed)
+    # that has finished it (the first alpha's first; in turn the first alpha's cell always has: it runs first;
+    # in a pool or on Ray: when it is done first; a later alpha's cell from an earlier grid counts too)
+    cells = [(ds, a, s, cell_dir(out, ds, a, s), tuple(str(cell_dir(out, ds, b, s)) for b in alphas if b != a))
              for ds in datasets for a in alphas for s in seeds]
     if backend == "local":
         results = _run_local(cells, preset, overrides, progress, workers, logger)
