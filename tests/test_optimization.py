@@ -140,17 +140,7 @@ def test_grid_first_alpha_copies_iteration0_from_a_later_alphas_finished_cell(gr
     with open(D.cell_dir(out, "hopper-medium", 0.0, SEED) / "summary.json") as f:
         s = json.load(f)
     assert s["iteration0_from"] == str(src.resolve())
-    assert _without_clock(s) == _without_clock(_summary(grid, 0.0))
-
-
-def _without_clock(obj):
-    """``obj`` without wall-clock fields and the iteration-0 source (what a shared iteration 0 may change)."""
-    if isinstance(obj, dict):
-        return {k: _without_clock(v) for k, v in obj.items()
-                if "seconds" not in k and k not in ("iterations_per_second", "iteration0_from")}
-    if isinstance(obj, list):
-        return [_without_clock(v) for v in obj]
-    return obj
+    assert ORD.without_clock(s) == ORD.without_clock(_summary(grid, 0.0))
 
 
 def test_alpha_zero_estep_keeps_the_erm_model(grid):

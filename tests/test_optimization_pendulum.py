@@ -11,6 +11,7 @@ from wme.models import error_model as werr
 from wme.agents.sac import init_state, make_spec
 from wme.algorithms import optimization as O
 from wme.algorithms.optimization import mstep as ms
+from wme.algorithms.optimization import run_directory as ORD
 from wme.algorithms.optimization import tasks
 from wme.algorithms.optimization.returns import simulated_evaluation
 from wme.envs.pendulum import ENV_ID, MAX_TORQUE, generate_offline_dataset, pendulum_reward
@@ -134,16 +135,6 @@ def test_algorithm3_smoke_run_on_the_pendulum(tmp_path):
         O.optimize(0, data, task="hopper", config=hopper_cfg, progress=False)
 
 
-def _without_clock(obj):
-    """``obj`` without wall-clock fields and the iteration-0 source (what a shared iteration 0 may change)."""
-    if isinstance(obj, dict):
-        return {k: _without_clock(v) for k, v in obj.items()
-                if "seconds" not in k and k not in ("iterations_per_second", "iteration0_from")}
-    if isinstance(obj, list):
-        return [_without_clock(v) for v in obj]
-    return obj
-
-
 @pytest.mark.slow
 def test_a_shared_iteration0_gives_the_run_that_computes_it(tmp_path):
     """optimize(iteration0_from=...) copies a finished run's iteration 0 when the runs differ only in alpha:
@@ -162,7 +153,7 @@ def test_a_shared_iteration0_gives_the_run_that_computes_it(tmp_path):
     own = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_own"), progress=False)
     src = str((tmp_path / "a0").resolve())
     assert shared.summary["iteration0_from"] == src and own.summary["iteration0_from"] is None
-    assert _without_clock(shared.summary) == _without_clock(own.summary)
+    assert ORD.without_clock(shared.summary) == ORD.without_clock(own.summary)
     assert (tmp_path / "a2_shared" / "iter1" / "stage" / "ratio.msgpack").is_file()  # its own E-step ran
     # resuming the finished shared run reads it back, with its source still recorded
     again = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_shared"), progress=False,
@@ -178,11 +169,11 @@ def test_a_shared_iteration0_gives_the_run_that_computes_it(tmp_path):
     resumed = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "a2_killed"), progress=False,
                          iteration0_from=str(tmp_path / "a0"))
     assert resumed.summary["iteration0_from"] == src
-    assert _without_clock(resumed.summary) == _without_clock(own.summary)
+    assert ORD.without_clock(resumed.summary) == ORD.without_clock(own.summary)
     with pytest.raises(ValueError, match="differs in more than alpha"):
         O.optimize(1, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "other_seed"), progress=False,
                    iteration0_from=str(tmp_path / "a0"))
     lone = O.optimize(0, data, task="pendulum", config=cfg2, out_dir=str(tmp_path / "lone"), progress=False,
                       iteration0_from=str(tmp_path / "missing"))
     assert lone.summary["iteration0_from"] is None
-    assert _without_clock(lone.summary) == _without_clock(own.summary)
+    assert ORD.without_clock(lone.summary) == ORD.without_clock(own.summary)

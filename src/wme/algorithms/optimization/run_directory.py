@@ -78,6 +78,18 @@ def run_identity(header: dict) -> dict:
     return h
 
 
+def without_clock(obj):
+    """``obj`` (a run's summary, or any JSON-like value) without its wall-clock fields (keys containing
+    "seconds", ``iterations_per_second``) and the iteration-0 source (``iteration0_from``), recursively: what
+    a resumed run, or one that copied iteration 0, may change; the rest equals an uninterrupted run's."""
+    if isinstance(obj, dict):
+        return {k: without_clock(v) for k, v in obj.items()
+                if "seconds" not in k and k not in ("iterations_per_second", "iteration0_from")}
+    if isinstance(obj, list):
+        return [without_clock(v) for v in obj]
+    return obj
+
+
 def dataset_sha256(data) -> str:
     """sha256 over the dataset's arrays (observations, actions, rewards, next_observations, terminals,
     timeouts): two datasets with the same name but other rows differ here."""
