@@ -248,8 +248,8 @@ def _cpu(**kw) -> OptimizationConfig:
         ratio=wratio.d4rl_ratio_config(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=20),
         num_sim_samples=50_000,
         error_model=ErrorModelConfig(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=30),
-        sac=dataclasses.replace(_paper_sac(), batch_size=128),
-        mstep_steps=60_000, learning_starts=2_000, eval_interval=5_000, buffer_size=200_000,
+        sac=dataclasses.replace(_paper_sac(), hidden_sizes=(128, 128), batch_size=128),
+        mstep_steps=120_000, learning_starts=2_000, eval_interval=10_000, buffer_size=200_000,
     )
     base.update(kw)
     return OptimizationConfig(**base)
@@ -266,12 +266,12 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
     """Named settings of Algorithm 3.
 
     - ``smoke``: seconds (tests): 2 x (32, 32) members, a 120-iteration M-step with 4 envs.
-    - ``cpu``: 2 x 60,000 SAC steps of batch 128 (12 % of the paper's 1M steps; batch 128, not 256: SAC
-      2 x 256 runs 2-4x more updates per second at 128 on the 2-core AMD VM, docs/experiments.md [E2]);
-      5 members (3 elites) of 4 x 200 SiLU with batch 512, ERM capped at 15 epochs and each E-step re-fit
-      at 4; 50,000 simulated samples per ratio fit; evaluation every 5,000 steps. On hopper-medium
-      (200k rows) one alpha = 0.2 run took 3,122 s pinned to one core beside a second run; the 30-minute
-      target on 2 cores is not yet measured on its own.
+    - ``cpu``: 2 x 120,000 SAC steps of a 2 x 128 SAC at batch 128 (24 % of the paper's 1M steps; 2 x 128
+      at batch 128, not the paper's 2 x 256 at 512: on the 2-core AMD VM it runs 230-470 M-step iterations
+      per second on one core against 55-120 for 2 x 256 at batch 128, and learns hopper-medium as well,
+      docs/experiments.md [E2] probes 2, 3 and 10); 5 members (3 elites) of 4 x 200 SiLU with batch 512, ERM
+      capped at 15 epochs and each E-step re-fit at 4; 50,000 simulated samples per ratio fit; evaluation
+      every 10,000 steps.
     - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
     """
