@@ -282,6 +282,56 @@ def test_model_episodes_end_by_termination_divergence_and_time_limit():
     np.testing.assert_array_equal(np.asarray(valid), [True, False, False, False, False])
 
 
+def test_model_episodes_halt_outside_the_halt_box_as_terminal_steps_with_the_halt_reward():
+    s = 11
+    healthy = np.zeros(s, np.float32)
+    healthy[0] = 1.25
+    fallen = healthy.copy()
+    fallen[0] = 0.5  # Hopper-v5 terminates
+    fast = healthy.copy()
+    fast[5] = 3.0  # inside the divergence box, outside the halt box (|x_5| <= 2)
+    huge = healthy.copy()
+    huge[3] = 1e11  # diverges (max_abs_state)
+    obs = np.stack([healthy + 0.01 * k for k in range(4)])
+    targets = np.stack([fallen, healthy, fast, huge])
+    rewards = np.array([1.0, 2.0, 3.0, 4.0], np.float32)
+    init_obs = jnp.asarray(np.stack([healthy + 7.0]))
+    box = (np.full(s, -2.0, np.float32), np.full(s, 2.0, np.float32))
+    args = dict(step_fn=_dummy_step(targets, rewards), policy=lambda o, k: jnp.zeros((o.shape[0], 3)),
+                penalty_fn=lambda o, a: jnp.full((o.shape[0],), 2.0), coef=jnp.float32(0.5),
+                reward_clip=jnp.float32(100.0), init_fn=uniform_start_sampler(init_obs), max_episode_steps=10,
+                termination_fn=get_termination_fn("hopper"), max_abs_state=1e10)
+    trans, valid, new_obs, new_t, ev = O.model_env_step(jax.random.PRNGKey(0), jnp.asarray(obs),
+                                                        jnp.asarray([3, 3, 3, 3]), halt_bounds=box,
+                                                        halt_reward=-7.0, **args)
+    np.testing.assert_array_equal(np.asarray(ev["halted"]), [False, False, True, True])
+    np.testing.assert_array_equal(np.asarray(ev["terminated"]), [True, False, False, False])
+    np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False] * 4)
+    np.testing.assert_array_equal(np.asarray(ev["ended"]), [True, False, True, True])
+    # halted steps are stored as terminals with the halt reward and a finite next state (their start)
+    np.testing.assert_array_equal(np.asarray(valid), [True] * 4)
+    np.testing.assert_array_equal(np.asarray(trans["dones"]), [1.0, 0.0, 1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(trans["rewards"]), [0.0, 1.0, -7.0, -7.0])
+    np.testing.assert_allclose(np.asarray(trans["next_observations"])[2:], obs[2:])
+    assert np.isfinite(np.asarray(trans["raw_rewards"])).all() and float(trans["raw_rewards"][3]) == 0.0
+    np.testing.assert_array_equal(np.asarray(new_t), [0, 4, 0, 0])
+    # without a halt box the same steps: the fast one continues, the huge one diverges and is dropped
+    trans, valid, _, _, ev = O.model_env_step(jax.random.PRNGKey(0), jnp.asarray(obs), jnp.asarray([3, 3, 3, 3]),
+                                              **args)
+    np.testing.assert_array_equal(np.asarray(ev["halted"]), [False] * 4)
+    np.testing.assert_array_equal(np.asarray(ev["diverged"]), [False, False, False, True])
+    np.testing.assert_array_equal(np.asarray(valid), [True, True, True, False])
+
+
+def test_halt_factor_settings_are_checked():
+    with pytest.raises(ValueError, match="halt_factor"):
+        O.optimization_preset("smoke", halt_factor=-1.0)
+    with pytest.raises(ValueError, match="episodes"):
+        O.optimization_preset("smoke", halt_factor=0.1, rollout_mode="branched")
+    with pytest.raises(ValueError, match="halt_reward"):
+        O.optimization_preset("smoke", halt_reward=float("nan"))
+
+
 def test_branched_mstep_runs_mopo_style_rollouts(grid):
     data = grid["data"]
     d = _cell(grid, 0.0)
@@ -301,6 +351,26 @@ def test_branched_mstep_runs_mopo_style_rollouts(grid):
     assert point["updates"] == 15
     assert 0 < point["transitions"] <= 2 * 50 * cfg.branch_horizon  # two rollout rounds (iterations 0, 10)
     assert int(res.sac_state.steps) == 15
+
+
+def test_mstep_with_a_zero_halt_factor_halts_model_episodes(grid):
+    data = grid["data"]
+    d = _cell(grid, 0.0)
+    model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
+    em = E.load_error_model(str(d / "iter0" / "stage" / "error_model"))
+    _, spec, _, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
+    state = init_state(jax.random.PRNGKey(0), spec)
+    counts = {}
+    for factor in (None, 0.0):
+        cfg = O.optimization_preset("smoke", mstep_steps=40, eval_interval=40, learning_starts=5, halt_factor=factor)
+        res = O.m_step(jax.random.PRNGKey(1), state, spec, model, em, 1e-3, data, None, cfg,
+                       termination_fn=get_termination_fn("hopper"), reward_clip=10 * float(np.abs(data.rewards).max()))
+        (point,) = res.curve
+        counts[factor] = (point["halted"], point["diverged"], point["transitions"])
+    # no halt box: nothing halts; the data's own box (factor 0): the random-policy episodes leave it and halt,
+    # every step is stored (40 iterations x 4 envs) and nothing is left to diverge
+    assert counts[None][0] == 0
+    assert counts[0.0][0] > 0 and counts[0.0][1] == 0 and counts[0.0][2] == 40 * 4
 
 
 def test_buffer_insert_drops_invalid_rows_and_wraps():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Annotated, Callable, Optional
 
 import tyro
@@ -139,6 +140,15 @@ class OptimizationConfig:
     stored / counted. None: only non-finite states, |s| > max_abs_state and |r_hat| > reward_clip."""
     max_abs_state: float = 1e10
     """A simulated state with a coordinate beyond this diverges (ends the episode), with divergence_factor too."""
+    halt_factor: Optional[float] = None
+    """episodes mode, M-step only: a model step whose next state leaves the data box widened by this factor
+    (``wme.rollout.divergence_bounds``; 0: the data's own per-dimension range) or diverges is stored as a
+    *terminal* transition with reward ``halt_reward`` and the episode ends: leaving the data's support is
+    treated like a fall (MOReL's absorbing HALT state, Kidambi et al., NeurIPS 2020, with the data box in
+    place of its ensemble-disagreement detector). None (the authors): such an episode just ends, the
+    diverged step is not stored, and nothing tells SAC that going there was bad."""
+    halt_reward: Optional[float] = None
+    """Reward of a halting step (None: the minimum reward of the offline data)."""
 
     # ---- evaluation -----------------------------------------------------------------------
     eval_interval: int = 10_000
@@ -193,6 +203,13 @@ class OptimizationConfig:
             raise ValueError(f"sim_burn_in must be >= 0 or None, got {self.sim_burn_in}")
         if self.refit_max_epochs is not None and self.refit_max_epochs < 1:
             raise ValueError(f"refit_max_epochs must be >= 1 or None, got {self.refit_max_epochs}")
+        if self.halt_factor is not None:
+            if not (math.isfinite(self.halt_factor) and self.halt_factor >= 0):
+                raise ValueError(f"halt_factor must be a finite number >= 0 or None, got {self.halt_factor!r}")
+            if self.rollout_mode != "episodes":
+                raise ValueError("halt_factor applies to the model episodes of rollout_mode='episodes' only")
+        if self.halt_reward is not None and not math.isfinite(self.halt_reward):
+            raise ValueError(f"halt_reward must be finite or None, got {self.halt_reward!r}")
         per_round = self.num_envs if self.rollout_mode == "episodes" else self.branch_batch_size * self.branch_horizon
         if self.buffer_size < per_round:
             raise ValueError(

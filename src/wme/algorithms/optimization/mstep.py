@@ -66,6 +66,12 @@ class MStepInputs(NamedTuple):
     """(S,) lower end of the data-relative divergence box (:func:`data_state_bounds`; -inf: none)."""
     state_high: jax.Array
     """(S,) upper end of that box (+inf: none)."""
+    halt_low: jax.Array
+    """(S,) lower end of the halt box (``config.halt_factor``; -inf when off: then unused)."""
+    halt_high: jax.Array
+    """(S,) upper end of the halt box."""
+    halt_reward: jax.Array
+    """() reward of a halting step (``config.halt_reward``; None: the data's minimum reward)."""
     data: dict
     """offline observations (N, S), actions, rewards (N,), next_observations, dones (N,); the rewards are
     the penalised ones of :func:`~wme.algorithms.optimization.penalty.offline_rewards` with
@@ -92,6 +98,8 @@ class _Static:
     uniform_warmup: bool = False
     reward_fn: Optional[Callable] = None
     """the known reward of a model that does not learn it (the pendulum's); None: the model's r_hat"""
+    halt: bool = False
+    """model episodes halt at the halt box (config.halt_factor is set)"""
 
 
 def _zero_metrics():
@@ -121,7 +129,8 @@ def _chunk_fn(static: _Static, length: int):
                 k_roll, carry.env_obs, carry.env_t, step_fn=step_fn, policy=policy, penalty_fn=penalty_fn,
                 coef=inp.coef, reward_clip=inp.reward_clip, init_fn=uniform_start_sampler(inp.init_obs),
                 max_episode_steps=static.max_episode_steps, termination_fn=static.termination_fn,
-                max_abs_state=inp.max_abs_state, state_bounds=(inp.state_low, inp.state_high))
+                max_abs_state=inp.max_abs_state, state_bounds=(inp.state_low, inp.state_high),
+                halt_bounds=(inp.halt_low, inp.halt_high) if static.halt else None, halt_reward=inp.halt_reward)
             raw = trans.pop("raw_rewards")
             ret = carry.env_return + jnp.where(valid, raw, 0.0)
             pret = carry.env_penalized + jnp.where(valid, trans["rewards"], 0.0)
@@ -137,6 +146,7 @@ def _chunk_fn(static: _Static, length: int):
                 "episode_length_sum": jnp.sum(jnp.where(ended, ev["length"], 0).astype(jnp.float32)),
                 "terminated": jnp.sum(ev["terminated"].astype(jnp.float32)),
                 "diverged": jnp.sum(ev["diverged"].astype(jnp.float32)),
+                "halted": jnp.sum(ev["halted"].astype(jnp.float32)),
             }
             env = dict(env_obs=env_obs, env_t=env_t, env_return=jnp.where(ended, 0.0, ret),
                        env_penalized=jnp.where(ended, 0.0, pret))
@@ -169,7 +179,7 @@ def _chunk_fn(static: _Static, length: int):
 
             buffer, ptr, size, st = jax.lax.cond(carry.it % static.branch_every == 0, rollout, no_rollout,
                                                  (carry.buffer, carry.ptr, carry.size, k_roll))
-            stats = dict(st, episodes=zero, episode_return_sum=zero, episode_penalized_sum=zero,
+            stats = dict(st, halted=zero, episodes=zero, episode_return_sum=zero, episode_penalized_sum=zero,
                          episode_length_sum=zero)
             env = dict(env_obs=carry.env_obs, env_t=carry.env_t, env_return=carry.env_return,
                        env_penalized=carry.env_penalized)
@@ -224,7 +234,8 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    branch_batch_size=int(config.branch_batch_size), branch_every=int(config.branch_every),
                    learning_starts=int(config.learning_starts), updates_per_iteration=int(config.updates_per_iteration),
                    n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn,
-                   uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn)
+                   uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn,
+                   halt=config.rollout_mode == "episodes" and config.halt_factor is not None)
 
 
 def start_states_for(task: Optional[str], data, config: OptimizationConfig, init_obs=None):
@@ -254,9 +265,13 @@ def mstep_inputs(model: EnsembleModel, error_model: ErrorModel, coef: float, dat
          "rewards": jnp.asarray(rewards), "next_observations": jnp.asarray(data.next_observations),
          "dones": jnp.asarray(data.terminals.astype(np.float32))}
     low, high = data_state_bounds(data, config)
+    hlow, hhigh = wrollout.divergence_bounds(data.observations, config.halt_factor,
+                                             next_observations=data.next_observations)
+    halt_reward = float(np.min(data.rewards)) if config.halt_reward is None else float(config.halt_reward)
     return MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
                        reward_clip=jnp.float32(reward_clip), max_abs_state=jnp.float32(config.max_abs_state),
-                       state_low=low, state_high=high, data=d,
+                       state_low=low, state_high=high, halt_low=jnp.asarray(hlow), halt_high=jnp.asarray(hhigh),
+                       halt_reward=jnp.float32(halt_reward), data=d,
                        init_obs=jnp.asarray(data.initial_observations if init_obs is None else init_obs, jnp.float32))
 
 
@@ -289,6 +304,7 @@ def _summarize_chunk(ys) -> dict:
     out["episode_length_mean"] = float(y["episode_length_sum"].sum() / eps) if eps else None
     out["terminated"] = float(y["terminated"].sum())
     out["diverged"] = float(y["diverged"].sum())
+    out["halted"] = float(y["halted"].sum())
     return out
 
 

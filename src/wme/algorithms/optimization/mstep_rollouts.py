@@ -26,7 +26,8 @@ def _insert(buffer, ptr, size, trans: dict, valid):
 
 
 def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, reward_clip, init_fn,
-                   max_episode_steps, termination_fn=None, max_abs_state=1e10, state_bounds=None):
+                   max_episode_steps, termination_fn=None, max_abs_state=1e10, state_bounds=None,
+                   halt_bounds=None, halt_reward=0.0):
     """One step of P model episodes with the penalised reward, termination, divergence and resets.
 
     Args:
@@ -36,9 +37,12 @@ def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, re
       init_fn(key, n): fresh start states for ended episodes.
       max_abs_state, state_bounds: the divergence rule (wme.rollout.branched_rollout): a next state with
         |s| > max_abs_state or outside state_bounds = (low (S,), high (S,)) diverges (None: no box).
+      halt_bounds: None, or (low (S,), high (S,)) of the halt box (``OptimizationConfig.halt_factor``): a
+        step whose next state leaves it, or diverges, *halts*: it is stored (valid) as a terminal transition
+        (done = 1) with reward ``halt_reward`` and next state = its start state (finite, never bootstrapped).
     Returns (transition dict with observations, actions, rewards (r_tilde), next_observations, dones
     (terminated), raw_rewards (r_hat); valid (P,) = not diverged; next env_obs; next env_t; events dict
-    of (P,) bools terminated / diverged / truncated / ended and step lengths).
+    of (P,) bools terminated / diverged / halted / truncated / ended and step lengths).
     A terminated step is stored with done = 1; a truncated one (max_episode_steps) with done = 0; a
     diverged one is not stored (valid False). Ended episodes restart from init_fn.
     """
@@ -48,6 +52,17 @@ def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, re
     obs, act, r_hat, nxt = ro.obs[0], ro.actions[0], ro.rewards[0], ro.next_obs[0]
     term, div, valid = ro.terminals[0], ro.diverged[0], ro.valid[0]
     pen = _clipped_penalty(r_hat, penalty_fn(obs, act), coef, reward_clip)
+    halted = jnp.zeros_like(div)
+    if halt_bounds is not None:
+        lo, hi = halt_bounds
+        outside = jnp.any((nxt < lo) | (nxt > hi), axis=-1)
+        halted = div | (valid & outside & ~term)
+        pen = jnp.where(halted, jnp.asarray(halt_reward, pen.dtype), pen)
+        nxt = jnp.where(halted[:, None], obs, nxt)
+        r_hat = jnp.where(div, 0.0, r_hat)
+        valid = valid | halted
+        term = term | halted
+        div = div & ~halted
     t1 = env_t + 1
     trunc = (t1 >= max_episode_steps) & ~term & ~div
     ended = term | div | trunc
@@ -56,7 +71,7 @@ def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, re
     new_t = jnp.where(ended, 0, t1)
     trans = {"observations": obs, "actions": act, "rewards": pen, "next_observations": nxt,
              "dones": term.astype(jnp.float32), "raw_rewards": r_hat}
-    events = {"terminated": term, "diverged": div, "truncated": trunc, "ended": ended,
+    events = {"terminated": term & ~halted, "diverged": div, "halted": halted, "truncated": trunc, "ended": ended,
               "length": jnp.where(div, env_t, t1)}
     return trans, valid, new_obs, new_t, events
 
