@@ -2,7 +2,6 @@
 resumed run that equals an uninterrupted one (same seed), including after a real SIGKILL."""
 
 import json
-import os
 import shutil
 import signal
 import subprocess

@@ -86,7 +86,6 @@ def test_build_writes_a_valid_d4rl_file(built, kind, in_smoke_cache):
 def test_checkpoint_rules(built, smoke_run):
     root, out = built
     index = json.loads((smoke_run / "checkpoints.json").read_text())
-    steps = [c["step"] for c in index]
     assert out["random"][1]["behaviour_checkpoint"]["step"] == 0
     best = max(c["eval_return"] for c in index)
     assert out["expert"][1]["behaviour_checkpoint"]["step"] == [c["step"] for c in index if c["eval_return"] == best][-1]

@@ -1,7 +1,6 @@
 """Corrupt or mismatched saved files are refused with one message naming the file, and the CLI
 exits non-zero without a traceback."""
 
-import json
 import subprocess
 import sys
 from pathlib import Path

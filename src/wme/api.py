@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import weakref
-from typing import Callable, Optional, Union
+from typing import TYPE_CHECKING, Callable, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +33,9 @@ from wme.data import Dataset, load
 from wme.eval.scores import task_action_bounds
 from wme.policy_checks import check_alpha_gamma
 from wme.rollout import uniform_start_sampler
+
+if TYPE_CHECKING:  # d3rlpy is an optional extra: imported only where FQE runs
+    from wme.baselines.fqe import FQEResult
 
 MUJOCO_TASKS = ("halfcheetah", "hopper", "walker2d")
 

@@ -15,7 +15,7 @@ wrappers around the jitted kernels.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium
 import jax
