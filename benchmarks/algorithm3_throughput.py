@@ -218,7 +218,7 @@ def main():
     over = {"alpha": args.alpha}
     if args.mopo:
         over.update(model=wmodels.mopo_model_config(max_epochs=opt.optimization_preset(args.preset).model.max_epochs),
-                    rollout_mode="branched", branch_every=1000, buffer_size=1_250_000)
+                    rollout_mode="branched", branch_every=1000, buffer_size=1_250_000, halt_factor=None)
         args.chunk_iters = args.chunk_iters or 1000
     base = opt.optimization_preset(args.preset, **over)
     if args.precision:

@@ -107,7 +107,7 @@ def test_bf16_dot_general_and_dense_on_three_dim_inputs():
 
 
 def test_check_precision_and_hidden_precisions():
-    assert PRECISIONS == ("float32", "bf16")
+    assert PRECISIONS == ("float32", "bf16", "auto")
     assert check_precision("bf16") == "bf16"
     with pytest.raises(ValueError, match=r"fp16.*float32.*bf16"):
         check_precision("fp16")
@@ -152,6 +152,26 @@ def test_ensemble_network_precision():
         return jnp.sum(mean) + jnp.sum(logvar)
 
     _check_pair(m32.params, m16.params, out32, out16, jax.grad(loss)(m16.params))
+
+
+def test_auto_precision_resolves_by_the_hardware(monkeypatch):
+    import wme.precision as P
+
+    assert P.resolve_precision("float32") == "float32" and P.resolve_precision("bf16") == "bf16"
+    with pytest.raises(ValueError, match="unknown precision"):
+        P.resolve_precision("fp16")
+    for native, expect in ((True, "bf16"), (False, "float32")):
+        monkeypatch.setattr(P, "native_bf16", lambda native=native: native)
+        assert P.resolve_precision("auto") == expect
+        assert list(P.hidden_precisions(3, "auto")) == ["float32", expect, expect]
+        layer = P.dense(4, "auto")
+        assert (layer.dot_general is P.bf16_dot_general) == (expect == "bf16")
+    # this machine's answer agrees with its CPU flags (or the backend)
+    monkeypatch.undo()
+    P.native_bf16.cache_clear()
+    if jax.default_backend() == "cpu":
+        flags = open("/proc/cpuinfo").read()
+        assert P.native_bf16() == any(f in flags.split() for f in P.NATIVE_BF16_CPU_FLAGS)
 
 
 def test_sac_actor_and_critic_precision():

@@ -2,6 +2,10 @@
 density-ratio MLP, the error model c_hat and SAC.
 
 ``"float32"`` (default): every matrix product in float32 (flax's ``nn.Dense``).
+``"auto"``: ``"bf16"`` where the hardware multiplies bfloat16 natively (a GPU or TPU; a CPU with AMX-BF16
+or AVX512-BF16), else ``"float32"`` (:func:`resolve_precision`). On a CPU without them (the AVX2-only
+AMD VM) the bf16 products gain nothing measurable: 0.7-1.4x float32's rate over repeated runs of the
+ensemble step, benchmarks/RESULTS.md).
 ``"bf16"``: the products of the HIDDEN-TO-HIDDEN layers take bfloat16 inputs and accumulate in float32:
 
     z = bf16(h) @ bf16(W) -> float32,    dh = bf16(g) @ bf16(W)^T -> float32,    dW = bf16(h)^T @ bf16(g) -> float32
@@ -30,15 +34,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-PRECISIONS = ("float32", "bf16")
-Precision = Literal["float32", "bf16"]
-"""The type of every config's ``precision`` field (the CLI lists the two choices)."""
+PRECISIONS = ("float32", "bf16", "auto")
+Precision = Literal["float32", "bf16", "auto"]
+"""The type of every config's ``precision`` field (the CLI lists the three choices)."""
+NATIVE_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+"""/proc/cpuinfo flags of x86 CPUs with bfloat16 matrix instructions."""
 
 
 def check_precision(precision: str) -> str:
     """``precision`` if it is one of :data:`PRECISIONS`, else a ValueError naming them."""
     if precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; choose one of {list(PRECISIONS)}")
+    return precision
+
+
+@functools.lru_cache(maxsize=1)
+def native_bf16() -> bool:
+    """Whether JAX's default backend multiplies bfloat16 natively: any non-CPU backend; a CPU whose
+    /proc/cpuinfo flags include one of :data:`NATIVE_BF16_CPU_FLAGS` (False where the file is unreadable)."""
+    if jax.default_backend() != "cpu":
+        return True
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = {w for line in f if line.startswith("flags") for w in line.split(":", 1)[1].split()}
+    except OSError:
+        return False
+    return any(flag in flags for flag in NATIVE_BF16_CPU_FLAGS)
+
+
+def resolve_precision(precision: str) -> str:
+    """``"float32"`` or ``"bf16"``: ``precision`` itself, or for ``"auto"`` bf16 iff :func:`native_bf16`."""
+    check_precision(precision)
+    if precision == "auto":
+        return "bf16" if native_bf16() else "float32"
     return precision
 
 
@@ -93,18 +121,18 @@ def bf16_dot_general(inputs, kernel, dimension_numbers, precision=None, preferre
 
 
 def dense(features: int, precision: str = "float32", name=None, **kwargs) -> nn.Dense:
-    """``nn.Dense(features)`` whose product is float32 or :func:`bf16_matmul` (parameters float32 either way)."""
-    check_precision(precision)
-    if precision == "bf16":
+    """``nn.Dense(features)`` whose product is float32 or :func:`bf16_matmul` (parameters float32 either way;
+    ``"auto"``: :func:`resolve_precision`)."""
+    if resolve_precision(precision) == "bf16":
         kwargs["dot_general"] = bf16_dot_general
     return nn.Dense(features, name=name, **kwargs)
 
 
 def hidden_precisions(num_hidden: int, precision: str) -> Sequence[str]:
     """The precision of each of ``num_hidden`` hidden Dense layers: the first (fed by the data) is
-    float32, the others ``precision`` (the output layer, not counted here, is always float32)."""
-    check_precision(precision)
-    return ["float32"] + [precision] * max(0, num_hidden - 1)
+    float32, the others ``precision`` resolved (:func:`resolve_precision`; the output layer, not counted
+    here, is always float32)."""
+    return ["float32"] + [resolve_precision(precision)] * max(0, num_hidden - 1)
 
 
 def without_float32_precision(obj):

@@ -207,7 +207,8 @@ class OptimizationConfig:
             if not (math.isfinite(self.halt_factor) and self.halt_factor >= 0):
                 raise ValueError(f"halt_factor must be a finite number >= 0 or None, got {self.halt_factor!r}")
             if self.rollout_mode != "episodes":
-                raise ValueError("halt_factor applies to the model episodes of rollout_mode='episodes' only")
+                raise ValueError("halt_factor applies to the model episodes of rollout_mode='episodes' only; with "
+                                 "rollout_mode='branched' set halt_factor=None (CLI: --halt-factor None)")
         if self.halt_reward is not None and not math.isfinite(self.halt_reward):
             raise ValueError(f"halt_reward must be finite or None, got {self.halt_reward!r}")
         per_round = self.num_envs if self.rollout_mode == "episodes" else self.branch_batch_size * self.branch_horizon
@@ -267,6 +268,7 @@ def _cpu(**kw) -> OptimizationConfig:
         error_model=ErrorModelConfig(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=30),
         sac=dataclasses.replace(_paper_sac(), hidden_sizes=(128, 128), batch_size=128),
         mstep_steps=120_000, learning_starts=2_000, eval_interval=10_000, buffer_size=200_000,
+        halt_factor=1.0,
     )
     base.update(kw)
     return OptimizationConfig(**base)
@@ -288,7 +290,10 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
       per second on one core against 55-120 for 2 x 256 at batch 128, and learns hopper-medium as well,
       docs/experiments.md [E2] probes 2, 3 and 10); 5 members (3 elites) of 4 x 200 SiLU with batch 512, ERM
       capped at 15 epochs and each E-step re-fit at 4; 50,000 simulated samples per ratio fit; evaluation
-      every 10,000 steps.
+      every 10,000 steps; model episodes halt where they leave the divergence box (``halt_factor`` 1.0: the
+      step is stored as a terminal with the data's minimum reward, MOReL's HALT state; the authors' code just
+      ends such an episode): walker2d-medium's first M-step then reaches 39-53 against 5-21 without it,
+      hopper-medium ends at 54.0 against 45.1 (single seeds, docs/experiments.md [E2] probes 12-14).
     - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
     """
