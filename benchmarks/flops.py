@@ -354,7 +354,8 @@ def _mstep_iteration_case(S: int, A: int):
     inp = ms.MStepInputs(model=model, error_model=em, coef=jnp.float32(0.1), reward_clip=jnp.float32(100.0),
                          max_abs_state=jnp.float32(1e10), state_low=jnp.full((S,), -np.inf, jnp.float32),
                          state_high=jnp.full((S,), np.inf, jnp.float32), halt_low=jnp.full((S,), -np.inf, jnp.float32),
-                         halt_high=jnp.full((S,), np.inf, jnp.float32), halt_reward=jnp.float32(0.0), data=d,
+                         halt_high=jnp.full((S,), np.inf, jnp.float32), halt_reward=jnp.float32(0.0),
+                         halt_disagreement=jnp.float32(np.inf), data=d,
                          init_obs=init_obs)
     carry = ms.init_mstep_carry(jax.random.PRNGKey(2), init_state(jax.random.PRNGKey(3), spec), spec, init_obs,
                                 dataclasses.replace(cfg, buffer_size=1000))

@@ -373,6 +373,41 @@ def test_mstep_with_a_zero_halt_factor_halts_model_episodes(grid):
     assert counts[0.0][0] > 0 and counts[0.0][1] == 0 and counts[0.0][2] == 40 * 4
 
 
+def test_elite_disagreement_is_the_largest_distance_between_two_elites_normalised_means(grid):
+    from wme.models.ensemble import forward_normalized
+
+    data = grid["data"]
+    model = wmodels.load_model(str(_cell(grid, 0.0) / "iter0" / "stage" / "model"))
+    obs, act = data.observations[:50], data.actions[:50]
+    mean = np.asarray(forward_normalized(model, jnp.asarray(obs), jnp.asarray(act))[0], np.float64)
+    el = np.asarray(model.elites)
+    expect = np.array([max(np.linalg.norm(mean[i, b] - mean[j, b]) for i in el for j in el) for b in range(50)])
+    np.testing.assert_allclose(np.asarray(wmodels.elite_disagreement(model, obs, act)), expect, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(wmodels.dataset_disagreement(model, obs, act, batch_size=7), expect, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="matching rows"):
+        wmodels.dataset_disagreement(model, obs, act[:3])
+
+
+def test_mstep_halts_where_the_elites_disagree_more_than_on_the_data(grid):
+    data = grid["data"]
+    d = _cell(grid, 0.0)
+    model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
+    em = E.load_error_model(str(d / "iter0" / "stage" / "error_model"))
+    _, spec, _, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
+    state = init_state(jax.random.PRNGKey(0), spec)
+    halted = {}
+    for q in (None, 1e-3):
+        cfg = O.optimization_preset("smoke", mstep_steps=40, eval_interval=40, learning_starts=5,
+                                    halt_disagreement_quantile=q)
+        res = O.m_step(jax.random.PRNGKey(1), state, spec, model, em, 1e-3, data, None, cfg,
+                       termination_fn=get_termination_fn("hopper"), reward_clip=10 * float(np.abs(data.rewards).max()))
+        halted[q] = res.curve[0]["halted"]
+    # a threshold at the data's 0.1 % quantile: almost every model step (random actions) is above it
+    assert halted[None] == 0 and halted[1e-3] > 40
+    with pytest.raises(ValueError, match="halt_disagreement_quantile"):
+        O.optimization_preset("smoke", halt_disagreement_quantile=0.0)
+
+
 def test_buffer_insert_drops_invalid_rows_and_wraps():
     buf = {"rewards": jnp.zeros((4,)), "observations": jnp.zeros((4, 1))}
     trans = {"rewards": jnp.asarray([1.0, 2.0, 3.0]), "observations": jnp.asarray([[1.0], [2.0], [3.0]])}

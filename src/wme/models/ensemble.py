@@ -13,6 +13,7 @@ from typing import Callable, Optional
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from wme.data.normalizer import Normalizer
@@ -115,6 +116,28 @@ def forward_normalized(model: EnsembleModel, obs, actions, params=None):
     x = model.input_norm.normalize(model_inputs(obs, actions))
     mean, logvar, _, _ = jax.vmap(_member_forward, in_axes=(None, 0, None))(net, params, x)
     return mean, logvar
+
+
+def elite_disagreement(model: EnsembleModel, obs, actions):
+    """d(s, a) = max over pairs (i, j) of elites of ||mu_i(s, a) - mu_j(s, a)||_2, the means in the model's
+    normalised target units (every target dimension of unit spread in the data): (B,).
+
+    The ensemble-disagreement detector of unknown state-action pairs of MOReL (Kidambi et al., NeurIPS
+    2020, "USAD"), here on the normalised means so that no target dimension dominates by its units."""
+    mean, _ = forward_normalized(model, obs, actions)
+    mu = mean[model.elites]  # (K, B, D)
+    diff = mu[:, None] - mu[None, :]  # (K, K, B, D)
+    return jnp.sqrt(jnp.max(jnp.sum(jnp.square(diff), axis=-1), axis=(0, 1)))
+
+
+def dataset_disagreement(model: EnsembleModel, obs, actions, batch_size: int = 65536) -> np.ndarray:
+    """:func:`elite_disagreement` on N rows obs (N, S), actions (N, A), in batches: (N,) float32."""
+    obs, actions = np.asarray(obs, np.float32), np.asarray(actions, np.float32)
+    if obs.shape[0] == 0 or obs.shape[0] != actions.shape[0]:
+        raise ValueError(f"dataset_disagreement needs N >= 1 matching rows, got {obs.shape} and {actions.shape}")
+    fn = jax.jit(elite_disagreement)
+    return np.concatenate([np.asarray(fn(model, jnp.asarray(obs[i:i + batch_size]), jnp.asarray(actions[i:i + batch_size])))
+                           for i in range(0, obs.shape[0], batch_size)]).astype(np.float32)
 
 
 def predict(model: EnsembleModel, obs, actions):

@@ -147,6 +147,11 @@ class OptimizationConfig:
     treated like a fall (MOReL's absorbing HALT state, Kidambi et al., NeurIPS 2020, with the data box in
     place of its ensemble-disagreement detector). None (the authors): such an episode just ends, the
     diverged step is not stored, and nothing tells SAC that going there was bad."""
+    halt_disagreement_quantile: Optional[float] = None
+    """episodes mode, M-step only: a model step also halts (as with ``halt_factor``) where the elites'
+    disagreement d(s, a) (``wme.models.elite_disagreement``: the largest distance between two elites'
+    normalised means) exceeds this quantile of d over the offline rows, computed once per M-step with its
+    model (1.0: the data's largest; MOReL's unknown-state detector, Kidambi et al., NeurIPS 2020). None: off."""
     halt_reward: Optional[float] = None
     """Reward of a halting step (None: the minimum reward of the offline data)."""
 
@@ -209,6 +214,12 @@ class OptimizationConfig:
             if self.rollout_mode != "episodes":
                 raise ValueError("halt_factor applies to the model episodes of rollout_mode='episodes' only; with "
                                  "rollout_mode='branched' set halt_factor=None (CLI: --halt-factor None)")
+        if self.halt_disagreement_quantile is not None:
+            if not 0.0 < self.halt_disagreement_quantile <= 1.0:
+                raise ValueError("halt_disagreement_quantile must be in (0, 1] or None, got "
+                                 f"{self.halt_disagreement_quantile!r}")
+            if self.rollout_mode != "episodes":
+                raise ValueError("halt_disagreement_quantile applies to rollout_mode='episodes' only")
         if self.halt_reward is not None and not math.isfinite(self.halt_reward):
             raise ValueError(f"halt_reward must be finite or None, got {self.halt_reward!r}")
         per_round = self.num_envs if self.rollout_mode == "episodes" else self.branch_batch_size * self.branch_horizon

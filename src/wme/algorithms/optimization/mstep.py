@@ -72,6 +72,8 @@ class MStepInputs(NamedTuple):
     """(S,) upper end of the halt box."""
     halt_reward: jax.Array
     """() reward of a halting step (``config.halt_reward``; None: the data's minimum reward)."""
+    halt_disagreement: jax.Array
+    """() disagreement threshold of the halt rule (``config.halt_disagreement_quantile`` of the data's; inf: off)."""
     data: dict
     """offline observations (N, S), actions, rewards (N,), next_observations, dones (N,); the rewards are
     the penalised ones of :func:`~wme.algorithms.optimization.penalty.offline_rewards` with
@@ -99,7 +101,9 @@ class _Static:
     reward_fn: Optional[Callable] = None
     """the known reward of a model that does not learn it (the pendulum's); None: the model's r_hat"""
     halt: bool = False
-    """model episodes halt at the halt box (config.halt_factor is set)"""
+    """model episodes halt at the halt box (config.halt_factor or halt_disagreement_quantile is set)"""
+    halt_disagreement: bool = False
+    """model episodes halt where the elites disagree more than inp.halt_disagreement"""
 
 
 def _zero_metrics():
@@ -130,7 +134,9 @@ def _chunk_fn(static: _Static, length: int):
                 coef=inp.coef, reward_clip=inp.reward_clip, init_fn=uniform_start_sampler(inp.init_obs),
                 max_episode_steps=static.max_episode_steps, termination_fn=static.termination_fn,
                 max_abs_state=inp.max_abs_state, state_bounds=(inp.state_low, inp.state_high),
-                halt_bounds=(inp.halt_low, inp.halt_high) if static.halt else None, halt_reward=inp.halt_reward)
+                halt_bounds=(inp.halt_low, inp.halt_high) if static.halt else None, halt_reward=inp.halt_reward,
+                halt_fn=((lambda o, a: wmodels.elite_disagreement(inp.model, o, a) > inp.halt_disagreement)
+                         if static.halt_disagreement else None))
             raw = trans.pop("raw_rewards")
             ret = carry.env_return + jnp.where(valid, raw, 0.0)
             pret = carry.env_penalized + jnp.where(valid, trans["rewards"], 0.0)
@@ -235,7 +241,9 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    learning_starts=int(config.learning_starts), updates_per_iteration=int(config.updates_per_iteration),
                    n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn,
                    uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn,
-                   halt=config.rollout_mode == "episodes" and config.halt_factor is not None)
+                   halt=config.rollout_mode == "episodes" and (config.halt_factor is not None
+                                                               or config.halt_disagreement_quantile is not None),
+                   halt_disagreement=config.halt_disagreement_quantile is not None)
 
 
 def start_states_for(task: Optional[str], data, config: OptimizationConfig, init_obs=None):
@@ -268,10 +276,14 @@ def mstep_inputs(model: EnsembleModel, error_model: ErrorModel, coef: float, dat
     hlow, hhigh = wrollout.divergence_bounds(data.observations, config.halt_factor,
                                              next_observations=data.next_observations)
     halt_reward = float(np.min(data.rewards)) if config.halt_reward is None else float(config.halt_reward)
+    threshold = np.inf
+    if config.halt_disagreement_quantile is not None:
+        threshold = float(np.quantile(wmodels.dataset_disagreement(model, data.observations, data.actions),
+                                      config.halt_disagreement_quantile))
     return MStepInputs(model=model, error_model=error_model, coef=jnp.float32(coef),
                        reward_clip=jnp.float32(reward_clip), max_abs_state=jnp.float32(config.max_abs_state),
                        state_low=low, state_high=high, halt_low=jnp.asarray(hlow), halt_high=jnp.asarray(hhigh),
-                       halt_reward=jnp.float32(halt_reward), data=d,
+                       halt_reward=jnp.float32(halt_reward), halt_disagreement=jnp.float32(threshold), data=d,
                        init_obs=jnp.asarray(data.initial_observations if init_obs is None else init_obs, jnp.float32))
 
 

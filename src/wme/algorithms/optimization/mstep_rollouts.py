@@ -27,7 +27,7 @@ def _insert(buffer, ptr, size, trans: dict, valid):
 
 def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, reward_clip, init_fn,
                    max_episode_steps, termination_fn=None, max_abs_state=1e10, state_bounds=None,
-                   halt_bounds=None, halt_reward=0.0):
+                   halt_bounds=None, halt_reward=0.0, halt_fn=None):
     """One step of P model episodes with the penalised reward, termination, divergence and resets.
 
     Args:
@@ -40,6 +40,8 @@ def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, re
       halt_bounds: None, or (low (S,), high (S,)) of the halt box (``OptimizationConfig.halt_factor``): a
         step whose next state leaves it, or diverges, *halts*: it is stored (valid) as a terminal transition
         (done = 1) with reward ``halt_reward`` and next state = its start state (finite, never bootstrapped).
+      halt_fn: None, or (obs, act) -> (P,) bool: these steps halt too (e.g. an ensemble-disagreement test);
+        needs ``halt_bounds`` (pass (-inf, inf) for none).
     Returns (transition dict with observations, actions, rewards (r_tilde), next_observations, dones
     (terminated), raw_rewards (r_hat); valid (P,) = not diverged; next env_obs; next env_t; events dict
     of (P,) bools terminated / diverged / halted / truncated / ended and step lengths).
@@ -56,6 +58,8 @@ def model_env_step(key, env_obs, env_t, *, step_fn, policy, penalty_fn, coef, re
     if halt_bounds is not None:
         lo, hi = halt_bounds
         outside = jnp.any((nxt < lo) | (nxt > hi), axis=-1)
+        if halt_fn is not None:
+            outside = outside | halt_fn(obs, act)
         halted = div | (valid & outside & ~term)
         pen = jnp.where(halted, jnp.asarray(halt_reward, pen.dtype), pen)
         nxt = jnp.where(halted[:, None], obs, nxt)
