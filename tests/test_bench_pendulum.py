@@ -198,6 +198,24 @@ def test_partial_rerun_recomputes_only_missing_and_is_deterministic(smoke_run):
     assert again["methods"]["full"]["final_grad_norms"] == summary["methods"]["full"]["final_grad_norms"]
 
 
+def test_seeds_in_worker_processes_give_the_same_study(tmp_path):
+    """workers=2 runs the seeds in spawned processes; every number equals the in-process run's (here
+    without the stationarity measurement, which the report then says was not made)."""
+    cfg = pendulum_preset("smoke", seeds=(0, 1), methods=("erm", "simplified"), stationarity=False)
+    one = run_pendulum_study(cfg, str(tmp_path / "one"), progress=False, command="pytest")
+    two = run_pendulum_study(cfg, str(tmp_path / "two"), progress=False, command="pytest", workers=2)
+    strip = lambda m: {k: (v if k != "histories" else [[{a: b for a, b in h.items() if a != "seconds"} for h in hs]
+                                                       for hs in v]) for k, v in m.items()}
+    for m in ("erm", "simplified"):
+        assert strip(two["methods"][m]) == strip(one["methods"][m]), m
+    for name in ("fig1a_states.png", "fig1b_weighted_loss.png", "fig1c_simulated_states.png", "report.md"):
+        assert (tmp_path / "two" / name).exists(), name
+    assert two["methods"]["simplified"]["final_grad_norms"] == [None, None]
+    assert "Not measured in this run" in (tmp_path / "two" / "report.md").read_text()
+    with pytest.raises(ValueError, match="workers"):
+        run_pendulum_study(cfg, str(tmp_path / "three"), progress=False, workers=0)
+
+
 def test_changed_config_in_same_dir_is_refused(smoke_run):
     out, _ = smoke_run
     with pytest.raises(ValueError, match="different study configuration"):

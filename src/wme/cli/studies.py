@@ -34,6 +34,9 @@ class EvaluatePendulum:
     """Output directory (default runs/pendulum-PRESET); re-running resumes."""
     no_progress: bool = False
     """No progress bars."""
+    workers: int = 1
+    """Seeds run at once in spawned processes (1: in turn, in this process; make demo uses 2). The
+    results do not depend on it."""
     study: Annotated[PendulumStudyConfig, Flat, tyro.conf.FlagConversionOff] = PendulumStudyConfig()
 
     @classmethod
@@ -44,7 +47,8 @@ class EvaluatePendulum:
         from wme.bench.pendulum import run_pendulum_study
 
         out = self.out or os.path.join("runs", f"pendulum-{self.preset}")
-        summary = run_pendulum_study(self.study, out, progress=not self.no_progress, command=command)
+        summary = run_pendulum_study(self.study, out, progress=not self.no_progress, command=command,
+                                     workers=self.workers)
         print(f"true return {summary['true_return']:.2f}")
         for name, m in summary["methods"].items():
             print(f"{name:>10}: estimate {m['mean']:8.2f} +- {m['std']:.2f}   |error| {m['abs_error_mean']:.2f}")

@@ -28,7 +28,7 @@ from wme.rundir import publish_dir
 _STUDY_SALT = 2021
 """Folded into PRNGKey(seed) to derive the study key of a seed (keeps it apart from the data key)."""
 
-_FINGERPRINT_EXCLUDE = ("seeds", "methods")
+_FINGERPRINT_EXCLUDE = ("seeds", "methods", "stationarity")
 """Study fields that may change between a run and its resumption."""
 
 
@@ -132,16 +132,19 @@ class _Study:
     def run_stage(self, seed: int, method: str, data, key, erm_model) -> tuple[dict, Any]:
         """Run one (seed, method), save its model and record; returns (record, model). The record's
         ``stationarity`` is :func:`estimate_stationarity` of the returned model with the seed's
-        stationarity key (the same for every method) and ``stationarity_seconds`` its time."""
+        stationarity key (the same for every method; None when ``config.stationarity`` is off) and
+        ``stationarity_seconds`` its time."""
         t0 = time.perf_counter()
         cfg = self.config.evaluation_config(method)
         res = evaluate(key, data, self.policy, envs.evaluation_initial_states, config=cfg,
                        model_config=self.model_config, ratio_config=self.ratio_config,
                        reward_fn=envs.pendulum_reward, erm_model=erm_model, progress=False)
         t1 = time.perf_counter()
-        stat = estimate_stationarity(_stationarity_key(seed), data, res.model, self.policy,
-                                     envs.evaluation_initial_states, config=cfg, ratio_config=self.ratio_config,
-                                     reward_fn=envs.pendulum_reward)
+        stat = None
+        if self.config.stationarity:
+            stat = estimate_stationarity(_stationarity_key(seed), data, res.model, self.policy,
+                                         envs.evaluation_initial_states, config=cfg, ratio_config=self.ratio_config,
+                                         reward_fn=envs.pendulum_reward)
         rec = {
             "seed": int(seed), "method": method, "estimate": res.estimate,
             "standard_error": res.standard_error, "selected_iteration": res.selected_iteration,

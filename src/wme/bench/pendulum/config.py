@@ -79,6 +79,11 @@ class PendulumStudyConfig:
     """Seed of the real episodes (true return and Fig. 1(a))."""
     plot_real_episodes: int = 20
     """Real episodes whose states are drawn as 'real future states' in Fig. 1(a)."""
+    stationarity: bool = True
+    """Measure every returned model's ||grad (L_hat + R)|| and L_hat under fresh weights (issue 13's
+    stationarity figures; about 5 s per cell and 45 s of compilation per process). ``make demo`` turns it
+    off (``--stationarity false``) to stay within 5 minutes; a run may switch it between resumptions
+    (cells run without it report no stationarity)."""
 
     def __post_init__(self):
         if len(self.seeds) == 0:

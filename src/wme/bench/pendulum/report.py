@@ -145,6 +145,8 @@ def _stationarity_table(summary: dict) -> list[str]:
              "weighted loss.", "",
              "| method | mean ‖∇(L̂+R)‖ | mean ‖∇L̂‖ | mean L̂ | checkpoints per seed |",
              "|---|---|---|---|---|"]
+    if all(s.get("final_grad_norm_mean") is None for s in summary["methods"].values()):
+        return lines[:3] + ["Not measured in this run (`--stationarity false`)."]
     for m, s in summary["methods"].items():
         unreg = _mean(s.get("final_grad_norms_unregularised", []))
         ckpts = ", ".join(str(len(h)) for h in s["histories"])

@@ -62,6 +62,40 @@ def _run_seed(study: _Study, seed: int, alg_method: Optional[str], records: dict
     return None
 
 
+def _seed_in_worker(config: PendulumStudyConfig, out_dir: str, seed: int, alg_method: Optional[str],
+                    with_figure: bool) -> int:
+    """One seed's cells (and its figure data when ``with_figure``) in a worker process; the results go to
+    ``out_dir/partial``, from where the main process loads them."""
+    study = _Study(config, Path(out_dir))
+    records: dict[str, list[dict]] = {m: [] for m in config.run_methods}
+    _run_seed(study, seed, alg_method, records, tqdm(total=0, disable=True), with_figure)
+    return int(seed)
+
+
+def _run_seeds_in_pool(study: _Study, alg_method: Optional[str], workers: int, progress: bool) -> None:
+    """The unfinished seeds in a pool of ``workers`` spawned processes, one task per seed (a process keeps
+    its compiled functions from one seed to the next). Each small pendulum fit is bound by per-step
+    dispatch on one core, so two processes on two cores run about twice as many seeds per minute."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    config = study.config
+    methods = config.run_methods
+    first = config.seeds[0]
+    todo = [s for s in config.seeds if not all(study.done(s, m) for m in methods)
+            or (s == first and not (study.part / f"plot_data_seed{s}.npz").exists())]
+    if not todo:
+        return
+    bar = tqdm(total=len(todo) * len(methods), desc=f"pendulum study ({workers} workers)", disable=not progress)
+    # spawn, not fork: a forked child of a process that has started JAX's thread pools can deadlock
+    with cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn")) as pool:
+        futs = [pool.submit(_seed_in_worker, config, str(study.out), s, alg_method, s == first) for s in todo]
+        for fut in cf.as_completed(futs):
+            bar.update(len(methods))
+            bar.set_postfix(seed=fut.result())
+    bar.close()
+
+
 def _run_cells(study: _Study, alg_method: Optional[str], progress: bool) -> tuple[dict, dict]:
     """(records {method: [record per seed]}, figure data of the first seed)."""
     config = study.config
@@ -115,7 +149,8 @@ def _summary(study: _Study, records: dict, true_mean: float, true_se: float, t_s
 
 
 def run_pendulum_study(config: PendulumStudyConfig, out_dir: str, progress: bool = True, *,
-                       command: Optional[str] = None, reference_path: Optional[str] = None) -> dict:
+                       command: Optional[str] = None, reference_path: Optional[str] = None,
+                       workers: int = 1) -> dict:
     """Run the pendulum policy-evaluation study (experiments.md [E1]) into ``out_dir``.
 
     Args:
@@ -125,6 +160,9 @@ def run_pendulum_study(config: PendulumStudyConfig, out_dir: str, progress: bool
       progress: show a tqdm bar over (seed, method).
       command: the command line to record (default: this process's argv).
       reference_path: the paper reference JSON (default :func:`default_reference_path`).
+      workers: 1: the cells in turn in this process; more: the unfinished seeds in a pool of that many
+        spawned processes (:func:`_run_seeds_in_pool`), then everything is loaded here. The results are
+        the same either way (every cell's keys come from its seed).
     Returns:
       the summary dict written to ``summary.json``: true_return, true_return_se, methods
       (erm / simplified / full / full_authors / full_weighted_fit as run -> estimates (per seed), mean,
@@ -144,8 +182,12 @@ def run_pendulum_study(config: PendulumStudyConfig, out_dir: str, progress: bool
     study.part.mkdir(parents=True, exist_ok=True)
     _check_fingerprint(study.part, config)
 
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     true_mean, true_se = study.true_return()
     alg_method = _figure_method(config.run_methods)
+    if int(workers) > 1 and len(config.seeds) > 1:
+        _run_seeds_in_pool(study, alg_method, int(workers), progress)
     records, fig_data = _run_cells(study, alg_method, progress)
     _draw_figures(out, config.seeds[0], fig_data, records, alg_method)
     summary = _summary(study, records, true_mean, true_se, t_start, command)
