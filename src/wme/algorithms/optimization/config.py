@@ -303,8 +303,9 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
       capped at 15 epochs and each E-step re-fit at 4; 50,000 simulated samples per ratio fit; evaluation
       every 10,000 steps; model episodes halt where they leave the divergence box (``halt_factor`` 1.0: the
       step is stored as a terminal with the data's minimum reward, MOReL's HALT state; the authors' code just
-      ends such an episode): walker2d-medium's first M-step then reaches 39-53 against 5-21 without it,
-      hopper-medium ends at 54.0 against 45.1 (single seeds, docs/experiments.md [E2] probes 12-14).
+      ends such an episode; docs/experiments.md [E2] probes 12-17: one seed, whose differences are within
+      what the thread count alone changes, so the 5-seed grid decides). One run takes about 16 minutes on
+      2 cores (walker2d-medium, alpha 0.2; benchmarks/RESULTS.md).
     - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
     """
