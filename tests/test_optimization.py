@@ -353,19 +353,26 @@ def test_branched_mstep_runs_mopo_style_rollouts(grid):
     assert int(res.sac_state.steps) == 15
 
 
-def test_mstep_with_a_zero_halt_factor_halts_model_episodes(grid):
+def _short_mstep_point(grid, **overrides) -> dict:
+    """The one curve point of a 40-iteration smoke M-step (learning from iteration 5) with ``overrides``,
+    from a fresh SAC state, on the grid's alpha = 0 ERM model."""
     data = grid["data"]
     d = _cell(grid, 0.0)
     model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
     em = E.load_error_model(str(d / "iter0" / "stage" / "error_model"))
     _, spec, _, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
-    state = init_state(jax.random.PRNGKey(0), spec)
+    cfg = O.optimization_preset("smoke", mstep_steps=40, eval_interval=40, learning_starts=5, **overrides)
+    res = O.m_step(jax.random.PRNGKey(1), init_state(jax.random.PRNGKey(0), spec), spec, model, em, 1e-3, data,
+                   None, cfg, termination_fn=get_termination_fn("hopper"),
+                   reward_clip=10 * float(np.abs(data.rewards).max()))
+    (point,) = res.curve
+    return point
+
+
+def test_mstep_with_a_zero_halt_factor_halts_model_episodes(grid):
     counts = {}
     for factor in (None, 0.0):
-        cfg = O.optimization_preset("smoke", mstep_steps=40, eval_interval=40, learning_starts=5, halt_factor=factor)
-        res = O.m_step(jax.random.PRNGKey(1), state, spec, model, em, 1e-3, data, None, cfg,
-                       termination_fn=get_termination_fn("hopper"), reward_clip=10 * float(np.abs(data.rewards).max()))
-        (point,) = res.curve
+        point = _short_mstep_point(grid, halt_factor=factor)
         counts[factor] = (point["halted"], point["diverged"], point["transitions"])
     # no halt box: nothing halts; the data's own box (factor 0): the random-policy episodes leave it and halt,
     # every step is stored (40 iterations x 4 envs) and nothing is left to diverge
@@ -389,19 +396,7 @@ def test_elite_disagreement_is_the_largest_distance_between_two_elites_normalise
 
 
 def test_mstep_halts_where_the_elites_disagree_more_than_on_the_data(grid):
-    data = grid["data"]
-    d = _cell(grid, 0.0)
-    model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
-    em = E.load_error_model(str(d / "iter0" / "stage" / "error_model"))
-    _, spec, _, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
-    state = init_state(jax.random.PRNGKey(0), spec)
-    halted = {}
-    for q in (None, 1e-3):
-        cfg = O.optimization_preset("smoke", mstep_steps=40, eval_interval=40, learning_starts=5,
-                                    halt_disagreement_quantile=q)
-        res = O.m_step(jax.random.PRNGKey(1), state, spec, model, em, 1e-3, data, None, cfg,
-                       termination_fn=get_termination_fn("hopper"), reward_clip=10 * float(np.abs(data.rewards).max()))
-        halted[q] = res.curve[0]["halted"]
+    halted = {q: _short_mstep_point(grid, halt_disagreement_quantile=q)["halted"] for q in (None, 1e-3)}
     # a threshold at the data's 0.1 % quantile: almost every model step (random actions) is above it
     assert halted[None] == 0 and halted[1e-3] > 40
     with pytest.raises(ValueError, match="halt_disagreement_quantile"):
