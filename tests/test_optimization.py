@@ -403,6 +403,27 @@ def test_mstep_halts_where_the_elites_disagree_more_than_on_the_data(grid):
         O.optimization_preset("smoke", halt_disagreement_quantile=0.0)
 
 
+def test_model_drift_script_on_a_finished_run(grid, tmp_path):
+    """benchmarks/model_drift.py reads a finished run, rolls its policy in the real task and writes its
+    one-step and k-step error summary."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "drift.json"
+    subprocess.run([sys.executable, str(root / "benchmarks" / "model_drift.py"), str(_cell(grid, 0.2)),
+                    "--rows", "200", "--steps", "300", "--json", str(out)], check=True, capture_output=True)
+    res = json.loads(out.read_text())
+    assert res["iteration"] == 1 and res["dataset"] == "hopper-medium"
+    assert res["data"]["rows"] == 200 and res["policy"]["rows"] == 300
+    s = grid["data"].observations.shape[1]
+    for part in ("data", "policy"):
+        assert len(res[part]["next_state_abs_error"]) == s and np.isfinite(res[part]["next_state_abs_error"]).all()
+        assert 0 <= res[part]["both"] <= min(res[part]["real_terminals"], res[part]["predicted_terminals"])
+    assert sum(res["policy_episode_lengths"]) == 300
+    assert res["drift"][0]["k"] == 1 and all(np.isfinite(d["height_abs_error"]) for d in res["drift"])
+
+
 def test_buffer_insert_drops_invalid_rows_and_wraps():
     buf = {"rewards": jnp.zeros((4,)), "observations": jnp.zeros((4, 1))}
     trans = {"rewards": jnp.asarray([1.0, 2.0, 3.0]), "observations": jnp.asarray([[1.0], [2.0], [3.0]])}
