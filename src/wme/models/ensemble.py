@@ -130,14 +130,17 @@ def elite_disagreement(model: EnsembleModel, obs, actions):
     return jnp.sqrt(jnp.max(jnp.sum(jnp.square(diff), axis=-1), axis=(0, 1)))
 
 
+_elite_disagreement_jit = jax.jit(elite_disagreement)
+
+
 def dataset_disagreement(model: EnsembleModel, obs, actions, batch_size: int = 65536) -> np.ndarray:
     """:func:`elite_disagreement` on N rows obs (N, S), actions (N, A), in batches: (N,) float32."""
     obs, actions = np.asarray(obs, np.float32), np.asarray(actions, np.float32)
     if obs.shape[0] == 0 or obs.shape[0] != actions.shape[0]:
         raise ValueError(f"dataset_disagreement needs N >= 1 matching rows, got {obs.shape} and {actions.shape}")
-    fn = jax.jit(elite_disagreement)
-    return np.concatenate([np.asarray(fn(model, jnp.asarray(obs[i:i + batch_size]), jnp.asarray(actions[i:i + batch_size])))
-                           for i in range(0, obs.shape[0], batch_size)]).astype(np.float32)
+    parts = [_elite_disagreement_jit(model, jnp.asarray(obs[i:i + batch_size]), jnp.asarray(actions[i:i + batch_size]))
+             for i in range(0, obs.shape[0], batch_size)]
+    return np.concatenate([np.asarray(p) for p in parts]).astype(np.float32)
 
 
 def predict(model: EnsembleModel, obs, actions):

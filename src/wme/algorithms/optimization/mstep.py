@@ -241,8 +241,7 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    learning_starts=int(config.learning_starts), updates_per_iteration=int(config.updates_per_iteration),
                    n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn,
                    uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn,
-                   halt=config.rollout_mode == "episodes" and (config.halt_factor is not None
-                                                               or config.halt_disagreement_quantile is not None),
+                   halt=config.halt_factor is not None or config.halt_disagreement_quantile is not None,
                    halt_disagreement=config.halt_disagreement_quantile is not None)
 
 
