@@ -380,6 +380,41 @@ def test_mstep_with_a_zero_halt_factor_halts_model_episodes(grid):
     assert counts[0.0][0] > 0 and counts[0.0][1] == 0 and counts[0.0][2] == 40 * 4
 
 
+def _one_step_episode_starts(grid, starts: str) -> np.ndarray:
+    """The stored observations of 30 iterations x 4 model episodes of one step each (max_episode_steps 1, so
+    every stored row is an episode's first state) with ``model_episode_starts=starts``."""
+    data = grid["data"]
+    d = _cell(grid, 0.0)
+    model = wmodels.load_model(str(d / "iter0" / "stage" / "model"))
+    em = E.load_error_model(str(d / "iter0" / "stage" / "error_model"))
+    _, spec, _, _ = load_policy(str(d / "iter0" / "mstep" / "policy"))
+    cfg = O.optimization_preset("smoke", max_episode_steps=1, learning_starts=100, divergence_factor=None,
+                                model_episode_starts=starts)
+    static = OM._static_for(spec, cfg, None, uniform_warmup=True)
+    inp = OM.mstep_inputs(model, em, 1e-3, data, cfg, reward_clip=10 * float(np.abs(data.rewards).max()))
+    carry = OM.init_mstep_carry(jax.random.PRNGKey(2), init_state(jax.random.PRNGKey(0), spec), spec,
+                                OM.reset_rows(static, inp), cfg)
+    carry, _ = OM._chunk_fn(static, 30)(carry, inp)
+    assert int(carry.size) == 30 * 4
+    return np.asarray(carry.buffer["observations"][: int(carry.size)])
+
+
+def test_model_episodes_restart_from_offline_states_with_model_episode_starts_offline(grid):
+    data = grid["data"]
+    offline = {r.tobytes() for r in np.asarray(data.observations, np.float32)}
+    initial = {r.tobytes() for r in np.asarray(data.initial_observations, np.float32)}
+    first = {starts: [r.tobytes() for r in _one_step_episode_starts(grid, starts)] for starts in ("initial", "offline")}
+    # "initial": every episode starts at one of the data's episode starts (the authors)
+    assert all(r in initial for r in first["initial"])
+    # "offline": at offline rows, almost none of which is an episode start
+    assert all(r in offline for r in first["offline"])
+    assert sum(r not in initial for r in first["offline"]) > 0.8 * len(first["offline"])
+    with pytest.raises(ValueError, match="model_episode_starts"):
+        O.optimization_preset("smoke", model_episode_starts="anywhere")
+    with pytest.raises(ValueError, match="episodes' only"):
+        O.optimization_preset("smoke", rollout_mode="branched", model_episode_starts="offline")
+
+
 def test_elite_disagreement_is_the_largest_distance_between_two_elites_normalised_means(grid):
     from wme.models.ensemble import forward_normalized
 

@@ -18,6 +18,7 @@ from wme.models.error_model import ErrorModelConfig
 
 ROLLOUT_MODES = ("episodes", "branched")
 START_STATES = ("data", "task")
+MODEL_EPISODE_STARTS = ("initial", "offline")
 PENALTY_FORMULAS = ("paper", "authors")
 
 
@@ -94,6 +95,13 @@ class OptimizationConfig:
     """episodes mode: model episodes run in parallel (one step each per iteration)."""
     max_episode_steps: int = 1000
     """episodes mode: time limit of a model episode (a truncation, not a terminal)."""
+    model_episode_starts: str = "initial"
+    """episodes mode, M-step training episodes only: where a model episode (re)starts. "initial": the start
+    states of ``start_states`` (the authors: real initial states, so every episode is rolled up to
+    ``max_episode_steps`` from the start). "offline": a uniformly drawn offline state s_n (any row of the data),
+    so with a short ``max_episode_steps`` H each episode is an H-step branch from the data's states, as in
+    MBPO's branched rollouts (Janner et al., NeurIPS 2019), and the model's error compounds over at most H
+    steps. The E-step's simulation and the simulated-return evaluations keep ``start_states``."""
     branch_horizon: int = 5
     """branched mode: rollout length h (MOPO: 5)."""
     branch_batch_size: int = 50_000
@@ -194,6 +202,12 @@ class OptimizationConfig:
             raise ValueError(f"reward_clip_factor must be > 0, got {self.reward_clip_factor}")
         if self.rollout_mode not in ROLLOUT_MODES:
             raise ValueError(f"rollout_mode must be one of {ROLLOUT_MODES}, got {self.rollout_mode!r}")
+        if self.model_episode_starts not in MODEL_EPISODE_STARTS:
+            raise ValueError(f"model_episode_starts must be one of {MODEL_EPISODE_STARTS}, "
+                             f"got {self.model_episode_starts!r}")
+        if self.model_episode_starts != "initial" and self.rollout_mode != "episodes":
+            raise ValueError("model_episode_starts applies to rollout_mode='episodes' only (branched rollouts "
+                             "always start from offline states); leave it 'initial'")
         if self.start_states not in START_STATES:
             raise ValueError(f"start_states must be one of {START_STATES}, got {self.start_states!r}")
         if self.ratio_method not in wratio.METHODS:

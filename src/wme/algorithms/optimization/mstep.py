@@ -104,6 +104,9 @@ class _Static:
     """model episodes halt at the halt box (config.halt_factor or halt_disagreement_quantile is set)"""
     halt_disagreement: bool = False
     """model episodes halt where the elites disagree more than inp.halt_disagreement"""
+    offline_starts: bool = False
+    """training model episodes (re)start from offline states inp.data["observations"] instead of inp.init_obs
+    (config.model_episode_starts == "offline")"""
 
 
 def _zero_metrics():
@@ -131,7 +134,7 @@ def _chunk_fn(static: _Static, length: int):
         if static.mode == "episodes":
             trans, valid, env_obs, env_t, ev = model_env_step(
                 k_roll, carry.env_obs, carry.env_t, step_fn=step_fn, policy=policy, penalty_fn=penalty_fn,
-                coef=inp.coef, reward_clip=inp.reward_clip, init_fn=uniform_start_sampler(inp.init_obs),
+                coef=inp.coef, reward_clip=inp.reward_clip, init_fn=uniform_start_sampler(reset_rows(static, inp)),
                 max_episode_steps=static.max_episode_steps, termination_fn=static.termination_fn,
                 max_abs_state=inp.max_abs_state, state_bounds=(inp.state_low, inp.state_high),
                 halt_bounds=(inp.halt_low, inp.halt_high) if static.halt else None, halt_reward=inp.halt_reward,
@@ -217,6 +220,12 @@ def _chunk_fn(static: _Static, length: int):
     return run
 
 
+def reset_rows(static: _Static, inp: MStepInputs) -> jax.Array:
+    """(R, S) the rows training model episodes (re)start from: the offline states with
+    ``static.offline_starts``, else ``inp.init_obs``."""
+    return inp.data["observations"] if static.offline_starts else inp.init_obs
+
+
 def init_mstep_carry(key, sac_state: SACState, spec: SACSpec, init_obs, config: OptimizationConfig) -> MStepCarry:
     """Fresh buffer and model episodes (started from init_obs rows) around ``sac_state``."""
     k_env, k_loop = jax.random.split(key)
@@ -242,7 +251,8 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    n_real=n_real, n_model=batch - n_real, termination_fn=termination_fn,
                    uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn,
                    halt=config.halt_factor is not None or config.halt_disagreement_quantile is not None,
-                   halt_disagreement=config.halt_disagreement_quantile is not None)
+                   halt_disagreement=config.halt_disagreement_quantile is not None,
+                   offline_starts=config.model_episode_starts == "offline")
 
 
 def start_states_for(task: Optional[str], data, config: OptimizationConfig, init_obs=None):
@@ -393,7 +403,7 @@ def m_step(key, sac_state: SACState, spec: SACSpec, model: EnsembleModel, error_
     static = _static_for(spec, config, termination_fn, uniform_warmup=warm, reward_fn=reward_fn)
     inp = mstep_inputs(model, error_model, coef, data, config, reward_clip=reward_clip,
                        init_obs=start_states_for(task, data, config, init_obs))
-    carry = init_mstep_carry(k_loop, sac_state, spec, inp.init_obs, config)
+    carry = init_mstep_carry(k_loop, sac_state, spec, reset_rows(static, inp), config)
     init_obs, low, high = inp.init_obs, inp.state_low, inp.state_high
     total = int(config.mstep_steps)
     done, curve, n_eval = 0, [], 0

@@ -37,6 +37,7 @@ from wme.algorithms.optimization.mstep import (
     evaluation_point,
     init_mstep_carry,
     mstep_inputs,
+    reset_rows,
     start_states_for,
     warn_diverged,
 )
@@ -79,7 +80,7 @@ def m_step_seeds(keys: Sequence, sac_states: Sequence, spec: SACSpec, models: Se
     split = [jax.random.split(k) for k in keys]  # (loop key, evaluation key), as m_step
     inps = [mstep_inputs(m, em, c, d, config, reward_clip=rc, init_obs=start_states_for(task, d, config))
             for m, em, c, d, rc in zip(models, error_models, coefs, datas, reward_clips)]
-    carry = stack_trees([init_mstep_carry(kl, s, spec, pi.init_obs, config)
+    carry = stack_trees([init_mstep_carry(kl, s, spec, reset_rows(static, pi), config)
                          for (kl, _), s, pi in zip(split, sac_states, inps)])
     inp = stack_trees(inps)
     total, done, n_eval = int(config.mstep_steps), 0, 0
