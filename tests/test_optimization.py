@@ -380,6 +380,17 @@ def test_mstep_with_a_zero_halt_factor_halts_model_episodes(grid):
     assert counts[0.0][0] > 0 and counts[0.0][1] == 0 and counts[0.0][2] == 40 * 4
 
 
+def test_mstep_with_a_behaviour_cloning_weight_reports_the_offline_rows_bc_error(grid):
+    plain, bc = _short_mstep_point(grid), _short_mstep_point(grid, bc_weight=0.4)
+    assert "bc_mse" not in plain
+    assert np.isfinite(bc["bc_mse"]) and bc["bc_mse"] > 0
+    assert bc["actor_loss"] != plain["actor_loss"]
+    with pytest.raises(ValueError, match="real_ratio"):
+        O.optimization_preset("smoke", bc_weight=0.4, real_ratio=0.0)
+    with pytest.raises(ValueError, match="bc_weight"):
+        O.optimization_preset("smoke", bc_weight=-1.0)
+
+
 def _one_step_episode_starts(grid, starts: str) -> np.ndarray:
     """The stored observations of 30 iterations x 4 model episodes of one step each (max_episode_steps 1, so
     every stored row is an episode's first state) with ``model_episode_starts=starts``."""

@@ -78,6 +78,37 @@ def test_critic_loss_matches_hand_computed_soft_bellman_target():
     np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
 
 
+def test_behaviour_cloning_term_is_the_td3bc_penalty_on_the_first_rows():
+    spec = _spec()
+    state = init_state(jax.random.PRNGKey(1), spec)
+    batch = _batch(jax.random.PRNGKey(2))
+    kw = dict(gamma=0.9, action_scale=spec.action_scale, action_bias=spec.action_bias, target_entropy=-2.0)
+    _, plain, _ = make_losses(spec.actor, spec.critic, **kw)
+    _, bc, _ = make_losses(spec.actor, spec.critic, bc_weight=0.4, bc_rows=5, **kw)
+    key, log_alpha = jax.random.PRNGKey(3), jnp.log(0.3)
+    args = (state.actor_params, state.critic_params, log_alpha, batch["observations"], key, batch["actions"])
+    l0, aux0 = plain(*args)
+    l1, aux1 = bc(*args)
+    # by hand: 0.4 mean|min_j Q_j(s, a~pi)| mean_{n<5,k} ((scale tanh(mean) + bias - a) / scale)^2
+    mean, log_std = spec.actor.apply(state.actor_params, batch["observations"])
+    a, _ = sample_tanh_gaussian(mean, log_std, key, spec.action_scale, spec.action_bias)
+    q = np.asarray(spec.critic.apply(state.critic_params, batch["observations"], a)).min(0)
+    sc, bi = np.asarray(spec.action_scale), np.asarray(spec.action_bias)
+    mu = np.tanh(np.asarray(mean[:5])) * sc + bi
+    mse = (((mu - np.asarray(batch["actions"][:5])) / sc) ** 2).mean()
+    np.testing.assert_allclose(float(aux1["bc_mse"]), mse, rtol=1e-5)
+    np.testing.assert_allclose(float(l1) - float(l0), 0.4 * np.abs(q).mean() * mse, rtol=1e-4, atol=1e-6)
+    assert "bc_mse" not in aux0
+    # with a large weight (|Q| starts near 0) the updates move the deterministic action onto the first rows' actions
+    fast = _spec(actor_lr=1e-2)
+    update = jax.jit(make_update(fast, bc_weight=1e4, bc_rows=5))
+    s, first = init_state(jax.random.PRNGKey(1), fast), None
+    for k in jax.random.split(jax.random.PRNGKey(4), 300):
+        s, m = update(s, batch, k)
+        first = float(m["bc_mse"]) if first is None else first
+    assert float(m["bc_mse"]) < 0.05 * first
+
+
 def test_scan_fused_steps_equal_a_loop_of_single_updates():
     spec = _spec()
     state0 = init_state(jax.random.PRNGKey(0), spec)

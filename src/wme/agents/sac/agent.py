@@ -174,12 +174,14 @@ def init_state(key, spec: SACSpec) -> SACState:
     )
 
 
-def make_update(spec: SACSpec):
-    """update(state, batch, key) -> (state, metrics): one SAC gradient step (pure)."""
+def make_update(spec: SACSpec, *, bc_weight: float = 0.0, bc_rows: int = 0):
+    """update(state, batch, key) -> (state, metrics): one SAC gradient step (pure). With ``bc_weight`` > 0 the
+    actor loss has a behaviour-cloning term on the batch's first ``bc_rows`` rows (their recorded actions;
+    :func:`~wme.agents.sac.losses.make_losses`) and the metrics a ``bc_mse``."""
     cfg = spec.config
     critic_loss, actor_loss, alpha_loss = make_losses(
         spec.actor, spec.critic, gamma=cfg.gamma, action_scale=spec.action_scale,
-        action_bias=spec.action_bias, target_entropy=spec.target_entropy,
+        action_bias=spec.action_bias, target_entropy=spec.target_entropy, bc_weight=bc_weight, bc_rows=bc_rows,
     )
     a_opt, c_opt, al_opt = _optimizers(cfg)
 
@@ -192,7 +194,7 @@ def make_update(spec: SACSpec):
         critic_params = optax.apply_updates(state.critic_params, c_updates)
 
         (_, a_aux), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor_params, critic_params, state.log_alpha, batch["observations"], k_actor
+            state.actor_params, critic_params, state.log_alpha, batch["observations"], k_actor, batch["actions"]
         )
         a_updates, actor_opt = a_opt.update(a_grads, state.actor_opt, state.actor_params)
         actor_params = optax.apply_updates(state.actor_params, a_updates)
@@ -211,6 +213,8 @@ def make_update(spec: SACSpec):
             "actor_loss": a_aux["actor_loss"], "entropy": a_aux["entropy"],
             "alpha": al_aux["alpha"],
         }
+        if "bc_mse" in a_aux:
+            metrics["bc_mse"] = a_aux["bc_mse"]
         new_state = SACState(actor_params, critic_params, target_params, log_alpha,
                              actor_opt, critic_opt, alpha_opt, state.steps + 1)
         return new_state, metrics

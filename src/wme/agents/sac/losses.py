@@ -13,14 +13,20 @@ import jax.numpy as jnp
 from wme.agents.sac.networks import sample_tanh_gaussian
 
 
-def make_losses(actor, critic, *, gamma: float, action_scale, action_bias, target_entropy: float):
+def make_losses(actor, critic, *, gamma: float, action_scale, action_bias, target_entropy: float,
+                bc_weight: float = 0.0, bc_rows: int = 0):
     """Returns (critic_loss, actor_loss, alpha_loss), each ``(...) -> (loss, aux dict)``.
 
     critic_loss(critic_params, target_params, actor_params, log_alpha, batch, key):
         y = r + gamma (1 - done) [ min_j Q'_j(s', a') - alpha log pi(a'|s') ],  a' ~ pi(.|s')
         L_Q = sum_j mean_B (Q_j(s, a) - y)^2 / 2          (soft Bellman residual, Eq. 5)
-    actor_loss(actor_params, critic_params, log_alpha, obs, key):
+    actor_loss(actor_params, critic_params, log_alpha, obs, key, bc_actions=None):
         L_pi = mean_B [ alpha log pi(a|s) - min_j Q_j(s, a) ],  a ~ pi(.|s) reparameterised (Eq. 7)
+        With ``bc_weight`` w > 0 and ``bc_rows`` R > 0, plus a behaviour-cloning term on the first R rows
+        (the offline rows of the M-step's minibatches) with their recorded actions ``bc_actions`` (R, A):
+        L_pi + w sg(mean_B |min_j Q_j|) mean_{n<R, k} ((mu_k(s_n) - a_nk) / scale_k)^2, mu the deterministic
+        (tanh-mean) action: TD3+BC's objective (Fujimoto & Gu, NeurIPS 2021: lambda Q - (pi(s) - a)^2 with
+        lambda = alpha_bc / mean |Q|, alpha_bc = 1 / w; their 2.5 is w = 0.4) with SAC's entropy term kept.
     alpha_loss(log_alpha, log_pi):
         L_alpha = -mean_B [ log_alpha (log pi + target_entropy) ]   (Eq. 18, on log alpha)
     """
@@ -39,12 +45,20 @@ def make_losses(actor, critic, *, gamma: float, action_scale, action_bias, targe
         loss = 0.5 * jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
         return loss, {"critic_loss": loss, "q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
 
-    def actor_loss(actor_params, critic_params, log_alpha, obs, key):
-        act, logp = policy_sample(actor_params, obs, key)
+    def actor_loss(actor_params, critic_params, log_alpha, obs, key, bc_actions=None):
+        mean, log_std = actor.apply(actor_params, obs)
+        act, logp = sample_tanh_gaussian(mean, log_std, key, action_scale, action_bias)
         q = jnp.min(critic.apply(critic_params, obs, act), axis=0)
         alpha = jnp.exp(log_alpha)
         loss = jnp.mean(alpha * logp - q)
-        return loss, {"actor_loss": loss, "entropy": -jnp.mean(logp), "log_pi": logp}
+        aux = {"actor_loss": loss, "entropy": -jnp.mean(logp), "log_pi": logp}
+        if bc_weight > 0 and bc_rows > 0:
+            scale = jnp.asarray(action_scale, jnp.float32)
+            mu = jnp.tanh(mean[:bc_rows]) * scale + jnp.asarray(action_bias, jnp.float32)
+            mse = jnp.mean(((mu - bc_actions[:bc_rows]) / scale) ** 2)
+            loss = loss + bc_weight * jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) * mse
+            aux.update(actor_loss=loss, bc_mse=mse)
+        return loss, aux
 
     def alpha_loss(log_alpha, log_pi):
         loss = -jnp.mean(log_alpha * jax.lax.stop_gradient(log_pi + target_entropy))

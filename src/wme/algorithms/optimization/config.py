@@ -162,6 +162,11 @@ class OptimizationConfig:
     model (1.0: the data's largest; MOReL's unknown-state detector, Kidambi et al., NeurIPS 2020). None: off."""
     halt_reward: Optional[float] = None
     """Reward of a halting step (None: the minimum reward of the offline data)."""
+    bc_weight: float = 0.0
+    """M-step: weight w of a behaviour-cloning term in SAC's actor loss on the offline rows of each minibatch,
+    L_pi + w sg(mean |Q|) mean ((mu(s_n) - a_n) / scale)^2 (``wme.agents.sac.losses.make_losses``; TD3+BC's
+    objective, Fujimoto & Gu, NeurIPS 2021, whose alpha = 2.5 is w = 0.4). It keeps the policy near the
+    data's actions where the model cannot be trusted. 0 (the authors, the paper): off. Needs real_ratio > 0."""
 
     # ---- evaluation -----------------------------------------------------------------------
     eval_interval: int = 10_000
@@ -202,6 +207,10 @@ class OptimizationConfig:
             raise ValueError(f"reward_clip_factor must be > 0, got {self.reward_clip_factor}")
         if self.rollout_mode not in ROLLOUT_MODES:
             raise ValueError(f"rollout_mode must be one of {ROLLOUT_MODES}, got {self.rollout_mode!r}")
+        if not (math.isfinite(self.bc_weight) and self.bc_weight >= 0):
+            raise ValueError(f"bc_weight must be a finite number >= 0, got {self.bc_weight!r}")
+        if self.bc_weight > 0 and self.resolved_real_ratio <= 0:
+            raise ValueError("bc_weight > 0 needs offline rows in the SAC minibatches (real_ratio > 0)")
         if self.model_episode_starts not in MODEL_EPISODE_STARTS:
             raise ValueError(f"model_episode_starts must be one of {MODEL_EPISODE_STARTS}, "
                              f"got {self.model_episode_starts!r}")

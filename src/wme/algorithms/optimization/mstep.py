@@ -104,20 +104,27 @@ class _Static:
     """model episodes halt at the halt box (config.halt_factor or halt_disagreement_quantile is set)"""
     halt_disagreement: bool = False
     """model episodes halt where the elites disagree more than inp.halt_disagreement"""
+    bc_weight: float = 0.0
+    """weight of the actor's behaviour-cloning term on the minibatches' n_real offline rows (0: off)"""
     offline_starts: bool = False
     """training model episodes (re)start from offline states inp.data["observations"] instead of inp.init_obs
     (config.model_episode_starts == "offline")"""
 
 
-def _zero_metrics():
-    return {k: jnp.zeros((), jnp.float32) for k in _SAC_METRICS}
+def _metric_names(static: "_Static") -> tuple:
+    """The SAC metrics the M-step's updates report (``bc_mse`` too with a behaviour-cloning term)."""
+    return _SAC_METRICS + (("bc_mse",) if static.bc_weight > 0 else ())
+
+
+def _zero_metrics(static: "_Static"):
+    return {k: jnp.zeros((), jnp.float32) for k in _metric_names(static)}
 
 
 @functools.lru_cache(maxsize=16)
 def _chunk_fn(static: _Static, length: int):
     """Jitted ``run(carry, inputs) -> (carry, per-iteration stats)`` of ``length`` M-step iterations."""
     spec = static.spec
-    update = make_update(spec)
+    update = make_update(spec, bc_weight=static.bc_weight, bc_rows=static.n_real)
 
     def sample(key, data, buffer, size):
         return _sample_batch(key, data, buffer, size, static.n_real, static.n_model)
@@ -201,10 +208,10 @@ def _chunk_fn(static: _Static, length: int):
                 return update(s, sample(k_s, inp.data, buffer, size), k_u)
 
             sac, m = jax.lax.scan(one, sac, jax.random.split(k, static.updates_per_iteration))
-            return sac, {name: jnp.mean(m[name]) for name in _SAC_METRICS}
+            return sac, {name: jnp.mean(m[name]) for name in _metric_names(static)}
 
         def skip_updates(args):
-            return args[0], _zero_metrics()
+            return args[0], _zero_metrics(static)
 
         can = carry.it >= static.learning_starts
         sac, metrics = jax.lax.cond(can, do_updates, skip_updates, (carry.sac, k_upd))
@@ -252,7 +259,7 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn,
                    halt=config.halt_factor is not None or config.halt_disagreement_quantile is not None,
                    halt_disagreement=config.halt_disagreement_quantile is not None,
-                   offline_starts=config.model_episode_starts == "offline")
+                   offline_starts=config.model_episode_starts == "offline", bc_weight=float(config.bc_weight))
 
 
 def start_states_for(task: Optional[str], data, config: OptimizationConfig, init_obs=None):
@@ -312,7 +319,7 @@ def _summarize_chunk(ys) -> dict:
     y = {k: np.asarray(v, np.float64) for k, v in ys.items()}
     upd = y["updated"]
     out = {"updates": float(upd.sum() * 1.0)}
-    for k in _SAC_METRICS:
+    for k in _SAC_METRICS + (("bc_mse",) if "bc_mse" in y else ()):
         out[k] = float((y[k] * upd).sum() / upd.sum()) if upd.sum() > 0 else None
     trans = y["transitions"].sum()
     out["transitions"] = float(trans)
