@@ -656,6 +656,25 @@ def test_grid_report_data_column_and_paired_difference(grid):
     assert D.data_score("no-such-dataset") is None
 
 
+def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path):
+    """``report_only``: the finished smoke cells' report equals the grid's, a seed that has not run is listed as
+    not finished (not failed), a cell finished with another configuration does not count, nothing is trained."""
+    out = tmp_path / "grid"
+    shutil.copytree(grid["out"] / "cells", out / "cells")
+    rep = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 2, "smoke", str(out), progress=False, report_only=True)
+    row = rep["rows"]["hopper-medium"]["ours"]
+    for alpha in ALPHAS:
+        o = row[f"alpha={alpha:g}"]
+        assert o["n"] == 1 and o["mean"] == pytest.approx(_summary(grid, alpha)["normalized_score"])
+        assert o["failed"] == [2] and o["errors"] == {"2": "not finished"}
+    md = (out / "report.md").read_text()
+    assert "[not finished: seeds [2]]" in md and "failed seeds" not in md
+    assert not (out / "grid.json").exists() and not (out / "cells" / "hopper-medium" / "alpha0" / "seed2").exists()
+    other = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(out), progress=False, report_only=True,
+                            overrides={"mstep_steps": 60})
+    assert all(o["n"] == 0 for o in other["rows"]["hopper-medium"]["ours"].values())
+
+
 def test_cli_train_and_bench_resume_finished_cells(grid):
     """``wme train`` and ``wme bench d4rl``, the installed console script in subprocesses (their bad
     inputs: tests/test_cli_commands.py), on the finished smoke cells: train resumes its cell and

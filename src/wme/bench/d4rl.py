@@ -90,6 +90,18 @@ def _finished_iteration0(candidates) -> Optional[str]:
     return None
 
 
+def finished_cell(out, cfg) -> Optional[dict]:
+    """The summary of the cell directory ``out`` if it has finished with the configuration ``cfg`` (an
+    OptimizationConfig; compared by run identity), else None."""
+    from wme.algorithms.optimization.run_directory import run_identity
+
+    summary_path, cfg_path = Path(out) / "summary.json", Path(out) / "config.json"
+    if not (summary_path.is_file() and cfg_path.is_file()):
+        return None
+    same = run_identity(_read_json(cfg_path)).get("config") == run_identity({"config": cfg.to_dict()})["config"]
+    return _read_json(summary_path) if same else None
+
+
 def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overrides: Optional[dict] = None,
              progress: bool = False, logger: str = "none", iteration0_from=None) -> dict:
     """One (dataset, alpha, seed) cell: :func:`optimize` with ``optimization_preset(preset, alpha=alpha,
@@ -100,17 +112,10 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
     (``optimize(iteration0_from=...)``)."""
     from wme.algorithms.optimization import optimization_preset, optimize
 
-    summary_path = Path(out) / "summary.json"
     cfg = optimization_preset(preset, alpha=float(alpha), **(overrides or {}))
-    if summary_path.is_file():
-        s = _read_json(summary_path)
-        cfg_path = Path(out) / "config.json"
-        from wme.algorithms.optimization.run_directory import run_identity
-
-        same = cfg_path.is_file() and (run_identity(_read_json(cfg_path)).get("config")
-                                       == run_identity({"config": cfg.to_dict()})["config"])
-        if same and logger == "none":
-            return s
+    done = finished_cell(out, cfg)
+    if done is not None and logger == "none":
+        return done
     res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger,
                    iteration0_from=_finished_iteration0(iteration0_from))
     return res.summary
@@ -296,8 +301,13 @@ def report_markdown(report: dict) -> str:
                 txt += f" (n={o['n']})"
                 if "beats_data" in o:
                     txt += f" [{len(o['beats_data'])}/{o['n']} > data]"
-            if o["failed"]:
-                txt += f" [failed seeds {o['failed']}]"
+            errors = o.get("errors", {})
+            waiting = [s for s in o["failed"] if errors.get(str(s)) == "not finished"]
+            failed = [s for s in o["failed"] if s not in waiting]
+            if failed:
+                txt += f" [failed seeds {failed}]"
+            if waiting:
+                txt += f" [not finished: seeds {waiting}]"
             cells.append(txt)
         for a in alphas[1:]:
             d = (row.get("paired") or {}).get(a)
@@ -346,7 +356,7 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                   seeds: Union[int, Sequence[int]] = 5, preset: str = "cpu", out_dir: str = "runs/d4rl",
                   backend: str = "local", ray_address: Optional[str] = None, *, overrides: Optional[dict] = None,
                   progress: bool = True, ray_num_cpus: float = 1, ray_num_gpus: float = 0,
-                  workers: int = 1, logger: str = "none") -> dict:
+                  workers: int = 1, logger: str = "none", report_only: bool = False) -> dict:
     """Run Algorithm 3 on every (dataset, alpha, seed) and write the Table-1 report.
 
     Args:
@@ -362,6 +372,9 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
         WME_DATA_DIR is forwarded to the workers, which must see the same paths).
       logger: "none", "tensorboard" or "wandb": every cell's metrics also go there
         (:func:`wme.algorithms.optimization.optimize`; TensorBoard files in each cell's directory).
+      report_only: run nothing: the report of the cells that have finished with this configuration (the
+        others are listed as failed with the error "not finished"), e.g. of a grid still running in another
+        process; grid.json is left as it is.
     Returns the report dict (also ``out_dir/report.json``; ``report.md`` and the per-seed figure ``report.png``
     beside it). A failing cell
     is recorded (its seeds listed under "failed") and the other cells still run.
@@ -369,6 +382,16 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
     datasets, alphas, seeds = _checked_grid(datasets, alphas, seeds, preset, backend, workers)
     check_kind(logger)
     out = Path(out_dir)
+    if report_only:
+        from wme.algorithms.optimization import optimization_preset
+
+        results = {}
+        for ds in datasets:
+            for a in alphas:
+                cfg = optimization_preset(preset, alpha=float(a), **(overrides or {}))
+                for s in seeds:
+                    results[(ds, a, s)] = finished_cell(cell_dir(out, ds, a, s), cfg) or {"error": "not finished"}
+        return _write_report(out, build_report(results, datasets, alphas, seeds, preset))
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "grid.json", {"datasets": list(datasets), "alphas": list(alphas), "seeds": list(seeds),
                                     "preset": preset, "backend": backend,
@@ -383,7 +406,12 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
         results = _run_local(cells, preset, overrides, progress, workers, logger)
     else:
         results = _run_ray(cells, preset, overrides, ray_address, ray_num_cpus, ray_num_gpus, logger)
-    report = build_report(results, datasets, alphas, seeds, preset)
+    return _write_report(out, build_report(results, datasets, alphas, seeds, preset))
+
+
+def _write_report(out: Path, report: dict) -> dict:
+    """``report`` as out/report.json, report.md and the per-seed figure report.png; returns it."""
+    out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "report.json", report)
     with open(out / "report.md", "w") as f:
         f.write(report_markdown(report))
@@ -395,5 +423,5 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
 
 __all__ = [
     "DEFAULT_ALPHAS", "DEFAULT_DATASETS", "PAPER_COLUMNS", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "build_report",
-    "cell_dir", "data_score", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
+    "cell_dir", "data_score", "finished_cell", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
 ]

@@ -112,6 +112,8 @@ class BenchD4RL:
     """Also log every cell's metrics to TensorBoard (<cell>/tensorboard) or W&B."""
     no_progress: bool = False
     """No progress bars."""
+    report_only: bool = False
+    """Run nothing: write the report of the cells finished so far (e.g. of a grid running elsewhere)."""
     config: FlatConfig = OptimizationConfig()
 
     @classmethod
@@ -132,8 +134,9 @@ class BenchD4RL:
         out = self.out or os.path.join("runs", f"d4rl-{self.preset}")
         report = run_d4rl_grid(tuple(self.datasets or DEFAULT_DATASETS), tuple(self.alphas), self.seeds, self.preset,
                                out, backend=self.backend, ray_address=self.ray_address, overrides=self.overrides(),
-                               progress=not self.no_progress, workers=self.workers, logger=self.logger)
+                               progress=not self.no_progress, workers=self.workers, logger=self.logger,
+                               report_only=self.report_only)
         sys.stdout.write(report_markdown(report))
         print(f"wrote {os.path.join(out, 'report.md')}, report.json and report.png")
         failed = any(o["failed"] for r in report["rows"].values() for o in r["ours"].values())
-        return 1 if failed else 0
+        return 1 if failed and not self.report_only else 0
