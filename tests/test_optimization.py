@@ -650,6 +650,11 @@ def test_grid_report_data_column_and_paired_difference(grid):
     rep = D.build_report(fake, ["x"], (0.0, 0.2), (1, 2, 3), "cpu", data_scores={"x": {"normalized_score": 12.0}})
     d = rep["rows"]["x"]["paired"]["alpha=0.2"]
     assert d["seeds"] == [1, 2] and d["per_seed"] == [4.0, 2.0] and d["mean"] == 3.0 and 2.0 <= d["ci"][0] <= d["ci"][1] <= 4.0
+    # Student-t: 3 -+ t_{0.975, 1} sd / sqrt 2 = 3 -+ 12.7062 x 1.41421 / 1.41421; sign flips of (4, 2): |mean| 3, 1,
+    # 1, 3: p = 2 / 4
+    assert d["t_ci"] == [pytest.approx(3 - 12.7062, abs=1e-3), pytest.approx(3 + 12.7062, abs=1e-3)]
+    assert d["sign_flip_p"] == 0.5
+    assert "+3.0 [" in D.report_markdown(rep) and "; t [-9.7, +15.7]; p = 0.5)" in D.report_markdown(rep)
     assert rep["rows"]["x"]["ours"]["alpha=0"]["beats_data"] == [2]
     assert rep["rows"]["x"]["ours"]["alpha=0.2"]["beats_data"] == [1, 2]
     assert "[1/3 > data]" in D.report_markdown(rep) and "[2/2 > data]" in D.report_markdown(rep)

@@ -216,7 +216,7 @@ def _paired_to_first(results: dict, ds: str, alphas: Sequence[float], seeds: Seq
     """Per alpha after the first: the paired difference of the final scores to ``alphas[0]`` over the seeds
     where both cells finished (:func:`wme.bench.stats.paired_bootstrap`, with their ``seeds``; None without
     a finished pair)."""
-    from wme.bench.stats import paired_bootstrap
+    from wme.bench.stats import paired_bootstrap, paired_difference, sign_flip_p
 
     def score(a, s):
         return results.get((ds, a, s), {}).get("normalized_score")
@@ -226,7 +226,9 @@ def _paired_to_first(results: dict, ds: str, alphas: Sequence[float], seeds: Seq
         both = [s for s in seeds if score(a, s) is not None and score(alphas[0], s) is not None]
         d = None
         if both:
-            d = {**paired_bootstrap([score(a, s) for s in both], [score(alphas[0], s) for s in both]), "seeds": both}
+            hi, lo = [score(a, s) for s in both], [score(alphas[0], s) for s in both]
+            d = {**paired_bootstrap(hi, lo), "seeds": both, "t_ci": paired_difference(hi, lo)["ci"]}
+            d["sign_flip_p"] = sign_flip_p(d["per_seed"])
         out[f"alpha={float(a):g}"] = d
     return out
 
@@ -269,7 +271,9 @@ def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float]
                  "(population std) over seeds",
         "data_column": "the dataset's own score: mean return of its episodes, D4RL-normalised",
         "paired_column": "paired difference to the first alpha over the seeds where both finished: mean "
-                         "[percentile bootstrap 95 % interval, 10,000 resamples]",
+                         "[percentile bootstrap 95 % interval, 10,000 resamples]; t: the Student-t 95 % interval; "
+                         "p: the exact two-sided sign-flip test of a zero difference (smallest possible with n "
+                         "seeds: 2 / 2^n). With 5 seeds the bootstrap interval is too narrow; read t and p",
         "rows": rows,
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": machine_info(),
@@ -315,7 +319,10 @@ def report_markdown(report: dict) -> str:
                 cells.append("-")
             else:
                 ci = "" if d["ci"] is None else f" [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}]"
-                cells.append(f"{d['mean']:+.1f}{ci} (n={d['n']})")
+                extra = ""
+                if d.get("t_ci") is not None:
+                    extra = f"; t [{d['t_ci'][0]:+.1f}, {d['t_ci'][1]:+.1f}]; p = {d['sign_flip_p']:.3g}"
+                cells.append(f"{d['mean']:+.1f}{ci} (n={d['n']}{extra})")
         p = row["paper"]
         cells += ([_fmt(p[c]["mean"], p[c]["std"]) for c in PAPER_COLUMNS] if p else ["-"] * len(PAPER_COLUMNS))
         lines.append("| " + " | ".join(cells) + " |")

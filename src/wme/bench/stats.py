@@ -1,6 +1,7 @@
 """Paired comparisons over seeds for the benchmark reports: the per-seed difference of two methods' numbers,
 its mean, standard deviation and a 95 % interval: Student-t (n - 1 degrees of freedom, :func:`paired_difference`)
-or percentile bootstrap (:func:`paired_bootstrap`)."""
+or percentile bootstrap (:func:`paired_bootstrap`); and the exact sign-flip test of a zero mean difference
+(:func:`sign_flip_p`)."""
 
 from __future__ import annotations
 
@@ -45,4 +46,22 @@ def paired_bootstrap(a: Sequence[float], b: Sequence[float], level: float = 0.95
             "method": f"percentile bootstrap, {int(reps)} resamples"}
 
 
-__all__ = ["paired_bootstrap", "paired_difference"]
+def sign_flip_p(d: Sequence[float], max_exact: int = 20, reps: int = 100_000, seed: int = 0) -> Optional[float]:
+    """Two-sided p-value of the paired randomisation (sign-flip) test of H0: the d_i are symmetric about 0
+    (Fisher's test for paired data): the fraction of the 2^n sign vectors e in {-1, +1}^n with
+    |mean(e d)| >= |mean(d)| (all of them for n <= ``max_exact``, else ``reps`` random ones, numpy's generator
+    seeded by ``seed``). None without pairs. With n pairs the smallest possible p is 2 / 2^n (0.0625 for 5)."""
+    x = np.asarray(d, np.float64)
+    if x.size == 0:
+        return None
+    if not np.all(np.isfinite(x)):
+        raise ValueError("paired differences must be finite numbers")
+    if x.size <= max_exact:
+        signs = 1 - 2 * ((np.arange(2 ** x.size)[:, None] >> np.arange(x.size)[None]) & 1)
+    else:
+        signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(int(reps), x.size))
+    stat = np.abs(signs @ x) / x.size
+    return float(np.mean(stat >= abs(x.mean()) * (1 - 1e-12)))
+
+
+__all__ = ["paired_bootstrap", "paired_difference", "sign_flip_p"]
