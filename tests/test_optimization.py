@@ -659,6 +659,18 @@ def test_grid_report_data_column_and_paired_difference(grid):
     assert rep["rows"]["x"]["ours"]["alpha=0.2"]["beats_data"] == [1, 2]
     assert "[1/3 > data]" in D.report_markdown(rep) and "[2/2 > data]" in D.report_markdown(rep)
     assert D.data_score("no-such-dataset") is None
+    # the last M-step's evaluations: their mean per run, over seeds, and paired
+    for (_, a, s), c in fake.items():
+        if "normalized_score" in c:
+            c["curves"] = [{"real_normalized": [0.0]}, {"real_normalized": [c["normalized_score"], 2 * a * 10 + s, None]}]
+    rep = D.build_report(fake, ["x"], (0.0, 0.2), (1, 2, 3), "cpu", data_scores={"x": {"normalized_score": 12.0}})
+    # alpha 0: means of (10, 1), (20, 2), (5, 3); alpha 0.2: of (14, 5), (22, 6)
+    assert rep["rows"]["x"]["ours"]["alpha=0"]["last_mstep_mean"]["values"] == [5.5, 11.0, 4.0]
+    d = rep["rows"]["x"]["paired_last_mstep"]["alpha=0.2"]
+    assert d["seeds"] == [1, 2] and d["per_seed"] == [4.0, 3.0] and d["sign_flip_p"] == 0.5
+    md = D.report_markdown(rep)
+    assert "ours alpha=0.2 − alpha=0, last M-step mean |" in md and "{6.8 ± 3.0}" in md and "+3.5 [" in md
+    assert D.last_mstep_mean({}) is None and D.last_mstep_mean({"curves": [{"real_normalized": [None]}]}) is None
 
 
 def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path):

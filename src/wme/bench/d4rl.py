@@ -12,13 +12,13 @@ by side, clearly labelled, not as a like-for-like comparison.
 
 Layout of ``out_dir``: ``cells/<dataset>/alpha<a>/seed<s>/`` (an :func:`optimize` run directory,
 resumable: a re-run skips finished stages and finished cells), ``grid.json`` (the grid and preset),
-``report.md``, ``report.json``, ``report.png`` (:func:`wme.bench.d4rl_plot.plot_grid_scores`).
+``report.md``, ``report.json``, ``report.png`` (:mod:`wme.bench.d4rl_report`,
+:func:`wme.bench.d4rl_plot.plot_grid_scores`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import datetime
 import os
 import time
 from pathlib import Path
@@ -26,47 +26,25 @@ from typing import Optional, Sequence, Union
 
 import numpy as np
 
-from wme.bench.common import _read_json, _write_json, machine_info, paper_reference_path, start_ray
-from wme.checked_io import read_json_file
-from wme.loggers import check_kind
-
-PAPER_TABLE1_SOURCE = (
-    "Hishinuma & Senda (NeurIPS 2021), 'Weighted model estimation for offline model-based reinforcement "
-    "learning', Table 1: D4RL MuJoCo v2, normalized scores, mean and std over 5 runs; the CQL and original "
-    "MOPO columns are quoted by the paper from their own papers (no std given for CQL)."
+from wme.bench.common import _read_json, _write_json, start_ray
+from wme.bench.d4rl_report import (
+    PAPER_COLUMNS,
+    PAPER_TABLE1,
+    PAPER_TABLE1_SOURCE,
+    build_report,
+    data_score,
+    last_mstep_mean,
+    paper_row,
+    report_markdown,
+    write_report,
 )
-"""Citation of :data:`PAPER_TABLE1` (whose numbers are read from wme/eval/reference/paper_table1.json)."""
-
-
-def _paper_table1() -> tuple[tuple[str, ...], dict[str, dict[str, tuple[float, Optional[float]]]]]:
-    """(columns, {dataset: {column: (mean, std or None)}}) of the package's copy of Table 1
-    (:func:`wme.bench.common.paper_reference_path`), rows in the file's order."""
-    table = read_json_file(paper_reference_path(), "the paper's Table 1")
-    columns = tuple(table["columns"])
-    return columns, {name: dict(zip(columns, (tuple(cell) for cell in row))) for name, row in table["rows"].items()}
-
-
-PAPER_COLUMNS, PAPER_TABLE1 = _paper_table1()
-"""PAPER_COLUMNS: ("CQL", "MOPO", "alpha=0", "alpha=0.2").
-PAPER_TABLE1: paper Table 1 (normalised score mean, std) per dataset and column; see :data:`PAPER_TABLE1_SOURCE`."""
+from wme.loggers import check_kind
 
 DEFAULT_DATASETS = tuple(PAPER_TABLE1)
 """The 12 datasets of Table 1."""
 
 DEFAULT_ALPHAS = (0.0, 0.2)
 """The paper's alphas."""
-
-
-def paper_row(dataset: str) -> Optional[dict]:
-    """Paper Table 1 entries of a dataset name ('hopper-medium', 'hopper-medium-v2', a path ...), or None."""
-    base = os.path.basename(str(dataset)).lower()
-    for suffix in (".hdf5", ".h5", ".npz"):
-        if base.endswith(suffix):
-            base = base[: -len(suffix)]
-    for v in ("-v0", "-v1", "-v2"):
-        if base.endswith(v):
-            base = base[: -len(v)]
-    return PAPER_TABLE1.get(base)
 
 
 def _alpha_tag(alpha: float) -> str:
@@ -182,153 +160,6 @@ def _run_ray(cells, preset, overrides, address, num_cpus, num_gpus, logger="none
     return results
 
 
-def _stats(values: list) -> dict:
-    v = np.asarray(values, np.float64)
-    if v.size == 0:
-        return {"mean": None, "std": None, "n": 0, "values": []}
-    return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size), "values": v.tolist()}
-
-
-def _fmt(mean, std) -> str:
-    if mean is None:
-        return "-"
-    return f"{mean:.1f}" if std is None else f"{mean:.1f} ± {std:.1f}"
-
-
-def data_score(dataset: str) -> Optional[dict]:
-    """The dataset's own score: ``return_mean`` (mean undiscounted return of its episodes, the last one
-    possibly cut by the dataset's end), ``normalized_score`` (D4RL-normalised, its task from the dataset's
-    name) and ``episodes``; None when the dataset cannot be read or its task is unknown."""
-    from wme.data import load
-    from wme.eval.scores import normalized_score, task_of
-
-    try:
-        data = load(dataset)
-        task = task_of(str(data.metadata.get("name") or os.path.basename(str(dataset))))
-        ret = float(np.mean(data.episode_returns()))
-        return {"return_mean": ret, "normalized_score": float(normalized_score(task, ret)),
-                "episodes": int(data.num_episodes)}
-    except (ValueError, FileNotFoundError, KeyError, OSError):
-        return None
-
-
-def _paired_to_first(results: dict, ds: str, alphas: Sequence[float], seeds: Sequence[int]) -> dict:
-    """Per alpha after the first: the paired difference of the final scores to ``alphas[0]`` over the seeds
-    where both cells finished (:func:`wme.bench.stats.paired_bootstrap`, with their ``seeds``; None without
-    a finished pair)."""
-    from wme.bench.stats import paired_bootstrap, paired_difference, sign_flip_p
-
-    def score(a, s):
-        return results.get((ds, a, s), {}).get("normalized_score")
-
-    out = {}
-    for a in alphas[1:]:
-        both = [s for s in seeds if score(a, s) is not None and score(alphas[0], s) is not None]
-        d = None
-        if both:
-            hi, lo = [score(a, s) for s in both], [score(alphas[0], s) for s in both]
-            d = {**paired_bootstrap(hi, lo), "seeds": both, "t_ci": paired_difference(hi, lo)["ci"]}
-            d["sign_flip_p"] = sign_flip_p(d["per_seed"])
-        out[f"alpha={float(a):g}"] = d
-    return out
-
-
-def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float], seeds: Sequence[int],
-                 preset: str, data_scores: Optional[dict] = None) -> dict:
-    """Table-1 report dict from cell summaries ``results[(dataset, alpha, seed)]``; ``data_scores[dataset]``:
-    :func:`data_score` of each dataset (computed here when not given). Per dataset: ``data`` (the data's own
-    score), ``ours`` (per alpha: mean, std, values ...; ``beats_data``: the seeds whose score exceeds the
-    data's), ``paired`` (per later alpha: the paired bootstrap difference to the first alpha) and ``paper``."""
-    rows = {}
-    for ds in datasets:
-        data = data_scores.get(ds) if data_scores is not None else data_score(ds)
-        ours = {}
-        for a in alphas:
-            cells = [results.get((ds, a, s), {}) for s in seeds]
-            ok = [c for c in cells if "normalized_score" in c]
-            st = _stats([c["normalized_score"] for c in ok])
-            st["returns"] = [c["return_mean"] for c in ok]
-            st["failed"] = [s for s, c in zip(seeds, cells) if "normalized_score" not in c]
-            st["errors"] = {str(s): c.get("error", "not run") for s, c in zip(seeds, cells)
-                            if "normalized_score" not in c}
-            st["b_hat"] = [c.get("b_hat") for c in ok]
-            st["last_curve_normalized"] = _stats([c["last_curve_normalized"] for c in ok
-                                                  if c.get("last_curve_normalized") is not None])
-            if data is not None:
-                st["beats_data"] = [s for s, c in zip(seeds, cells)
-                                    if c.get("normalized_score", -np.inf) > data["normalized_score"]]
-            ours[f"alpha={float(a):g}"] = st
-        paper = paper_row(ds)
-        rows[ds] = {"data": data, "ours": ours, "paired": _paired_to_first(results, ds, alphas, seeds),
-                    "paper": None if paper is None else {k: {"mean": v[0], "std": v[1]} for k, v in paper.items()}}
-    return {
-        "title": "Policy optimisation by weighted model estimation (Algorithm 3): D4RL-normalised scores",
-        "ours_label": "ours, locally built data (D4RL protocol, gymnasium MuJoCo v5)",
-        "paper_label": "paper, original D4RL data (v2)",
-        "paper_source": PAPER_TABLE1_SOURCE,
-        "preset": preset, "alphas": [float(a) for a in alphas], "seeds": [int(s) for s in seeds],
-        "score": "final real-environment evaluation of the last M-step, D4RL-normalised; mean ± std "
-                 "(population std) over seeds",
-        "data_column": "the dataset's own score: mean return of its episodes, D4RL-normalised",
-        "paired_column": "paired difference to the first alpha over the seeds where both finished: mean "
-                         "[percentile bootstrap 95 % interval, 10,000 resamples]; t: the Student-t 95 % interval; "
-                         "p: the exact two-sided sign-flip test of a zero difference (smallest possible with n "
-                         "seeds: 2 / 2^n). With 5 seeds the bootstrap interval is too narrow; read t and p",
-        "rows": rows,
-        "created": datetime.datetime.now().isoformat(timespec="seconds"),
-        "machine": machine_info(),
-    }
-
-
-def report_markdown(report: dict) -> str:
-    """The report as a Markdown table."""
-    alphas = [f"alpha={a:g}" for a in report["alphas"]]
-    diffs = [f"{a} − {alphas[0]}" for a in alphas[1:]]
-    head = (["dataset", "data"] + [f"ours {a}" for a in alphas] + [f"ours {d}" for d in diffs]
-            + [f"paper {c}" for c in PAPER_COLUMNS])
-    lines = [f"# {report['title']}", "",
-             f"- **ours**: {report['ours_label']}; preset `{report['preset']}`, seeds {report['seeds']}.",
-             f"- **paper**: {report['paper_label']}. Source: {report['paper_source']}",
-             f"- Score: {report['score']}; [k/n > data]: k of the n finished seeds score above the data.",
-             f"- data: {report.get('data_column', '-')}.",
-             f"- ours {diffs[0] if diffs else 'difference'}: {report.get('paired_column', '-')}.",
-             "- The two halves use different data (ours are built locally), so they are shown side by side, "
-             "not as a like-for-like comparison.", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for ds, row in report["rows"].items():
-        data = row.get("data")
-        cells = [ds, "-" if data is None else f"{data['normalized_score']:.1f}"]
-        for a in alphas:
-            o = row["ours"][a]
-            txt = _fmt(o["mean"], o["std"] if o["n"] > 1 else None)
-            if o["n"]:
-                txt += f" (n={o['n']})"
-                if "beats_data" in o:
-                    txt += f" [{len(o['beats_data'])}/{o['n']} > data]"
-            errors = o.get("errors", {})
-            waiting = [s for s in o["failed"] if errors.get(str(s)) == "not finished"]
-            failed = [s for s in o["failed"] if s not in waiting]
-            if failed:
-                txt += f" [failed seeds {failed}]"
-            if waiting:
-                txt += f" [not finished: seeds {waiting}]"
-            cells.append(txt)
-        for a in alphas[1:]:
-            d = (row.get("paired") or {}).get(a)
-            if d is None:
-                cells.append("-")
-            else:
-                ci = "" if d["ci"] is None else f" [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}]"
-                extra = ""
-                if d.get("t_ci") is not None:
-                    extra = f"; t [{d['t_ci'][0]:+.1f}, {d['t_ci'][1]:+.1f}]; p = {d['sign_flip_p']:.3g}"
-                cells.append(f"{d['mean']:+.1f}{ci} (n={d['n']}{extra})")
-        p = row["paper"]
-        cells += ([_fmt(p[c]["mean"], p[c]["std"]) for c in PAPER_COLUMNS] if p else ["-"] * len(PAPER_COLUMNS))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
 def _checked_grid(datasets, alphas, seeds, preset: str, backend: str, workers: int) -> tuple[tuple, tuple, tuple]:
     """(datasets, alphas (float), seeds (int)) of :func:`run_d4rl_grid`, refused (ValueError) before any cell
     starts when the backend, workers or preset is unknown, an axis is empty, a dataset is missing or an
@@ -398,7 +229,7 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                 cfg = optimization_preset(preset, alpha=float(a), **(overrides or {}))
                 for s in seeds:
                     results[(ds, a, s)] = finished_cell(cell_dir(out, ds, a, s), cfg) or {"error": "not finished"}
-        return _write_report(out, build_report(results, datasets, alphas, seeds, preset))
+        return write_report(out, build_report(results, datasets, alphas, seeds, preset))
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "grid.json", {"datasets": list(datasets), "alphas": list(alphas), "seeds": list(seeds),
                                     "preset": preset, "backend": backend,
@@ -413,22 +244,10 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
         results = _run_local(cells, preset, overrides, progress, workers, logger)
     else:
         results = _run_ray(cells, preset, overrides, ray_address, ray_num_cpus, ray_num_gpus, logger)
-    return _write_report(out, build_report(results, datasets, alphas, seeds, preset))
-
-
-def _write_report(out: Path, report: dict) -> dict:
-    """``report`` as out/report.json, report.md and the per-seed figure report.png; returns it."""
-    out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "report.json", report)
-    with open(out / "report.md", "w") as f:
-        f.write(report_markdown(report))
-    from wme.bench.d4rl_plot import plot_grid_scores
-
-    plot_grid_scores(report, str(out / "report.png"))
-    return report
+    return write_report(out, build_report(results, datasets, alphas, seeds, preset))
 
 
 __all__ = [
     "DEFAULT_ALPHAS", "DEFAULT_DATASETS", "PAPER_COLUMNS", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "build_report",
-    "cell_dir", "data_score", "finished_cell", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
+    "cell_dir", "data_score", "finished_cell", "last_mstep_mean", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
 ]
