@@ -391,6 +391,19 @@ def test_mstep_with_a_behaviour_cloning_weight_reports_the_offline_rows_bc_error
         O.optimization_preset("smoke", bc_weight=-1.0)
 
 
+def test_mstep_with_a_conservative_critic_weight_reports_the_q_gap(grid):
+    plain, cql = _short_mstep_point(grid), _short_mstep_point(grid, cql_weight=1.0)
+    assert "cql_gap" not in plain
+    assert np.isfinite(cql["cql_gap"])
+    assert cql["critic_loss"] != plain["critic_loss"]
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="real_ratio"):
+            O.optimization_preset("smoke", cql_weight=1.0, real_ratio=bad)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="cql_weight"):
+            O.optimization_preset("smoke", cql_weight=bad)
+
+
 def _one_step_episode_starts(grid, starts: str) -> np.ndarray:
     """The stored observations of 30 iterations x 4 model episodes of one step each (max_episode_steps 1, so
     every stored row is an episode's first state) with ``model_episode_starts=starts``."""

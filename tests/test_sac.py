@@ -101,12 +101,50 @@ def test_behaviour_cloning_term_is_the_td3bc_penalty_on_the_first_rows():
     assert "bc_mse" not in aux0
     # with a large weight (|Q| starts near 0) the updates move the deterministic action onto the first rows' actions
     fast = _spec(actor_lr=1e-2)
-    update = jax.jit(make_update(fast, bc_weight=1e4, bc_rows=5))
+    update = jax.jit(make_update(fast, bc_weight=1e4, offline_rows=5))
     s, first = init_state(jax.random.PRNGKey(1), fast), None
     for k in jax.random.split(jax.random.PRNGKey(4), 300):
         s, m = update(s, batch, k)
         first = float(m["bc_mse"]) if first is None else first
     assert float(m["bc_mse"]) < 0.05 * first
+
+
+def test_conservative_critic_term_is_combos_gap_between_model_and_offline_rows():
+    spec = _spec()
+    state = init_state(jax.random.PRNGKey(1), spec)
+    target_params = jax.tree_util.tree_map(lambda x: x + 0.01, state.critic_params)
+    batch = _batch(jax.random.PRNGKey(2))
+    kw = dict(gamma=0.9, action_scale=spec.action_scale, action_bias=spec.action_bias, target_entropy=-2.0)
+    plain, _, _ = make_losses(spec.actor, spec.critic, **kw)
+    cql, _, _ = make_losses(spec.actor, spec.critic, cql_weight=0.7, cql_rows=5, **kw)
+    key, log_alpha = jax.random.PRNGKey(3), jnp.log(0.3)
+    args = (state.critic_params, target_params, state.actor_params, log_alpha, batch, key)
+    (l0, aux0), (l1, aux1) = plain(*args), cql(*args)
+    # by hand: 0.7 sum_j [mean_{n>=5} Q_j(s_n, a~pi(s_n)) - mean_{n<5} Q_j(s_n, a_n)], a~ drawn with fold_in(key, 1)
+    obs = batch["observations"]
+    mean, log_std = spec.actor.apply(state.actor_params, obs[5:])
+    a_pi, _ = sample_tanh_gaussian(mean, log_std, jax.random.fold_in(key, 1), spec.action_scale, spec.action_bias)
+    q_pi = np.asarray(spec.critic.apply(state.critic_params, obs[5:], a_pi))
+    q_data = np.asarray(spec.critic.apply(state.critic_params, obs[:5], batch["actions"][:5]))
+    gap = q_pi.mean(axis=1) - q_data.mean(axis=1)
+    np.testing.assert_allclose(float(l1) - float(l0), 0.7 * gap.sum(), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(float(aux1["cql_gap"]), gap.mean(), rtol=1e-4, atol=1e-6)
+    assert "cql_gap" not in aux0
+    # the term's gradient reaches the critic only through Q (the sampled actions are constants)
+    g = jax.grad(lambda p: cql(p, *args[1:])[0] - plain(p, *args[1:])[0])(state.critic_params)
+    g_hand = jax.grad(lambda p: 0.7 * jnp.sum(jnp.mean(spec.critic.apply(p, obs[5:], a_pi), axis=1)
+                                               - jnp.mean(spec.critic.apply(p, obs[:5], batch["actions"][:5]),
+                                                          axis=1)))(state.critic_params)
+    for x, y in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_hand)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5)
+    # a large weight drives Q on the policy's actions at the model rows below Q on the offline rows' actions
+    fast = _spec(critic_lr=1e-2)
+    update = jax.jit(make_update(fast, cql_weight=5.0, offline_rows=5))
+    s, first = init_state(jax.random.PRNGKey(1), fast), None
+    for k in jax.random.split(jax.random.PRNGKey(4), 200):
+        s, m = update(s, batch, k)
+        first = float(m["cql_gap"]) if first is None else first
+    assert float(m["cql_gap"]) < first - 1.0 and float(m["cql_gap"]) < 0
 
 
 def test_scan_fused_steps_equal_a_loop_of_single_updates():

@@ -174,14 +174,18 @@ def init_state(key, spec: SACSpec) -> SACState:
     )
 
 
-def make_update(spec: SACSpec, *, bc_weight: float = 0.0, bc_rows: int = 0):
-    """update(state, batch, key) -> (state, metrics): one SAC gradient step (pure). With ``bc_weight`` > 0 the
-    actor loss has a behaviour-cloning term on the batch's first ``bc_rows`` rows (their recorded actions;
-    :func:`~wme.agents.sac.losses.make_losses`) and the metrics a ``bc_mse``."""
+def make_update(spec: SACSpec, *, bc_weight: float = 0.0, cql_weight: float = 0.0, offline_rows: int = 0):
+    """update(state, batch, key) -> (state, metrics): one SAC gradient step (pure). The batch's first
+    ``offline_rows`` rows are offline data (their recorded actions), the rest model rows
+    (:func:`~wme.agents.sac.losses.make_losses`). With ``bc_weight`` > 0 the actor loss has a behaviour-cloning
+    term on the offline rows and the metrics a ``bc_mse``; with ``cql_weight`` > 0 the critic loss has COMBO's
+    conservative term (Q lowered on the policy's actions at the model rows, raised on the offline rows' recorded
+    actions) and the metrics a ``cql_gap``."""
     cfg = spec.config
     critic_loss, actor_loss, alpha_loss = make_losses(
         spec.actor, spec.critic, gamma=cfg.gamma, action_scale=spec.action_scale,
-        action_bias=spec.action_bias, target_entropy=spec.target_entropy, bc_weight=bc_weight, bc_rows=bc_rows,
+        action_bias=spec.action_bias, target_entropy=spec.target_entropy, bc_weight=bc_weight, bc_rows=offline_rows,
+        cql_weight=cql_weight, cql_rows=offline_rows,
     )
     a_opt, c_opt, al_opt = _optimizers(cfg)
 
@@ -215,6 +219,8 @@ def make_update(spec: SACSpec, *, bc_weight: float = 0.0, bc_rows: int = 0):
         }
         if "bc_mse" in a_aux:
             metrics["bc_mse"] = a_aux["bc_mse"]
+        if "cql_gap" in c_aux:
+            metrics["cql_gap"] = c_aux["cql_gap"]
         new_state = SACState(actor_params, critic_params, target_params, log_alpha,
                              actor_opt, critic_opt, alpha_opt, state.steps + 1)
         return new_state, metrics

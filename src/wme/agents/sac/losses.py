@@ -14,12 +14,18 @@ from wme.agents.sac.networks import sample_tanh_gaussian
 
 
 def make_losses(actor, critic, *, gamma: float, action_scale, action_bias, target_entropy: float,
-                bc_weight: float = 0.0, bc_rows: int = 0):
+                bc_weight: float = 0.0, bc_rows: int = 0, cql_weight: float = 0.0, cql_rows: int = 0):
     """Returns (critic_loss, actor_loss, alpha_loss), each ``(...) -> (loss, aux dict)``.
 
     critic_loss(critic_params, target_params, actor_params, log_alpha, batch, key):
         y = r + gamma (1 - done) [ min_j Q'_j(s', a') - alpha log pi(a'|s') ],  a' ~ pi(.|s')
         L_Q = sum_j mean_B (Q_j(s, a) - y)^2 / 2          (soft Bellman residual, Eq. 5)
+        With ``cql_weight`` beta > 0 and ``cql_rows`` R (0 < R < B), plus a conservative term that lowers Q on
+        the policy's actions at the batch's rows n >= R (the M-step's model rows) and raises it on the recorded
+        actions of the rows n < R (the offline rows):
+        L_Q + beta sum_j [ mean_{n>=R} Q_j(s_n, a~_n) - mean_{n<R} Q_j(s_n, a_n) ],  a~_n ~ pi(.|s_n) (no
+        gradient through a~): COMBO's regulariser (Yu et al., NeurIPS 2021, Eq. 2) with its sampling
+        distribution mu = pi; aux ``cql_gap`` = the bracket averaged over j.
     actor_loss(actor_params, critic_params, log_alpha, obs, key, bc_actions=None):
         L_pi = mean_B [ alpha log pi(a|s) - min_j Q_j(s, a) ],  a ~ pi(.|s) reparameterised (Eq. 7)
         With ``bc_weight`` w > 0 and ``bc_rows`` R > 0, plus a behaviour-cloning term on the first R rows
@@ -43,7 +49,15 @@ def make_losses(actor, critic, *, gamma: float, action_scale, action_bias, targe
         y = jax.lax.stop_gradient(y)
         q = critic.apply(critic_params, batch["observations"], batch["actions"])
         loss = 0.5 * jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
-        return loss, {"critic_loss": loss, "q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
+        aux = {"critic_loss": loss, "q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
+        if cql_weight > 0 and cql_rows > 0:
+            model_obs = batch["observations"][cql_rows:]
+            pi_act, _ = policy_sample(actor_params, model_obs, jax.random.fold_in(key, 1))
+            q_pi = critic.apply(critic_params, model_obs, jax.lax.stop_gradient(pi_act))  # (2, B - R)
+            gap = jnp.mean(q_pi, axis=1) - jnp.mean(q[:, :cql_rows], axis=1)  # (2,)
+            loss = loss + cql_weight * jnp.sum(gap)
+            aux.update(critic_loss=loss, cql_gap=jnp.mean(gap))
+        return loss, aux
 
     def actor_loss(actor_params, critic_params, log_alpha, obs, key, bc_actions=None):
         mean, log_std = actor.apply(actor_params, obs)

@@ -167,6 +167,13 @@ class OptimizationConfig:
     L_pi + w sg(mean |Q|) mean ((mu(s_n) - a_n) / scale)^2 (``wme.agents.sac.losses.make_losses``; TD3+BC's
     objective, Fujimoto & Gu, NeurIPS 2021, whose alpha = 2.5 is w = 0.4). It keeps the policy near the
     data's actions where the model cannot be trusted. 0 (the authors, the paper): off. Needs real_ratio > 0."""
+    cql_weight: float = 0.0
+    """M-step: weight beta of a conservative term in SAC's critic loss, beta sum_j [mean Q_j(s, a~pi) over the
+    minibatch's model rows - mean Q_j(s, a) over its offline rows] (``wme.agents.sac.losses.make_losses``;
+    COMBO's regulariser, Yu et al., NeurIPS 2021, with mu = pi): Q is pushed down where the policy acts in
+    model states and up on the data's own actions, so model states whose error the ensemble does not see are
+    worth no more than the data unless the Bellman targets say so. 0 (the authors, the paper): off. Needs
+    0 < real_ratio < 1 (both kinds of rows in every minibatch)."""
 
     # ---- evaluation -----------------------------------------------------------------------
     eval_interval: int = 10_000
@@ -211,6 +218,11 @@ class OptimizationConfig:
             raise ValueError(f"bc_weight must be a finite number >= 0, got {self.bc_weight!r}")
         if self.bc_weight > 0 and self.resolved_real_ratio <= 0:
             raise ValueError("bc_weight > 0 needs offline rows in the SAC minibatches (real_ratio > 0)")
+        if not (math.isfinite(self.cql_weight) and self.cql_weight >= 0):
+            raise ValueError(f"cql_weight must be a finite number >= 0, got {self.cql_weight!r}")
+        if self.cql_weight > 0 and not 0 < self.resolved_real_ratio < 1:
+            raise ValueError("cql_weight > 0 needs offline and model rows in the SAC minibatches "
+                             f"(0 < real_ratio < 1), got real_ratio {self.resolved_real_ratio}")
         if self.model_episode_starts not in MODEL_EPISODE_STARTS:
             raise ValueError(f"model_episode_starts must be one of {MODEL_EPISODE_STARTS}, "
                              f"got {self.model_episode_starts!r}")

@@ -28,6 +28,8 @@ from wme.models.error_model import ErrorModel
 from wme.rundir import fault_point
 
 _SAC_METRICS = ("critic_loss", "q_mean", "actor_loss", "entropy", "alpha")
+_OPTIONAL_METRICS = ("bc_mse", "cql_gap")
+"""reported with a behaviour-cloning term (bc_weight > 0) / a conservative critic term (cql_weight > 0)"""
 
 
 class MStepCarry(NamedTuple):
@@ -106,14 +108,17 @@ class _Static:
     """model episodes halt where the elites disagree more than inp.halt_disagreement"""
     bc_weight: float = 0.0
     """weight of the actor's behaviour-cloning term on the minibatches' n_real offline rows (0: off)"""
+    cql_weight: float = 0.0
+    """weight of the critic's conservative (COMBO) term: model rows' policy actions vs offline rows (0: off)"""
     offline_starts: bool = False
     """training model episodes (re)start from offline states inp.data["observations"] instead of inp.init_obs
     (config.model_episode_starts == "offline")"""
 
 
 def _metric_names(static: "_Static") -> tuple:
-    """The SAC metrics the M-step's updates report (``bc_mse`` too with a behaviour-cloning term)."""
-    return _SAC_METRICS + (("bc_mse",) if static.bc_weight > 0 else ())
+    """The SAC metrics the M-step's updates report (``bc_mse`` / ``cql_gap`` too with a behaviour-cloning /
+    conservative critic term)."""
+    return _SAC_METRICS + (("bc_mse",) if static.bc_weight > 0 else ()) + (("cql_gap",) if static.cql_weight > 0 else ())
 
 
 def _zero_metrics(static: "_Static"):
@@ -124,7 +129,7 @@ def _zero_metrics(static: "_Static"):
 def _chunk_fn(static: _Static, length: int):
     """Jitted ``run(carry, inputs) -> (carry, per-iteration stats)`` of ``length`` M-step iterations."""
     spec = static.spec
-    update = make_update(spec, bc_weight=static.bc_weight, bc_rows=static.n_real)
+    update = make_update(spec, bc_weight=static.bc_weight, cql_weight=static.cql_weight, offline_rows=static.n_real)
 
     def sample(key, data, buffer, size):
         return _sample_batch(key, data, buffer, size, static.n_real, static.n_model)
@@ -259,7 +264,8 @@ def _static_for(spec: SACSpec, config: OptimizationConfig, termination_fn, unifo
                    uniform_warmup=bool(uniform_warmup), reward_fn=reward_fn,
                    halt=config.halt_factor is not None or config.halt_disagreement_quantile is not None,
                    halt_disagreement=config.halt_disagreement_quantile is not None,
-                   offline_starts=config.model_episode_starts == "offline", bc_weight=float(config.bc_weight))
+                   offline_starts=config.model_episode_starts == "offline", bc_weight=float(config.bc_weight),
+                   cql_weight=float(config.cql_weight))
 
 
 def start_states_for(task: Optional[str], data, config: OptimizationConfig, init_obs=None):
@@ -319,7 +325,7 @@ def _summarize_chunk(ys) -> dict:
     y = {k: np.asarray(v, np.float64) for k, v in ys.items()}
     upd = y["updated"]
     out = {"updates": float(upd.sum() * 1.0)}
-    for k in _SAC_METRICS + (("bc_mse",) if "bc_mse" in y else ()):
+    for k in _SAC_METRICS + tuple(k for k in _OPTIONAL_METRICS if k in y):
         out[k] = float((y[k] * upd).sum() / upd.sum()) if upd.sum() > 0 else None
     trans = y["transitions"].sum()
     out["transitions"] = float(trans)

@@ -63,7 +63,7 @@ from wme.rundir import CorruptRunError, JsonlLog, publish_stage, remove_temporar
 
 KEEP_CHUNKS = 2
 
-ADDED_LATER = {"start_states": "data", "model_episode_starts": "initial", "bc_weight": 0.0}
+ADDED_LATER = {"start_states": "data", "model_episode_starts": "initial", "bc_weight": 0.0, "cql_weight": 0.0}
 """OptimizationConfig fields added after runs were written, with the value those runs had: left out of the run
 id and the resume check while at that value, so an older run directory still resumes."""
 
