@@ -78,6 +78,16 @@ def test_critic_loss_matches_hand_computed_soft_bellman_target():
     np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
 
 
+def _metric_first_and_last(spec, batch, name: str, steps: int, **update_kw) -> tuple[float, float]:
+    """``name``'s value at the first and the last of ``steps`` updates of a fresh state on one ``batch``."""
+    update = jax.jit(make_update(spec, **update_kw))
+    s, values = init_state(jax.random.PRNGKey(1), spec), []
+    for k in jax.random.split(jax.random.PRNGKey(4), steps):
+        s, m = update(s, batch, k)
+        values.append(float(m[name]))
+    return values[0], values[-1]
+
+
 def test_behaviour_cloning_term_is_the_td3bc_penalty_on_the_first_rows():
     spec = _spec()
     state = init_state(jax.random.PRNGKey(1), spec)
@@ -100,13 +110,8 @@ def test_behaviour_cloning_term_is_the_td3bc_penalty_on_the_first_rows():
     np.testing.assert_allclose(float(l1) - float(l0), 0.4 * np.abs(q).mean() * mse, rtol=1e-4, atol=1e-6)
     assert "bc_mse" not in aux0
     # with a large weight (|Q| starts near 0) the updates move the deterministic action onto the first rows' actions
-    fast = _spec(actor_lr=1e-2)
-    update = jax.jit(make_update(fast, bc_weight=1e4, offline_rows=5))
-    s, first = init_state(jax.random.PRNGKey(1), fast), None
-    for k in jax.random.split(jax.random.PRNGKey(4), 300):
-        s, m = update(s, batch, k)
-        first = float(m["bc_mse"]) if first is None else first
-    assert float(m["bc_mse"]) < 0.05 * first
+    first, last = _metric_first_and_last(_spec(actor_lr=1e-2), batch, "bc_mse", 300, bc_weight=1e4, offline_rows=5)
+    assert last < 0.05 * first
 
 
 def test_conservative_critic_term_is_combos_gap_between_model_and_offline_rows():
@@ -138,13 +143,8 @@ def test_conservative_critic_term_is_combos_gap_between_model_and_offline_rows()
     for x, y in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_hand)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5)
     # a large weight drives Q on the policy's actions at the model rows below Q on the offline rows' actions
-    fast = _spec(critic_lr=1e-2)
-    update = jax.jit(make_update(fast, cql_weight=5.0, offline_rows=5))
-    s, first = init_state(jax.random.PRNGKey(1), fast), None
-    for k in jax.random.split(jax.random.PRNGKey(4), 200):
-        s, m = update(s, batch, k)
-        first = float(m["cql_gap"]) if first is None else first
-    assert float(m["cql_gap"]) < first - 1.0 and float(m["cql_gap"]) < 0
+    first, last = _metric_first_and_last(_spec(critic_lr=1e-2), batch, "cql_gap", 200, cql_weight=5.0, offline_rows=5)
+    assert last < first - 1.0 and last < 0
 
 
 def test_scan_fused_steps_equal_a_loop_of_single_updates():
