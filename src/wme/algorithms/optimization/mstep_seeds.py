@@ -33,14 +33,12 @@ from wme.algorithms.optimization.mstep import (
     MStepResult,
     _chunk_fn,
     _static_for,
-    _summarize_chunk,
-    evaluation_point,
     init_mstep_carry,
     mstep_inputs,
     reset_rows,
     start_states_for,
-    warn_diverged,
 )
+from wme.algorithms.optimization.mstep_curve import _summarize_chunk, evaluation_point, warn_diverged
 
 
 def stack_trees(trees: Sequence):
