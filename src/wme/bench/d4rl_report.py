@@ -233,6 +233,69 @@ def write_report(out: Path, report: dict) -> dict:
     return report
 
 
+def cells_from_report(report: dict) -> dict:
+    """The cells of a written report as minimal cell summaries ``{(dataset, alpha, seed): summary}``: finished
+    ones with their final score and return, b_hat, the last curve point and the last M-step's mean as a one-point
+    curve (enough for :func:`build_report` to rebuild the same rows), the others as ``{"error": ...}``. Raises ValueError when the report's per-seed lists
+    disagree in length (a hand-edited or truncated file)."""
+    cells = {}
+    for ds, row in report["rows"].items():
+        for a in report["alphas"]:
+            o = row["ours"][f"alpha={float(a):g}"]
+            done = [s for s in report["seeds"] if s not in o["failed"]]
+            lists = {"values": o["values"], "returns": o["returns"], "b_hat": o["b_hat"],
+                     "last_curve_normalized": o["last_curve_normalized"]["values"],
+                     "last_mstep_mean": o["last_mstep_mean"]["values"]}
+            bad = {k: len(v) for k, v in lists.items() if len(v) != len(done)}
+            if bad:
+                raise ValueError(f"report row {ds} alpha={a:g}: {len(done)} finished seeds but list lengths {bad}")
+            for i, s in enumerate(done):
+                cells[(ds, float(a), int(s))] = {
+                    "normalized_score": lists["values"][i], "return_mean": lists["returns"][i],
+                    "b_hat": lists["b_hat"][i], "last_curve_normalized": lists["last_curve_normalized"][i],
+                    "curves": [{"real_normalized": [lists["last_mstep_mean"][i]]}]}
+            for s in o["failed"]:
+                cells[(ds, float(a), int(s))] = {"error": o["errors"].get(str(s), "not finished")}
+    return cells
 
-__all__ = ["PAPER_COLUMNS", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "build_report", "data_score", "last_mstep_mean",
-           "paper_row", "report_markdown", "write_report"]
+
+def merge_reports(reports: Sequence[dict]) -> dict:
+    """One report from grids run in parts (other machines, other output directories) of one preset: the union
+    of their finished cells, rebuilt by :func:`build_report` over the union of their datasets, alphas (sorted:
+    the smallest is the paired baseline) and seeds, so paired differences use every seed both alphas finished in
+    any of them; ``merged_from`` records each part's date, machine, alphas and seeds. Raises ValueError for different
+    presets, a dataset whose data score differs between the reports (a different build), or a cell finished in
+    two reports. A cell finished in none keeps the first part's error ("not finished" where no part ran it)."""
+    if not reports:
+        raise ValueError("merge_reports needs at least one report")
+    presets = {r["preset"] for r in reports}
+    if len(presets) != 1:
+        raise ValueError(f"reports of different presets cannot be merged: {sorted(presets)}")
+    results, data = {}, {}
+    for r in reports:
+        for key, cell in cells_from_report(r).items():
+            if "error" in cell:
+                results.setdefault(key, cell)
+            elif "error" not in results.get(key, {"error": None}):
+                raise ValueError(f"cell {key} is finished in two of the reports; keep one")
+            else:
+                results[key] = cell
+        for ds, row in r["rows"].items():
+            d = row["data"]
+            if ds in data and d is not None and data[ds] is not None and \
+                    abs(d["normalized_score"] - data[ds]["normalized_score"]) > 1e-6:
+                raise ValueError(f"{ds}: data scores differ between the reports ({data[ds]['normalized_score']:.4f} "
+                                 f"vs {d['normalized_score']:.4f}): different builds of the dataset")
+            data.setdefault(ds, d)
+    datasets = list(dict.fromkeys(ds for r in reports for ds in r["rows"]))
+    alphas = sorted({float(a) for r in reports for a in r["alphas"]})
+    seeds = sorted({int(s) for r in reports for s in r["seeds"]})
+    for key in [(ds, a, s) for ds in datasets for a in alphas for s in seeds]:
+        results.setdefault(key, {"error": "not finished"})
+    merged = build_report(results, datasets, alphas, seeds, presets.pop(), data_scores=data)
+    merged["merged_from"] = [{k: r.get(k) for k in ("created", "machine", "alphas", "seeds")} for r in reports]
+    return merged
+
+
+__all__ = ["PAPER_COLUMNS", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "build_report", "cells_from_report", "data_score",
+           "last_mstep_mean", "merge_reports", "paper_row", "report_markdown", "write_report"]
