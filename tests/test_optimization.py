@@ -143,6 +143,26 @@ def test_grid_first_alpha_copies_iteration0_from_a_later_alphas_finished_cell(gr
     assert ORD.without_clock(s) == ORD.without_clock(_summary(grid, 0.0))
 
 
+def test_grid_call_with_other_alphas_copies_iteration0_from_an_earlier_calls_cell(grid, tmp_path):
+    """A call with only alpha 0.2 (a grid run in parts) finds the alpha 0 cell an earlier call left in the same
+    directory and copies its iteration 0; a sibling cell of another configuration is passed over, not an error."""
+    out = tmp_path / "grid3"
+    src = D.cell_dir(out, "hopper-medium", 0.0, SEED)
+    shutil.copytree(_cell(grid, 0.0), src)
+    other = src.parent.parent / "alpha-1" / src.name          # sorts before alpha0: tried first
+    shutil.copytree(_cell(grid, 0.0), other)
+    cfg = json.loads((other / "config.json").read_text())
+    cfg["config"]["mstep_steps"] += 1
+    (other / "config.json").write_text(json.dumps(cfg))
+    assert D.share_candidates(out, "hopper-medium", 0.2, SEED, (0.2,)) == (str(other), str(src))
+    assert D.share_candidates(out, "hopper-medium", 0.2, SEED, (0.0, 0.2)) == (str(src), str(other))
+    assert D._finished_iteration0((str(other), str(src))) == str(other)
+    D.run_d4rl_grid(["hopper-medium"], (0.2,), 1, "smoke", str(out), progress=False)
+    s = json.loads((D.cell_dir(out, "hopper-medium", 0.2, SEED) / "summary.json").read_text())
+    assert s["iteration0_from"] == str(src.resolve())
+    assert ORD.without_clock(s) == ORD.without_clock(_summary(grid, 0.2))
+
+
 def test_alpha_zero_estep_keeps_the_erm_model(grid):
     """alpha = 0 (the paper's remark, the authors' code): no simulation, ratio fit or re-fit; the
     E-step returns theta_i itself with weights exactly one. alpha > 0 re-fits."""

@@ -57,15 +57,38 @@ def cell_dir(out_dir, dataset: str, alpha: float, seed: int) -> Path:
     return Path(out_dir) / "cells" / name / _alpha_tag(alpha) / f"seed{int(seed)}"
 
 
-def _finished_iteration0(candidates) -> Optional[str]:
+def _finished_iteration0(candidates, cfg=None) -> Optional[str]:
     """The first of ``candidates`` (run directories; one path or a sequence) whose iteration 0 is finished
-    (``iter0/mstep`` published), else None."""
+    (``iter0/mstep`` published) and, with ``cfg`` (an OptimizationConfig), whose configuration equals ``cfg`` but
+    for alpha; else None."""
     if candidates is None:
         return None
     for d in ([candidates] if isinstance(candidates, (str, os.PathLike)) else candidates):
         if (Path(d) / "iter0" / "mstep").is_dir() and (Path(d) / "config.json").is_file():
-            return str(d)
+            if cfg is None or _same_but_alpha(Path(d) / "config.json", cfg):
+                return str(d)
     return None
+
+
+def _same_but_alpha(cfg_path: Path, cfg) -> bool:
+    from wme.algorithms.optimization.run_directory import run_identity
+
+    def strip(c: dict) -> dict:
+        return {k: v for k, v in (c or {}).items() if k != "alpha"}
+
+    theirs = run_identity(_read_json(cfg_path)).get("config")
+    return strip(theirs) == strip(run_identity({"config": cfg.to_dict()})["config"])
+
+
+def share_candidates(out_dir, dataset: str, alpha: float, seed: int, alphas: Sequence[float]) -> tuple[str, ...]:
+    """Where a cell may copy its alpha-independent iteration 0 from, in order: the cells of the same dataset and
+    seed with the other ``alphas`` of this call, then any other alpha's cell of them already in ``out_dir``
+    (from an earlier call with other alphas, e.g. a grid run in parts). Only a finished one whose configuration
+    differs in alpha alone is used (:func:`run_cell`)."""
+    own = cell_dir(out_dir, dataset, alpha, seed)
+    listed = [cell_dir(out_dir, dataset, b, seed) for b in alphas if float(b) != float(alpha)]
+    found = sorted(p for p in own.parent.parent.glob(f"alpha*/{own.name}") if p != own and p not in listed)
+    return tuple(str(p) for p in listed + found)
 
 
 def finished_cell(out, cfg) -> Optional[dict]:
@@ -85,8 +108,9 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
     """One (dataset, alpha, seed) cell: :func:`optimize` with ``optimization_preset(preset, alpha=alpha,
     **overrides)`` and ``key = PRNGKey(seed)``; returns its summary (finished cells are read back, or,
     with a ``logger`` other than "none", resumed so that their metrics reach it). ``iteration0_from``: the
-    cell(s) of the same dataset and seed with other alphas (one path or a sequence, tried in order); the
-    first whose iteration 0 (alpha-independent) is finished has it copied instead of recomputed
+    cell(s) of the same dataset and seed with other alphas (one path or a sequence, tried in order,
+    :func:`share_candidates`); the first whose iteration 0 (alpha-independent) is finished and whose configuration
+    differs from this cell's in alpha alone has it copied instead of recomputed
     (``optimize(iteration0_from=...)``)."""
     from wme.algorithms.optimization import optimization_preset, optimize
 
@@ -95,7 +119,7 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
     if done is not None and logger == "none":
         return done
     res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger,
-                   iteration0_from=_finished_iteration0(iteration0_from))
+                   iteration0_from=_finished_iteration0(iteration0_from, cfg))
     return res.summary
 
 
@@ -237,8 +261,8 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                                                   for k, v in (overrides or {}).items()}})
     # iteration 0 does not depend on alpha: a cell copies it from another alpha's cell of its (dataset, seed)
     # that has finished it (the first alpha's first; in turn the first alpha's cell always has: it runs first;
-    # in a pool or on Ray: when it is done first; a later alpha's cell from an earlier grid counts too)
-    cells = [(ds, a, s, cell_dir(out, ds, a, s), tuple(str(cell_dir(out, ds, b, s)) for b in alphas if b != a))
+    # in a pool or on Ray: when it is done first; a cell of any alpha from an earlier call counts too)
+    cells = [(ds, a, s, cell_dir(out, ds, a, s), share_candidates(out, ds, a, s, alphas))
              for ds in datasets for a in alphas for s in seeds]
     if backend == "local":
         results = _run_local(cells, preset, overrides, progress, workers, logger)
@@ -250,4 +274,5 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
 __all__ = [
     "DEFAULT_ALPHAS", "DEFAULT_DATASETS", "PAPER_COLUMNS", "PAPER_TABLE1", "PAPER_TABLE1_SOURCE", "build_report",
     "cell_dir", "data_score", "finished_cell", "last_mstep_mean", "paper_row", "report_markdown", "run_cell", "run_d4rl_grid",
+    "share_candidates",
 ]
