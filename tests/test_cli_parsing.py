@@ -92,7 +92,8 @@ def test_old_flag_spellings_give_the_same_configs():
 
     d = parse_command(["bench", "d4rl", "--alphas", "0", "0.2", "1", "--seeds", "2", "--mstep_steps", "50",
                        "--model.patience", "3", "--preset", "smoke"])
-    assert d.alphas == (0.0, 0.2, 1.0) and d.seeds == 2 and d.datasets is None
+    assert d.alphas == (0.0, 0.2, 1.0) and d.seeds == 2 and d.datasets is None and d.seed_list is None
+    assert parse_command(["bench", "d4rl", "--seed-list", "4", "5"]).seed_list == (4, 5)
     assert d.overrides() == {"mstep_steps": 50,
                              "model": dataclasses.replace(optimization_preset("smoke").model, patience=3)}
     with pytest.raises(ValueError, match="--alphas"):

@@ -98,6 +98,8 @@ class BenchD4RL:
     """Weight powers alpha, one column each."""
     seeds: int = 5
     """Number of seeds (1..N, as the authors' seeds 1-5)."""
+    seed_list: Optional[tuple[int, ...]] = None
+    """Explicit seeds instead of 1..N (e.g. --seed-list 4 5: a grid's later seeds, run in parts)."""
     preset: Preset = "cpu"
     """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
     backend: Literal["local", "ray"] = "local"
@@ -132,7 +134,8 @@ class BenchD4RL:
         from wme.bench.d4rl import DEFAULT_DATASETS, report_markdown, run_d4rl_grid
 
         out = self.out or os.path.join("runs", f"d4rl-{self.preset}")
-        report = run_d4rl_grid(tuple(self.datasets or DEFAULT_DATASETS), tuple(self.alphas), self.seeds, self.preset,
+        seeds = tuple(self.seed_list) if self.seed_list else self.seeds
+        report = run_d4rl_grid(tuple(self.datasets or DEFAULT_DATASETS), tuple(self.alphas), seeds, self.preset,
                                out, backend=self.backend, ray_address=self.ray_address, overrides=self.overrides(),
                                progress=not self.no_progress, workers=self.workers, logger=self.logger,
                                report_only=self.report_only)
