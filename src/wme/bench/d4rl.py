@@ -70,14 +70,16 @@ def _finished_iteration0(candidates, cfg=None) -> Optional[str]:
     return None
 
 
-def _same_but_alpha(cfg_path: Path, cfg) -> bool:
+def _identity_config(run_config: dict, drop: tuple = ()) -> dict:
+    """The configuration part of a run's identity (``run_identity``: what decides whether two runs are the same),
+    without the fields in ``drop``."""
     from wme.algorithms.optimization.run_directory import run_identity
 
-    def strip(c: dict) -> dict:
-        return {k: v for k, v in (c or {}).items() if k != "alpha"}
+    return {k: v for k, v in (run_identity(run_config).get("config") or {}).items() if k not in drop}
 
-    theirs = run_identity(_read_json(cfg_path)).get("config")
-    return strip(theirs) == strip(run_identity({"config": cfg.to_dict()})["config"])
+
+def _same_but_alpha(cfg_path: Path, cfg) -> bool:
+    return _identity_config(_read_json(cfg_path), ("alpha",)) == _identity_config({"config": cfg.to_dict()}, ("alpha",))
 
 
 def share_candidates(out_dir, dataset: str, alpha: float, seed: int, alphas: Sequence[float]) -> tuple[str, ...]:
@@ -94,12 +96,10 @@ def share_candidates(out_dir, dataset: str, alpha: float, seed: int, alphas: Seq
 def finished_cell(out, cfg) -> Optional[dict]:
     """The summary of the cell directory ``out`` if it has finished with the configuration ``cfg`` (an
     OptimizationConfig; compared by run identity), else None."""
-    from wme.algorithms.optimization.run_directory import run_identity
-
     summary_path, cfg_path = Path(out) / "summary.json", Path(out) / "config.json"
     if not (summary_path.is_file() and cfg_path.is_file()):
         return None
-    same = run_identity(_read_json(cfg_path)).get("config") == run_identity({"config": cfg.to_dict()})["config"]
+    same = _identity_config(_read_json(cfg_path)) == _identity_config({"config": cfg.to_dict()})
     return _read_json(summary_path) if same else None
 
 

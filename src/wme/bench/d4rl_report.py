@@ -236,8 +236,8 @@ def write_report(out: Path, report: dict) -> dict:
 def cells_from_report(report: dict) -> dict:
     """The cells of a written report as minimal cell summaries ``{(dataset, alpha, seed): summary}``: finished
     ones with their final score and return, b_hat, the last curve point and the last M-step's mean as a one-point
-    curve (enough for :func:`build_report` to rebuild the same rows), the others as ``{"error": ...}``. Raises ValueError when the report's per-seed lists
-    disagree in length (a hand-edited or truncated file)."""
+    curve (enough for :func:`build_report` to rebuild the same rows), the others as ``{"error": ...}``. Raises
+    ValueError when the report's per-seed lists disagree in length (a hand-edited or truncated file)."""
     cells = {}
     for ds, row in report["rows"].items():
         for a in report["alphas"]:
@@ -274,9 +274,10 @@ def merge_reports(reports: Sequence[dict]) -> dict:
     results, data = {}, {}
     for r in reports:
         for key, cell in cells_from_report(r).items():
+            prev = results.get(key)
             if "error" in cell:
                 results.setdefault(key, cell)
-            elif "error" not in results.get(key, {"error": None}):
+            elif prev is not None and "error" not in prev:
                 raise ValueError(f"cell {key} is finished in two of the reports; keep one")
             else:
                 results[key] = cell

@@ -28,8 +28,6 @@ from wme.models.ensemble import EnsembleModel
 from wme.models.error_model import ErrorModel
 from wme.rundir import fault_point
 
-"""reported with a behaviour-cloning term (bc_weight > 0) / a conservative critic term (cql_weight > 0)"""
-
 
 class MStepCarry(NamedTuple):
     """State of the jitted M-step loop (P = num_envs, C = buffer_size)."""
