@@ -314,7 +314,7 @@ def _cpu(**kw) -> OptimizationConfig:
         error_model=ErrorModelConfig(hidden_sizes=(128, 128), learning_rate=1e-3, max_epochs=30),
         sac=dataclasses.replace(_paper_sac(), hidden_sizes=(128, 128), batch_size=128),
         mstep_steps=120_000, learning_starts=2_000, eval_interval=10_000, buffer_size=200_000,
-        halt_factor=1.0,
+        halt_factor=1.0, real_ratio=0.9, bc_weight=0.4,
     )
     base.update(kw)
     return OptimizationConfig(**base)
@@ -339,8 +339,12 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
       every 10,000 steps; model episodes halt where they leave the divergence box (``halt_factor`` 1.0: the
       step is stored as a terminal with the data's minimum reward, MOReL's HALT state; the authors' code just
       ends such an episode; docs/experiments.md [E2] probes 12-17: one seed, whose differences are within
-      what the thread count alone changes, so the 5-seed grid decides). One run takes about 16 minutes on
-      2 cores (walker2d-medium, alpha 0.2; benchmarks/RESULTS.md).
+      what the thread count alone changes, so the 5-seed grid decides); SAC minibatches 90 % offline rows
+      (``real_ratio`` 0.9, the authors: 0.5) with TD3+BC's behaviour-cloning term on them (``bc_weight`` 0.4,
+      TD3+BC's alpha 2.5): with the authors' half the policy exploits the walker2d-medium model's compounding
+      bias and ends far below its data (5 seeds x 2 alphas, 10 of 10 runs); the tenth of model rows still
+      helps (all-offline minibatches learn less; docs/experiments.md [E2] probes 26-29). One run takes about
+      16 minutes on 2 cores (walker2d-medium, alpha 0.2; benchmarks/RESULTS.md).
     - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
     """
