@@ -42,6 +42,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
                        "DOPE-style OPE benchmark: ERM vs weighted model estimates of SAC checkpoints"),
     ("bench", "d4rl"): ("wme.cli.train:BenchD4RL",
                         "D4RL-style policy optimisation grid (paper Table 1): datasets x alphas x seeds"),
+    ("bench", "peers"): ("wme.cli.peers:BenchPeers", "d3rlpy's TD3+BC / IQL / CQL on the same data and evaluation as wme"),
     ("bench", "pendulum-control"): ("wme.cli.control:BenchPendulumControl",
                                     "Algorithm 3 on the paper's pendulum: alpha 0 vs alpha > 0 over seeds"),
     ("demo",): ("wme.cli.models:Demo", "run the embedded default job (no downloads)"),
