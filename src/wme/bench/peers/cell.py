@@ -34,6 +34,7 @@ import numpy as np
 from wme.bench.common import _clean, _read_json, _write_json, machine_info
 from wme.bench.peers.algos import PEER_SETTINGS, import_peers, make_peer
 from wme.bench.peers.protocol import EvalProtocol, evaluate_actions
+from wme.rundir import fault_point
 
 
 class UniformSampler:
@@ -92,6 +93,7 @@ def _save_state(path: Path, algo, step: int, curve: list, clock: dict) -> None:
              "curve": curve, "clock": clock}
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     torch.save(state, tmp)
+    fault_point("peers-state")  # tests: a kill between writing the new state and publishing it
     os.replace(tmp, path)
 
 
@@ -153,6 +155,8 @@ def run_peer_cell(algo_name: str, dataset: str, seed: int, out, protocol: EvalPr
     sampler = UniformSampler(data, PEER_SETTINGS[algo_name]["batch_size"])
     build_seconds = time.perf_counter() - t_build
     state_path = out / "state.pt"
+    for tmp in out.glob("state.pt.*.tmp"):  # a state written but not published when the cell was killed
+        tmp.unlink()
     step, curve = 0, []
     clock = {"train_seconds": 0.0, "eval_seconds": 0.0, "build_seconds": 0.0, "resumed_from": []}
     if state_path.is_file():
@@ -176,6 +180,7 @@ def run_peer_cell(algo_name: str, dataset: str, seed: int, out, protocol: EvalPr
         t0 = time.perf_counter()
         for _ in range(target - step):
             algo.update(sampler.sample(d3rlpy))
+            fault_point("peers-update")  # tests: SIGKILL after the K-th update (WME_FAULT=peers-update:K)
         train = time.perf_counter() - t0
         if bar is not None:
             bar.update(target - step)
