@@ -206,3 +206,30 @@ def test_a_missing_extra_is_refused_with_the_install_line(smoke_cache, monkeypat
     monkeypatch.setitem(sys.modules, "d3rlpy", None)  # import d3rlpy -> ImportError, as without the extra
     with pytest.raises(ValueError, match=r"pip install 'wme\[fqe\]'"):
         G.run_peers_grid(["td3bc"], ["hopper-medium"], (1,), "smoke", str(tmp_path), progress=False)
+
+
+def test_a_wme_report_file_gives_the_same_rows_and_its_build_is_checked(grids, tmp_path):
+    from wme.bench.peers.wme_rows import read_wme_source
+
+    cells = read_wme_grid(grids["root"] / "control")
+    beside = read_wme_source(grids["root"] / "control" / "report.json")  # its grid.json beside it: the control
+    assert beside["label"] == cells["label"] == "wme smoke real_ratio=1" and not beside["assumed_preset"]
+    key = "wme smoke real_ratio=1 alpha=0"
+    for k, c in cells["methods"][key].items():
+        r = beside["methods"][key][k]
+        assert r["normalized_score"] == pytest.approx(c["normalized_score"])
+        assert r["last_evals_mean"] == pytest.approx(c["last_evals_mean"])
+    rep = json.loads((grids["root"] / "wme" / "report.json").read_text())
+    (tmp_path / "alone.json").write_text(json.dumps(rep))
+    alone = read_wme_source(tmp_path / "alone.json")  # no grid.json, no overrides recorded: the plain preset
+    assert alone["assumed_preset"] and set(alone["methods"]) == {"wme smoke alpha=0"}
+    shutil.copytree(grids["root"] / "peers", tmp_path / "peers")  # report_only rewrites the report: a copy
+    report = G.run_peers_grid(["td3bc"], ["hopper-medium"], SEEDS, "smoke", str(tmp_path / "peers"),
+                              progress=False, wme_dirs=[str(tmp_path / "alone.json")], report_only=True)
+    m = report["rows"]["hopper-medium"]["methods"]["wme smoke alpha=0"]
+    assert m["final"]["n"] == 2 and m["curve"]["steps"] == []
+    rep["rows"]["hopper-medium"]["data"]["return_mean"] += 1.0  # another build of the dataset
+    (tmp_path / "other.json").write_text(json.dumps(rep))
+    with pytest.raises(ValueError, match="another build of hopper-medium"):
+        G.run_peers_grid(["td3bc"], ["hopper-medium"], SEEDS, "smoke", str(tmp_path / "p"), progress=False,
+                         wme_dirs=[str(tmp_path / "other.json")], report_only=True)

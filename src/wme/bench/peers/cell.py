@@ -178,12 +178,14 @@ def run_peer_cell(algo_name: str, dataset: str, seed: int, out, protocol: EvalPr
         if target <= step:
             continue
         t0 = time.perf_counter()
-        for _ in range(target - step):
+        for k in range(target - step):
             algo.update(sampler.sample(d3rlpy))
             fault_point("peers-update")  # tests: SIGKILL after the K-th update (WME_FAULT=peers-update:K)
+            if bar is not None and (k + 1) % 100 == 0:
+                bar.update(100)
         train = time.perf_counter() - t0
         if bar is not None:
-            bar.update(target - step)
+            bar.update(target - bar.n)
         t0 = time.perf_counter()
         ev = evaluate_actions(task, act, protocol.eval_episodes, seeds["eval"], protocol.max_episode_steps)
         ev_s = time.perf_counter() - t0

@@ -96,13 +96,13 @@ def run_peers_grid(algos: Sequence[str] = ("td3bc", "iql"), datasets: Sequence[s
                    steps: Optional[int] = None, workers: int = 1, progress: bool = True,
                    wme_dirs: Sequence[str] = (), report_only: bool = False) -> dict:
     """Train every peer on every dataset with every seed (resumable) and write the report beside the wme grids
-    ``wme_dirs`` (``wme bench d4rl`` output directories). ``steps``: updates per cell (None: the preset's
+    ``wme_dirs`` (``wme bench d4rl`` output directories or report.json files). ``steps``: updates per cell (None: the preset's
     num_iterations x mstep_steps, 240,000 for cpu); evaluated by :func:`~wme.bench.peers.protocol.wme_protocol`.
     ``report_only``: run nothing, report the cells finished so far. Returns the report dict. Everything is
     checked (peers known, d3rlpy installed, datasets found, wme directories readable) before any cell runs."""
     from wme.data.loaders import locate
     from wme.bench.peers.report import build_report, write_report
-    from wme.bench.peers.wme_rows import read_wme_grid
+    from wme.bench.peers.wme_rows import read_wme_source
 
     algos = check_peers(algos)
     seeds = tuple(int(s) for s in seeds)
@@ -118,7 +118,7 @@ def run_peers_grid(algos: Sequence[str] = ("td3bc", "iql"), datasets: Sequence[s
         raise ValueError(str(e)) from None
     for ds in datasets:
         locate(ds)
-    wme = [read_wme_grid(d) for d in wme_dirs]
+    wme = [read_wme_source(d) for d in wme_dirs]
     out = Path(out_dir)
     if report_only:
         results = finished_peer_cells(out, algos, datasets, seeds)

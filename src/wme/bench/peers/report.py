@@ -59,6 +59,12 @@ def _method(cells: dict, seeds: Sequence[int], kind: str) -> dict:
             "errors": {str(s): c["error"] for s, c in cells.items() if "error" in c and c["error"] != "not finished"}}
 
 
+def _same_data(a: Optional[dict], b: Optional[dict]) -> bool:
+    """Two data scores (wme.bench.d4rl_report.data_score) of one build: the same episodes and mean return."""
+    return (a is not None and b is not None and int(a["episodes"]) == int(b["episodes"])
+            and abs(float(a["return_mean"]) - float(b["return_mean"])) <= 1e-6 * max(1.0, abs(float(b["return_mean"]))))
+
+
 def _check_wme_protocol(grid: dict, protocol: EvalProtocol) -> None:
     cfg = grid["config"]
     points = [j * int(cfg["mstep_steps"]) + p for j in range(int(cfg["num_iterations"]))
@@ -88,6 +94,7 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
     for ds in datasets:
         key = dataset_key(ds)
         sha = dataset_sha256(load(ds))
+        data = data_score(ds)
         methods = {}
         for algo in algos:
             cells = {}
@@ -106,7 +113,11 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
             for label, cells in g["methods"].items():
                 mine = {s: c for (d, s), c in cells.items() if d == key}
                 for s, c in mine.items():
-                    if c["dataset_sha256"] != sha:
+                    if c["dataset_sha256"] is None:  # a report's cell: the build is checked by the data's score
+                        if not _same_data(c.get("data_score"), data):
+                            raise ValueError(f"{g['dir']}: its {key} is another build of {key} (the data's score "
+                                             "differs from the file's now): refused, never mixed")
+                    elif c["dataset_sha256"] != sha:
                         raise ValueError(f"the wme cell {g['dir']} {key} seed {s} was run on another build of {key} "
                                          "(dataset sha256 differs): refused, never mixed")
                 if mine:
@@ -131,13 +142,14 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
                         "final": welch(methods[base]["final"]["values"], v["final"]["values"]),
                         "last_evals_mean": welch(methods[base]["last_evals_mean"]["values"],
                                                  v["last_evals_mean"]["values"])}
-        rows[key] = {"data": data_score(ds), "dataset_sha256": sha, "methods": methods, "best_peer": best,
+        rows[key] = {"data": data, "dataset_sha256": sha, "methods": methods, "best_peer": best,
                      "differences": diffs}
     return {
         "title": "wme beside the offline RL algorithms a user would pick instead: D4RL-normalised scores",
         "preset": preset, "algos": list(algos), "seeds": [int(s) for s in seeds], "protocol": want_protocol,
         "peer_settings": {a: PEER_SETTINGS[a] for a in algos},
-        "wme_grids": [{"dir": g["dir"], "label": g["label"], "preset": g["preset"]} for g in wme_grids],
+        "wme_grids": [{"dir": g["dir"], "label": g["label"], "preset": g["preset"],
+                       "assumed_preset": bool(g.get("assumed_preset"))} for g in wme_grids],
         "score": "final: the final real-environment evaluation (the protocol's final episodes); last-evaluations "
                  "mean: the mean of the evaluations after last_block_start updates (wme's last M-step); both "
                  "D4RL-normalised, mean ± std (population) over seeds",
@@ -173,7 +185,9 @@ def report_markdown(report: dict) -> str:
              f"- {report['score']}.", f"- difference: {report['difference']}.", f"- timing: {report['timing']}.",
              f"- peers: d3rlpy {', '.join(report['algos'])} with their papers' settings "
              "(`wme.bench.peers.algos.PEER_SETTINGS`); wme: "
-             + (", ".join(f"`{g['dir']}` ({g['label']})" for g in report["wme_grids"]) or "none given") + ".", ""]
+             + (", ".join(f"`{g['dir']}` ({g['label']}"
+                          + (": a report that records no settings, taken as the plain preset" if g["assumed_preset"]
+                             else "") + ")" for g in report["wme_grids"]) or "none given") + ".", ""]
     for ds, row in report["rows"].items():
         data = row["data"]
         lines += [f"## {ds} (data {'-' if data is None else format(data['normalized_score'], '.1f')})", "",

@@ -5,7 +5,8 @@ A ``wme bench d4rl --out DIR`` directory holds ``grid.json`` (preset, overrides)
 ``iter<i>/mstep/mstep.json``). Its configuration is the preset with the overrides; every finished cell must
 have been run with it (its run identity, :func:`wme.algorithms.optimization.run_directory.run_identity`, equal
 but for alpha), else the directory is refused (ValueError): a cell of another configuration is never mixed
-into a row. Each (directory, alpha) is one method, labelled by the preset and the fields that differ from it
+into a row. A ``report.json`` of such a grid is read too (:func:`read_wme_report`: final scores and last M-step
+means, without curves or timings). Each (directory, alpha) is one method, labelled by the preset and the fields that differ from it
 (e.g. ``wme cpu real_ratio=1 alpha=0``).
 """
 
@@ -122,6 +123,42 @@ def read_wme_grid(out_dir) -> dict:
     return {"dir": str(out), "preset": grid["preset"], "label": label, "config": want, "methods": methods}
 
 
+def read_wme_report(path) -> dict:
+    """The finished cells of a ``wme bench d4rl`` report.json (e.g. a committed result whose cells are elsewhere),
+    in :func:`read_wme_grid`'s form. Its configuration is that of the grid.json beside it when there is one, else
+    the report's preset (with its "overrides" where it records them): a report records no other settings, so a
+    report without either is taken as the plain preset (``assumed_preset`` True, said in the report). Its cells
+    carry no curves, timings or dataset hash: their build is checked by the data's score (mean return, episodes)."""
+    from wme.bench.d4rl_report import cells_from_report
+
+    path = Path(path)
+    rep = _read_json(path)
+    if "rows" not in rep or "preset" not in rep or "alphas" not in rep:
+        raise ValueError(f"{path} is not a `wme bench d4rl` report.json")
+    beside = path.parent / "grid.json"
+    grid = _read_json(beside) if beside.is_file() else {"preset": rep["preset"], "overrides": rep.get("overrides") or {}}
+    if grid["preset"] != rep["preset"]:
+        raise ValueError(f"{path} (preset {rep['preset']}) and the grid.json beside it (preset {grid['preset']}) differ")
+    label = method_label(grid)
+    methods: dict = {}
+    for (ds, alpha, seed), c in cells_from_report(rep).items():
+        if "normalized_score" not in c:
+            continue
+        from wme.bench.d4rl_report import last_mstep_mean
+
+        methods.setdefault(f"{label} alpha={alpha:g}", {})[(ds, int(seed))] = {
+            "normalized_score": c["normalized_score"], "return_mean": c["return_mean"],
+            "last_evals_mean": last_mstep_mean(c), "curve": [], "seconds": None, "updates_per_second": None,
+            "dataset_sha256": None, "data_score": rep["rows"][ds].get("data"), "dataset": ds}
+    return {"dir": str(path), "preset": grid["preset"], "label": label, "config": grid_config(grid),
+            "methods": methods, "assumed_preset": not beside.is_file() and "overrides" not in rep}
+
+
+def read_wme_source(path) -> dict:
+    """:func:`read_wme_grid` of a directory, :func:`read_wme_report` of a report.json file."""
+    return read_wme_report(path) if Path(path).is_file() else read_wme_grid(path)
+
+
 def curve_mean(curves: list) -> dict:
     """{"steps", "mean", "std", "n"} over runs at the update counts all of them have."""
     if not curves:
@@ -133,4 +170,5 @@ def curve_mean(curves: list) -> dict:
             "std": vals.std(0).tolist() if steps else [], "n": len(curves)}
 
 
-__all__ = ["cell_record", "curve_mean", "grid_config", "method_label", "read_wme_grid"]
+__all__ = ["cell_record", "curve_mean", "grid_config", "method_label", "read_wme_grid", "read_wme_report",
+           "read_wme_source"]
