@@ -78,7 +78,8 @@ def test_peers_are_evaluated_on_wme_trains_episodes_at_its_update_counts(grids):
     assert sorted(peer_calls) == sorted(wme_calls)  # same env, time limit, episodes and seeds, call for call
     assert {c[3] for c in peer_calls} == {10_000 + s for s in SEEDS} | {20_000 + s for s in SEEDS}
     for s in SEEDS:
-        wme_summary = json.loads((D.cell_dir(grids["root"] / "wme", "hopper-medium", 0.0, s) / "summary.json").read_text())
+        wme_cell = D.cell_dir(grids["root"] / "wme", "hopper-medium", 0.0, s)
+        wme_summary = json.loads((wme_cell / "summary.json").read_text())
         wme_steps = [c["iteration"] * 120 + k for c in wme_summary["curves"] for k in c["steps"]]
         peer = json.loads((G.peer_cell_dir(grids["root"] / "peers", "td3bc", "hopper-medium", s) / "summary.json")
                           .read_text())

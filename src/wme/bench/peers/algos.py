@@ -42,7 +42,8 @@ PEER_SETTINGS: dict[str, dict] = {
             "reward_scaler": "return_based x 1000", "actor_lr_schedule": "cosine to 0 over the run's updates",
             "batch_size": 256, "actor_learning_rate": 3e-4, "critic_learning_rate": 3e-4},
     "cql": {"paper": "Kumar, Zhou, Tucker & Levine (NeurIPS 2020), Conservative Q-Learning for Offline RL",
-            "d3rlpy": "CQLConfig", "conservative_weight": 5.0, "alpha_learning_rate": 0.0, "hidden_sizes": [256, 256, 256],
+            "d3rlpy": "CQLConfig", "conservative_weight": 5.0, "alpha_learning_rate": 0.0,
+            "hidden_sizes": [256, 256, 256],
             "actor_learning_rate": 1e-4, "critic_learning_rate": 3e-4, "temp_learning_rate": 1e-4,
             "n_action_samples": 10, "batch_size": 256},
 }

@@ -109,10 +109,13 @@ def _load_state(path: Path, algo) -> dict:
     return state
 
 
-def _point(step: int, ev: dict, seconds: float, updates: int, eval_seconds: float) -> dict:
+def _point(step: int, ev: dict, seconds: float, updates: int, eval_seconds: float, cpu_seconds: float) -> dict:
+    """One evaluation point; updates_per_second over the chunk's wall time, updates_per_cpu_second over its
+    process CPU time (the rate on a core of its own, where other jobs share the cores)."""
     return {"step": int(step), "real_return": float(ev["mean"]), "real_normalized": ev["normalized_mean"],
             "returns": ev["returns"], "seed": ev["seed"], "episodes": ev["episodes"],
-            "updates_per_second": updates / seconds if seconds > 0 else None, "eval_seconds": eval_seconds}
+            "updates_per_second": updates / seconds if seconds > 0 else None,
+            "updates_per_cpu_second": updates / cpu_seconds if cpu_seconds > 0 else None, "eval_seconds": eval_seconds}
 
 
 def last_evals_mean(curve: list, protocol_or_start) -> Optional[float]:
@@ -158,7 +161,8 @@ def run_peer_cell(algo_name: str, dataset: str, seed: int, out, protocol: EvalPr
     for tmp in out.glob("state.pt.*.tmp"):  # a state written but not published when the cell was killed
         tmp.unlink()
     step, curve = 0, []
-    clock = {"train_seconds": 0.0, "eval_seconds": 0.0, "build_seconds": 0.0, "resumed_from": []}
+    clock = {"train_seconds": 0.0, "train_cpu_seconds": 0.0, "eval_seconds": 0.0, "build_seconds": 0.0,
+             "resumed_from": []}
     if state_path.is_file():
         st = _load_state(state_path, algo)
         step, curve, clock = int(st["step"]), list(st["curve"]), dict(st["clock"])
@@ -177,20 +181,21 @@ def run_peer_cell(algo_name: str, dataset: str, seed: int, out, protocol: EvalPr
     for target in protocol.eval_steps:
         if target <= step:
             continue
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for k in range(target - step):
             algo.update(sampler.sample(d3rlpy))
             fault_point("peers-update")  # tests: SIGKILL after the K-th update (WME_FAULT=peers-update:K)
             if bar is not None and (k + 1) % 100 == 0:
                 bar.update(100)
-        train = time.perf_counter() - t0
+        train, train_cpu = time.perf_counter() - t0, time.process_time() - c0
         if bar is not None:
             bar.update(target - bar.n)
         t0 = time.perf_counter()
         ev = evaluate_actions(task, act, protocol.eval_episodes, seeds["eval"], protocol.max_episode_steps)
         ev_s = time.perf_counter() - t0
-        curve.append(_point(target, ev, train, target - step, ev_s))
+        curve.append(_point(target, ev, train, target - step, ev_s, train_cpu))
         clock["train_seconds"] += train
+        clock["train_cpu_seconds"] = clock.get("train_cpu_seconds", 0.0) + train_cpu
         clock["eval_seconds"] += ev_s
         step = target
         _save_state(state_path, algo, step, curve, clock)
@@ -206,6 +211,9 @@ def run_peer_cell(algo_name: str, dataset: str, seed: int, out, protocol: EvalPr
                "build_seconds": clock["build_seconds"],
                "seconds": clock["train_seconds"] + clock["eval_seconds"] + clock["build_seconds"],
                "updates_per_second": step / clock["train_seconds"] if clock["train_seconds"] > 0 else None,
+               "train_cpu_seconds": clock.get("train_cpu_seconds"),
+               "updates_per_cpu_second": (step / clock["train_cpu_seconds"]
+                                          if clock.get("train_cpu_seconds") else None),
                "resumed_from": clock["resumed_from"], "torch_threads": torch.get_num_threads(),
                "machine": machine_info()}
     _write_json(out / "summary.json", summary)

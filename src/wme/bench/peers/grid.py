@@ -96,7 +96,8 @@ def run_peers_grid(algos: Sequence[str] = ("td3bc", "iql"), datasets: Sequence[s
                    steps: Optional[int] = None, workers: int = 1, progress: bool = True,
                    wme_dirs: Sequence[str] = (), report_only: bool = False) -> dict:
     """Train every peer on every dataset with every seed (resumable) and write the report beside the wme grids
-    ``wme_dirs`` (``wme bench d4rl`` output directories or report.json files). ``steps``: updates per cell (None: the preset's
+    ``wme_dirs`` (``wme bench d4rl`` output directories or report.json files). ``steps``: updates per cell
+    (None: the preset's
     num_iterations x mstep_steps, 240,000 for cpu); evaluated by :func:`~wme.bench.peers.protocol.wme_protocol`.
     ``report_only``: run nothing, report the cells finished so far. Returns the report dict. Everything is
     checked (peers known, d3rlpy installed, datasets found, wme directories readable) before any cell runs."""

@@ -56,6 +56,7 @@ def _method(cells: dict, seeds: Sequence[int], kind: str) -> dict:
             "curve": curve_mean([ok[s]["curve"] for s in sorted(ok)]),
             "seconds": _stats([ok[s].get("seconds") for s in sorted(ok)]),
             "updates_per_second": _stats([ok[s].get("updates_per_second") for s in sorted(ok)]),
+            "updates_per_cpu_second": _stats([ok[s].get("updates_per_cpu_second") for s in sorted(ok)]),
             "errors": {str(s): c["error"] for s, c in cells.items() if "error" in c and c["error"] != "not finished"}}
 
 
@@ -157,7 +158,8 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
         "timing": "seconds: wall time per cell (peers: building, updates and evaluations; wme: model stages and "
                   "M-steps, iteration 0 counted in every alpha's cell); updates/s: peers: d3rlpy updates per "
                   "second of training on one torch thread; wme: M-step iterations per second of the jitted "
-                  "training chunks (one model step and one SAC update each)",
+                  "training chunks (one model step and one SAC update each); updates per CPU second (peers): "
+                  "over the process's CPU time, the rate on a core of its own where other jobs share the cores",
         "rows": rows, "created": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine_info(),
     }
 
@@ -171,7 +173,8 @@ def _fmt(st: dict) -> str:
 def _fmt_diff(d: Optional[dict]) -> str:
     if d is None:
         return "- (fewer than 2 seeds)"
-    return f"{d['difference']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}] (p = {d['p']:.2g}, n = {d['n'][0]}/{d['n'][1]})"
+    return (f"{d['difference']:+.1f} [{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}] "
+            f"(p = {d['p']:.2g}, n = {d['n'][0]}/{d['n'][1]})")
 
 
 def report_markdown(report: dict) -> str:
@@ -191,14 +194,14 @@ def report_markdown(report: dict) -> str:
     for ds, row in report["rows"].items():
         data = row["data"]
         lines += [f"## {ds} (data {'-' if data is None else format(data['normalized_score'], '.1f')})", "",
-                  "| method | final | last-evaluations mean | seeds | wall time per cell (h) | updates/s |",
-                  "|---|---|---|---|---|---|"]
+                  "| method | final | last-evaluations mean | seeds | wall time per cell (h) | updates/s | "
+                  "updates per CPU second |", "|---|---|---|---|---|---|---|"]
         for m, v in row["methods"].items():
             sec = v["seconds"]
             hours = "-" if not sec["n"] else f"{sec['mean'] / 3600:.2f}"
             missing = f" (not finished: {v['missing']})" if v["missing"] else ""
             lines.append(f"| {m} | {_fmt(v['final'])} | {_fmt(v['last_evals_mean'])} | {v['final']['n']}{missing} | "
-                         f"{hours} | {_fmt(v['updates_per_second'])} |")
+                         f"{hours} | {_fmt(v['updates_per_second'])} | {_fmt(v.get('updates_per_cpu_second') or {})} |")
         lines.append("")
         for name, d in row["differences"].items():
             lines.append(f"- {name}: final {_fmt_diff(d['final'])}; last-evaluations mean "

@@ -6,8 +6,8 @@ A ``wme bench d4rl --out DIR`` directory holds ``grid.json`` (preset, overrides)
 have been run with it (its run identity, :func:`wme.algorithms.optimization.run_directory.run_identity`, equal
 but for alpha), else the directory is refused (ValueError): a cell of another configuration is never mixed
 into a row. A ``report.json`` of such a grid is read too (:func:`read_wme_report`: final scores and last M-step
-means, without curves or timings). Each (directory, alpha) is one method, labelled by the preset and the fields that differ from it
-(e.g. ``wme cpu real_ratio=1 alpha=0``).
+means, without curves or timings). Each (directory, alpha) is one method, labelled by the preset and the fields
+that differ from it (e.g. ``wme cpu real_ratio=1 alpha=0``).
 """
 
 from __future__ import annotations
@@ -129,23 +129,23 @@ def read_wme_report(path) -> dict:
     the report's preset (with its "overrides" where it records them): a report records no other settings, so a
     report without either is taken as the plain preset (``assumed_preset`` True, said in the report). Its cells
     carry no curves, timings or dataset hash: their build is checked by the data's score (mean return, episodes)."""
-    from wme.bench.d4rl_report import cells_from_report
+    from wme.bench.d4rl_report import cells_from_report, last_mstep_mean
 
     path = Path(path)
     rep = _read_json(path)
     if "rows" not in rep or "preset" not in rep or "alphas" not in rep:
         raise ValueError(f"{path} is not a `wme bench d4rl` report.json")
     beside = path.parent / "grid.json"
-    grid = _read_json(beside) if beside.is_file() else {"preset": rep["preset"], "overrides": rep.get("overrides") or {}}
+    grid = (_read_json(beside) if beside.is_file()
+            else {"preset": rep["preset"], "overrides": rep.get("overrides") or {}})
     if grid["preset"] != rep["preset"]:
-        raise ValueError(f"{path} (preset {rep['preset']}) and the grid.json beside it (preset {grid['preset']}) differ")
+        raise ValueError(f"{path} (preset {rep['preset']}) and the grid.json beside it (preset {grid['preset']}) "
+                         "differ")
     label = method_label(grid)
     methods: dict = {}
     for (ds, alpha, seed), c in cells_from_report(rep).items():
         if "normalized_score" not in c:
             continue
-        from wme.bench.d4rl_report import last_mstep_mean
-
         methods.setdefault(f"{label} alpha={alpha:g}", {})[(ds, int(seed))] = {
             "normalized_score": c["normalized_score"], "return_mean": c["return_mean"],
             "last_evals_mean": last_mstep_mean(c), "curve": [], "seconds": None, "updates_per_second": None,
