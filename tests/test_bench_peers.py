@@ -163,7 +163,7 @@ def test_a_finished_cell_is_read_back_not_recomputed(grids, monkeypatch):
 def _strip_clock(x):
     if isinstance(x, dict):
         return {k: _strip_clock(v) for k, v in x.items()
-                if "seconds" not in k and "per_second" not in k and k not in ("resumed_from", "machine")}
+                if "second" not in k and k not in ("resumed_from", "machine")}  # wall / CPU clocks and rates
     if isinstance(x, list):
         return [_strip_clock(v) for v in x]
     return x
