@@ -31,7 +31,7 @@ from wme import ratio as wratio
 from wme.algorithms.evaluation import METHODS, EvaluationConfig, EvaluationResult, evaluate
 from wme.data import Dataset, load
 from wme.eval.scores import task_action_bounds
-from wme.policy_checks import check_alpha_gamma
+from wme.policy_checks import DEFAULT_ALPHA, check_alpha_gamma
 from wme.rollout import uniform_start_sampler
 
 if TYPE_CHECKING:  # d3rlpy is an optional extra: imported only where FQE runs
@@ -114,16 +114,16 @@ def resolve_policy(policy, deterministic: bool = True) -> Callable:
     raise ValueError(f"policy must be a callable (obs, key) -> action or a SAC checkpoint directory, got {type(policy).__name__}")
 
 
-def _task_from(data: Dataset, name) -> Optional[str]:
-    cands = [data.metadata.get("task"), data.metadata.get("env_id"), data.metadata.get("name")]
-    if isinstance(name, str):
-        cands.append(os.path.basename(name))
-    for c in cands:
-        if isinstance(c, str):
-            t = c.lower().split("-")[0]
-            if t in MUJOCO_TASKS:
-                return t
-    return None
+def _task_from(data: Dataset, name, task: Optional[str] = None) -> Optional[str]:
+    """``task`` checked against the dataset's metadata (a contradiction is refused, naming both), else the
+    MuJoCo task the dataset's metadata or name tells (None: none)."""
+    from wme.algorithms.optimization.tasks import dataset_task, resolve_task
+
+    label = name if isinstance(name, (str, os.PathLike)) else "the dataset"
+    if task is not None:
+        return resolve_task(task, data.metadata, os.fspath(label))
+    found = dataset_task(data.metadata, os.fspath(name) if isinstance(name, (str, os.PathLike)) else None)
+    return found if found in MUJOCO_TASKS else None
 
 
 def evaluate_policy(
@@ -131,7 +131,7 @@ def evaluate_policy(
     policy,
     method: str = "simplified",
     *,
-    alpha: float = 1.0,
+    alpha: float = DEFAULT_ALPHA,
     gamma: float = 0.99,
     task: Optional[str] = None,
     horizon: Optional[int] = None,
@@ -174,7 +174,7 @@ def evaluate_policy(
     alpha, gamma = check_alpha_gamma(alpha, gamma)
     data = load(dataset)
     pol = resolve_policy(policy, deterministic=deterministic)
-    task = task or _task_from(data, dataset)
+    task = _task_from(data, dataset, task)
     if method == "fqe":
         unused = [n for n, v in (("horizon", horizon), ("model_config", model_config), ("ratio_config", ratio_config),
                                  ("erm_model", erm_model)) if v is not None]
@@ -257,7 +257,7 @@ def _train_config(preset: str, alpha: float, overrides: dict):
 
 def train(
     dataset: Union[Dataset, str, os.PathLike],
-    alpha: float = 0.2,
+    alpha: float = DEFAULT_ALPHA,
     *,
     preset: str = "cpu",
     seed: int = 0,

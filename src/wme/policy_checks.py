@@ -18,6 +18,10 @@ import jax
 import numpy as np
 
 BOUNDS_RTOL = 1e-5
+
+DEFAULT_ALPHA = 0.2
+"""The weight power w^alpha a Python call uses when none is given (``wme.train``, ``wme.evaluate_policy``):
+the paper's 0.2. The command line asks for it (``wme train --alpha``); grids list theirs (``--alphas``)."""
 """Actions may exceed the bounds by this fraction of max(1, |bound|) (float round-off of tanh * scale)."""
 
 

@@ -44,7 +44,7 @@ coefficients are in :mod:`wme.algorithms.full_surrogate` (re-exported here).
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional
+from typing import Callable, Literal, Optional
 
 import jax
 import numpy as np
@@ -67,7 +67,7 @@ FULL_SCHEMES = _FULL_SCHEMES
 class EvaluationConfig:
     """Settings of model-based policy evaluation. Defaults: the authors' pendulum study (experiments.md [E0])."""
 
-    method: str = "simplified"
+    method: Literal["erm", "simplified", "full"] = "simplified"
     """One of erm, simplified (Algorithm 2), full (Algorithm 1)."""
     alpha: float = 1.0
     """Power of the weight w^alpha (0 = ERM, 1 = full importance weighting; pendulum: 1)."""
@@ -79,7 +79,7 @@ class EvaluationConfig:
     """Simulated (s, a) ~ d^pi_theta per iteration for the density ratio (N_S)."""
     sim_burn_in: Optional[int] = None
     """Burn-in steps of the restart chain (None: smallest n with gamma^n <= 1e-3)."""
-    ratio_method: str = "mlp"
+    ratio_method: Literal["logistic", "rbf", "rff", "mlp", "ulsif"] = "mlp"
     """Density-ratio estimator: logistic, rbf, rff, mlp, ulsif (authors: MLP 2 x 16 tanh)."""
     ratio_warm_start: bool = True
     """Warm-start the ratio estimator from the previous iteration (authors' code)."""
@@ -93,13 +93,13 @@ class EvaluationConfig:
     """Held-out fraction for early stopping of the weighted re-fits (None: the model config's).
     0 = stop on the weighted loss over all N rows: with effective sample sizes of a few percent
     of N, a 10% weighted hold-out is so noisy that early stopping keeps the warm start."""
-    select: str = "best_loss"
+    select: Literal["best_loss", "last"] = "best_loss"
     """Which checkpoint is returned: best_loss (lowest weighted loss, authors) or last."""
     eval_episodes: int = 1000
     """Monte-Carlo episodes in the model for eta_{P_theta}^pi."""
     eval_horizon: int = 200
     """Steps per Monte-Carlo episode (the pendulum's true value uses 200)."""
-    lsdg_features: str = "rbf"
+    lsdg_features: Literal["rbf", "polynomial"] = "rbf"
     """Features of z (full only): rbf (grid + constant) or polynomial ([1, x, x^2] per dim)."""
     lsdg_rbf_per_dim: int = 7
     """RBF centres per state dimension (grid over the 1st-99th percentile of simulated states)."""
@@ -109,7 +109,7 @@ class EvaluationConfig:
     """Restart chains for the LSDG pairs (full only)."""
     lsdg_num_steps: int = 200
     """Recorded steps per LSDG chain: lsdg_num_chains * lsdg_num_steps pairs."""
-    full_scheme: str = "descent"
+    full_scheme: Literal["descent", "weighted_fit", "previous", "authors"] = "descent"
     """Algorithm 1's scheme (module doc): descent (a descent method on L_hat, default), weighted_fit
     (the earlier scheme: Algorithm 2's re-fit, then the surrogate with a proximal term centred at
     it), previous (one surrogate re-fit centred at theta_i per iteration, always accepted), authors
@@ -150,7 +150,7 @@ class EvaluationConfig:
     full_authors_proximal: float = 0.0
     """authors: rho_a of (rho_a/2)||theta - theta_i||^2 in the early-stopping score (their
     param_update_penalty p is rho_a = 2 p; their pendulum run uses 0)."""
-    full_authors_keep: str = "last"
+    full_authors_keep: Literal["last", "best"] = "last"
     """authors: which parameters a re-fit returns: last (after the last epoch, their code) or best
     (the best score, as wme's other fits)."""
     max_full_params: int = 20_000

@@ -27,9 +27,9 @@ class BenchPendulumControl:
     """smoke (seconds), quick (10 seeds at the pendulum's scale), paper (longer M-steps, the study's epochs)."""
     out: Optional[str] = None
     """Output directory (default runs/pendulum-control-PRESET); re-running resumes."""
-    no_progress: bool = False
-    """No progress bars."""
-    config: Annotated[PendulumControlConfig, tyro.conf.arg(name=""), tyro.conf.FlagConversionOff] = PendulumControlConfig()
+    progress: bool = True
+    """Progress bars (--no-progress: none)."""
+    config: Annotated[PendulumControlConfig, tyro.conf.arg(name="")] = PendulumControlConfig()
 
     @classmethod
     def with_preset(cls, preset: str) -> "BenchPendulumControl":
@@ -39,7 +39,7 @@ class BenchPendulumControl:
         from wme.bench.pendulum_control import run_pendulum_control
 
         out = self.out or os.path.join("runs", f"pendulum-control-{self.preset}")
-        summary = run_pendulum_control(self.config, out, progress=not self.no_progress, command=command)
+        summary = run_pendulum_control(self.config, out, progress=self.progress, command=command)
         refs = summary["results"]["references"]
         print(f"swing-up controller {refs['controller']['mean']:.2f}, random policy {refs['random']['mean']:.2f}")
         for a, r in summary["results"]["alphas"].items():

@@ -61,12 +61,12 @@ class DataBuild:
     """With --retrain: SAC steps (default: the preset's)."""
     behaviour_seed: Optional[int] = None
     """With --retrain: the run's seed (default: the preset's)."""
-    no_train: bool = False
-    """Fail instead of training anything."""
+    train: bool = True
+    """Train a missing behaviour run (--no-train: fail instead of training anything)."""
     force: bool = False
     """Rebuild even if built with the same settings."""
-    no_progress: bool = False
-    """No progress bars."""
+    progress: bool = True
+    """Progress bars (--no-progress: none)."""
 
     def run(self, command: str) -> int:
         from wme.data.names import build_command
@@ -77,7 +77,7 @@ class DataBuild:
         path, card = build_dataset(
             self.name, size=self.size, seed=self.seed, source=source, behaviour_steps=self.behaviour_steps,
             behaviour_seed=self.behaviour_seed, behaviour_preset=self.behaviour_preset,
-            train_missing=not self.no_train, progress=not self.no_progress, force=self.force,
+            train_missing=self.train, progress=self.progress, force=self.force,
             out_dir=self.out, fmt=self.format, command=recorded,
         )
         print(json.dumps({k: v for k, v in card.items() if k != "behaviour"}, indent=2))
@@ -101,8 +101,8 @@ class DataBehaviour:
     """Run directory (default: the cache's behaviour/ folder)."""
     logger: Logger = "none"
     """Also log the metrics to TensorBoard (<out>/tensorboard) or W&B, with metrics.jsonl's names."""
-    no_progress: bool = False
-    """No progress bars."""
+    progress: bool = True
+    """Progress bars (--no-progress: none)."""
 
     def run(self, command: str) -> int:
         from wme.agents.sac import train_online
@@ -115,7 +115,7 @@ class DataBehaviour:
             raise ValueError(f"--steps must be a positive number of environment steps, got {self.steps}")
         cfg = behaviour_config(task, self.preset, seed=self.seed, total_steps=self.steps)
         out = self.out or str(cache.behaviour_dir(task, cfg.seed, cfg.total_steps, tag=self.preset))
-        summary = train_online(cfg, out, progress=not self.no_progress, logger=self.logger)
+        summary = train_online(cfg, out, progress=self.progress, logger=self.logger)
         print(json.dumps({k: v for k, v in summary.items() if k != "checkpoints"}, indent=2))
         print(f"run directory: {out}")
         return 0

@@ -17,7 +17,9 @@ errors from that dataclass. This module only
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import io
 import os
 import shlex
 import sys
@@ -26,6 +28,8 @@ from typing import Any, Optional, Sequence
 import tyro
 
 from wme import __version__
+from wme.cli.helptext import HELP_ALL, short_help
+from wme.cli.conventions import UsageError, bool_flags, did_you_mean, one_line, rewrite_argv, setup_logging
 
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("data", "info"): ("wme.cli.data:DataInfo", "size, episodes, return statistics and validation problems of a dataset"),
@@ -53,25 +57,13 @@ GROUPS = {"data": "inspect and build datasets", "model": "fit dynamics models",
           "evaluate": "policy-evaluation studies", "bench": "benchmark grids (off-policy evaluation, D4RL, pendulum control)"}
 
 
-class CommandLineError(ValueError):
-    """A command line that names no command or misses a required option (one line, exit 2)."""
+CommandLineError = UsageError
+"""A command line that names no command or misses a required option (one line, exit 2)."""
 
 
 # ----------------------------------------------------------------------------------------------
 # bool / None values as this CLI has always read them
 # ----------------------------------------------------------------------------------------------
-
-_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
-
-
-def _bool_from_str(args: list[str]) -> bool:
-    v = args[0].strip().lower()
-    if v in _TRUE:
-        return True
-    if v in _FALSE:
-        return False
-    raise ValueError(f"expected a boolean (true/false, yes/no, 1/0), got {args[0]!r}")
-
 
 def _none_from_str(args: list[str]) -> None:
     if args[0].strip().lower() != "none":
@@ -80,15 +72,6 @@ def _none_from_str(args: list[str]) -> None:
 
 
 REGISTRY = tyro.constructors.ConstructorRegistry()
-
-
-@REGISTRY.primitive_rule
-def _bool_rule(info: tyro.constructors.PrimitiveTypeInfo):
-    if info.type is not bool:
-        return None
-    return tyro.constructors.PrimitiveConstructorSpec(
-        nargs=1, metavar="{true,false}", instance_from_str=_bool_from_str,
-        is_instance=lambda x: isinstance(x, bool), str_from_instance=lambda x: ["true" if x else "false"])
 
 
 @REGISTRY.primitive_rule
@@ -116,8 +99,9 @@ def _split(argv: Sequence[str]) -> tuple[tuple[str, ...], list[str]]:
             return cand, list(argv[i + 1:])
         if not any(k[: len(cand)] == cand for k in COMMANDS):
             choices = sorted({k[len(words)] for k in COMMANDS if k[: len(words)] == words})
-            where = f"wme {' '.join(words)}".strip()
-            raise CommandLineError(f"{where}: unknown command {a!r}; choose one of {', '.join(choices)}")
+            where = f" after 'wme {' '.join(words)}'" if words else ""
+            raise CommandLineError(f"unknown command {a!r}{where}{did_you_mean(a, choices)}; "
+                                   f"choose one of {', '.join(choices)}")
         words = cand
     raise _Listing(words)
 
@@ -172,10 +156,31 @@ def parse_command(argv: Sequence[str]) -> Any:
             raise CommandLineError(f"{prog}: argument --preset: invalid choice: {preset!r} "
                                    f"(choose from {', '.join(presets)})")
         default = cls.with_preset(preset)
+    rest = rewrite_argv(words, rest, bool_flags(cls))
     kwargs = dict(prog=prog, args=rest, registry=REGISTRY)
     if default is not None:
         kwargs["default"] = default
-    return tyro.cli(cls, **kwargs)
+    if HELP_ALL in rest:
+        kwargs["args"] = [a if a != HELP_ALL else "--help" for a in rest]
+        return tyro.cli(cls, **kwargs)
+    if any(a in ("-h", "--help") for a in rest):
+        first = getattr(cls, "HELP_FIRST", None)
+        if first is not None:
+            print(short_help(default if default is not None else cls(), prog, first), end="")
+            raise SystemExit(0)
+        return tyro.cli(cls, **kwargs)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, **kwargs)
+    except SystemExit as e:
+        if e.code in (0, None):
+            raise
+        text = one_line(err.getvalue())
+        if text is None:
+            sys.stderr.write(err.getvalue())
+            raise
+        raise CommandLineError(f"{prog}: {text} (see {prog} --help)") from None
 
 
 def command_line(argv: Sequence[str]) -> str:
@@ -185,16 +190,16 @@ def command_line(argv: Sequence[str]) -> str:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    debug = False
-    while argv and argv[0] in ("--debug", "--version", "-h", "--help"):
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    while argv and argv[0] in ("--version", "-h", "--help"):
         flag = argv.pop(0)
         if flag == "--version":
             print(f"wme {__version__}")
             return 0
-        if flag in ("-h", "--help"):
-            print(listing())
-            return 0
-        debug = True
+        print(listing())
+        return 0
+    setup_logging(debug)
     try:
         try:
             cmd = parse_command(argv)
@@ -205,6 +210,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             return int(e.code or 0)
         return int(cmd.run(command_line(argv)) or 0)
     except CommandLineError as e:
+        if debug:
+            raise
         print(f"wme: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # `wme ... --help | head`: the reader left; say nothing more

@@ -37,7 +37,7 @@ class ModelFit:
     """Drop rows with NaN/inf instead of failing."""
     out: Optional[str] = None
     """Directory to save the model (and fit.json) in."""
-    model: Annotated[EnsembleConfig, tyro.conf.FlagConversionOff] = EnsembleConfig()
+    model: Annotated[EnsembleConfig] = EnsembleConfig()
     """The ensemble."""
 
     @classmethod

@@ -32,12 +32,12 @@ class EvaluatePendulum:
     """smoke (seconds), quick (make demo, minutes), paper (the paper's settings)."""
     out: Optional[str] = None
     """Output directory (default runs/pendulum-PRESET); re-running resumes."""
-    no_progress: bool = False
-    """No progress bars."""
+    progress: bool = True
+    """Progress bars (--no-progress: none)."""
     workers: int = 1
     """Seeds run at once in spawned processes (1: in turn, in this process; make demo uses 2). The
     results do not depend on it."""
-    study: Annotated[PendulumStudyConfig, Flat, tyro.conf.FlagConversionOff] = PendulumStudyConfig()
+    study: Annotated[PendulumStudyConfig, Flat] = PendulumStudyConfig()
 
     @classmethod
     def with_preset(cls, preset: str) -> "EvaluatePendulum":
@@ -47,7 +47,7 @@ class EvaluatePendulum:
         from wme.bench.pendulum import run_pendulum_study
 
         out = self.out or os.path.join("runs", f"pendulum-{self.preset}")
-        summary = run_pendulum_study(self.study, out, progress=not self.no_progress, command=command,
+        summary = run_pendulum_study(self.study, out, progress=self.progress, command=command,
                                      workers=self.workers)
         print(f"true return {summary['true_return']:.2f}")
         for name, m in summary["methods"].items():
@@ -75,9 +75,9 @@ class BenchOPE:
     """Ray cluster address (default: $RAY_ADDRESS or a local instance)."""
     out: Optional[str] = None
     """Output directory (default runs/ope-PRESET); re-running resumes."""
-    no_progress: bool = False
-    """No progress bars."""
-    config: Annotated[OPEConfig, Flat, tyro.conf.FlagConversionOff] = OPEConfig()
+    progress: bool = True
+    """Progress bars (--no-progress: none)."""
+    config: Annotated[OPEConfig, Flat] = OPEConfig()
 
     @classmethod
     def with_preset(cls, preset: str) -> "BenchOPE":
@@ -92,7 +92,7 @@ class BenchOPE:
                 raise ValueError(f"--seeds must be >= 1 (the number of seeds 0..N-1), got {self.seeds}")
             cfg = dataclasses.replace(cfg, seeds=tuple(range(self.seeds)))
         out = self.out or os.path.join("runs", f"ope-{self.preset}")
-        summary = run_ope_benchmark(cfg, out, progress=not self.no_progress, backend=self.backend,
+        summary = run_ope_benchmark(cfg, out, progress=self.progress, backend=self.backend,
                                     ray_address=self.ray_address, command=command)
         for name, d in summary["datasets"].items():
             for m, md in d["methods"].items():

@@ -23,7 +23,18 @@ from wme.cli.data import Logger
 
 Preset = Literal["smoke", "cpu", "paper"]
 """wme.algorithms.optimization.PRESETS."""
-FlatConfig = Annotated[OptimizationConfig, tyro.conf.arg(name=""), tyro.conf.FlagConversionOff]
+FlatConfig = Annotated[OptimizationConfig, tyro.conf.arg(name="")]
+
+
+@dataclasses.dataclass(frozen=True)
+class GridConfig(OptimizationConfig):
+    """OptimizationConfig without ``--alpha`` (a grid's weight powers are ``--alphas``)."""
+
+    alpha: Annotated[float, tyro.conf.Suppress] = 0.0
+
+
+def grid_config(cfg: OptimizationConfig) -> GridConfig:
+    return GridConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(OptimizationConfig)})
 
 
 def _default_out(dataset: str, alpha: float, seed: int, preset: str) -> str:
@@ -47,21 +58,26 @@ class Train:
 
     PRESETS = ("smoke", "cpu", "paper")
     DEFAULT_PRESET = "cpu"
+    HELP_FIRST = ("dataset", "alpha", "preset", "seed", "out", "logger", "mstep_steps")
 
     dataset: str
-    """Dataset name in the cache (e.g. hopper-medium) or a file path."""
+    """Dataset: a name in the cache (e.g. hopper-medium), a file path, or a Minari id (e.g.
+    mujoco/hopper/medium-v0, read from $MINARI_DATASETS_PATH)."""
     preset: Preset = "cpu"
     """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
     seed: int = 0
     """PRNG seed of the run."""
     task: Optional[str] = None
-    """hopper / walker2d / halfcheetah (default: from the dataset)."""
+    """hopper / walker2d / halfcheetah / pendulum (default: from the dataset; one that contradicts the
+    dataset's metadata is refused)."""
     out: Optional[str] = None
     """Run directory (default runs/train-DATASET-alphaA-seedS-PRESET)."""
+    download: bool = False
+    """Download a Minari id missing from $MINARI_DATASETS_PATH (needs network)."""
     logger: Logger = "none"
     """Also log the metrics to TensorBoard (<out>/tensorboard) or W&B, with metrics.jsonl's names."""
-    no_progress: bool = False
-    """No progress bars."""
+    progress: bool = True
+    """Progress bars (--no-progress: none)."""
     config: FlatConfig = OptimizationConfig()
 
     @classmethod
@@ -71,9 +87,13 @@ class Train:
     def run(self, command: str) -> int:
         from wme.algorithms.optimization import optimize
 
+        from wme.data import fetch_minari
+
         cfg = self.config
+        if self.download:
+            fetch_minari(self.dataset)
         out = self.out or _default_out(self.dataset, cfg.alpha, self.seed, self.preset)
-        res = optimize(self.seed, self.dataset, self.task, cfg, out_dir=out, progress=not self.no_progress,
+        res = optimize(self.seed, self.dataset, self.task, cfg, out_dir=out, progress=self.progress,
                        logger=self.logger)
         s = res.summary
         print(json.dumps({k: s[k] for k in ("dataset", "task", "alpha", "seed", "normalized_score", "return_mean",
@@ -86,20 +106,19 @@ class Train:
 class BenchD4RL:
     """Runs `wme train` for every (dataset, alpha, seed) cell (resumable) and writes report.md /
     report.json with our scores beside the paper's Table 1. Build the datasets first:
-    `wme data build hopper-medium`. The config options override the preset in every cell
-    (--alpha is not one: use --alphas)."""
+    `wme data build hopper-medium`. The config options override the preset in every cell."""
 
     PRESETS = ("smoke", "cpu", "paper")
     DEFAULT_PRESET = "cpu"
+    HELP_FIRST = ("datasets", "alphas", "seeds", "preset", "out", "workers", "logger", "mstep_steps")
 
     datasets: Optional[tuple[str, ...]] = None
     """Dataset names or paths (default: the 12 of Table 1)."""
     alphas: tuple[float, ...] = (0.0, 0.2)
     """Weight powers alpha, one column each."""
-    seeds: int = 5
-    """Number of seeds (1..N, as the authors' seeds 1-5)."""
-    seed_list: Optional[tuple[int, ...]] = None
-    """Explicit seeds instead of 1..N (e.g. --seed-list 4 5: a grid's later seeds, run in parts)."""
+    seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
+    """Seeds of the runs (the authors': 1-5; --seeds 4 5 runs a grid's later seeds, in parts; a range
+    --seeds 1-5 works too)."""
     preset: Preset = "cpu"
     """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
     backend: Literal["local", "ray"] = "local"
@@ -112,21 +131,19 @@ class BenchD4RL:
     """Output directory (default runs/d4rl-PRESET); re-running resumes."""
     logger: Logger = "none"
     """Also log every cell's metrics to TensorBoard (<cell>/tensorboard) or W&B."""
-    no_progress: bool = False
-    """No progress bars."""
+    progress: bool = True
+    """Progress bars (--no-progress: none)."""
     report_only: bool = False
     """Run nothing: write the report of the cells finished so far (e.g. of a grid running elsewhere)."""
-    config: FlatConfig = OptimizationConfig()
+    config: Annotated[GridConfig, tyro.conf.arg(name="")] = GridConfig()
 
     @classmethod
     def with_preset(cls, preset: str) -> "BenchD4RL":
-        return cls(preset=preset, config=optimization_preset(preset))
+        return cls(preset=preset, config=grid_config(optimization_preset(preset)))
 
     def overrides(self) -> dict:
         """The config fields given on the command line: those that differ from the preset's."""
         base = optimization_preset(self.preset)
-        if self.config.alpha != base.alpha:
-            raise ValueError("wme bench d4rl takes the weight powers as --alphas A [A ...], not --alpha")
         return {f.name: getattr(self.config, f.name) for f in dataclasses.fields(OptimizationConfig)
                 if f.name != "alpha" and getattr(self.config, f.name) != getattr(base, f.name)}
 
@@ -134,10 +151,12 @@ class BenchD4RL:
         from wme.bench.d4rl import DEFAULT_DATASETS, report_markdown, run_d4rl_grid
 
         out = self.out or os.path.join("runs", f"d4rl-{self.preset}")
-        seeds = tuple(self.seed_list) if self.seed_list else self.seeds
+        seeds = tuple(int(s) for s in self.seeds)
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ValueError(f"--seeds must be distinct seeds, got {list(seeds)}")
         report = run_d4rl_grid(tuple(self.datasets or DEFAULT_DATASETS), tuple(self.alphas), seeds, self.preset,
                                out, backend=self.backend, ray_address=self.ray_address, overrides=self.overrides(),
-                               progress=not self.no_progress, workers=self.workers, logger=self.logger,
+                               progress=self.progress, workers=self.workers, logger=self.logger,
                                report_only=self.report_only)
         sys.stdout.write(report_markdown(report))
         print(f"wrote {os.path.join(out, 'report.md')}, report.json and report.png")

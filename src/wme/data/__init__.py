@@ -9,7 +9,7 @@
 
 from wme.data.collect import collect, collect_random
 from wme.data.dataset import Dataset, DataWarning
-from wme.data.loaders import derive_next_observations, load
+from wme.data.loaders import derive_next_observations, fetch_minari, load
 from wme.data.normalizer import Normalizer
 from wme.data.summary import format_summary, inspect_path, summarize
 from wme.data.validation import DatasetValidationError
@@ -22,6 +22,7 @@ __all__ = [
     "collect",
     "collect_random",
     "derive_next_observations",
+    "fetch_minari",
     "format_summary",
     "inspect_path",
     "load",

@@ -84,7 +84,49 @@ def locate(path_or_name) -> Path:
         looked.append(f"a Minari dataset at {candidate}")
         if candidate.is_dir() and _minari_data_dir(candidate) is not None:
             return candidate
+    if path.suffix.lower() in HDF5_EXTENSIONS + NPZ_EXTENSIONS or len(path.parts) > 1 and not _looks_like_minari_id(raw):
+        raise FileNotFoundError(f"no dataset file {path.resolve()}{_suggest_file(path)}")
     return _resolve_name(raw, looked_for=looked)
+
+
+def _looks_like_minari_id(raw: str) -> bool:
+    """'mujoco/hopper/medium-v0', 'wme/hopper-medium-v0': a relative name ending in -v<N>."""
+    import re
+
+    return not os.path.isabs(raw) and re.search(r"-v\d+$", raw) is not None
+
+
+def _suggest_file(path: Path) -> str:
+    from wme.suggest import did_you_mean
+
+    parent = path.parent if path.parent.is_dir() else None
+    if parent is None:
+        return f" (the folder {path.parent} does not exist either)"
+    return did_you_mean(path.name, [p.name for p in parent.iterdir()])
+
+
+def local_minari_ids() -> list[str]:
+    """The Minari dataset ids present under the local Minari root (``$MINARI_DATASETS_PATH``)."""
+    root = _minari_root()
+    if not root.is_dir():
+        return []
+    return sorted(str(p.parent.relative_to(root)) for p in root.glob("**/data/metadata.json")
+                  if p.parent.parent != root)
+
+
+def fetch_minari(dataset_id: str) -> Path:
+    """The local directory of Minari dataset ``dataset_id``, downloaded (``minari.download_dataset``, into
+    ``$MINARI_DATASETS_PATH``) if it is not there; needs network. A path or a cached name is returned as
+    :func:`locate` finds it, with no download."""
+    try:
+        return locate(dataset_id)
+    except FileNotFoundError:
+        if not _looks_like_minari_id(str(dataset_id)):
+            raise
+    import minari
+
+    minari.download_dataset(str(dataset_id))
+    return locate(dataset_id)
 
 
 def _resolve_name(name: str, looked_for: list[str] | None = None) -> Path:
@@ -109,6 +151,20 @@ def _resolve_name(name: str, looked_for: list[str] | None = None) -> Path:
         hint = f" The dataset {name!r} is not built yet: build it with `{build_command(name)}`."
     except ValueError:
         pass
+    if not hint:
+        try:
+            names = [p.name[: -len(".hdf5")] for p in cache.data_dir().glob("*.hdf5")]
+        except OSError:
+            names = []
+        from wme.data.names import KINDS, TASKS
+        from wme.suggest import did_you_mean
+
+        hint = did_you_mean(name, names + local_minari_ids() + [f"{t}-{k}" for t in TASKS for k in KINDS])
+        if hint:
+            hint = " " + hint.strip(" ()")[0].upper() + hint.strip(" ()")[1:]
+        if _looks_like_minari_id(name):
+            hint += (f" A Minari id is read from {_minari_root()} ($MINARI_DATASETS_PATH); nothing is downloaded "
+                     "unless --download is given (download=True).")
     raise FileNotFoundError(
         f"no dataset found for {name!r}; looked for: " + "; ".join(looked) + "."
         + hint + f" Supported formats: {SUPPORTED_FORMATS}"
@@ -351,4 +407,8 @@ def _load_minari(data_dir: Path, *, drop_invalid: bool) -> Dataset:
     }
     if mds.env_spec is not None:
         metadata["env_id"] = mds.env_spec.id
+    stored = getattr(mds.storage, "metadata", {}) or {}
+    for key in ("ref_min_score", "ref_max_score"):
+        if stored.get(key) is not None:
+            metadata[key] = float(stored[key])
     return _build(fields, metadata, drop_invalid=drop_invalid)

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
+from typing import Literal, Optional
+
+Activation = Literal["tanh", "relu", "silu", "elu", "gelu"]
+"""Hidden activations of the dynamics and error models."""
 
 from wme.early_stopping import EarlyStoppingConfig
 from wme.precision import check_precision, Precision
@@ -25,8 +28,8 @@ class EnsembleConfig(EarlyStoppingConfig):
     """Members with the lowest held-out loss kept as elites (used by step and mixtures)."""
     hidden_sizes: tuple[int, ...] = (256, 256, 256, 256, 256, 256)
     """Widths of the hidden layers (depth = len)."""
-    activation: str = "silu"
-    """Hidden activation: one of tanh, relu, silu (= swish), elu, gelu."""
+    activation: Activation = "silu"
+    """Hidden activation (silu = swish)."""
     learn_reward: bool = True
     """Predict the reward jointly (target (r, delta s)); False when a reward function is given."""
     state_independent_logvar: bool = False

@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Optional
+from typing import Literal, Optional
 
 import flax.linen as nn
 import flax.struct
@@ -141,9 +141,9 @@ class ErrorModelConfig(EarlyStoppingConfig):
 
     hidden_sizes: tuple[int, ...] = (256, 256, 256, 256)
     """Hidden widths of the MLP."""
-    activation: str = "tanh"
-    """Hidden activation: tanh, relu, silu, elu, gelu."""
-    target: str = "log"
+    activation: Literal["tanh", "relu", "silu", "elu", "gelu"] = "tanh"
+    """Hidden activation."""
+    target: Literal["log", "nll"] = "log"
     """log: regress log(nll - h_min + log_eps), c_hat = h_min + exp(f) - log_eps (authors);
     nll: plain L2 regression of nll, c_hat = f."""
     log_eps: float = 1e-3

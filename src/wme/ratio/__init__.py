@@ -17,6 +17,7 @@ import jax
 
 from wme.ratio.base import (
     METHODS,
+    RatioMethod,
     RatioConfig,
     RatioEstimator,
     check_samples,
@@ -41,6 +42,7 @@ from wme.types import PRNGKey
 
 __all__ = [
     "METHODS",
+    "RatioMethod",
     "FeatureMap",
     "MLPClassifier",
     "RatioConfig",
@@ -77,7 +79,7 @@ _ARCH_FIELDS = {
 }
 
 
-def fit(x_ref, x_target, method: str = "logistic", *, key: Optional[PRNGKey] = None,
+def fit(x_ref, x_target, method: RatioMethod = "mlp", *, key: Optional[PRNGKey] = None,
         seed: int = 0, config: Optional[RatioConfig] = None,
         init: Optional[RatioEstimator] = None, **overrides) -> RatioEstimator:
     """Fit a density-ratio estimator of p_target / p_ref (method.md [M8]).

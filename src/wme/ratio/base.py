@@ -23,7 +23,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from typing import Any, Callable, Optional
+import typing
+from typing import Any, Callable, Literal, Optional
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +34,9 @@ from wme.early_stopping import EarlyStoppingConfig
 from wme.precision import PRECISIONS, Precision
 from wme.types import Array, Params
 
-METHODS = ("logistic", "rbf", "rff", "mlp", "ulsif")
+RatioMethod = Literal["logistic", "rbf", "rff", "mlp", "ulsif"]
+"""The density-ratio estimators."""
+METHODS = typing.get_args(RatioMethod)
 """Valid values of ``method`` for ``wme.ratio.fit``."""
 
 
@@ -81,8 +84,8 @@ class RatioConfig(EarlyStoppingConfig):
     # ---- MLP classifier ("mlp") ---------------------------------------------------------
     hidden_sizes: tuple[int, ...] = (16, 16)
     """Hidden widths (authors' pendulum: (16, 16); their D4RL model: (256,) * 4)."""
-    activation: str = "tanh"
-    """Hidden activation: tanh, relu or silu."""
+    activation: Literal["tanh", "relu", "silu"] = "tanh"
+    """Hidden activation."""
     batch_size: int = 32
     """Minibatch size: batch_size // 2 ref rows + batch_size // 2 target rows (balanced)."""
     patience: int = 20

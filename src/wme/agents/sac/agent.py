@@ -17,13 +17,14 @@ import dataclasses
 import functools
 import json
 import os
-from typing import Any, Callable, NamedTuple
+from typing import Annotated, Any, Callable, NamedTuple
 
 import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import tyro
 
 from wme.agents.sac.losses import make_losses
 from wme.agents.sac.networks import TanhGaussianActor, TwinCritic, sample_tanh_gaussian
@@ -41,20 +42,20 @@ class SACConfig:
     """Adam learning rate of the actor"""
     critic_lr: float = 3e-4
     """Adam learning rate of the critics"""
-    alpha_lr: float = 3e-4
-    """Adam learning rate of log alpha"""
+    alpha_lr: Annotated[float, tyro.conf.arg(name="temperature_lr")] = 3e-4
+    """Adam learning rate of the log temperature (--sac.temperature-lr)"""
     gamma: float = 0.99
     """discount factor"""
     tau: float = 0.005
     """Polyak rate of the target critics"""
     batch_size: int = 256
     """minibatch size per gradient step"""
-    init_alpha: float = 1.0
-    """initial entropy temperature"""
+    init_alpha: Annotated[float, tyro.conf.arg(name="temperature")] = 1.0
+    """entropy temperature (its initial value when learned; --sac.temperature; not the weight power --alpha)"""
     target_entropy: float | None = None
     """entropy target; None means -action_dim"""
-    auto_alpha: bool = True
-    """tune alpha automatically; False keeps init_alpha fixed"""
+    auto_alpha: Annotated[bool, tyro.conf.arg(name="learn_temperature")] = True
+    """learn the temperature towards the entropy target (--sac.learn-temperature); off keeps it fixed"""
     precision: Precision = "float32"
     """matrix products of the hidden-to-hidden layers of the actor and critics: float32, or bf16
     (bfloat16 inputs, float32 accumulation; parameters, losses and optimiser states float32; wme.precision)"""

@@ -6,7 +6,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Annotated, Callable, Optional
+import typing
+from typing import Annotated, Callable, Literal, Optional
 
 import tyro
 
@@ -16,10 +17,12 @@ from wme import rollout as wrollout
 from wme.agents.sac import SACConfig
 from wme.models.error_model import ErrorModelConfig
 
-ROLLOUT_MODES = ("episodes", "branched")
-START_STATES = ("data", "task")
-MODEL_EPISODE_STARTS = ("initial", "offline")
-PENALTY_FORMULAS = ("paper", "authors")
+RolloutMode = Literal["episodes", "branched"]
+StartStates = Literal["data", "task"]
+ModelEpisodeStarts = Literal["initial", "offline"]
+PenaltyFormula = Literal["paper", "authors"]
+ROLLOUT_MODES, START_STATES = typing.get_args(RolloutMode), typing.get_args(StartStates)
+MODEL_EPISODE_STARTS, PENALTY_FORMULAS = typing.get_args(ModelEpisodeStarts), typing.get_args(PenaltyFormula)
 
 
 def _paper_sac() -> SACConfig:
@@ -46,7 +49,7 @@ class OptimizationConfig:
     """Discount factor of d^pi, of the penalty factor (1-gamma) and of SAC (overrides sac.gamma)."""
     bprime: float = 0.01
     """B', scale of the penalty B' sqrt(L - h_min) (paper Eq. 3; authors: 0.01 for every dataset)."""
-    penalty_formula: str = "authors"
+    penalty_formula: PenaltyFormula = "authors"
     """How b_hat is computed from the data at every model stage (weights w_n: those of L_hat, i.e. w^alpha
     of mean 1; ones at iteration 0 and for alpha = 0). "authors" (the authors' D4RL code, experiments.md
     [E0]): b = 0.5 B' / (sum_n w_n (nll_n - h_min))^(1/4), applied without (1-gamma); "paper" (method.md
@@ -67,7 +70,7 @@ class OptimizationConfig:
     """Epoch cap of the warm-started E-step re-fit (None: model.max_epochs)."""
     refit_holdout_fraction: Optional[float] = None
     """Held-out fraction of the E-step re-fit (None: model.holdout_fraction; weights travel with rows)."""
-    ratio_method: str = "mlp"
+    ratio_method: wratio.RatioMethod = "mlp"
     """Density-ratio estimator of wme.ratio (authors: MLP classifier)."""
     ratio: wratio.RatioConfig = wratio.d4rl_ratio_config()
     """Ratio model (authors: MLP 4 x 256 tanh, lr 1e-4, weight decay 1e-4, batch 512, patience 5)."""
@@ -89,13 +92,13 @@ class OptimizationConfig:
     # ---- M-step ---------------------------------------------------------------------------
     sac: SACConfig = _paper_sac()
     """SAC (authors: 2 x 256, lr 1e-3, fixed temperature 0.2, tau 0.005, batch 512); gamma is overridden."""
-    rollout_mode: str = "episodes"
+    rollout_mode: RolloutMode = "episodes"
     """episodes: full model episodes from real initial states (authors); branched: MOPO-style."""
     num_envs: int = 1
     """episodes mode: model episodes run in parallel (one step each per iteration)."""
     max_episode_steps: int = 1000
     """episodes mode: time limit of a model episode (a truncation, not a terminal)."""
-    model_episode_starts: str = "initial"
+    model_episode_starts: ModelEpisodeStarts = "initial"
     """episodes mode, M-step training episodes only: where a model episode (re)starts. "initial": the start
     states of ``start_states`` (the authors: real initial states, so every episode is rolled up to
     ``max_episode_steps`` from the start). "offline": a uniformly drawn offline state s_n (any row of the data),
@@ -132,7 +135,7 @@ class OptimizationConfig:
     """Capacity of the model-rollout replay buffer (circular; fresh for each M-step; authors: 1M)."""
     warm_start_policy: bool = True
     """M-steps i >= 1 continue from the previous SAC state (actor, critics, optimisers)."""
-    start_states: str = "data"
+    start_states: StartStates = "data"
     """Start states of every model episode (E-step simulation, M-step episodes, simulated returns): "data":
     the dataset's episode starts (the authors' D4RL code: real initial states); "task": a fixed sample of
     :data:`~wme.envs.start_states.TASK_START_SAMPLES` states from the task's own start

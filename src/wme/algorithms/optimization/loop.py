@@ -22,9 +22,11 @@ from wme.algorithms.optimization.returns import plot_curves, real_returns
 from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256, metrics_step
 from wme.algorithms.optimization.stage import model_stage
 from wme.algorithms.optimization.tasks import (
+    MUJOCO_TASKS,
     action_bounds,
     known_reward_fn,
     normalized_score,
+    reference_returns,
     resolve_task,
     start_observations,
 )
@@ -121,6 +123,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     key, seed = _key_and_seed(key, seed)
     data, name = _resolve_data(data)
     task = resolve_task(task, data.metadata, name)
+    refs = reference_returns(data.metadata)
     from wme.envs.termination import get_termination_fn
 
     termination_fn = get_termination_fn(task) if cfg.use_termination else None
@@ -209,7 +212,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
             history.append(dict(stage))
             curves.append({"iteration": i, "steps": [p["step"] for p in curve],
                            "real_return": [p["real_return"] for p in curve],
-                           "real_normalized": [p["real_normalized"] for p in curve],
+                           "real_normalized": [p["real_normalized"] if refs is None or p["real_return"] is None
+                                               else normalized_score(task, p["real_return"], refs) for p in curve],
                            "simulated_return": [p["simulated_return"] for p in curve],
                            "simulated_penalized_return": [p.get("simulated_penalized_return") for p in curve]})
 
@@ -225,7 +229,9 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
         last_stage = history[-1]
         summary = {
             "dataset": name, "task": task, "alpha": float(cfg.alpha), "seed": seed, "bprime": float(cfg.bprime),
-            "normalized_score": normalized_score(task, final["mean"]),
+            "normalized_score": normalized_score(task, final["mean"], refs),
+            "normalization": ("D4RL" if task in MUJOCO_TASKS else None) if refs is None else
+                             {"source": "the dataset's reference returns", "random": refs[0], "expert": refs[1]},
             "return_mean": float(final["mean"]), "return_std": float(final["std"]),
             "discounted_return_mean": float(final["discounted_mean"]),
             "final_eval_episodes": int(cfg.final_eval_episodes),

@@ -15,14 +15,43 @@ MUJOCO_TASKS = ("halfcheetah", "hopper", "walker2d")
 TASKS = MUJOCO_TASKS + ("pendulum",)
 
 
+def dataset_task(metadata: dict, name) -> Optional[str]:
+    """The task a dataset says it is from, or None: its metadata's ``task``, its environment id
+    (``env_id``: 'Hopper-v5'; a Minari dataset's environment spec), its Minari id
+    ('mujoco/hopper/medium-v0'), its name ('hopper-medium'), in that order."""
+    cands = [metadata.get("task"), metadata.get("env_id"), metadata.get("minari_id"), metadata.get("name")]
+    if name is not None and not isinstance(name, (dict, list)):
+        cands.append(str(name))
+    for c in cands:
+        if not isinstance(c, str) or not c:
+            continue
+        for part in [os.path.basename(c)] + c.replace("\\", "/").split("/"):
+            key = part.lower().split("-")[0]
+            if key in TASKS:
+                return key
+    return None
+
+
 def resolve_task(task: Optional[str], metadata: dict, name: str) -> str:
-    """``task`` if given, else the dataset's metadata ``task``, else its name: 'hopper-medium' / 'Hopper-v5'
-    / 'pendulum' -> the canonical task (ValueError naming the known ones otherwise)."""
-    cand = task or metadata.get("task") or name
-    key = os.path.basename(str(cand)).lower().split("-")[0]
-    if key not in TASKS:
-        raise ValueError(f"cannot tell the task of dataset {name!r} (got {cand!r}); pass task= one of {list(TASKS)}")
-    return key
+    """The canonical task of a run on a dataset: ``task`` if given, else the dataset's
+    (:func:`dataset_task`). A ``task`` that contradicts the dataset's metadata (its ``task`` or
+    environment id) is refused, naming both; ValueError naming the known tasks when neither tells."""
+    from wme.suggest import did_you_mean
+
+    own = dataset_task({k: metadata.get(k) for k in ("task", "env_id", "minari_id")}, None)
+    if task is not None:
+        key = os.path.basename(str(task)).lower().split("-")[0]
+        if key not in TASKS:
+            raise ValueError(f"unknown task {task!r}{did_you_mean(key, TASKS)}; choose one of {list(TASKS)}")
+        if own is not None and own != key:
+            src = metadata.get("env_id") or metadata.get("task") or metadata.get("minari_id")
+            raise ValueError(f"task {task!r} contradicts dataset {name!r}, whose metadata says {own} ({src}); "
+                             f"leave --task out or give --task {own}")
+        return key
+    found = own or dataset_task(metadata, name)
+    if found is None:
+        raise ValueError(f"cannot tell the task of dataset {name!r}; pass task= one of {list(TASKS)}")
+    return found
 
 
 def gym_id(task: str) -> str:
@@ -73,14 +102,27 @@ def start_observations(task: str, data, rule: str = "data") -> np.ndarray:
     return obs
 
 
-def normalized_score(task: str, undiscounted_return) -> Optional[float]:
-    """D4RL's normalised score for the MuJoCo tasks; None for the pendulum (no reference returns)."""
+def reference_returns(metadata: dict) -> Optional[tuple[float, float]]:
+    """(random, expert) reference returns a dataset carries (a Minari dataset's ``ref_min_score`` /
+    ``ref_max_score``), or None."""
+    lo, hi = metadata.get("ref_min_score"), metadata.get("ref_max_score")
+    if lo is None or hi is None:
+        return None
+    lo, hi = float(lo), float(hi)
+    if not (np.isfinite(lo) and np.isfinite(hi) and hi != lo):
+        return None
+    return lo, hi
+
+
+def normalized_score(task: str, undiscounted_return, reference: Optional[tuple[float, float]] = None) -> Optional[float]:
+    """100 (R - R_random) / (R_expert - R_random): with the dataset's own reference returns where it has
+    them (``reference``, :func:`reference_returns`), else D4RL's for the MuJoCo tasks; None for the
+    pendulum without references."""
+    if reference is not None:
+        lo, hi = reference
+        return float(100.0 * (float(undiscounted_return) - lo) / (hi - lo))
     if task not in MUJOCO_TASKS:
         return None
     from wme.eval.scores import normalized_score as d4rl_score
 
     return float(d4rl_score(task, undiscounted_return))
-
-
-__all__ = ["MUJOCO_TASKS", "TASKS", "action_bounds", "gym_id", "known_reward_fn",
-           "normalized_score", "resolve_task", "start_observations"]
