@@ -55,7 +55,7 @@ class FQEConfig:
     """torch device"""
     torch_threads: Optional[int] = None
     """torch's intra-op threads (process-wide; None: torch's default, one per core). 1 when another job
-    shares the cores: two thread pools on 2 cores slowed FQE about 5x here"""
+    shares the cores (two thread pools on the same cores slow FQE down)"""
 
     def __post_init__(self):
         for name in ("n_steps", "batch_size", "target_update_interval", "n_critics"):
@@ -90,6 +90,19 @@ class FQEResult:
     steps: int
     """gradient steps done (n_steps rounded up to a multiple of the 10 epochs)"""
     fqe: object = dataclasses.field(repr=False, default=None)
+
+
+def fqe_available() -> bool:
+    """Whether the optional extra ``wme[fqe]`` (d3rlpy and torch) is installed (found, not imported)."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("d3rlpy", "torch"))
+
+
+def require_fqe() -> None:
+    """ImportError with the install line where the optional extra is missing."""
+    if not fqe_available():
+        raise ImportError(FQE_EXTRA_HINT)
 
 
 def _import_d3rlpy():

@@ -125,7 +125,7 @@ def rewrite_argv(words: tuple[str, ...], argv: Sequence[str], bool_flags: Iterab
             nxt = value if eq else (args[i + 1] if i + 1 < len(args) else None)
             if nxt is not None and nxt.strip().lower() in TRUE_WORDS + FALSE_WORDS:
                 on = nxt.strip().lower() in TRUE_WORDS
-                new = flag if on else _negated(flag)
+                new = canon if on else _negated(canon)
                 note(f"{flag} {nxt} is deprecated (it goes in the next version); write {new}")
                 out.append(new)
                 i += 1 if eq else 2

@@ -7,7 +7,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Annotated, Literal, Optional
+from typing import Literal, Optional
 
 import tyro
 from tyro.conf import Positional
@@ -37,7 +37,7 @@ class ModelFit:
     """Drop rows with NaN/inf instead of failing."""
     out: Optional[str] = None
     """Directory to save the model (and fit.json) in."""
-    model: Annotated[EnsembleConfig] = EnsembleConfig()
+    model: EnsembleConfig = EnsembleConfig()
     """The ensemble."""
 
     @classmethod

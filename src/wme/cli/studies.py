@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shlex
 from typing import Annotated, Literal, Optional
 
 import tyro
@@ -66,9 +67,7 @@ class BenchOPE:
     DEFAULT_PRESET = "cpu"
 
     preset: Literal["smoke", "cpu", "paper"] = "cpu"
-    """smoke (seconds), cpu (this machine, about an hour a dataset), paper."""
-    seeds: Optional[int] = None
-    """Number of seeds (0..N-1) (default: the preset's)."""
+    """smoke (seconds), cpu (this machine's scale), paper (the full data)."""
     backend: Literal["local", "ray"] = "local"
     """Run the (dataset, seed) cells here, or as Ray tasks."""
     ray_address: Optional[str] = None
@@ -86,11 +85,15 @@ class BenchOPE:
     def run(self, command: str) -> int:
         from wme.bench.ope import run_ope_benchmark
 
+        from wme.baselines.fqe import FQE_EXTRA_HINT, fqe_available
+        from wme.cli.conventions import optional_methods
+
         cfg = self.config
-        if self.seeds is not None:
-            if self.seeds < 1:
-                raise ValueError(f"--seeds must be >= 1 (the number of seeds 0..N-1), got {self.seeds}")
-            cfg = dataclasses.replace(cfg, seeds=tuple(range(self.seeds)))
+        explicit = any(a.split("=")[0] == "--methods" for a in shlex.split(command))
+        methods = optional_methods(cfg.methods, explicit=explicit,
+                                   extras={"fqe": (fqe_available(), FQE_EXTRA_HINT.split(": ", 1)[-1])})
+        if methods != tuple(cfg.methods):
+            cfg = dataclasses.replace(cfg, methods=methods)
         out = self.out or os.path.join("runs", f"ope-{self.preset}")
         summary = run_ope_benchmark(cfg, out, progress=self.progress, backend=self.backend,
                                     ray_address=self.ray_address, command=command)

@@ -55,8 +55,7 @@ class EnsembleConfig(EarlyStoppingConfig):
     precision: Precision = "bf16"
     """Matrix products of the hidden-to-hidden layers: bf16 (bfloat16 inputs, float32 accumulation;
     parameters, losses and optimiser state float32; wme.precision) or float32. bf16 by default: at the
-    D4RL sizes it trains 1.5-1.7x faster on this CPU with the same held-out NLL (docs/performance.md);
-    the pendulum preset, whose one hidden layer has nothing to round, says float32."""
+    D4RL sizes it trains faster with the same held-out NLL (docs/performance.md); the pendulum preset, whose one hidden layer has nothing to round, says float32."""
 
     def __post_init__(self):
         check_precision(self.precision)

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Annotated, Optional
+import typing
+from typing import Annotated, Literal, Optional
 
 import tyro
 
@@ -15,11 +16,13 @@ from wme import rollout as wrollout
 from wme.baselines.fqe import FQEConfig
 
 
-OPE_METHODS = ("erm", "simplified", "fqe")
+OPEMethod = Literal["erm", "simplified", "fqe"]
+OPE_METHODS = typing.get_args(OPEMethod)
 """The OPE benchmark's estimators: the ERM model, Algorithm 2 once per alpha, and d3rlpy's FQE (the
 optional extra ``wme[fqe]``)."""
 
-POLICY_SETS = ("shipped", "behaviour")
+PolicySet = Literal["shipped", "behaviour"]
+POLICY_SETS = typing.get_args(PolicySet)
 """Where the target policies come from: the shipped DOPE-sized set of each task
 (:mod:`wme.bench.ope.targets`, datasets built from the shipped behaviour policies), or the checkpoints of a
 behaviour run trained in the cache (``behaviour_preset``; the smoke preset's tiny run)."""
@@ -34,15 +37,16 @@ class OPEConfig:
     num_policies: Annotated[int, tyro.conf.arg(aliases=("--policies",))] = 11
     """K target policies per dataset (shipped set: K of its 11 spread over their values; behaviour set:
     checkpoints spread over the return ranks)"""
-    policy_set: str = "shipped"
+    policy_set: PolicySet = "shipped"
     """shipped (the package's 11 target policies per task, datasets from the shipped behaviour policies) or
     behaviour (checkpoints of a behaviour run trained in the cache); one of POLICY_SETS"""
-    methods: tuple[str, ...] = ("erm", "simplified", "fqe")
-    """erm, simplified (Algorithm 2) and/or fqe (d3rlpy's FQE; needs pip install 'wme[fqe]')"""
+    methods: tuple[OPEMethod, ...] = ("erm", "simplified", "fqe")
+    """erm, simplified (Algorithm 2) and/or fqe (d3rlpy's FQE; needs pip install 'wme[fqe]'; the command line
+    leaves it out of the default methods where it is not installed, and says so)"""
     alphas: tuple[float, ...] = (0.2, 1.0)
     """powers of the weight for the simplified method"""
-    seeds: Annotated[tuple[int, ...], tyro.conf.Suppress] = (0, 1, 2)
-    """model-fitting seeds (also pick the data subsample); `wme bench ope --seeds N` gives 0..N-1"""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """model-fitting seeds (also pick the data subsample); a range --seeds 0-4 works too"""
     gamma: float = 0.99
     """discount of the evaluated return"""
     horizon: int = 1000
@@ -66,16 +70,16 @@ class OPEConfig:
     """simulated (s, a) per density-ratio fit (one per restart chain)"""
     sim_burn_in: Optional[int] = 300
     """restart-chain burn-in (TV to d^pi <= gamma^burn_in = 0.049 at 300; None: the 1e-3 default,
-    688 steps at gamma 0.99, which costs 2.3x more and dominates the CPU time)"""
-    members: int = 5
+    688 steps at gamma 0.99, which costs more and dominates the run time)"""
+    members: Annotated[int, tyro.conf.arg(name="model.num_members")] = 5
     """ensemble members"""
-    elites: int = 3
+    elites: Annotated[int, tyro.conf.arg(name="model.num_elites")] = 3
     """elite members"""
-    hidden: tuple[int, ...] = (128, 128, 128)
+    hidden: Annotated[tuple[int, ...], tyro.conf.arg(name="model.hidden_sizes")] = (128, 128, 128)
     """hidden widths of each member"""
-    model_max_epochs: int = 60
+    model_max_epochs: Annotated[int, tyro.conf.arg(name="model.max_epochs")] = 60
     """maximum epochs of the ERM fit (early stopping on a 10% hold-out)"""
-    ratio_hidden: tuple[int, ...] = (64, 64)
+    ratio_hidden: Annotated[tuple[int, ...], tyro.conf.arg(name="ratio.hidden_sizes")] = (64, 64)
     """hidden widths of the density-ratio MLP classifier"""
     divergence_factor: Optional[float] = wrollout.DEFAULT_DIVERGENCE_FACTOR
     """a model episode ends (the diverged step's reward and all later ones not counted) once a state
@@ -87,7 +91,7 @@ class OPEConfig:
     """size used when a missing dataset is built"""
     behaviour_steps: Optional[int] = None
     """SAC steps of the behaviour run whose checkpoints are the target policies (None: the preset's)"""
-    behaviour_preset: str = "d4rl"
+    behaviour_preset: Literal["d4rl", "smoke", "cpu", "paper"] = "d4rl"
     """preset of that behaviour run (wme.datasets.behaviour); it is trained in the cache if missing"""
     fqe: FQEConfig = FQEConfig()
     """d3rlpy FQE's settings (its defaults; the budget, d3rlpy's to choose: 30,000 gradient steps = 300
@@ -165,4 +169,4 @@ def ope_preset(name: str, **overrides) -> OPEConfig:
     return OPEConfig(**{**presets[name], **overrides})
 
 
-__all__ = ["OPE_METHODS", "OPEConfig", "POLICY_SETS", "ope_preset"]
+__all__ = ["OPEMethod", "OPE_METHODS", "OPEConfig", "POLICY_SETS", "PolicySet", "ope_preset"]

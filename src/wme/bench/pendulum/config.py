@@ -5,13 +5,17 @@ the named presets of :func:`pendulum_preset`."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional
+import typing
+from typing import Annotated, Any, Literal, Optional
+
+import tyro
 
 from wme import models as wmodels
 from wme import ratio as wratio
 from wme.algorithms.evaluation import EvaluationConfig
 
-STUDY_METHODS = ("erm", "simplified", "full", "full_authors", "full_weighted_fit")
+StudyMethod = Literal["erm", "simplified", "full", "full_authors", "full_weighted_fit"]
+STUDY_METHODS = typing.get_args(StudyMethod)
 """The study's method names, in report order: erm, simplified (Algorithm 2), full (Algorithm 1, the
 descent scheme), full_authors (Algorithm 1 as the authors' code: the z-term only in the early-stopping
 score), full_weighted_fit (the earlier scheme centred at Algorithm 2's re-fit, an ablation)."""
@@ -30,7 +34,7 @@ class PendulumStudyConfig:
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     """Seeds of the offline data and of the fits; one estimate per seed and method."""
-    methods: tuple[str, ...] = ("erm", "simplified", "full", "full_authors")
+    methods: tuple[StudyMethod, ...] = ("erm", "simplified", "full", "full_authors")
     """Methods to run (subset of STUDY_METHODS: erm, simplified, full, full_authors, full_weighted_fit).
     ERM is always fitted and reported: it is the common start of the weighted methods."""
     noise_std: float = 0.0
@@ -57,7 +61,7 @@ class PendulumStudyConfig:
     """Algorithm 1: recorded steps per LSDG chain."""
     ratio_max_epochs: int = 1000
     """Epoch cap of each density-ratio fit (early stopping, patience 20)."""
-    model_hidden_sizes: tuple[int, ...] = (8,)
+    model_hidden_sizes: Annotated[tuple[int, ...], tyro.conf.arg(name="model.hidden_sizes")] = (8,)
     """Hidden widths of the tanh dynamics model (authors' code: one layer of 8; the paper's text:
     "two-layer neural networks with 8 units")."""
     divergence_factor: Optional[float] = None
@@ -65,9 +69,8 @@ class PendulumStudyConfig:
     or |s| > 1e10 end a rollout, as in the paper's pendulum study: the pendulum's states are bounded
     (|theta_dot| <= 8), and the data-relative box of ``wme.rollout.divergence_bounds`` (the library's
     default elsewhere), fitted to five random-torque episodes, restarts the restart chains wherever
-    the swing-up policy's simulated states leave that data, which changes the weights: measured on
-    the quick preset (seeds 0-4, 2026-12-15) it raised Algorithm 2's mean absolute error from 23.8
-    to 34.9 (Algorithm 1, then the weighted_fit scheme: 34.5 to 34.7). A number f: that box, widened
+    the swing-up policy's simulated states leave that data, which changes the weights and raised the
+    methods' absolute errors on the quick preset (docs/experiments.md). A number f: that box, widened
     by f x the data's range."""
     evaluation_overrides: tuple[tuple[str, Any], ...] = ()
     """Further (field, value) pairs for EvaluationConfig (e.g. (("alpha", 0.5),) or
@@ -80,10 +83,10 @@ class PendulumStudyConfig:
     plot_real_episodes: int = 20
     """Real episodes whose states are drawn as 'real future states' in Fig. 1(a)."""
     stationarity: bool = True
-    """Measure every returned model's ||grad (L_hat + R)|| and L_hat under fresh weights (issue 13's
-    stationarity figures; about 5 s per cell and 45 s of compilation per process). ``make demo`` turns it
-    off (``--stationarity false``) to stay within 5 minutes; a run may switch it between resumptions
-    (cells run without it report no stationarity)."""
+    """Measure every returned model's ||grad (L_hat + R)|| and L_hat under fresh weights (the
+    stationarity figures; it adds a compilation to every process and time to every cell). ``make demo``
+    turns it off (``--no-stationarity``); a run may switch it between resumptions (cells run without it
+    report no stationarity)."""
 
     def __post_init__(self):
         if len(self.seeds) == 0:
