@@ -112,6 +112,18 @@ def _paired_to_first(results: dict, ds: str, alphas: Sequence[float], seeds: Seq
     return out
 
 
+def aggregate_iqm(results: dict, datasets: Sequence[str], alphas: Sequence[float], seeds: Sequence[int]) -> dict:
+    """Per alpha (``"alpha=A"``): :func:`wme.bench.stats.iqm_stratified_bootstrap` of the final normalised
+    scores of its finished cells, stratified by dataset."""
+    from wme.bench.stats import iqm_stratified_bootstrap
+
+    out = {}
+    for a in alphas:
+        by_ds = {ds: [results.get((ds, a, s), {}).get("normalized_score") for s in seeds] for ds in datasets}
+        out[f"alpha={float(a):g}"] = iqm_stratified_bootstrap(by_ds)
+    return out
+
+
 def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float], seeds: Sequence[int],
                  preset: str, data_scores: Optional[dict] = None) -> dict:
     """Table-1 report dict from cell summaries ``results[(dataset, alpha, seed)]``; ``data_scores[dataset]``:
@@ -158,6 +170,10 @@ def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float]
                          "p: the exact two-sided sign-flip test of a zero difference (smallest possible with n "
                          "seeds: 2 / 2^n). With 5 seeds the bootstrap interval is too narrow; read t and p",
         "rows": rows,
+        "aggregate": aggregate_iqm(results, datasets, alphas, seeds),
+        "aggregate_column": "interquartile mean of every finished run's final score pooled over the datasets "
+                            "[stratified percentile bootstrap 95 % interval: runs resampled within each dataset] "
+                            "(Agarwal et al., NeurIPS 2021); beside the per-dataset means above",
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": machine_info(),
     }
@@ -218,6 +234,16 @@ def report_markdown(report: dict) -> str:
         p = row["paper"]
         cells += ([_fmt(p[c]["mean"], p[c]["std"]) for c in PAPER_COLUMNS] if p else ["-"] * len(PAPER_COLUMNS))
         lines.append("| " + " | ".join(cells) + " |")
+    agg = report.get("aggregate") or {}
+    if agg and len(report["rows"]) > 1:
+        lines += ["", f"Over the datasets: {report.get('aggregate_column', 'interquartile mean')}.", ""]
+        for a in alphas:
+            g = agg.get(a) or {}
+            if g.get("iqm") is None:
+                lines.append(f"- ours {a}: no finished runs")
+                continue
+            ci = "" if g.get("ci") is None else f" [{g['ci'][0]:.1f}, {g['ci'][1]:.1f}]"
+            lines.append(f"- ours {a}: IQM {g['iqm']:.1f}{ci} ({g['n_runs']} runs, {g['n_datasets']} datasets)")
     return "\n".join(lines) + "\n"
 
 

@@ -185,8 +185,15 @@ def _load_file(path: Path, *, drop_invalid: bool) -> Dataset:
             f"unsupported file extension {path.suffix!r} for {path}; supported: "
             f"{', '.join(HDF5_EXTENSIONS + NPZ_EXTENSIONS)} files or a Minari dataset directory"
         )
+    rows = int(np.asarray(fields["observations"]).shape[0]) if "observations" in fields else None
+    derived = "next_observations" not in fields
+    t_rows = int(np.asarray(fields["timeouts"]).reshape(-1)[:-1].astype(bool).sum()) if "timeouts" in fields else 0
     fields = _complete_fields(fields, source=str(path))
     metadata = {**metadata, "source": str(path), "format": fmt}
+    if derived and rows is not None:
+        kept = int(np.asarray(fields["observations"]).shape[0])
+        metadata["next_observations_derived"] = {"rows_in_file": rows, "transitions": kept,
+                                                 "dropped_rows": rows - kept, "dropped_timeout_rows": t_rows}
     return _build(fields, metadata, drop_invalid=drop_invalid)
 
 

@@ -60,7 +60,16 @@ def format_summary(d: dict) -> str:
         f"observation : min {d['obs_range_min']:.4g}  max {d['obs_range_max']:.4g} (over all dims)",
     ]
     meta = d.get("metadata") or {}
+    drv = meta.get("next_observations_derived")
+    if isinstance(drv, dict):
+        timeouts = int(drv.get("dropped_timeout_rows", 0))
+        lines.append(
+            f"dropped     : {drv['dropped_rows']} of {drv['rows_in_file']} rows: the file has no next_observations, "
+            f"so each row's next observation is the next row's observation (D4RL's rule) and the last row, which "
+            f"has none, is dropped" + (f", as are {timeouts} time-out rows" if timeouts > 0 else ""))
     for k in sorted(meta):
+        if k == "next_observations_derived":
+            continue
         if k == "concatenated_from":
             lines.append(f"meta.{k}: {len(meta[k])} parts")
             continue

@@ -1,6 +1,6 @@
 """The DOPE metrics (Fu et al., ICLR 2021, Sec. 5) of one seed's estimates against the true returns, and
 their aggregation over seeds: mean absolute error (also over the range of the true returns), Spearman
-rank correlation and regret@1; beside them the median absolute error over the policies, which one finite
+rank correlation (scipy.stats) and regret@1; beside them the median absolute error over the policies, which one finite
 estimate gone astray (FQE's divergence on a policy far from the data) cannot dominate when there are at
 least 3 policies."""
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Optional
 
 import numpy as np
+from scipy import stats
 
 
 def ope_metrics(estimates, true_returns) -> dict:
@@ -42,25 +43,13 @@ def value_bounds(rewards, gamma: float) -> tuple[float, float]:
     return min(0.0, float(r.min())) / (1.0 - gamma), max(0.0, float(r.max())) / (1.0 - gamma)
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    """Average ranks (ties share the mean of their positions), 0-based."""
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(len(x), np.float64)
-    ranks[order] = np.arange(len(x), dtype=np.float64)
-    for v in np.unique(x):
-        m = x == v
-        if m.sum() > 1:
-            ranks[m] = ranks[m].mean()
-    return ranks
-
-
 def spearman(a, b) -> Optional[float]:
-    """Spearman rank correlation (Pearson correlation of average ranks); None if a side is constant."""
-    ra, rb = _ranks(np.asarray(a, np.float64)), _ranks(np.asarray(b, np.float64))
-    sa, sb = ra.std(), rb.std()
-    if sa == 0 or sb == 0:
+    """Spearman rank correlation (``scipy.stats.spearmanr``: the Pearson correlation of average ranks); None
+    if a side is constant."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if np.all(a == a[0]) or np.all(b == b[0]):
         return None
-    return float(np.mean((ra - ra.mean()) * (rb - rb.mean())) / (sa * sb))
+    return float(stats.spearmanr(a, b).statistic)
 
 
 def _diverged_mean(record: dict, method: str) -> Optional[float]:
