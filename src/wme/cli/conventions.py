@@ -192,6 +192,18 @@ def optional_methods(methods: Sequence[str], *, explicit: bool, extras: dict[str
 # ----------------------------------------------------------------------------------------------
 
 
+class _TqdmHandler(logging.StreamHandler):
+    """Writes through ``tqdm.write`` so that a record does not break a progress bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record), file=self.stream)
+        except Exception:  # noqa: BLE001 - logging must not raise
+            self.handleError(record)
+
+
 class _WmeFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         prefix = "wme: note: " if record.levelno >= logging.WARNING else "wme: "
@@ -204,7 +216,7 @@ def setup_logging(debug: bool = False, stream=None) -> None:
     for h in list(logger.handlers):
         if getattr(h, "_wme_cli", False):
             logger.removeHandler(h)
-    handler = logging.StreamHandler(stream or sys.stderr)
+    handler = _TqdmHandler(stream or sys.stderr)
     handler._wme_cli = True  # type: ignore[attr-defined]
     handler.setFormatter(_WmeFormatter())
     logger.addHandler(handler)

@@ -194,6 +194,11 @@ def _load_file(path: Path, *, drop_invalid: bool) -> Dataset:
         kept = int(np.asarray(fields["observations"]).shape[0])
         metadata["next_observations_derived"] = {"rows_in_file": rows, "transitions": kept,
                                                  "dropped_rows": rows - kept, "dropped_timeout_rows": t_rows}
+        import logging
+
+        logging.getLogger(__name__).info(
+            "%s has no next_observations: %d rows -> %d transitions (D4RL's rule: the last row and time-out rows "
+            "are dropped)", path, rows, kept)
     return _build(fields, metadata, drop_invalid=drop_invalid)
 
 

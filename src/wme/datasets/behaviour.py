@@ -109,9 +109,9 @@ def train_to(cfg, run_dir: Path, step: int, *, train_missing: bool, progress: bo
             f"{command} needs the behaviour run's replay buffer up to step {step}: it re-runs the seeded "
             f"behaviour training into {run_dir} (about {step:,} SAC steps); drop --no-train to allow it")
     if progress:
-        import sys
+        import logging
 
-        print(f"re-running the behaviour run to step {step} for its replay buffer ({run_dir})", file=sys.stderr)
+        logging.getLogger(__name__).info(f"re-running the behaviour run to step {step} for its replay buffer ({run_dir})")
     train_online(cfg, str(run_dir), progress=progress, stop_at=step)
 
 

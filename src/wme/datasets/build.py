@@ -34,8 +34,8 @@ a seed on a given machine and software stack.
 from __future__ import annotations
 
 import json
+import logging
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -289,6 +289,6 @@ def _single(beh: _Behaviour, task: str, kind: str, size: int, seed: int, progres
         extra.update(more)
         return data, extra
     if progress:
-        print(f"rolling out {task}-{kind}: {size} transitions from the {beh.source} policy at step "
-              f"{entry['step']} (evaluated return {entry['eval_return']:.1f})", file=sys.stderr)
+        logging.getLogger(__name__).info(f"rolling out {task}-{kind}: {size} transitions from the {beh.source} "
+                                         f"policy at step {entry['step']} (evaluated return {entry['eval_return']:.1f})")
     return _rollout_dataset(task, d, size, seed, progress), extra

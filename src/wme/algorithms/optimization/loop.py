@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import os
 import time
 from typing import Any, Optional
@@ -13,7 +14,6 @@ from typing import Any, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from wme.agents.sac import SACSpec, init_state, make_policy, make_spec, save_policy
 from wme.algorithms.optimization.config import OptimizationConfig, optimization_preset
@@ -56,6 +56,8 @@ class OptimizationResult:
 
 
 # ---------------------------------------------------------------------------------------------- inputs
+
+_log = logging.getLogger(__name__)
 
 
 def _resolve_data(data):
@@ -146,7 +148,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                        step_of=functools.partial(metrics_step, mstep_steps=cfg.mstep_steps))
     try:
         run = _RunDir(out_dir, header, sinks=sinks)
-        log = (lambda msg: tqdm.write(msg)) if progress else (lambda msg: None)
+        log = _log.info  # the CLI shows these lines (above the progress bars); a Python caller configures logging
         if iteration0_from is not None:
             if out_dir is None:
                 raise ValueError("iteration0_from needs out_dir (the shared iteration 0 is copied into it)")
