@@ -20,25 +20,33 @@ def _wide_help(monkeypatch):
 
 
 def _help(capsys, *words) -> str:
-    assert cli.main([*words, "--help"]) == 0
+    assert cli.main([*words, "--help-all"]) == 0
     return capsys.readouterr().out
 
 
 def _leaf_fields(cls, default, prefix=""):
-    """(option name, default value) of every leaf field of a config dataclass, nested ones prefixed."""
+    """(option name, default value) of every leaf field of a config dataclass, nested ones prefixed
+    (the names tyro shows: ``tyro.conf.arg(name=...)`` honoured); a boolean flag by its negated form."""
+    from wme.cli.helptext import _arg_name, _suppressed
+
     hints = typing.get_type_hints(cls, include_extras=True)
     for f in dataclasses.fields(cls):
         value = getattr(default, f.name)
+        if _suppressed(hints[f.name]):
+            continue
+        name = _arg_name(cls, f).replace("_", "-")
         if dataclasses.is_dataclass(value):
-            name = "error" if f.name == "error_model" else f.name
             yield from _leaf_fields(type(value), value, f"{prefix}{name}.")
+        elif isinstance(value, bool) and typing.get_origin(hints[f.name]) is not typing.Union:
+            head, dot, leaf = (prefix + name).rpartition(".")
+            yield head + dot + "no-" + leaf, value, hints[f.name]
         else:
-            yield prefix + f.name.replace("_", "-"), value, hints[f.name]
+            yield prefix + name, value, hints[f.name]
 
 
 def _shown(value) -> str:
     if isinstance(value, bool):
-        return "true" if value else "false"
+        return "True" if value else "False"
     if value is None:
         return "none"
     if isinstance(value, tuple):
@@ -60,8 +68,6 @@ def test_help_lists_every_config_field_with_the_presets_default(words, attr, pre
     flat = " ".join(text.replace("│", " ").replace("╭", " ").replace("╰", " ").split())  # the frames' lines joined
     missing = []
     for name, value, _ in _leaf_fields(type(default), default, prefix):
-        if name in ("seeds",) and words == ("bench", "ope"):  # --seeds N: a count (the command's own option)
-            continue
         if name == "evaluation-overrides":  # pairs of (field, value) for Python callers only
             continue
         m = re.search(rf"(?<= )--{re.escape(name)} (.*?)(?= --[a-z]|$)", flat)
@@ -79,25 +85,25 @@ def test_old_flag_spellings_give_the_same_configs():
     t = parse_command(["train", "--dataset", "d", "--alpha", "1", "--preset", "paper", "--mstep_steps", "30",
                        "--model.hidden_sizes", "8", "8", "--model.normalize_inputs", "false", "--sac.auto_alpha", "True",
                        "--error.max_epochs", "7", "--ratio.l2", "0.5", "--real_ratio", "none", "--bprime", "0.5",
-                       "--penalty_one_minus_gamma", "0", "--no-progress"])
+                       "--penalty_one_minus_gamma", "0", "--no-progress", "--sac.init-alpha", "0.3"])
     p = optimization_preset("paper")
     assert t.config == dataclasses.replace(
         p, alpha=1.0, mstep_steps=30, real_ratio=None, bprime=0.5, penalty_one_minus_gamma=False,
         model=dataclasses.replace(p.model, hidden_sizes=(8, 8), normalize_inputs=False),
-        sac=dataclasses.replace(p.sac, auto_alpha=True), error_model=dataclasses.replace(p.error_model, max_epochs=7),
+        sac=dataclasses.replace(p.sac, auto_alpha=True, init_alpha=0.3), error_model=dataclasses.replace(p.error_model, max_epochs=7),
         ratio=dataclasses.replace(p.ratio, l2=0.5))
-    assert (t.dataset, t.preset, t.no_progress, t.seed, t.out) == ("d", "paper", True, 0, None)
+    assert (t.dataset, t.preset, t.progress, t.seed, t.out) == ("d", "paper", False, 0, None)
     # hyphens and underscores both work
     assert parse_command(["train", "--dataset", "d", "--alpha", "0", "--mstep-steps", "30"]).config.mstep_steps == 30
 
     d = parse_command(["bench", "d4rl", "--alphas", "0", "0.2", "1", "--seeds", "2", "--mstep_steps", "50",
                        "--model.patience", "3", "--preset", "smoke"])
-    assert d.alphas == (0.0, 0.2, 1.0) and d.seeds == 2 and d.datasets is None and d.seed_list is None
-    assert parse_command(["bench", "d4rl", "--seed-list", "4", "5"]).seed_list == (4, 5)
+    assert d.alphas == (0.0, 0.2, 1.0) and d.seeds == (1, 2) and d.datasets is None  # --seeds 2: the old count
+    assert parse_command(["bench", "d4rl", "--seed-list", "4", "5"]).seeds == (4, 5)
     assert d.overrides() == {"mstep_steps": 50,
                              "model": dataclasses.replace(optimization_preset("smoke").model, patience=3)}
-    with pytest.raises(ValueError, match="--alphas"):
-        parse_command(["bench", "d4rl", "--alpha", "0.5"]).overrides()
+    with pytest.raises(ValueError, match="--alphas"):  # not an option of the grid: did you mean --alphas
+        parse_command(["bench", "d4rl", "--alpha", "0.5"])
 
     m = parse_command(["model", "fit", "data.hdf5", "--preset", "mopo", "--model.max_epochs", "3",
                        "--test-fraction", "0.2", "--drop-invalid"])
@@ -109,8 +115,8 @@ def test_old_flag_spellings_give_the_same_configs():
 
     o = parse_command(["bench", "ope", "--preset", "smoke", "--datasets", "hopper-medium", "--policies", "3",
                        "--methods", "erm", "--alphas", "0.2", "1", "--seeds", "2", "--divergence-factor", "none"])
-    assert o.seeds == 2 and o.config == ope_preset("smoke", datasets=("hopper-medium",), num_policies=3,
-                                                   methods=("erm",), alphas=(0.2, 1.0), divergence_factor=None)
+    assert o.config == ope_preset("smoke", datasets=("hopper-medium",), num_policies=3, seeds=(0, 1),
+                                  methods=("erm",), alphas=(0.2, 1.0), divergence_factor=None)
     assert parse_command(["bench", "ope", "--divergence-factor", "0.5"]).config.divergence_factor == 0.5
 
 
@@ -142,8 +148,8 @@ def test_every_command_is_reachable_and_groups_list_their_commands(capsys):
         assert capsys.readouterr().out.startswith(f"usage: wme {' '.join(words)}")
     assert cli.main(["data"]) == 0 and "data build" in capsys.readouterr().out
     assert cli.main(["data", "biuld"]) == 2
-    assert capsys.readouterr().err.strip() == ("wme: error: wme data: unknown command 'biuld'; choose one of "
-                                               "behaviour, build, info, list")
+    assert capsys.readouterr().err.strip() == ("wme: error: unknown command 'biuld' after 'wme data' (did you mean "
+                                               "'build'?); choose one of behaviour, build, info, list")
     assert cli.main(["--version"]) == 0 and capsys.readouterr().out.startswith("wme ")
 
 

@@ -10,9 +10,12 @@ errors from that dataclass. This module only
   imports of the other commands;
 - reads ``--preset NAME`` first where a command has presets, so that the defaults tyro shows and
   fills in are the chosen preset's and the flags given override them;
-- makes the config dataclasses' bool and None values parse as they always have here
-  (``--model.learn_reward false``, ``--real_ratio none``: case-insensitive) and turns every error
-  into one line on stderr and exit status 2 (``--debug`` shows the traceback).
+- applies the conventions of :mod:`wme.cli.conventions` before tyro reads the line (renamed flags
+  kept for one version with a note, ``--seeds`` ranges, ``--flag true|false`` of a boolean flag) and
+  turns every error, tyro's included, into one line ``wme: error: ...`` on stderr with exit status 2
+  (``--debug`` anywhere on the line shows the traceback instead);
+- prints the short help of commands with many options (``wme train --help``; ``--help-all``: all of
+  them, :mod:`wme.cli.helptext`).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import tyro
 
 from wme import __version__
 from wme.cli.helptext import HELP_ALL, short_help
-from wme.cli.conventions import UsageError, bool_flags, did_you_mean, one_line, rewrite_argv, setup_logging
+from wme.cli.conventions import FALSE_WORDS, TRUE_WORDS, UsageError, bool_flags, did_you_mean, one_line, rewrite_argv, setup_logging
 
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("data", "info"): ("wme.cli.data:DataInfo", "size, episodes, return statistics and validation problems of a dataset"),
@@ -65,6 +68,15 @@ CommandLineError = UsageError
 # bool / None values as this CLI has always read them
 # ----------------------------------------------------------------------------------------------
 
+def _bool_from_str(args: list[str]) -> bool:
+    v = args[0].strip().lower()
+    if v in TRUE_WORDS:
+        return True
+    if v in FALSE_WORDS:
+        return False
+    raise ValueError(f"expected a boolean (true/false, yes/no, 1/0), got {args[0]!r}")
+
+
 def _none_from_str(args: list[str]) -> None:
     if args[0].strip().lower() != "none":
         raise ValueError(f"expected 'none', got {args[0]!r}")
@@ -72,6 +84,16 @@ def _none_from_str(args: list[str]) -> None:
 
 
 REGISTRY = tyro.constructors.ConstructorRegistry()
+
+
+@REGISTRY.primitive_rule
+def _bool_rule(info: tyro.constructors.PrimitiveTypeInfo):
+    """An optional boolean's value (``--penalty-one-minus-gamma 0``); plain booleans are flags."""
+    if info.type is not bool:
+        return None
+    return tyro.constructors.PrimitiveConstructorSpec(
+        nargs=1, metavar="{true,false}", instance_from_str=_bool_from_str,
+        is_instance=lambda x: isinstance(x, bool), str_from_instance=lambda x: ["true" if x else "false"])
 
 
 @REGISTRY.primitive_rule

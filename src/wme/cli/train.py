@@ -117,8 +117,8 @@ class BenchD4RL:
     alphas: tuple[float, ...] = (0.0, 0.2)
     """Weight powers alpha, one column each."""
     seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
-    """Seeds of the runs (the authors': 1-5; --seeds 4 5 runs a grid's later seeds, in parts; a range
-    --seeds 1-5 works too)."""
+    """Seeds of the runs (the authors': 1-5; a grid's later seeds, e.g. 4 5, run in parts; a range A-B
+    works too)."""
     preset: Preset = "cpu"
     """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
     backend: Literal["local", "ray"] = "local"

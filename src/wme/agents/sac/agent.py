@@ -43,7 +43,7 @@ class SACConfig:
     critic_lr: float = 3e-4
     """Adam learning rate of the critics"""
     alpha_lr: Annotated[float, tyro.conf.arg(name="temperature_lr")] = 3e-4
-    """Adam learning rate of the log temperature (--sac.temperature-lr)"""
+    """Adam learning rate of the log temperature"""
     gamma: float = 0.99
     """discount factor"""
     tau: float = 0.005
@@ -51,11 +51,11 @@ class SACConfig:
     batch_size: int = 256
     """minibatch size per gradient step"""
     init_alpha: Annotated[float, tyro.conf.arg(name="temperature")] = 1.0
-    """entropy temperature (its initial value when learned; --sac.temperature; not the weight power --alpha)"""
+    """entropy temperature (its initial value when learned; not the weight power alpha of wme)"""
     target_entropy: float | None = None
     """entropy target; None means -action_dim"""
     auto_alpha: Annotated[bool, tyro.conf.arg(name="learn_temperature")] = True
-    """learn the temperature towards the entropy target (--sac.learn-temperature); off keeps it fixed"""
+    """learn the temperature towards the entropy target; off keeps it fixed"""
     precision: Precision = "float32"
     """matrix products of the hidden-to-hidden layers of the actor and critics: float32, or bf16
     (bfloat16 inputs, float32 accumulation; parameters, losses and optimiser states float32; wme.precision)"""

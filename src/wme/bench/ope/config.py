@@ -46,7 +46,7 @@ class OPEConfig:
     alphas: tuple[float, ...] = (0.2, 1.0)
     """powers of the weight for the simplified method"""
     seeds: tuple[int, ...] = (0, 1, 2)
-    """model-fitting seeds (also pick the data subsample); a range --seeds 0-4 works too"""
+    """model-fitting seeds (also pick the data subsample); a range A-B works too"""
     gamma: float = 0.99
     """discount of the evaluated return"""
     horizon: int = 1000
