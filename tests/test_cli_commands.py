@@ -175,15 +175,15 @@ def test_bench_ope_on_a_local_ray_instance(smoke_cache, tmp_path, monkeypatch):
 PARSE_ERRORS = {
     "data behaviour task": (["data", "behaviour", "hoppr"], "invalid choice 'hoppr' for argument 'task'",
                             "Expected one of ('halfcheetah', 'hopper', 'walker2d')"),
-    "train missing alpha": (["train", "--dataset", "hopper-medium"], "Missing from wme train: --alpha FLOAT"),
+    "train missing alpha": (["train", "--dataset", "hopper-medium"], "wme train: missing required option(s): --alpha"),
     "train bad int": (["train", "--dataset", "x", "--alpha", 0, "--mstep_steps", "abc"],
                       "Error parsing --mstep-steps: invalid literal for int()"),
-    "train bad bool": (["train", "--dataset", "x", "--alpha", 0, "--sac.auto_alpha", "maybe"],
+    "train bad bool": (["train", "--dataset", "x", "--alpha", 0, "--penalty-one-minus-gamma", "maybe"],
                        "expected a boolean (true/false, yes/no, 1/0), got 'maybe'"),
     "train unknown option": (["train", "--dataset", "x", "--alpha", 0, "--mstep-stepz", 3], "--mstep-stepz"),
     "bench ope method": (["bench", "ope", "--methods", "magic"], "magic"),
 }
-"""Command lines tyro refuses while parsing: exit 2, its framed message (with the option's help), no traceback."""
+"""Command lines tyro refuses while parsing: exit 2, one line ``wme: error: ...`` naming the option, no traceback."""
 
 
 @pytest.mark.parametrize("case", sorted(PARSE_ERRORS))
@@ -193,7 +193,9 @@ def test_parse_errors_exit_2_with_the_option_named(case, empty_cache, capsys):
     err = capsys.readouterr().err
     assert rc == 2, (argv, err)
     assert "Traceback" not in err, err
-    text = " ".join(err.replace("│", " ").split())  # the frame's lines joined
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("wme: error: wme "), err  # one line, not tyro's frame
+    text = lines[0]
     for f in fragments:
         assert f in text, (f, text)
     assert not (empty_cache / "cache").exists()
@@ -230,14 +232,14 @@ def test_data_info_refuses_a_missing_file(empty_cache, capsys):
     missing = empty_cache / "nowhere.hdf5"
     assert cli.main(["data", "info", str(missing)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"{missing}: not found (no dataset found for ")
+    assert len(err) == 1 and err[0].startswith(f"{missing}: not found (no dataset file {missing}")
 
 
 BAD = {
     "data build": (["data", "build", "hopper-medium", "--size", -5, "--no-train"], "size must be positive, got -5"),
     "data behaviour": (["data", "behaviour", "hopper", "--preset", "smoke", "--steps", -5],
                        "--steps must be a positive number of environment steps, got -5"),
-    "model fit": (["model", "fit", "{tmp}/nowhere.hdf5"], "no dataset found for '{tmp}/nowhere.hdf5'"),
+    "model fit": (["model", "fit", "{tmp}/nowhere.hdf5"], "no dataset file {tmp}/nowhere.hdf5"),
     "model fit corrupt": (["model", "fit", "{tmp}/cut.hdf5"], "could not read {tmp}/cut.hdf5 as HDF5",
                           "is the file complete?"),
     "evaluate pendulum": (["evaluate", "pendulum", "--preset", "huge", "--out", "{tmp}/p"],
@@ -253,7 +255,7 @@ BAD = {
     "bench ope seeds": (["bench", "ope", "--preset", "smoke", "--seeds", 0, "--out", "{tmp}/o"],
                         "--seeds must be >= 1", "got 0"),
     "bench d4rl": (["bench", "d4rl", "--datasets", "hopper-medium", "--preset", "smoke", "--seeds", 0,
-                    "--out", "{tmp}/d"], "seeds must be >= 1, got 0"),
+                    "--out", "{tmp}/d"], "--seeds must be >= 1", "got 0"),
     "bench d4rl preset": (["bench", "d4rl", "--preset", "huge"], "argument --preset: invalid choice: 'huge'"),
     "bench d4rl dataset": (["bench", "d4rl", "--datasets", "hopper-great", "--preset", "smoke", "--out", "{tmp}/d"],
                            "no dataset found for 'hopper-great'"),

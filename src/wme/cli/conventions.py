@@ -112,7 +112,8 @@ def rewrite_argv(words: tuple[str, ...], argv: Sequence[str], bool_flags: Iterab
             elif len(vals) == 1 and words in SEED_COUNT_BASE and re.fullmatch(r"\d+", vals[0]):
                 base, n = SEED_COUNT_BASE[words], int(vals[0])
                 if n < 1:
-                    raise UsageError(f"argument --seeds: a count must be >= 1, got {n}")
+                    raise UsageError(f"--seeds must be >= 1 as a number of seeds (deprecated: --seeds is a list "
+                                     f"of seeds), got {n}")
                 rng = f"{base}-{base + n - 1}"
                 note(f"--seeds {n} as a number of seeds is deprecated (it goes in the next version): it means "
                      f"--seeds {rng} here; --seeds is a list (--seeds 1 2 3, or a range --seeds {rng})")
@@ -228,18 +229,20 @@ def one_line(box: str) -> Optional[str]:
     """The message of one of tyro's error boxes on one line (its first part, a "did you mean" from its
     "Perhaps you meant" part); ``None`` if ``box`` holds none."""
     title, parts = None, [[]]
-    for raw in box.splitlines():
+    for raw in box.splitlines():  # rich draws the frame in ASCII (+, -, |) where stderr is not UTF-8
         s = raw.strip()
-        if s.startswith("╭"):
-            title = s.strip("╭╮─ ").strip()
+        if title is None and s[:1] in ("╭", "+"):
+            title = s.strip("╭╮+-─ ").strip()
             continue
-        if s.startswith("╰"):
+        if s[:1] in ("╰", "+"):
             break
-        s = s.strip("│").strip()
-        if s and set(s) <= set("─━ "):
+        s = s.strip("│|").strip()
+        if s and set(s) <= set("─━- "):
             parts.append([])
         elif s:
             parts[-1].append(s)
+    if title is None and len(parts) > 1 and len(parts[0]) == 1:  # no frame (a plain terminal): title, rule, text
+        title, parts = parts[0][0], parts[1:]
     body = parts[0]
     if title is None and not body:
         return None
