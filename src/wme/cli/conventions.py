@@ -193,14 +193,19 @@ def optional_methods(methods: Sequence[str], *, explicit: bool, extras: dict[str
 # ----------------------------------------------------------------------------------------------
 
 
-class _TqdmHandler(logging.StreamHandler):
-    """Writes through ``tqdm.write`` so that a record does not break a progress bar."""
+class _TqdmHandler(logging.Handler):
+    """Writes through ``tqdm.write`` (so that a record does not break a progress bar) to ``stream``, or
+    to the ``sys.stderr`` of the moment."""
+
+    def __init__(self, stream=None):
+        super().__init__()
+        self._stream = stream
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
             from tqdm import tqdm
 
-            tqdm.write(self.format(record), file=self.stream)
+            tqdm.write(self.format(record), file=self._stream or sys.stderr)
         except Exception:  # noqa: BLE001 - logging must not raise
             self.handleError(record)
 
@@ -217,12 +222,11 @@ def setup_logging(debug: bool = False, stream=None) -> None:
     for h in list(logger.handlers):
         if getattr(h, "_wme_cli", False):
             logger.removeHandler(h)
-    handler = _TqdmHandler(stream or sys.stderr)
+    handler = _TqdmHandler(stream)
     handler._wme_cli = True  # type: ignore[attr-defined]
     handler.setFormatter(_WmeFormatter())
     logger.addHandler(handler)
     logger.setLevel(logging.DEBUG if debug else logging.INFO)
-    logger.propagate = False
 
 
 def one_line(box: str) -> Optional[str]:

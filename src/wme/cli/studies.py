@@ -82,18 +82,21 @@ class BenchOPE:
     def with_preset(cls, preset: str) -> "BenchOPE":
         return cls(preset=preset, config=ope_preset(preset))
 
-    def run(self, command: str) -> int:
-        from wme.bench.ope import run_ope_benchmark
-
+    def resolved_config(self, command: str) -> OPEConfig:
+        """The config a run uses: methods whose optional extra is missing left out of the default
+        methods (one logged line), refused (the install line) where ``command`` names them in --methods."""
         from wme.baselines.fqe import FQE_EXTRA_HINT, fqe_available
         from wme.cli.conventions import optional_methods
 
-        cfg = self.config
         explicit = any(a.split("=")[0] == "--methods" for a in shlex.split(command))
-        methods = optional_methods(cfg.methods, explicit=explicit,
+        methods = optional_methods(self.config.methods, explicit=explicit,
                                    extras={"fqe": (fqe_available(), FQE_EXTRA_HINT.split(": ", 1)[-1])})
-        if methods != tuple(cfg.methods):
-            cfg = dataclasses.replace(cfg, methods=methods)
+        return self.config if methods == tuple(self.config.methods) else dataclasses.replace(self.config, methods=methods)
+
+    def run(self, command: str) -> int:
+        from wme.bench.ope import run_ope_benchmark
+
+        cfg = self.resolved_config(command)
         out = self.out or os.path.join("runs", f"ope-{self.preset}")
         summary = run_ope_benchmark(cfg, out, progress=self.progress, backend=self.backend,
                                     ray_address=self.ray_address, command=command)
