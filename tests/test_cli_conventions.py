@@ -293,7 +293,7 @@ def test_one_error_style_and_did_you_mean(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     for argv, fragments in ((["foo"], ["unknown command 'foo'"]), (["trian"], ["(did you mean 'train'?)"]),
                             (["bench", "opee"], ["(did you mean 'ope'?)"]),
-                            (["train", "--dataset", "d", "--aplha", "0"], ["--aplha", "did you mean --alpha"]),
+                            (["train", "--dataset", "d", "--alpha", "0", "--mstep-stepz", "3"], ["--mstep-stepz", "did you mean --mstep-steps"]),
                             (["train", "--dataset", "d"], ["missing required option(s): --alpha"]),
                             (["bench", "ope", "--policy-set", "nope"], ["nope", "shipped"])):
         assert cli.main(argv) == 2, argv

@@ -19,7 +19,7 @@ import contextlib
 import dataclasses
 import io
 import time
-from typing import Callable, Optional
+from typing import Callable, Literal, Optional
 
 import jax
 import numpy as np
@@ -48,7 +48,7 @@ class FQEConfig:
     """ReLU widths of the Q network (d3rlpy's default encoder)"""
     n_critics: int = 1
     """Q networks (d3rlpy's default; with more, targets take their minimum, estimates their mean)"""
-    observation_scaler: Optional[str] = None
+    observation_scaler: Optional[Literal["standard"]] = None
     """None (d3rlpy's default: raw states) or "standard" (d3rlpy's StandardObservationScaler: states
     standardised by the dataset's mean and std)"""
     device: str = "cpu:0"
