@@ -252,7 +252,9 @@ def one_line(box: str) -> Optional[str]:
         return None
     if body and body[0].lower().startswith("missing from"):
         missing = [b.split()[0] for b in body[1:] if b.startswith("-")]
-        return "missing required option(s): " + ", ".join(missing) if missing else (title or body[0])
+        if missing:
+            return "missing required option(s): " + ", ".join(missing)
+        return f"missing the required argument {body[1].split()[0]}" if len(body) > 1 else (title or body[0])
     text = " ".join(body) if body else (title or "")
     for part in parts[1:]:
         if part and part[0].lower().startswith("perhaps you meant"):
