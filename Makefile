@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/wme evaluate pendulum --preset quick --workers 2 --stationarity false --out runs/pendulum-quick
+	$(BIN)/wme evaluate pendulum --preset quick --workers 2 --no-stationarity --out runs/pendulum-quick
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
