@@ -490,7 +490,8 @@ def test_package_exports():
     expected = {"Dataset": dataset.Dataset, "DataWarning": dataset.DataWarning,
                 "DatasetValidationError": validation.DatasetValidationError, "Normalizer": normalizer.Normalizer,
                 "collect": collect.collect, "collect_random": collect.collect_random,
-                "derive_next_observations": loaders.derive_next_observations, "format_summary": summary.format_summary,
+                "derive_next_observations": loaders.derive_next_observations, "fetch_minari": loaders.fetch_minari,
+                "format_summary": summary.format_summary,
                 "inspect_path": summary.inspect_path, "load": loaders.load, "summarize": summary.summarize}
     assert sorted(wd.__all__) == sorted(expected)
     ns = {}
