@@ -25,10 +25,18 @@ class DataInfo:
     """Size, episodes, return statistics and validation problems of a dataset."""
 
     path: Positional[str]
-    """D4RL HDF5 file, Minari dataset directory, wme .npz, or a dataset name in the cache."""
+    """D4RL HDF5 file, Minari dataset directory or id (read from $MINARI_DATASETS_PATH), wme .npz, or a
+    dataset name in the cache."""
+    download: bool = False
+    """Download a Minari id missing from $MINARI_DATASETS_PATH (needs network)."""
 
     def run(self, command: str) -> int:
         from wme.data.summary import inspect_path_status
+
+        if self.download:
+            from wme.data import fetch_minari
+
+            fetch_minari(self.path)
 
         text, ok = inspect_path_status(self.path)
         print(text, file=sys.stdout if ok else sys.stderr)

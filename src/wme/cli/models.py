@@ -26,7 +26,7 @@ class ModelFit:
     DEFAULT_PRESET = "paper"
 
     data: Positional[str]
-    """Dataset path or name."""
+    """Dataset: a name in the cache, a file path, or a Minari id (read from $MINARI_DATASETS_PATH)."""
     preset: ModelPreset = "paper"
     """Model preset: pendulum (1 x 8 tanh), mopo (7 x 4 x 200 SiLU), paper (the authors' 7 x 6 x 256)."""
     seed: int = 0
@@ -37,6 +37,8 @@ class ModelFit:
     """Drop rows with NaN/inf instead of failing."""
     out: Optional[str] = None
     """Directory to save the model (and fit.json) in."""
+    download: bool = False
+    """Download a Minari id missing from $MINARI_DATASETS_PATH (needs network)."""
     model: EnsembleConfig = EnsembleConfig()
     """The ensemble."""
 
@@ -50,6 +52,8 @@ class ModelFit:
         from wme import data as wdata
         from wme import models
 
+        if self.download:
+            wdata.fetch_minari(self.data)
         ds = wdata.load(self.data, drop_invalid=self.drop_invalid)
         train, holdout = ds.split_by_episodes(holdout_fraction=self.test_fraction, seed=self.seed)
         model, hist = models.fit(jax.random.PRNGKey(self.seed), train, self.model, progress=True)
