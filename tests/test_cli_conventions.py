@@ -125,6 +125,7 @@ def test_a_task_that_contradicts_the_dataset_is_refused_naming_both(tmp_path, ca
 
 def test_one_flag_name_per_idea_on_every_command():
     width = {("train",): ("config", lambda c: c.model.hidden_sizes),
+             ("bench", "pendulum-control"): ("config", lambda c: c.library_config().optimization.model.hidden_sizes),
              ("bench", "d4rl"): ("config", lambda c: c.model.hidden_sizes),
              ("bench", "ope"): ("config", lambda c: c.hidden),
              ("evaluate", "pendulum"): ("study", lambda c: c.model_hidden_sizes)}
@@ -157,6 +158,9 @@ def test_old_spellings_still_work_with_a_one_line_note(capsys):
          lambda c: c.study.model_hidden_sizes == (4,) and c.study.stationarity is False),
         (["train", "--dataset", "d", "--alpha", "0", "--sac.init-alpha", "0.1", "--model.learn_reward", "false"],
          lambda c: c.config.sac.init_alpha == 0.1 and c.config.model.learn_reward is False),
+        (["bench", "pendulum-control", "--optimization.mstep-steps", "77", "--optimization.sac.init-alpha", "0.3"],
+         lambda c: c.config.library_config().optimization.mstep_steps == 77
+         and c.config.library_config().optimization.sac.init_alpha == 0.3),
     ]
     for argv, ok in cases:
         c = parse_command(argv)

@@ -36,7 +36,7 @@ def _leaf_fields(cls, default, prefix=""):
             continue
         name = _arg_name(cls, f).replace("_", "-")
         if dataclasses.is_dataclass(value):
-            yield from _leaf_fields(type(value), value, f"{prefix}{name}.")
+            yield from _leaf_fields(type(value), value, f"{prefix}{name}." if name else prefix)
         elif isinstance(value, bool) and typing.get_origin(hints[f.name]) is not typing.Union:
             head, dot, leaf = (prefix + name).rpartition(".")
             yield head + dot + "no-" + leaf, value, hints[f.name]

@@ -49,12 +49,13 @@ DEPRECATED: dict[tuple[str, ...], dict[str, str]] = {
     ("train",): dict(_SAC_TEMPERATURE),
     ("bench", "d4rl"): {**_SAC_TEMPERATURE, "--seed-list": "--seeds"},
     ("bench", "ope"): dict(_OPE),
-    ("bench", "pendulum-control"): {"--optimization.sac.init-alpha": "--optimization.sac.temperature",
-                                    "--optimization.sac.auto-alpha": "--optimization.sac.learn-temperature",
-                                    "--optimization.sac.alpha-lr": "--optimization.sac.temperature-lr"},
+    ("bench", "pendulum-control"): dict(_SAC_TEMPERATURE),
     ("evaluate", "pendulum"): {"--model-hidden-sizes": "--model.hidden-sizes"},
 }
 """Command words -> {old flag: new flag} (hyphenated spellings; the underscore forms match too)."""
+
+DEPRECATED_PREFIXES: dict[tuple[str, ...], dict[str, str]] = {("bench", "pendulum-control"): {"--optimization.": "--"}}
+"""Command words -> {old prefix: new prefix} of whole option groups (applied before :data:`DEPRECATED`)."""
 
 SEED_COUNT_BASE: dict[tuple[str, ...], int] = {("bench", "d4rl"): 1, ("bench", "ope"): 0}
 """Commands whose ``--seeds N`` used to be a count (seeds BASE..BASE+N-1): a lone value keeps that
@@ -97,10 +98,14 @@ def rewrite_argv(words: tuple[str, ...], argv: Sequence[str], bool_flags: Iterab
         a = args[i]
         flag, eq, value = a.partition("=") if a.startswith("--") else (a, "", "")
         canon = _canon(flag)
+        given = flag
+        for old, new in DEPRECATED_PREFIXES.get(words, {}).items():
+            if canon.startswith(old):
+                flag = canon = new + canon[len(old):]
         if canon in renames:
-            new = renames[canon]
-            note(f"{flag} is deprecated (it goes in the next version); use {new}")
-            flag = canon = new
+            flag = canon = renames[canon]
+        if flag != given:
+            note(f"{given} is deprecated (it goes in the next version); use {flag}")
         if canon == "--seeds" or (canon.endswith(".seeds") and canon.startswith("--")):
             vals = [value] if eq else []
             j = i + 1
