@@ -375,6 +375,10 @@ def test_report_statistics_are_scipys_and_agree_with_the_hand_written_ones():
     from wme.bench import stats as S
     from wme.bench.ope import metrics as M
 
+    import tomllib
+
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert any(re.match(r"scipy\s*>=", d) for d in deps)  # declared, not only installed through JAX
     for name in ("paired_difference", "paired_bootstrap", "sign_flip_p"):
         assert "stats." in inspect.getsource(getattr(S, name)), name  # computed by scipy.stats
     assert "stats.spearmanr" in inspect.getsource(M.spearman) and not hasattr(M, "_ranks")
