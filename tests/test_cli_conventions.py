@@ -465,3 +465,16 @@ def test_the_cli_shows_library_log_records_as_one_line_each(capsys):
     logging.getLogger("wme.cli").warning("fqe left out")
     err = capsys.readouterr().err.splitlines()
     assert err == ["wme: rolling out hopper-medium", "wme: note: fqe left out"]
+
+
+def test_the_ope_report_shows_the_iqm_over_the_datasets():
+    from wme.bench.ope.benchmark import aggregate_iqm
+    from wme.bench.stats import iqm_stratified_bootstrap
+
+    rng = np.random.default_rng(3)
+    per = {ds: [{"abs_error_normalized": float(v), "spearman": float(w)} for v, w in zip(rng.uniform(0, 1, 3), rng.uniform(-1, 1, 3))]
+           for ds in ("hopper-medium", "walker2d-medium")}
+    summary = {"datasets": {ds: {"methods": {"erm": {"per_seed": ps}}} for ds, ps in per.items()}}
+    agg = aggregate_iqm(summary)
+    want = iqm_stratified_bootstrap({ds: [p["abs_error_normalized"] for p in ps] for ds, ps in per.items()})
+    assert agg["erm"]["abs_error_normalized"] == want and agg["erm"]["spearman"]["n_runs"] == 6

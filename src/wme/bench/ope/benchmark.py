@@ -149,6 +149,21 @@ def _dataset_summary(cfg: OPEConfig, job: tuple, seed_records: dict) -> dict:
     }
 
 
+def aggregate_iqm(summary: dict) -> dict:
+    """Per method: the interquartile mean over every (dataset, seed) of the absolute error over the range of
+    the true returns and of Spearman, with stratified bootstrap intervals (runs resampled within each
+    dataset; :func:`wme.bench.stats.iqm_stratified_bootstrap`)."""
+    from wme.bench.stats import iqm_stratified_bootstrap
+
+    methods = list(dict.fromkeys(m for d in summary["datasets"].values() for m in d["methods"]))
+    out = {}
+    for m in methods:
+        per = {name: d["methods"][m]["per_seed"] for name, d in summary["datasets"].items() if m in d["methods"]}
+        out[m] = {k: iqm_stratified_bootstrap({n: [p.get(k) for p in ps] for n, ps in per.items()})
+                  for k in ("abs_error_normalized", "spearman")}
+    return out
+
+
 def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, backend: str = "local",
                       ray_address: Optional[str] = None, command: Optional[str] = None) -> dict:
     """Run the grid; write summary.json, report.md and scatter.png in ``out_dir``; return the summary."""
@@ -176,6 +191,7 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
     wins = [d["versus_fqe"]["goal_met"] for d in summary["datasets"].values() if d.get("versus_fqe")]
     if wins:
         summary["goal_vs_fqe"] = {"datasets_won": int(sum(wins)), "datasets": len(wins), "met": sum(wins) >= 2}
+    summary["aggregate"] = aggregate_iqm(summary)
     summary["wall_time_s"] = time.perf_counter() - t0
     _write_json(out / "summary.json", summary)
     (out / "report.md").write_text(format_report(summary))
@@ -183,4 +199,4 @@ def run_ope_benchmark(cfg: OPEConfig, out_dir: str, *, progress: bool = True, ba
     return summary
 
 
-__all__ = ["run_ope_benchmark", "versus_fqe"]
+__all__ = ["aggregate_iqm", "run_ope_benchmark", "versus_fqe"]

@@ -88,6 +88,20 @@ def format_report(summary: dict) -> str:
     if g:
         lines += [f"Goal (the best weighted method has lower error and higher Spearman than FQE on at least two "
                   f"datasets): met on {g['datasets_won']} of {g['datasets']} -> {'met' if g['met'] else 'not met'}.", ""]
+    agg = summary.get("aggregate") or {}
+    if agg and len(summary["datasets"]) > 1:
+        def iqm(x):
+            if x.get("iqm") is None:
+                return "-"
+            return f"{x['iqm']:.2f}" + ("" if x.get("ci") is None else f" [{x['ci'][0]:.2f}, {x['ci'][1]:.2f}]")
+        lines += ["## Over the datasets", "",
+                  "Interquartile mean over every (dataset, seed) run [stratified bootstrap 95 % interval: runs "
+                  "resampled within each dataset] (Agarwal et al., NeurIPS 2021), beside the per-dataset means above.",
+                  "", "| method | abs error / range | Spearman | runs |", "|---|---|---|---|"]
+        for m, a in agg.items():
+            lines.append(f"| {m} | {iqm(a['abs_error_normalized'])} | {iqm(a['spearman'])} | "
+                         f"{a['abs_error_normalized']['n_runs']} |")
+        lines.append("")
     return "\n".join(lines) + "\n"
 
 
