@@ -142,8 +142,9 @@ def listing(words: tuple[str, ...] = ()) -> str:
              "commands:"]
     for key, (_, text) in COMMANDS.items():
         if key[: len(words)] == words:
-            lines.append(f"  {' '.join(key):<20} {text}")
-    lines += ["", "`wme COMMAND --help` lists every option of a command with its default."]
+            lines.append(f"  {' '.join(key):<24} {text}")
+    lines += ["", "`wme COMMAND --help` shows a command's options with their defaults (`--help-all`: every one, where "
+              "the short help groups them); `--debug` anywhere on the line shows the traceback of an error."]
     return "\n".join(lines)
 
 
