@@ -394,6 +394,7 @@ def test_report_statistics_are_scipys_and_agree_with_the_hand_written_ones():
     ties_a, ties_b = np.array([1, 1, 2, 2, 3.0]), np.array([3, 1, 2, 2, 5.0])
     assert M.spearman(ties_a, ties_b) == pytest.approx(_legacy_spearman(ties_a, ties_b), abs=1e-12)
     assert M.spearman([1, 1, 1], [1, 2, 3]) is None
+    assert S.sign_flip_p([2.5]) == _legacy_sign_flip_p([2.5]) == 1.0 and S.sign_flip_p([0.0, 0.0]) == 1.0
     # above the exact limit: random sign vectors, near the exact value
     d = rng.normal(size=22) + 0.2
     assert S.sign_flip_p(d, max_exact=10, reps=200_000) == pytest.approx(_legacy_sign_flip_p(d), abs=0.01)

@@ -68,7 +68,7 @@ def sign_flip_p(d: Sequence[float], max_exact: int = 20, reps: int = 100_000, se
         return None
     if not np.all(np.isfinite(x)):
         raise ValueError("paired differences must be finite numbers")
-    if not np.any(x):
+    if x.size == 1 or not np.any(x):  # one pair: both signs give |mean| = |d|
         return 1.0
     n_resamples = np.inf if x.size <= max_exact else int(reps)
     res = stats.permutation_test((x,), lambda v, axis=-1: np.mean(v, axis=axis), permutation_type="samples",
