@@ -62,17 +62,19 @@ def _fmt(mean, std) -> str:
 
 def data_score(dataset: str) -> Optional[dict]:
     """The dataset's own score: ``return_mean`` (mean undiscounted return of its episodes, the last one
-    possibly cut by the dataset's end), ``normalized_score`` (D4RL-normalised, its task from the dataset's
-    name) and ``episodes``; None when the dataset cannot be read or its task is unknown."""
+    possibly cut by the dataset's end), ``normalized_score`` (normalised with the dataset's own reference
+    returns where it has them, a Minari dataset's, else D4RL's; its task from the dataset's metadata or name) and ``episodes``; None when the dataset cannot be read or its task is unknown."""
+    from wme.algorithms.optimization.tasks import dataset_task, normalized_score, reference_returns
     from wme.data import load
-    from wme.eval.scores import normalized_score, task_of
 
     try:
         data = load(dataset)
-        task = task_of(str(data.metadata.get("name") or os.path.basename(str(dataset))))
+        task = dataset_task(data.metadata, os.path.basename(str(dataset)))
         ret = float(np.mean(data.episode_returns()))
-        return {"return_mean": ret, "normalized_score": float(normalized_score(task, ret)),
-                "episodes": int(data.num_episodes)}
+        score = normalized_score(task, ret, reference_returns(data.metadata)) if task else None
+        if score is None:
+            return None
+        return {"return_mean": ret, "normalized_score": float(score), "episodes": int(data.num_episodes)}
     except (ValueError, FileNotFoundError, KeyError, OSError):
         return None
 
