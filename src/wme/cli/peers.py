@@ -44,8 +44,8 @@ class BenchPeers:
         from wme.bench.peers.grid import run_peers_grid
         from wme.bench.peers.report import report_markdown
 
-        if not logging.getLogger().handlers:
-            logging.basicConfig(level=logging.INFO if self.progress else logging.WARNING, format="%(message)s")
+        if not self.progress:  # the CLI shows wme's INFO records (wme.cli.conventions.setup_logging): not these
+            logging.getLogger("wme").setLevel(logging.WARNING)
         out = self.out or os.path.join("runs", f"peers-{self.preset}")
         report = run_peers_grid(self.algos, self.datasets, self.seeds, self.preset, out, steps=self.steps,
                                 workers=self.workers, progress=self.progress, wme_dirs=self.wme,
