@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import uuid
 
 import numpy as np
 
@@ -23,17 +22,14 @@ def json_default(obj):
 
 
 def write_json_atomic(path, obj, *, allow_nan: bool = True) -> None:
-    """Write ``obj`` as indented JSON to ``path`` via a temporary file and ``os.replace``,
-    so the file either exists completely or not at all."""
-    path = os.fspath(path)
-    tmp = f"{path}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"  # unique: two writers of one file never share it
-    try:
+    """Write ``obj`` as indented JSON to ``path`` via a unique temporary file in the same directory,
+    ``fsync`` and ``os.replace`` (``wme.rundir.atomic_path``), so the file either exists completely
+    or not at all, also after a power loss, and two writers of one file never share a temporary."""
+    from wme.rundir import atomic_path
+
+    with atomic_path(path) as tmp:
         with open(tmp, "w") as f:
             json.dump(obj, f, indent=2, default=json_default, allow_nan=allow_nan)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def read_json(path):

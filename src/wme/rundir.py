@@ -3,13 +3,18 @@
 Every long run in wme (``wme train``, ``wme bench d4rl|ope|pendulum``, ``wme data behaviour``)
 writes its checkpoints and stage records with these primitives:
 
-* :func:`publish_dir` writes a directory under a temporary sibling name (``.tmp-NAME-PID``)
-  and renames it into place once complete, so a kill at any moment leaves the old directory
-  or the new one, never a mixture. :func:`publish_stage` does the same and adds
+* :func:`publish_dir` writes a directory under a unique temporary sibling name
+  (``.tmp-NAME-XXXXXXXX``), ``fsync``s it and puts it in place: where ``final`` exists, by one
+  atomic exchange of the two names (Linux ``renameat2(RENAME_EXCHANGE)``), else (another OS or
+  file system) by renaming the old directory aside to ``.old-NAME-XXXXXXXX`` first, which
+  :func:`recover_dir` (called by every reader here) puts back if a kill came before the new one
+  was renamed in. So a kill or a power loss at any moment leaves the old complete directory or
+  the new one, never a mixture and never neither. :func:`publish_stage` does the same and adds
   ``manifest.json`` (every file's size and sha256 plus the caller's fields);
   :func:`validate_stage` checks a directory against its manifest and raises
   :class:`CorruptRunError` naming the first bad file and how to recover.
-* Single files are written by ``wme.jsonio.write_json_atomic`` (temporary file + ``os.replace``)
+* Single files are written by :func:`atomic_path` (a unique temporary name in the same directory,
+  ``fsync``, ``os.replace``, ``fsync`` of the directory), JSON by ``wme.jsonio.write_json_atomic``,
   and read by ``wme.checked_io.read_json_file``, which names a truncated or garbled file.
 * :class:`JsonlLog` is an append-only ``metrics.jsonl``: a partial last line left by a kill is
   cut off (with a warning) before anything is appended, and ``drop`` removes the rows of a
@@ -25,14 +30,18 @@ chunk, between writing a checkpoint and publishing it). Without the variable it 
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import errno
 import hashlib
 import json
 import os
 import shutil
 import signal
+import tempfile
 import warnings
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Iterator, Optional
 
 from wme.checked_io import CorruptFileError
 
@@ -79,24 +88,163 @@ def _files_under(root: Path) -> list[str]:
     return sorted(out)
 
 
-# ---------------------------------------------------------------------------------- publication
-def publish_dir(final, write: Callable[[Path], None]) -> Path:
-    """Create ``final`` atomically: ``write(tmp_dir)`` fills a temporary sibling, then rename.
+# ---------------------------------------------------------------------------------- durability
+def fsync_file(path) -> None:
+    """Flush ``path``'s content to the disk (a power loss after this keeps it)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
-    An existing ``final`` (left by a run that crashed after publishing it but before the
-    record that makes it redundant) is replaced. ``fault_point("publish")`` sits between the
-    write and the rename.
+
+def fsync_dir(path) -> None:
+    """Flush ``path``'s directory entries (a rename in it survives a power loss); a no-op where a
+    directory cannot be opened (Windows)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(root) -> None:
+    """:func:`fsync_file` every file below ``root`` and :func:`fsync_dir` every directory."""
+    for dirpath, _, names in os.walk(root):
+        for n in names:
+            fsync_file(os.path.join(dirpath, n))
+        fsync_dir(dirpath)
+
+
+@contextlib.contextmanager
+def atomic_path(path, suffix: Optional[str] = None) -> Iterator[str]:
+    """Yield a unique temporary path beside ``path`` (``.tmp-NAME-XXXXXXXX[suffix]``, suffix default
+    ``path``'s, for writers that add one); once the block has written it: ``fsync``, ``os.replace``
+    onto ``path``, ``fsync`` of the directory. An exception removes the temporary file and leaves
+    ``path`` as it was; a kill leaves a ``.tmp-*`` file that :func:`remove_temporaries` deletes."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-",
+                               suffix=path.suffix if suffix is None else suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        fsync_file(tmp)
+        fault_point("replace")
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_bytes_atomic(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all (:func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+
+# ---------------------------------------------------------------------------------- publication
+_AT_FDCWD, _RENAME_EXCHANGE = -100, 2
+_exchange_available: Optional[bool] = None  # None: not tried yet; tests set False for the fallback
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the names ``a`` and ``b`` in one atomic step (Linux renameat2); False where unsupported."""
+    global _exchange_available
+    if _exchange_available is False:
+        return False
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        _exchange_available = False
+        return False
+    rc = fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        _exchange_available = True
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.ENOTSUP):
+        _exchange_available = False
+        return False
+    raise OSError(err, os.strerror(err), str(a))
+
+
+def recover_dir(final) -> None:
+    """Undo a publication interrupted between renaming the old ``final`` aside and renaming the new
+    one in (only the fallback without an atomic exchange has that moment): the old directory
+    ``.old-NAME-*`` goes back to ``final``. Where ``final`` exists, leftover ``.old-NAME-*`` are
+    deleted."""
+    final = Path(final)
+    olds = sorted(final.parent.glob(f".old-{final.name}-*"), key=lambda p: p.stat().st_mtime)
+    if not olds:
+        return
+    if not final.exists():
+        os.rename(olds.pop(), final)
+        fsync_dir(final.parent)
+    for p in olds:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def _rename_new(tmp: Path, final: Path) -> bool:
+    """Rename ``tmp`` to a ``final`` that did not exist; False if another process published it meanwhile."""
+    try:
+        os.rename(tmp, final)
+        return True
+    except OSError as e:
+        if e.errno in (errno.ENOTEMPTY, errno.EEXIST):
+            return False
+        raise
+
+
+def publish_dir(final, write: Callable[[Path], None]) -> Path:
+    """Create or replace ``final`` atomically: ``write(tmp_dir)`` fills a unique temporary sibling,
+    which is ``fsync``ed and then swapped in (see the module docstring): at every moment ``final``
+    is the old complete directory or the new one (or, in the fallback, the old one is recoverable
+    by :func:`recover_dir`). ``fault_point("publish")`` sits between the write and the swap,
+    ``fault_point("publish_swap")`` inside the swap (after the exchange; in the fallback, between
+    the two renames).
     """
     final = Path(final)
-    tmp = final.parent / f".tmp-{final.name}-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    write(tmp)
-    fault_point("publish")
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".tmp-{final.name}-"))
+    try:
+        write(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return install_dir(tmp, final)
+
+
+def install_dir(tmp, final) -> Path:
+    """Put the complete directory ``tmp`` (on ``final``'s file system) in place as ``final``, replacing
+    an existing ``final`` as :func:`publish_dir` does (``fsync``, fault points, exchange or fallback)."""
+    tmp, final = Path(tmp), Path(final)
+    recover_dir(final)
+    try:
+        fsync_tree(tmp)
+        fault_point("publish")
+        if not final.exists() and _rename_new(tmp, final):
+            pass
+        elif _exchange(tmp, final):
+            fault_point("publish_swap")  # the new directory is in place, the old one under tmp's name
+        else:
+            old = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".old-{final.name}-"))
+            os.rename(final, old)  # (an empty directory is replaced by rename on POSIX)
+            fault_point("publish_swap")
+            os.rename(tmp, final)
+            fsync_dir(final.parent)
+            shutil.rmtree(old, ignore_errors=True)
+        fsync_dir(final.parent)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
     return final
 
 
@@ -127,6 +275,7 @@ def validate_stage(directory, recover: str = "", **expect) -> dict:
     size, same sha256) and that ``manifest[k] == v`` for each ``expect`` item; else
     :class:`CorruptRunError` naming the file, what is wrong and ``recover`` (how to recover)."""
     directory = Path(directory)
+    recover_dir(directory)
     tail = f". {recover}" if recover else ""
     man_path = directory / MANIFEST
     try:
@@ -163,9 +312,13 @@ def step_dirs(root, prefix: str = "step_") -> list[tuple[int, Path]]:
 
 
 def remove_temporaries(root) -> None:
-    """Delete the ``.tmp-*`` leftovers of interrupted publications under ``root`` (one level)."""
+    """Delete the ``.tmp-*`` leftovers of interrupted publications under ``root`` (one level), after
+    putting back any directory an interrupted publication had renamed aside (:func:`recover_dir`)."""
     root = Path(root)
     if root.is_dir():
+        for p in root.glob(".old-*"):
+            name = p.name[len(".old-"):].rsplit("-", 1)[0]
+            recover_dir(root / name)
         for p in root.glob(".tmp-*"):
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
@@ -201,10 +354,7 @@ class JsonlLog:
         self.rows()  # garbled complete lines are an error
 
     def _rewrite(self, raw: bytes) -> None:
-        tmp = self.path + ".tmp"
-        with open(tmp, "wb") as f:
-            f.write(raw)
-        os.replace(tmp, self.path)
+        write_bytes_atomic(self.path, raw)
 
     def rows(self) -> list[dict]:
         if self.path is None or not os.path.isfile(self.path):
@@ -253,6 +403,7 @@ class JsonlLog:
 
 
 __all__ = [
-    "CorruptRunError", "JsonlLog", "MANIFEST", "fault_point", "publish_dir", "publish_stage",
-    "remove_temporaries", "sha256_file", "step_dirs", "validate_stage", "write_manifest",
+    "CorruptRunError", "JsonlLog", "MANIFEST", "atomic_path", "fault_point", "fsync_dir", "fsync_file",
+    "fsync_tree", "install_dir", "publish_dir", "publish_stage", "recover_dir", "remove_temporaries", "sha256_file", "step_dirs",
+    "validate_stage", "write_bytes_atomic", "write_manifest",
 ]

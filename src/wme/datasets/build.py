@@ -26,7 +26,7 @@ Rollouts sample actions from the stochastic policy in :func:`rollout_envs` envir
 consecutive episodes (:func:`wme.data.collect.collect_parallel`); episodes end at
 termination or at 1000 steps (``timeouts``); each environment's last episode, cut by its
 share, ends in a time-out. Each build writes ``<name>.hdf5`` (D4RL layout) and
-``<name>.card.json`` into the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"`` writes a
+``<name>.card.json`` (which holds the file's sha256: a file that is not the card's is rebuilt) into the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"`` writes a
 Minari dataset instead (:mod:`wme.datasets.minari_export`). A build is deterministic for
 a seed on a given machine and software stack.
 """
@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from pathlib import Path
 
@@ -46,7 +45,7 @@ from wme.data.dataset import Dataset
 from wme.data.names import KINDS, TASKS, build_command, parse_name
 from wme.datasets import behaviour as B
 from wme.jsonio import write_json_atomic
-from wme.rundir import sha256_file
+from wme.rundir import atomic_path, fault_point, sha256_file
 
 DEFAULT_SIZE = 1_000_000
 MAX_EPISODE_STEPS = 1000
@@ -235,8 +234,8 @@ def build_dataset(
     settings["behaviour_sha256"] = beh.identity  # a new shipped policy or a retrained run rebuilds
     if fmt == "hdf5" and not force and path.is_file() and card_file.is_file():
         card = json.loads(card_file.read_text())
-        if card.get("settings") == settings:
-            return path, card
+        if card.get("settings") == settings and card.get("sha256") == sha256_file(path):
+            return path, card  # (another sha256: the file is not the card's, e.g. a rebuild was killed)
     extra: dict = {"behaviour": beh.settings}
     if kind == "medium-expert":
         from wme.data.loaders import load
@@ -271,9 +270,10 @@ def build_dataset(
         card["minari_dataset"] = str(target)
         write_json_atomic(root / f"{name}.minari.card.json", card)
         return target, card
-    tmp = path.with_suffix(".tmp.hdf5")
-    data.save(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        data.save(tmp)
+        card["sha256"] = sha256_file(tmp)
+    fault_point("dataset_card")  # a kill here leaves the new file under the old card: its sha256 tells
     write_json_atomic(card_file, card)
     return path, card
 

@@ -5,12 +5,16 @@ observations (the rows' observations plus the last row's next observation), T ac
 rewards, terminations and truncations. The dataset id is ``wme/<name>-v0``; it is
 written under ``root`` (``MINARI_DATASETS_PATH`` for the call) or under Minari's own
 default root, and ``minari.load_dataset(id)`` opens it (with the same
-``MINARI_DATASETS_PATH``).
+``MINARI_DATASETS_PATH``). It is first written whole under a hidden staging root beside it
+(``.tmp-minari-*``, which Minari does not list) and then put in place by one directory swap
+(``wme.rundir.install_dir``): a kill at any moment leaves the old dataset or the new one.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -45,16 +49,19 @@ def write_minari(data: Dataset, name: str, card: dict, root=None) -> Path:
 
     from wme.eval.scores import GYM_IDS, REFERENCE_RETURNS
 
+    from minari.storage.datasets_root_dir import get_dataset_path
+
+    from wme.rundir import install_dir
+
     task = card["task"]
     old = os.environ.get("MINARI_DATASETS_PATH")
     if root is not None:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(root).resolve())
+    dataset_id = minari_id(name)
+    final_root = get_dataset_path()  # (MINARI_DATASETS_PATH, or Minari's default root)
+    staging = Path(tempfile.mkdtemp(dir=final_root, prefix=".tmp-minari-"))
+    os.environ["MINARI_DATASETS_PATH"] = str(staging)
     try:
-        dataset_id = minari_id(name)
-        try:
-            minari.delete_dataset(dataset_id)
-        except Exception:  # noqa: BLE001 - nothing to replace
-            pass
         env = gym.make(GYM_IDS[task], max_episode_steps=1000)
         try:
             with warnings.catch_warnings():
@@ -68,10 +75,16 @@ def write_minari(data: Dataset, name: str, card: dict, root=None) -> Path:
                 )
         finally:
             env.close()
-        return Path(ds.spec.data_path).parent
+        staged = Path(ds.spec.data_path).parent
+        final = final_root / staged.relative_to(staging)
+        for meta in staged.parent.iterdir():  # a namespace's metadata file, if Minari wrote one
+            if meta.is_file() and not (final.parent / meta.name).exists():
+                final.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(meta, final.parent / meta.name)
+        return install_dir(staged, final)
     finally:
-        if root is not None:
-            if old is None:
-                os.environ.pop("MINARI_DATASETS_PATH", None)
-            else:
-                os.environ["MINARI_DATASETS_PATH"] = old
+        shutil.rmtree(staging, ignore_errors=True)
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old

@@ -74,11 +74,10 @@ def save_estimator(est: RatioEstimator, path) -> str:
         "params": jax.device_get(est.params), "features": jax.device_get(_features_state(est.method, est.features)),
         "history": est.history,
     }
+    from wme.rundir import write_bytes_atomic
+
     path = os.fspath(path)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(flax.serialization.msgpack_serialize(state))
-    os.replace(tmp, path)
+    write_bytes_atomic(path, flax.serialization.msgpack_serialize(state))
     return path
 
 

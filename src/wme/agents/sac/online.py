@@ -50,7 +50,7 @@ from wme.agents.sac.run_state import CorruptRunError
 from wme.envs import snapshot as env_snapshot
 from wme.jsonio import write_json_atomic as _write_json
 from wme.loggers import MetricSinks, open_sinks
-from wme.rundir import JsonlLog, publish_dir, sha256_file
+from wme.rundir import JsonlLog, atomic_path, fault_point, publish_dir, sha256_file
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,6 +288,7 @@ def _train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool, resume: bo
         run_state.drop_after(run, int(found["progress"]["step"]))
         loop.restore(cfg, spec, env, found)
         run_state.check_checkpoints(run, loop.index)
+        _write_json(run / "checkpoints.json", loop.index)  # the resume state's index is the one in force
     else:
         run_state.drop_after(run, -1)
         with open(run / "metrics.jsonl", "w"):
@@ -322,10 +323,12 @@ def _train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool, resume: bo
         publish_dir(run / "checkpoints" / name, lambda tmp: save_policy(str(tmp), spec, actor, info))
         loop.index = [c for c in loop.index if c["step"] != step] + [dict(info, name=name)]
         metrics.add(row)
-        # the resume point: published last, so everything it refers to exists
+        # the index before the resume point: a kill between them resumes from the previous point, which
+        # rewrites the index from its own (below); the resume point last, so everything it refers to exists
+        _write_json(run / "checkpoints.json", loop.index)
+        fault_point("behaviour_index")
         run_state.write_resume(run, step, state_bytes=state_to_bytes(loop.state), buffer=loop.buffer,
                                progress=loop.progress(env, time.perf_counter() - t_start))
-        _write_json(run / "checkpoints.json", loop.index)
         if bar is not None:
             bar.set_postfix(eval_return=f"{ev['mean']:.1f}", refresh=False)
         return row
@@ -355,9 +358,8 @@ def _train_online(cfg: OnlineConfig, out_dir: str, *, progress: bool, resume: bo
     if bar is not None:
         bar.close()
     loop.buffer.mark_cut()
-    tmp = run / "replay.tmp.npz"
-    loop.buffer.save(str(tmp))
-    os.replace(tmp, run / "replay.npz")
+    with atomic_path(run / "replay.npz") as tmp:  # (suffix .npz: numpy would add one)
+        loop.buffer.save(tmp)
     final = loop.index[-1]
     summary = {
         "env_id": cfg.env_id, "total_steps": cfg.total_steps, "seed": cfg.seed,

@@ -24,7 +24,7 @@ import shutil
 import warnings
 from pathlib import Path
 
-from wme.rundir import CorruptRunError, publish_stage, step_dirs, validate_stage
+from wme.rundir import CorruptRunError, publish_stage, step_dirs, validate_stage, write_bytes_atomic
 
 KEEP_RESUME = 2
 MANIFEST = "manifest.json"
@@ -125,9 +125,7 @@ def drop_after(run_dir: Path, step: int) -> None:
                     continue  # a partial last line from a kill
                 if int(row.get("step", -1)) <= step:
                     keep.append(json.dumps(row))
-        tmp = metrics.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(k + "\n" for k in keep))
-        os.replace(tmp, metrics)
+        write_bytes_atomic(metrics, "".join(k + "\n" for k in keep).encode())
 
 
 def check_checkpoints(run_dir: Path, index: list[dict]) -> None:

@@ -204,9 +204,10 @@ class _Study:
 
 def _save_npz(path: Path, arrays: dict) -> None:
     """``np.savez`` of ``arrays`` to ``path``, written whole or not at all (a temporary file renamed)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    from wme.rundir import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
 
 __all__ = ["make_target_policy"]
