@@ -104,3 +104,53 @@ def test_a_claim_is_touched_while_its_cell_is_computed(tmp_path, monkeypatch):
 
     claims.compute_claimed([r], slow)
     assert seen and seen[0] < 1.0
+
+
+def test_two_jobs_taking_over_one_abandoned_claim_cannot_both_win(tmp_path, monkeypatch):
+    """The interleaving that let two jobs win: both read the same abandoned claim, the first removes it
+    and claims the cell, then the second (still acting on what it read) must not remove the first's claim."""
+    r = tmp_path / "cell.json"
+    p = mp.get_context("spawn").Process(target=time.sleep, args=(0,))
+    p.start()
+    p.join()
+    _write_claim(r, host=socket.gethostname(), pid=p.pid, token="dead")
+    seen_by_a = claims._holder(r)
+    seen_by_b = claims._holder(r)
+    assert claims._abandoned(r, seen_by_a) and claims._abandoned(r, seen_by_b)
+    claims._remove_abandoned(r, seen_by_a)  # job A (another live process: our parent) removes it ...
+    monkeypatch.setattr(claims, "_me", lambda: {"host": socket.gethostname(), "pid": os.getppid(), "token": "job-a"})
+    assert claims.try_claim(r)  # ... and claims the cell
+    monkeypatch.undo()
+    claims._remove_abandoned(r, seen_by_b)  # job B (this process), late, acting on the dead claim it read
+    assert claims._holder(r)["token"] == "job-a"
+    assert not claims.try_claim(r) and claims.claimed_by_another(r)  # B does not win
+    claims.claim_path(r).unlink()  # A finished; B computes it later and publishes
+    assert claims.try_claim(r)
+    r.write_text("{}")
+    claims.release(r)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["cell.json"]  # claim and reap file gone
+
+
+def test_two_processes_racing_for_an_abandoned_claim_one_wins(tmp_path):
+    """Real processes, many rounds: each round exactly one of two racing takers holds the cell."""
+    ctx = mp.get_context("spawn")
+    dead = ctx.Process(target=time.sleep, args=(0,))
+    dead.start()
+    dead.join()
+    for k in range(2):
+        r = tmp_path / f"cell{k}.json"
+        _write_claim(r, host=socket.gethostname(), pid=dead.pid, token="dead")
+        q = ctx.Queue()
+        procs = [ctx.Process(target=_race, args=(r, q)) for _ in range(2)]
+        for pr in procs:
+            pr.start()
+        won = [q.get(timeout=120) for _ in procs]
+        for pr in procs:
+            pr.join()
+        assert sum(won) == 1, won
+
+
+def _race(r, q):
+    ok = claims.try_claim(r)
+    time.sleep(0.5)  # hold it while the other finishes its attempt
+    q.put(ok and claims._is_mine(claims._holder(r)))

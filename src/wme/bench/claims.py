@@ -6,17 +6,21 @@ claim is there) naming the job's host, pid and a random token. While the job com
 touches the claim every :data:`HEARTBEAT_S` seconds. Another job that finds the claim skips that cell for
 now and comes back to it at the end; it takes the cell over when the claim is abandoned: its heartbeat is
 older than :data:`STALE_S` (any host), or it names a process of this host that no longer runs (a killed
-job), or a process of this host whose token is not its own (a pid reused after a kill). A takeover renames
-the old claim to a private name first, so of two jobs taking over only one succeeds. A job removes only
-its own claim, once its result is published.
+job), or a process of this host whose token is not its own (a pid reused after a kill). The right to remove
+an abandoned claim is itself a file created with ``O_CREAT | O_EXCL`` (``R.claim.reap-<id of that claim>``),
+so of two jobs that both judged one claim abandoned exactly one removes it, and the other never removes
+the claim the first then made: only one job can win a claim. A job removes only its own claim (and the
+reap files of its cell), once its result is published.
 """
 
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import socket
+import tempfile
 import threading
 import time
 import uuid
@@ -87,20 +91,40 @@ def claimed_by_another(result: Path) -> bool:
     return who is not None and not _is_mine(who) and not _abandoned(result, who)
 
 
-def _remove_abandoned(result: Path) -> None:
-    """Move an abandoned claim out of the way (rename first: of two jobs only one gets it)."""
+def _claim_id(result: Path, who: dict) -> Optional[str]:
+    """What identifies one claim file: its token, else (unreadable content) its inode and mtime."""
+    if who.get("token"):
+        return str(who["token"])
+    try:
+        st = claim_path(result).stat()
+    except FileNotFoundError:
+        return None
+    return f"ino{st.st_ino}-{st.st_mtime_ns}"
+
+
+def _remove_abandoned(result: Path, who: dict) -> None:
+    """Remove the abandoned claim ``who`` (as read a moment ago): only the job that creates its reap file
+    (``O_EXCL``: one job can) does, and only if the claim file is still that claim."""
+    ident = _claim_id(result, who)
+    if ident is None:
+        return  # gone meanwhile
     p = claim_path(result)
-    grave = Path(f"{p}.{_TOKEN}.stale")
-    with contextlib.suppress(FileNotFoundError):
-        os.rename(p, grave)
-        grave.unlink(missing_ok=True)
+    try:
+        os.close(os.open(f"{p}.reap-{ident}", os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+    except FileExistsError:
+        return  # another job is removing it (and will claim the cell)
+    now = _holder(result)
+    if now is not None and _claim_id(result, now) == ident:
+        p.unlink(missing_ok=True)
 
 
 def try_claim(result: Path) -> bool:
     """Claim ``result`` for this process: True if it holds the claim now, False if another live job does."""
     p = claim_path(result)
-    mine = Path(f"{p}.{_TOKEN}.new")
-    mine.write_text(json.dumps({**_me(), "time": time.time()}))
+    fd, mine = tempfile.mkstemp(dir=p.parent, prefix=f".tmp-{p.name}-")  # unique, also across threads
+    with os.fdopen(fd, "w") as f:
+        f.write(json.dumps({**_me(), "time": time.time()}))
+    mine = Path(mine)
     try:
         for _ in range(3):
             try:
@@ -114,16 +138,21 @@ def try_claim(result: Path) -> bool:
                     return True
                 if not _abandoned(result, who):
                     return False
-                _remove_abandoned(result)
+                _remove_abandoned(result, who)
         return False
     finally:
         mine.unlink(missing_ok=True)
 
 
 def release(result: Path) -> None:
-    """Remove the claim of ``result`` if it is this process's."""
+    """Remove the claim of ``result`` if it is this process's (and, once ``result`` exists, the reap
+    files of the claims taken over before it)."""
     if _is_mine(_holder(result)):
-        claim_path(result).unlink(missing_ok=True)
+        p = claim_path(result)
+        if result.exists():
+            for reap in p.parent.glob(glob.escape(p.name) + ".reap-*"):
+                reap.unlink(missing_ok=True)
+        p.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

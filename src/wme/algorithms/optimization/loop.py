@@ -35,7 +35,7 @@ from wme.jsonio import write_json_atomic
 from wme.loggers import open_sinks
 from wme.models.ensemble import EnsembleModel
 from wme.models.error_model import ErrorModel
-from wme.rundir import publish_dir
+from wme.rundir import fault_point, publish_dir
 
 
 @dataclasses.dataclass
@@ -258,6 +258,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
             plot_curves(read_json_file(run.path(f"iter{cfg.num_iterations - 1}", "mstep", "mstep.json"),
                                        "a finished M-step record")["curve"], str(run.path("fig2.png")),
                         title=f"{name}, alpha={cfg.alpha}: M-step {cfg.num_iterations} (real vs simulated return)")
+            fault_point("train_summary")  # policy/ published, summary.json not yet: a re-run publishes it again
             write_json_atomic(run.path("summary.json"), _as_json(summary))
         run.metrics.sync_sinks()  # a finished run re-run with a logger: its rows, once
         return OptimizationResult(summary=summary, spec=spec, actor_params=sac_state.actor_params, model=model,
