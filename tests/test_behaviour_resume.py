@@ -6,7 +6,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -96,26 +95,36 @@ def test_checkpoint_published_after_the_last_resume_state_is_redone(reference, t
     _assert_same_run(run, reference)
 
 
-def test_sigkill_during_a_behaviour_run_then_resume(reference, tmp_path):
-    """A real kill of ``wme data behaviour`` (anywhere after the first trained checkpoint)."""
+def test_sigkill_at_the_write_points_of_a_behaviour_run_then_resume(reference, tmp_path):
+    """Real kills of ``wme data behaviour`` at its write points (``WME_FAULT``, see ``wme.rundir.fault_point``):
+    while checkpoint 500 is published (after its files, before its rename), then at the last step between
+    ``checkpoints.json`` and the resume state; the resumed run equals the uninterrupted one, its
+    ``checkpoints.json`` included (it feeds expert selection and the OPE target sets)."""
+    import os
+
     run = tmp_path / "killed"
     exe = Path(sys.executable).with_name("wme")
     cmd = [str(exe), "data", "behaviour", "hopper", "--preset", "smoke", "--out", str(run), "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 900  # generous: the machine may be busy
-        while not (run / "resume" / "step_00000500").is_dir():
-            assert proc.poll() is None, "the behaviour run ended before it could be killed"
-            assert time.time() < deadline, "the behaviour run did not reach its first trained checkpoint"
-            time.sleep(0.02)
-        time.sleep(0.3)
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+
+    def go(fault):
+        env = {k: v for k, v in os.environ.items() if k != "WME_FAULT"}
+        if fault:
+            env["WME_FAULT"] = fault
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        assert res.returncode == (-signal.SIGKILL if fault else 0), res.stderr[-3000:]
+
+    # publications: checkpoint 0, resume 0, checkpoint 500 (the third), ...
+    go("publish:3")
+    assert not (run / "checkpoints" / "step_00000500").exists() and list((run / "checkpoints").glob(".tmp-*"))
+    go("behaviour_index:3")  # the resumed process's third evaluation: step 1500, the last
+    assert [c["step"] for c in json.loads((run / "checkpoints.json").read_text())][-1] == 1500
+    assert sorted(p.name for p in (run / "resume").iterdir()) == ["step_00000500", "step_00001000"]
     assert not (run / "summary.json").exists()
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    assert res.returncode == 0, res.stderr
+    go(None)
     _assert_same_run(run, reference)
+    ref_dir = reference[0]
+    assert json.loads((run / "checkpoints.json").read_text()) == json.loads((ref_dir / "checkpoints.json").read_text())
+    assert not list((run / "checkpoints").glob(".tmp-*"))
 
 
 def test_run_directory_of_an_older_layout_is_refused(tmp_path):

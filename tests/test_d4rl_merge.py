@@ -6,8 +6,10 @@ import json
 import pytest
 
 from wme.bench import d4rl_report as D
+from wme.bench.identity import grid_identity
 
-DATA = {"x": {"normalized_score": 12.0, "return_mean": 100.0, "episodes": 7}}
+DATA = {"x": {"normalized_score": 12.0, "return_mean": 100.0, "episodes": 7, "sha256": "a" * 64}}
+IDENTITY = {p: grid_identity(p, 0.0) for p in ("cpu", "smoke")}
 
 
 def _cell(a, s):
@@ -18,8 +20,8 @@ def _cell(a, s):
             "curves": [{"real_normalized": [0.0]}, {"real_normalized": [score, score / 2 + a, s * 1.0]}]}
 
 
-def _report(cells, alphas, seeds, preset="cpu", data=DATA):
-    return D.build_report(cells, ["x"], alphas, seeds, preset, data_scores=data)
+def _report(cells, alphas, seeds, preset="cpu", data=DATA, identity=None):
+    return D.build_report(cells, ["x"], alphas, seeds, preset, data_scores=data, identity=identity or IDENTITY[preset])
 
 
 def _rows(report):
@@ -64,6 +66,21 @@ def test_inconsistent_parts_are_refused():
     other_build = {"x": {**DATA["x"], "normalized_score": 12.5}}
     with pytest.raises(ValueError, match="data scores differ"):
         D.merge_reports([one, _report({("x", 0.0, 2): _cell(0.0, 2)}, (0.0,), (2,), data=other_build)])
+    # the same preset name, but settings changed between the two grids (another code version, an override)
+    changed = grid_identity("cpu", 0.0, {"mstep_steps": 1000})
+    with pytest.raises(ValueError, match=r"different runs: config.mstep_steps 120000 != 1000"):
+        D.merge_reports([one, _report({("x", 0.0, 2): _cell(0.0, 2)}, (0.0,), (2,), identity=changed)])
+    with pytest.raises(ValueError, match=r"wme_version '0.1.0' != '9.9'"):
+        D.merge_reports([one, _report({("x", 0.0, 2): _cell(0.0, 2)}, (0.0,), (2,),
+                                      identity={**IDENTITY["cpu"], "wme_version": "9.9"})])
+    old = copy.deepcopy(one)
+    old.pop("identity")
+    with pytest.raises(ValueError, match="has none"):
+        D.merge_reports([one, old])
+    # a rebuilt dataset whose score happens to be the same: its arrays' sha256 tells
+    rebuilt = {"x": {**DATA["x"], "sha256": "b" * 64}}
+    with pytest.raises(ValueError, match="sha256 differs"):
+        D.merge_reports([one, _report({("x", 0.0, 2): _cell(0.0, 2)}, (0.0,), (2,), data=rebuilt)])
     cut = copy.deepcopy(one)
     cut["rows"]["x"]["ours"]["alpha=0"]["b_hat"] = []
     with pytest.raises(ValueError, match="list lengths"):
@@ -82,7 +99,7 @@ def test_merge_script_writes_the_merged_report(tmp_path):
     first = _report({k: v for k, v in every.items() if k[2] == 1}, (0.0, 0.2), (1,))
     second = D.build_report({**{k: v for k, v in every.items() if k[2] == 2},
                              ("y", 0.0, 2): _cell(0.0, 2), ("y", 0.2, 2): _cell(0.2, 2)}, ["x", "y"], (0.0, 0.2),
-                            (2,), "cpu", data_scores={**DATA, "y": DATA["x"]})
+                            (2,), "cpu", data_scores={**DATA, "y": DATA["x"]}, identity=IDENTITY["cpu"])
     paths = []
     for i, rep in enumerate((first, second)):
         paths.append(tmp_path / f"part{i}.json")
@@ -96,3 +113,49 @@ def test_merge_script_writes_the_merged_report(tmp_path):
     assert _rows(merged) == _rows(_report(every, (0.0, 0.2), (1, 2)))
     assert [m["path"] for m in merged["merged_from"]] == [str(p.resolve()) for p in paths]
     assert "| x | 12.0 |" in (out / "report.md").read_text() and (out / "report.png").stat().st_size > 1000
+
+
+def test_report_header_lists_the_settings_that_differ_from_the_papers():
+    rep = _report({("x", 0.0, 1): _cell(0.0, 1)}, (0.0,), (1,))
+    md = D.report_markdown(rep)
+    differs = IDENTITY["cpu"]["differs_from_paper"]
+    assert differs["mstep_steps"] == {"ours": 120000, "paper": 500000}
+    assert f"Settings that differ from the paper's ({len(differs)}, wme 0.1.0)" in md
+    assert "`mstep_steps` 120000 (paper 500000)" in md and "`model.num_members` 5 (paper 7)" in md
+    assert grid_identity("paper", 0.2)["differs_from_paper"] == {}
+
+
+def _fake_cell(tmp_path, cfg, sha, version="0.1.0"):
+    """A finished cell directory as `wme train` leaves it (config.json header, summary.json, policy/)."""
+    from wme.jsonio import write_json_atomic
+
+    d = tmp_path / "cell"
+    (d / "policy").mkdir(parents=True)
+    (d / "policy" / "policy.msgpack").write_bytes(b"p")
+    write_json_atomic(d / "config.json", {"config": cfg.to_dict(), "dataset": "x", "dataset_sha256": sha})
+    write_json_atomic(d / "summary.json", {"normalized_score": 1.0, "wme_version": version})
+    return d
+
+
+def test_a_cached_cell_is_reused_only_with_its_full_run_identity(tmp_path):
+    from wme.algorithms.optimization import optimization_preset
+    from wme.bench.d4rl import finished_cell
+    from wme.bench.identity import cell_mismatch
+
+    cfg = optimization_preset("smoke", alpha=0.2)
+    d = _fake_cell(tmp_path, cfg, "a" * 64)
+    assert cell_mismatch(d, cfg, "a" * 64) is None and finished_cell(d, cfg, "a" * 64)["normalized_score"] == 1.0
+    why = cell_mismatch(d, cfg, "b" * 64)  # the dataset was rebuilt (wme data build --force --seed 1)
+    assert "dataset_sha256 aaaaaaaaaaaa != bbbbbbbbbbbb" in why and finished_cell(d, cfg, "b" * 64) is None
+    why = cell_mismatch(d, optimization_preset("smoke", alpha=0.2, mstep_steps=60), "a" * 64)
+    assert "config.mstep_steps 120 != 60" in why
+    (d / "summary.json").write_text(json.dumps({"normalized_score": 1.0, "wme_version": "0.0.9"}))
+    assert "wme_version '0.0.9' != '0.1.0'" in cell_mismatch(d, cfg, "a" * 64)
+    (d / "summary.json").write_text(json.dumps({"normalized_score": 1.0, "wme_version": "0.1.0"}))
+    # a kill while policy/ was replaced (the fallback's moment: renamed aside): recovered on read
+    (d / "policy").rename(d / ".old-policy-abc")
+    assert cell_mismatch(d, cfg, "a" * 64) is None and (d / "policy" / "policy.msgpack").is_file()
+    import shutil
+
+    shutil.rmtree(d / "policy")
+    assert cell_mismatch(d, cfg, "a" * 64) == "not finished (policy/ missing)"

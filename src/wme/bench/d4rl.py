@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Optional, Sequence, Union
@@ -38,6 +39,7 @@ from wme.bench.d4rl_report import (
     report_markdown,
     write_report,
 )
+from wme.bench.identity import cell_mismatch, current_dataset_sha256, grid_identity
 from wme.loggers import check_kind
 
 DEFAULT_DATASETS = tuple(PAPER_TABLE1)
@@ -93,14 +95,13 @@ def share_candidates(out_dir, dataset: str, alpha: float, seed: int, alphas: Seq
     return tuple(str(p) for p in listed + found)
 
 
-def finished_cell(out, cfg) -> Optional[dict]:
+def finished_cell(out, cfg, dataset_sha256: Optional[str] = None) -> Optional[dict]:
     """The summary of the cell directory ``out`` if it has finished with the configuration ``cfg`` (an
-    OptimizationConfig; compared by run identity), else None."""
-    summary_path, cfg_path = Path(out) / "summary.json", Path(out) / "config.json"
-    if not (summary_path.is_file() and cfg_path.is_file()):
+    OptimizationConfig) and, given ``dataset_sha256``, on that dataset (the full run identity,
+    :func:`wme.bench.identity.cell_mismatch`), else None."""
+    if cell_mismatch(out, cfg, dataset_sha256) is not None:
         return None
-    same = _identity_config(_read_json(cfg_path)) == _identity_config({"config": cfg.to_dict()})
-    return _read_json(summary_path) if same else None
+    return _read_json(Path(out) / "summary.json")
 
 
 def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overrides: Optional[dict] = None,
@@ -115,7 +116,7 @@ def run_cell(dataset: str, alpha: float, seed: int, preset: str, out: str, overr
     from wme.algorithms.optimization import optimization_preset, optimize
 
     cfg = optimization_preset(preset, alpha=float(alpha), **(overrides or {}))
-    done = finished_cell(out, cfg)
+    done = finished_cell(out, cfg, current_dataset_sha256(dataset))
     if done is not None and logger == "none":
         return done
     res = optimize(int(seed), dataset, None, cfg, out_dir=str(out), progress=progress, logger=logger,
@@ -249,11 +250,17 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
 
         results = {}
         for ds in datasets:
+            sha = current_dataset_sha256(ds)
             for a in alphas:
                 cfg = optimization_preset(preset, alpha=float(a), **(overrides or {}))
                 for s in seeds:
-                    results[(ds, a, s)] = finished_cell(cell_dir(out, ds, a, s), cfg) or {"error": "not finished"}
-        return write_report(out, build_report(results, datasets, alphas, seeds, preset))
+                    d = cell_dir(out, ds, a, s)
+                    why = cell_mismatch(d, cfg, sha)
+                    results[(ds, a, s)] = _read_json(d / "summary.json") if why is None else {"error": why}
+                    if why is not None and not why.startswith("not finished"):
+                        print(f"wme: warning: {ds} alpha={a:g} seed={s} left out: {why}", file=sys.stderr)
+        return write_report(out, build_report(results, datasets, alphas, seeds, preset,
+                                              identity=grid_identity(preset, alphas[0], overrides)))
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "grid.json", {"datasets": list(datasets), "alphas": list(alphas), "seeds": list(seeds),
                                     "preset": preset, "backend": backend,
@@ -268,7 +275,8 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
         results = _run_local(cells, preset, overrides, progress, workers, logger)
     else:
         results = _run_ray(cells, preset, overrides, ray_address, ray_num_cpus, ray_num_gpus, logger)
-    return write_report(out, build_report(results, datasets, alphas, seeds, preset))
+    return write_report(out, build_report(results, datasets, alphas, seeds, preset,
+                                          identity=grid_identity(preset, alphas[0], overrides)))
 
 
 __all__ = [

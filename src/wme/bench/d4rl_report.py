@@ -74,7 +74,10 @@ def data_score(dataset: str) -> Optional[dict]:
         score = normalized_score(task, ret, reference_returns(data.metadata)) if task else None
         if score is None:
             return None
-        return {"return_mean": ret, "normalized_score": float(score), "episodes": int(data.num_episodes)}
+        from wme.algorithms.optimization.run_directory import dataset_sha256
+
+        return {"return_mean": ret, "normalized_score": float(score), "episodes": int(data.num_episodes),
+                "sha256": dataset_sha256(data)}
     except (ValueError, FileNotFoundError, KeyError, OSError):
         return None
 
@@ -127,13 +130,14 @@ def aggregate_iqm(results: dict, datasets: Sequence[str], alphas: Sequence[float
 
 
 def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float], seeds: Sequence[int],
-                 preset: str, data_scores: Optional[dict] = None) -> dict:
+                 preset: str, data_scores: Optional[dict] = None, identity: Optional[dict] = None) -> dict:
     """Table-1 report dict from cell summaries ``results[(dataset, alpha, seed)]``; ``data_scores[dataset]``:
     :func:`data_score` of each dataset (computed here when not given). Per dataset: ``data`` (the data's own
     score), ``ours`` (per alpha: mean, std, values ...; ``beats_data``: the seeds whose score exceeds the
     data's; ``last_mstep_mean``: :func:`last_mstep_mean` over seeds), ``paired`` (per later alpha: the paired
     difference of the final scores to the first alpha), ``paired_last_mstep`` (the same of the last M-step means)
-    and ``paper``."""
+    and ``paper``. ``identity`` (:func:`wme.bench.identity.grid_identity`) is kept as the report's ``identity``:
+    what :func:`merge_reports` compares, and the settings that differ from the paper's in the header."""
     rows = {}
     for ds in datasets:
         data = data_scores.get(ds) if data_scores is not None else data_score(ds)
@@ -178,6 +182,7 @@ def build_report(results: dict, datasets: Sequence[str], alphas: Sequence[float]
                             "(Agarwal et al., NeurIPS 2021); beside the per-dataset means above",
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": machine_info(),
+        "identity": identity,
     }
 
 
@@ -189,6 +194,18 @@ def _fmt_paired(d: Optional[dict]) -> str:
     if d.get("t_ci") is not None:
         extra = f"; t [{d['t_ci'][0]:+.1f}, {d['t_ci'][1]:+.1f}]; p = {d['sign_flip_p']:.3g}"
     return f"{d['mean']:+.1f}{ci} (n={d['n']}{extra})"
+
+
+def _differs_lines(report: dict) -> list[str]:
+    """The header lines listing the settings of the run that differ from the paper preset's."""
+    ident = report.get("identity")
+    if not ident:
+        return ["- Settings against the paper's: not recorded (a report of an older wme)."]
+    differs = ident.get("differs_from_paper") or {}
+    if not differs:
+        return [f"- Settings: the paper's (preset `{ident.get('preset')}`), wme {ident.get('wme_version')}."]
+    items = "; ".join(f"`{k}` {v['ours']!r} (paper {v['paper']!r})" for k, v in differs.items())
+    return [f"- Settings that differ from the paper's ({len(differs)}, wme {ident.get('wme_version')}): {items}."]
 
 
 def report_markdown(report: dict) -> str:
@@ -207,7 +224,7 @@ def report_markdown(report: dict) -> str:
              "evaluations (every eval_interval iterations) instead of its final score; the per-alpha cells show "
              "it as {m} after the final score.",
              "- The two halves use different data (ours are built locally), so they are shown side by side, "
-             "not as a like-for-like comparison.", "",
+             "not as a like-for-like comparison.", *_differs_lines(report), "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for ds, row in report["rows"].items():
         data = row.get("data")
@@ -291,14 +308,22 @@ def merge_reports(reports: Sequence[dict]) -> dict:
     """One report from grids run in parts (other machines, other output directories) of one preset: the union
     of their finished cells, rebuilt by :func:`build_report` over the union of their datasets, alphas (sorted:
     the smallest is the paired baseline) and seeds, so paired differences use every seed both alphas finished in
-    any of them; ``merged_from`` records each part's date, machine, alphas and seeds. Raises ValueError for different
-    presets, a dataset whose data score differs between the reports (a different build), or a cell finished in
+    any of them; ``merged_from`` records each part's date, machine, alphas and seeds. Raises ValueError naming the
+    difference for different presets or run identities (``identity``: the wme version and the resolved
+    configuration, :func:`wme.bench.identity.identity_differences`; a report without one is refused), a dataset
+    whose arrays (sha256) or data score differ between the reports (a different build), or a cell finished in
     two reports. A cell finished in none keeps the first part's error ("not finished" where no part ran it)."""
+    from wme.bench.identity import identity_differences
+
     if not reports:
         raise ValueError("merge_reports needs at least one report")
     presets = {r["preset"] for r in reports}
     if len(presets) != 1:
         raise ValueError(f"reports of different presets cannot be merged: {sorted(presets)}")
+    for i, r in enumerate(reports[1:], 2):
+        diff = identity_differences(reports[0].get("identity"), r.get("identity"))
+        if diff:
+            raise ValueError(f"report 1 and report {i} are of different runs: {'; '.join(diff)}")
     results, data = {}, {}
     for r in reports:
         for key, cell in cells_from_report(r).items():
@@ -311,6 +336,9 @@ def merge_reports(reports: Sequence[dict]) -> dict:
                 results[key] = cell
         for ds, row in r["rows"].items():
             d = row["data"]
+            if ds in data and d is not None and data[ds] is not None and d.get("sha256") != data[ds].get("sha256"):
+                raise ValueError(f"{ds}: the dataset's sha256 differs between the reports ({data[ds].get('sha256')} "
+                                 f"vs {d.get('sha256')}): different builds of the dataset")
             if ds in data and d is not None and data[ds] is not None and \
                     abs(d["normalized_score"] - data[ds]["normalized_score"]) > 1e-6:
                 raise ValueError(f"{ds}: data scores differ between the reports ({data[ds]['normalized_score']:.4f} "
@@ -321,7 +349,8 @@ def merge_reports(reports: Sequence[dict]) -> dict:
     seeds = sorted({int(s) for r in reports for s in r["seeds"]})
     for key in [(ds, a, s) for ds in datasets for a in alphas for s in seeds]:
         results.setdefault(key, {"error": "not finished"})
-    merged = build_report(results, datasets, alphas, seeds, presets.pop(), data_scores=data)
+    merged = build_report(results, datasets, alphas, seeds, presets.pop(), data_scores=data,
+                          identity=reports[0].get("identity"))
     merged["merged_from"] = [{k: r.get(k) for k in ("created", "machine", "alphas", "seeds")} for r in reports]
     return merged
 

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from wme import __version__
 from wme.agents.sac import SACSpec, init_state, make_policy, make_spec, save_policy
 from wme.algorithms.optimization.config import OptimizationConfig, optimization_preset
 from wme.algorithms.optimization.mstep import init_mstep_carry, m_step
@@ -250,6 +251,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
             "penalty_relative_per_iteration": [float(h["penalty_relative"]) for h in history],
             "curves": curves, "history": history, "dataset_size": data.size,
             "iteration0_from": run.iteration0_source(),
+            "wme_version": __version__,
             "seconds": time.perf_counter() - t_run,
         }
         if run.root is not None:
