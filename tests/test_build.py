@@ -210,6 +210,36 @@ def test_out_dir_and_minari_export(fake_shipped, tmp_path, monkeypatch):
     np.testing.assert_array_equal(back.terminals, ref.terminals)
 
 
+def test_a_killed_forced_rebuild_is_not_served_under_the_old_card(fake_shipped, tmp_path, monkeypatch):
+    """``--force --seed 1`` killed after the new file, before its card (``WME_FAULT=dataset_card``): the card
+    still says seed 0; the next seed-0 request sees that the file's sha256 is not the card's and rebuilds."""
+    import signal
+    import subprocess
+    import sys
+
+    from wme.rundir import sha256_file
+
+    monkeypatch.setenv("WME_SHIPPED_POLICIES", str(fake_shipped))
+    monkeypatch.setenv("WME_DATA_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "data"
+    path, card = B.build_dataset("hopper-medium", size=300, out_dir=out, progress=False)
+    assert card["sha256"] == sha256_file(path)
+    ref = load(path)
+    code = ("import sys; from wme.datasets import build_dataset; "
+            "build_dataset('hopper-medium', size=300, seed=1, out_dir=sys.argv[1], force=True, progress=False)")
+    res = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True,
+                         env={**os.environ, "WME_FAULT": "dataset_card:1"})
+    assert res.returncode == -signal.SIGKILL, res.stderr[-2000:]
+    assert json.loads((out / "hopper-medium.card.json").read_text())["settings"]["seed"] == 0
+    assert sha256_file(path) != card["sha256"]  # the seed-1 file under the seed-0 card
+    path2, card2 = B.build_dataset("hopper-medium", size=300, out_dir=out, progress=False)
+    back = load(path2)
+    np.testing.assert_array_equal(back.observations, ref.observations)
+    np.testing.assert_array_equal(back.actions, ref.actions)
+    assert card2["sha256"] == sha256_file(path2) and card2["settings"]["seed"] == 0
+    assert sorted(p.name for p in out.iterdir()) == ["hopper-medium.card.json", "hopper-medium.hdf5"]
+
+
 def test_cli_data_build_out_and_errors(fake_shipped, tmp_path):
     import subprocess
     import sys

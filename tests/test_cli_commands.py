@@ -6,13 +6,14 @@ Commands whose subprocess run lives in another module, beside that module's othe
 same results (so the work is done once):
 
   data build          tests/test_build.py::test_cli_data_build_out_and_errors
-  data behaviour      tests/test_behaviour_resume.py::test_sigkill_during_a_behaviour_run_then_resume
+  data behaviour      tests/test_behaviour_resume.py::test_sigkill_at_the_write_points_of_a_behaviour_run_then_resume
   evaluate pendulum   tests/test_bench_pendulum.py::test_cli_on_the_finished_study
   train, bench d4rl   tests/test_optimization.py::test_cli_train_and_bench_resume_finished_cells
   (bench d4rl on Ray: tests/test_optimization.py::test_ray_backend_against_a_local_ray_instance)
 
-Here: data info, data list, model fit, demo, bench ope (as a driver of a real local Ray instance,
-compared with the local backend), and the bad inputs of every command. The bad inputs call
+Here: data info, data list, model fit (and its --out replaced whole, also when killed), demo, bench ope
+(its Ray dispatch against a stand-in for Ray: the suite's one real Ray instance is the bench d4rl one), and
+the bad inputs of every command. The bad inputs call
 :func:`wme.cli.main` in this process: it returns the status the console script exits with
 (``sys.exit(main())``) and prints the same stderr, and none of them gets as far as any JAX work, so
 a subprocess each would only add the script's ~2 s start-up. That the script itself exits 2 with
@@ -106,6 +107,33 @@ def test_model_fit(hopper_medium, tmp_path):
                                rtol=1e-5)
 
 
+def test_model_fit_out_is_replaced_whole_also_when_killed(hopper_medium, tmp_path):
+    """``wme model fit --out`` over an earlier model: killed after writing, before the swap (``WME_FAULT``), the
+    earlier model is there whole; the re-run replaces it whole; a directory of other files is refused."""
+    from wme.rundir import sha256_file
+
+    root = hopper_medium[0]
+    out = tmp_path / "model"
+    args = ["model", "fit", "hopper-medium", "--preset", "mopo", "--model.num_members", 2, "--model.num_elites", 1,
+            "--model.hidden_sizes", 8, "--out", out]
+    rc, _, err = _wme(*args, "--model.max_epochs", 1, root=root)
+    assert rc == 0, err
+    first = {f: sha256_file(out / f) for f in ("config.json", "state.msgpack", "fit.json")}
+    env = {**os.environ, "WME_DATA_DIR": str(root), "WME_FAULT": "publish:1"}
+    res = subprocess.run([EXE, *map(str, args), "--model.max_epochs", "2"], env=env, capture_output=True, text=True)
+    assert res.returncode == -9, res.stderr[-2000:]
+    assert {f: sha256_file(out / f) for f in first} == first  # the old model, whole
+    rc, _, err = _wme(*args, "--model.max_epochs", 2, root=root)
+    assert rc == 0, err
+    assert json.loads((out / "fit.json").read_text())["fit"]["epochs"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]  # no temporaries left
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    rc, _, err = _wme(*args[:-1], tmp_path / "mine", "--model.max_epochs", 1, root=root)
+    assert rc == 2 and "holds other files than a saved model (notes.txt)" in err, err
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
 def test_demo(tmp_path):
     rc, out, err = _wme("demo", "--max-epochs", 2, root=tmp_path)
     assert rc == 0, err
@@ -119,32 +147,69 @@ def test_demo(tmp_path):
     assert lines[-1].startswith("done in ")
 
 
-def test_bench_ope_on_a_local_ray_instance(smoke_cache, tmp_path, monkeypatch):
-    """``wme bench ope --backend ray`` as a driver of a real local Ray instance started here (one
-    CPU): the (dataset, seed) cell runs as a remote task in a Ray worker; its record equals the one
-    the local backend computes again in this process."""
-    import ray  # in the test extra, so this runs (never skips) wherever the tests run
+class _FakeRay:
+    """Stands in for the ray module (the suite's one real Ray instance is in
+    tests/test_optimization.py::test_ray_backend_against_a_local_ray_instance): ``@ray.remote`` tasks run at
+    once in this process; init addresses and task arguments are recorded."""
 
+    def __init__(self):
+        self.inits, self.calls = [], []
+
+    def is_initialized(self):
+        return bool(self.inits)
+
+    def init(self, address=None, **kw):
+        self.inits.append(address)
+
+    def remote(self, fn):
+        fake = self
+
+        class Task:
+            def remote(self, *args):
+                fake.calls.append(args)
+                return fn(*args)
+
+        return Task()
+
+    def get(self, ref):
+        return ref
+
+
+def test_bench_ope_ray_backend_sends_one_task_per_cell(smoke_cache, tmp_path, monkeypatch):
+    """``backend="ray"``: one remote task per (dataset, seed) cell, on the Ray at the given address, each a
+    :meth:`seed_run` of that cell in the worker; the records come back keyed by cell."""
+    from wme.bench.ope import cells as C
+
+    monkeypatch.setenv("WME_DATA_DIR", str(smoke_cache[0]))
+    fake = _FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    ran = []
+    monkeypatch.setattr(C._Runner, "seed_run", lambda self, name, task, data, pols, seed:
+                        ran.append((name, task, data.size, len(pols), seed)) or {"cell": (name, seed)})
+    from wme.bench import ope
+
+    cfg = ope.ope_preset("smoke", methods=("erm",))
+    jobs = [("hopper-medium", "hopper", cache.dataset_path("hopper-medium"), {}, [{"name": "p"}] * 3, None)]
+    got = C._run_ray(cfg, tmp_path, jobs, "ray://head:10001")
+    assert fake.inits == ["ray://head:10001"]
+    assert got == {("hopper-medium", s): {"cell": ("hopper-medium", s)} for s in cfg.seeds}
+    assert ran == [("hopper-medium", "hopper", 400, 3, s) for s in cfg.seeds]
+
+
+def test_bench_ope(smoke_cache, tmp_path, monkeypatch):
+    """``wme bench ope`` end to end (local backend): the summary, the printed table and the files."""
     from wme.bench import ope
 
     root = smoke_cache[0]  # the OPE smoke preset's dataset is the shared smoke hopper-medium
     monkeypatch.setenv("WME_DATA_DIR", str(root))
     out = tmp_path / "ope"
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
-    try:
-        address = ray.get_runtime_context().gcs_address
-        rc, stdout, err = _wme("bench", "ope", "--preset", "smoke", "--methods", "erm", "--backend", "ray",
-                               "--ray-address", address, "--out", out, "--no-progress", root=root)
-    finally:
-        if started:
-            ray.shutdown()
+    rc, stdout, err = _wme("bench", "ope", "--preset", "smoke", "--methods", "erm", "--out", out, "--no-progress",
+                           root=root)
     assert rc == 0, err
     cfg = ope.ope_preset("smoke", methods=("erm",))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["methods"] == ["erm"] and summary["config"]["num_policies"] == cfg.num_policies
-    assert summary["command"].startswith("wme bench ope --preset smoke --methods erm --backend ray")
+    assert summary["command"].startswith("wme bench ope --preset smoke --methods erm")
     assert list(summary["datasets"]) == ["hopper-medium"]
     d = summary["datasets"]["hopper-medium"]
     assert d["card"]["size"] == 400 and len(d["policies"]) == len(d["true_returns"]) == cfg.num_policies

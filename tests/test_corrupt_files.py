@@ -1,6 +1,7 @@
 """Corrupt or mismatched saved files are refused with one message naming the file, and the CLI
 exits non-zero without a traceback."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -66,3 +67,15 @@ def test_cli_reports_a_corrupt_file_without_traceback(tmp_path):
     assert res.returncode == 2 and "Traceback" not in res.stderr and "no shipped behaviour policies" in res.stderr
     dbg = subprocess.run([exe, "--debug", *cmd[1:]], capture_output=True, text=True, env=env)
     assert dbg.returncode != 0 and "Traceback" in dbg.stderr
+
+
+@pytest.mark.parametrize("bad", ["../outside", "a/b", "..", ".", "", "x\\y", 7])
+def test_a_policy_name_from_checkpoints_json_that_leaves_its_directory_is_refused(tmp_path, bad):
+    from wme.checked_io import CorruptFileError, read_checkpoint_index
+
+    good = {"name": "step_00000500", "step": 500, "eval_return": 1.0}
+    (tmp_path / "checkpoints.json").write_text(json.dumps([good]))
+    assert read_checkpoint_index(tmp_path) == [good]
+    (tmp_path / "checkpoints.json").write_text(json.dumps([good, {**good, "name": bad}]))
+    with pytest.raises(CorruptFileError, match=r"checkpoints.json: the name .* is not a plain file name"):
+        read_checkpoint_index(tmp_path)

@@ -78,7 +78,14 @@ def test_train_killed_at_every_kind_of_place_equals_an_uninterrupted_run(train_d
     _run(_train(run), _env(train_data, "publish:2"), killed=True)
     assert (run / "iter2" / "stage").is_dir() and not (run / "iter2" / "mstep_resume" / "chunk_00000030").exists()
     assert list((run / "iter2" / "mstep_resume").glob(".tmp-*"))
-    # 5. a partial metrics line (a kill while appending), then the resume that finishes
+    # 5. after the final policy/ was published, before summary.json: the re-run publishes policy/ again ...
+    _run(_train(run), _env(train_data, "train_summary:1"), killed=True)
+    assert (run / "policy" / "policy.msgpack").is_file() and not (run / "summary.json").exists()
+    before = sha256_file(run / "policy" / "policy.msgpack")
+    # ... over the old one, killed in the middle of that swap: a complete policy/ is in place all along
+    _run(_train(run), _env(train_data, "publish_swap:1"), killed=True)
+    assert sha256_file(run / "policy" / "policy.msgpack") == before and (run / "policy" / "sac_spec.json").is_file()
+    # 6. a partial metrics line (a kill while appending), then the resume that finishes
     with open(run / "metrics.jsonl", "a") as f:
         f.write('{"stage": "mstep", "itera')
     res = _run(_train(run), _env(train_data), killed=False)
@@ -88,6 +95,7 @@ def test_train_killed_at_every_kind_of_place_equals_an_uninterrupted_run(train_d
     assert a == b
     assert _rows(ref / "metrics.jsonl") == _rows(run / "metrics.jsonl")
     assert sha256_file(ref / "policy" / "policy.msgpack") == sha256_file(run / "policy" / "policy.msgpack")
+    assert not list(run.glob(".tmp-*")) and not list(run.glob(".old-*"))
     for i in range(3):
         assert (sha256_file(ref / f"iter{i}" / "stage" / "model" / "state.msgpack")
                 == sha256_file(run / f"iter{i}" / "stage" / "model" / "state.msgpack"))

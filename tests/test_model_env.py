@@ -251,25 +251,36 @@ def test_from_run_on_a_train_directory_uses_the_last_stage_and_its_penalty(tmp_p
         ModelEnv.from_run(root, _hopper_like(n=200), iteration=0)
 
 
-@pytest.mark.parametrize("sb3", ["installed", "missing"])
-def test_sb3_sac_trains_in_the_model_env(model, data, sb3, monkeypatch):
-    if sb3 == "missing":  # the suite without the extra: `import stable_baselines3` fails
-        monkeypatch.setitem(sys.modules, "stable_baselines3", None)
-    env = ModelEnv(model, data.initial_observations, -1.0, 1.0, termination_fn=HOPPER, max_episode_steps=40,
-                   state_bounds=wrollout.divergence_bounds(data.observations, 1.0))
-    try:
-        from stable_baselines3 import SAC
-    except ImportError:  # the extra is not installed: random actions only
-        env.reset(seed=0)
-        for _ in range(200):
-            if any(env.step(env.action_space.sample())[2:4]):
-                env.reset()
-        assert env.num_steps == 200
-        return
+def _sb3_env(model, data):
+    return ModelEnv(model, data.initial_observations, -1.0, 1.0, termination_fn=HOPPER, max_episode_steps=40,
+                    state_bounds=wrollout.divergence_bounds(data.observations, 1.0))
+
+
+def test_the_model_env_steps_with_random_actions_and_resets(model, data):
+    env = _sb3_env(model, data)
+    env.reset(seed=0)
+    ends = 0
+    for _ in range(200):
+        if any(env.step(env.action_space.sample())[2:4]):
+            ends += 1
+            env.reset()
+    assert env.num_steps == 200
+
+
+def test_sb3_sac_trains_in_the_model_env(model, data):
+    """stable-baselines3 (in the test extra) trains SAC in the model env: gradient steps are taken and the
+    actor's weights move; its deterministic actions are in the action box."""
+    import torch
+    from stable_baselines3 import SAC
+
+    env = _sb3_env(model, data)
     agent = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, buffer_size=500, train_freq=4, seed=0,
                 device="cpu", policy_kwargs={"net_arch": [16, 16]})
+    before = [p.detach().clone() for p in agent.actor.parameters()]
     agent.learn(total_timesteps=200)
     assert env.num_steps == 200 and agent.num_timesteps == 200
+    assert agent._n_updates == len([t for t in range(51, 201) if t % 4 == 0])  # a step every train_freq after learning_starts
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.actor.parameters()))
     action, _ = agent.predict(env.reset(seed=0)[0], deterministic=True)
     assert action.shape == (A,) and np.all(np.abs(action) <= 1.0)
 

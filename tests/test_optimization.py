@@ -832,17 +832,21 @@ def test_local_process_pool_reads_back_finished_cells(grid, capsys):
 
 
 def test_ray_backend_against_a_local_ray_instance(grid, tmp_path):
-    """The real Ray path: a local instance started here runs one smoke cell as a remote task in a
-    Ray worker process (WME_DATA_DIR forwarded) and gets the same summary as the local run."""
+    """The real Ray path (the suite's one real Ray instance): the local instance ``start_ray`` starts, with no
+    dashboard and so no jobs API, runs one smoke cell as a remote task in a Ray worker process
+    (WME_DATA_DIR forwarded) and gets the same summary as the local run."""
+    import socket
+
     import ray  # in the test extra, so this runs (never skips) wherever the tests run
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    assert not ray.is_initialized()
     try:
         rep = D.run_d4rl_grid(["hopper-medium"], [0.0], 1, "smoke", str(tmp_path), backend="ray", progress=False)
+        node = ray._private.worker.global_worker.node
+        assert not node.address_info.get("webui_url")  # no dashboard, no jobs API
+        with socket.socket() as s:
+            assert s.connect_ex(("127.0.0.1", 8265)) != 0, "something serves the dashboard's default port"
     finally:
-        if started:
-            ray.shutdown()
+        ray.shutdown()
     ours = rep["rows"]["hopper-medium"]["ours"]["alpha=0"]
     local = grid["report"]["rows"]["hopper-medium"]["ours"]["alpha=0"]
     assert ours["failed"] == [] and ours["n"] == 1

@@ -20,6 +20,28 @@ class CorruptFileError(ValueError):
     """A saved file is missing, truncated, garbled or written for another architecture."""
 
 
+def checked_file_name(name, source) -> str:
+    """``name`` (read from the file ``source``) if it is a plain file name that stays in its directory: a non-empty
+    string without path separators, not ``.`` or ``..``, no NUL; else CorruptFileError naming ``source``."""
+    if (not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name
+            or (os.sep in name) or (os.altsep and os.altsep in name) or "\0" in name):
+        raise CorruptFileError(f"{source}: the name {name!r} is not a plain file name (no path separators, "
+                               "not '.' or '..'); the file is garbled or was not written by wme")
+    return name
+
+
+def read_checkpoint_index(run_dir) -> list[dict]:
+    """The entries of a behaviour run's ``checkpoints.json`` (a list of dicts), each ``name`` checked by
+    :func:`checked_file_name` before it goes into a path; CorruptFileError naming the file otherwise."""
+    path = os.path.join(os.fspath(run_dir), "checkpoints.json")
+    index = read_json_file(path, "a behaviour run's checkpoint index")
+    if not isinstance(index, list) or not all(isinstance(c, dict) for c in index):
+        raise CorruptFileError(f"{path}: not a list of checkpoint entries (garbled)")
+    for c in index:
+        checked_file_name(c.get("name"), path)
+    return index
+
+
 def read_json_file(path, what: str) -> dict:
     """The JSON object in ``path``; CorruptFileError if it is missing or not valid JSON."""
     path = os.fspath(path)

@@ -63,8 +63,9 @@ def paper_reference_path() -> Path:
 
 
 def start_ray(address: Optional[str] = None):
-    """The ``ray`` module, connected: ``ray.init(address=address or $RAY_ADDRESS)`` (a new local instance
-    when neither is set) unless Ray is already initialised in this process. ValueError when Ray (the
+    """The ``ray`` module, connected: ``ray.init(address=address or $RAY_ADDRESS)`` unless Ray is already
+    initialised in this process. When neither is set, a new local instance without the dashboard (and so
+    without its jobs API: no HTTP server that accepts jobs from any local user). ValueError when Ray (the
     optional extra ``wme[ray]``) is not installed."""
     try:
         import ray
@@ -72,5 +73,5 @@ def start_ray(address: Optional[str] = None):
         raise ValueError("backend 'ray' needs the optional extra: pip install 'wme[ray]'") from e
     address = address or os.environ.get("RAY_ADDRESS")
     if not ray.is_initialized():
-        ray.init(address=address) if address else ray.init()
+        ray.init(address=address) if address else ray.init(include_dashboard=False)
     return ray

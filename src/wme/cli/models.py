@@ -68,11 +68,39 @@ class ModelFit:
         }
         print(json.dumps(result, indent=2))
         if self.out:
-            models.save_model(model, self.out)
-            with open(os.path.join(self.out, "fit.json"), "w") as f:
-                json.dump(result, f, indent=2)
+            _publish_model(self.out, model, result)
             print(f"saved model to {self.out}")
         return 0
+
+
+MODEL_FILES = {"config.json", "state.msgpack", "fit.json"}
+
+
+def _publish_model(out: str, model, result: dict) -> None:
+    """The model files and fit.json written whole into ``out`` (``wme.rundir.publish_dir``: a kill leaves the
+    old model or the new one); an ``out`` holding anything else is refused, not replaced."""
+    import glob
+    import shutil
+
+    from wme import models
+    from wme.jsonio import write_json_atomic
+    from wme.rundir import publish_dir, recover_dir
+
+    recover_dir(out)
+    parent, name = os.path.split(os.path.abspath(out))
+    for left in glob.glob(os.path.join(glob.escape(parent), f".tmp-{glob.escape(name)}-*")):  # a killed fit's
+        shutil.rmtree(left, ignore_errors=True)
+    if os.path.exists(out):
+        other = sorted(set(os.listdir(out)) - MODEL_FILES) if os.path.isdir(out) else [out]
+        if other:
+            raise ValueError(f"--out {out} holds other files than a saved model ({', '.join(other[:3])}); "
+                             "choose a new directory")
+
+    def write(tmp):
+        models.save_model(model, str(tmp))
+        write_json_atomic(os.path.join(tmp, "fit.json"), result)
+
+    publish_dir(out, write)
 
 
 @dataclasses.dataclass(frozen=True)

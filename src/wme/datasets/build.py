@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wme.checked_io import read_checkpoint_index
 from wme.data import cache
 from wme.data.dataset import Dataset
 from wme.data.names import KINDS, TASKS, build_command, parse_name
@@ -154,7 +155,7 @@ class _Behaviour:
             self.run_dir = B.ensure_behaviour_run(task, preset, seed, steps, train_missing=train_missing,
                                                   progress=progress)
             cfg = json.loads((self.run_dir / "config.json").read_text())
-            self.index = json.loads((self.run_dir / "checkpoints.json").read_text())
+            self.index = read_checkpoint_index(self.run_dir)
             self.settings = {"source": "train", "command": B.behaviour_command(task, preset, seed, steps),
                              "config": cfg["online"], "run_dir": str(self.run_dir)}
             self.identity = sha256_file(self.run_dir / "checkpoints.json")

@@ -163,6 +163,7 @@ class _RunDir:
 
     def _open(self) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(self.root)  # what a kill left of a publication or a file replace (policy/, summary.json)
         if (self.root / "iter0" / "stage.json").is_file():
             raise CorruptRunError(f"{self.root} was written by an older wme (iter0/stage.json, not a published "
                                   f"iter0/stage/ directory); it cannot be resumed. Use a new out_dir or delete it.")

@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from wme.bench.claims import compute_claimed
 from wme.bench.common import _clean, _read_json, _write_json, start_ray
+from wme.checked_io import read_checkpoint_index
 from wme.bench.ope.config import OPEConfig
 from wme.bench.ope.metrics import value_bounds
 from wme.precision import without_float32_precision
@@ -79,7 +80,7 @@ class _Runner:
             keep = spread_over_values([p["screen_value"] for p in pols], self.cfg.num_policies)
             return [dict(pols[i], source="shipped") for i in keep]
         run = Path(card["behaviour"]["run_dir"])
-        index = json.loads((run / "checkpoints.json").read_text())
+        index = read_checkpoint_index(run)
         chosen = select_target_policies(index, self.cfg.num_policies)
         return [dict(c, path=str(run / "checkpoints" / c["name"]), source=f"behaviour run {run.name}") for c in chosen]
 

@@ -75,7 +75,9 @@ def screen_checkpoints(run_dirs, task: str, *, episodes: int = 5, gamma: float =
 
     runs = [Path(run_dirs)] if isinstance(run_dirs, (str, Path)) else [Path(r) for r in run_dirs]
     done = json.loads(cache.read_text()) if cache is not None and cache.exists() else {}
-    todo = [(r, c) for r in runs for c in json.loads((r / "checkpoints.json").read_text())]
+    from wme.checked_io import read_checkpoint_index
+
+    todo = [(r, c) for r in runs for c in read_checkpoint_index(r)]
     out = []
     for run_dir, c in tqdm(todo, desc=f"screening {task} checkpoints", disable=not progress):
         name = f"{run_label(run_dir)}_{c['name']}"
@@ -123,7 +125,7 @@ def shipped_targets(task: str) -> list[dict]:
     """The shipped target set of ``task``: its entries (``name``, ``step``, ``screen_value``, ...) each with
     ``path`` (the policy directory) and ``eval_return`` (the screening return); every file's sha256 is
     checked against ``targets.json``."""
-    from wme.checked_io import read_json_file
+    from wme.checked_io import checked_file_name, read_json_file
 
     root = shipped_root() / task / TARGETS_DIR
     path = root / TARGETS_FILE
@@ -133,7 +135,9 @@ def shipped_targets(task: str) -> list[dict]:
     doc = read_json_file(path, "an OPE target-policy set")
     out = []
     for e in doc["targets"]:
+        checked_file_name(e.get("name"), path)
         for f, want in e["files"].items():
+            checked_file_name(f, path)
             fp = root / e["name"] / f
             if not fp.is_file():
                 raise FileNotFoundError(f"{fp}: this file of the shipped {task} target set is missing")
