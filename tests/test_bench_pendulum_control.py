@@ -47,7 +47,17 @@ def test_pendulum_control_smoke_grid(tmp_path):
     for a, row in res["alphas"].items():
         vals = [cells[(sd, float(a))]["true_return"] for sd in cfg.seeds]
         assert row["returns"] == vals and row["mean"] == pytest.approx(np.mean(vals))
-        assert all(-200.0 < v <= 0.0 for v in vals)  # reward in (-1, 0], 200 discounted steps
+    # each cell's true value is that of the policy its run published (true_return, key 0, the preset's episodes)
+    import jax
+
+    from wme.agents.sac import load_policy
+    from wme.envs.pendulum import true_return
+
+    for sd in cfg.seeds:
+        for a in cfg.alphas:
+            policy = load_policy(str(out / "runs" / PC._cell_name(sd, a) / "policy"), deterministic=True)[0]
+            ret = true_return(policy, jax.random.PRNGKey(0), num_episodes=cfg.true_return_episodes)[0]
+            assert ret == pytest.approx(cells[(sd, a)]["true_return"], rel=1e-5, abs=1e-4)
     d = res["alphas"]["0.2"]["vs_alpha0"]
     base = [cells[(sd, 0.0)]["true_return"] for sd in cfg.seeds]
     assert d["per_seed"] == pytest.approx(list(np.subtract(res["alphas"]["0.2"]["returns"], base)))

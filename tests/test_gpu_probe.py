@@ -33,17 +33,14 @@ def _run_script(smoke_cache, out: Path, *args) -> dict:
 
 
 @pytest.mark.slow
-def test_the_calibration_plans_at_least_one_chunk_when_the_budget_is_spent(smoke_cache, tmp_path):
+def test_the_shell_script_runs_the_tiny_probe_and_writes_one_json(smoke_cache, tmp_path):
+    """The script once (it compiles the vmapped Algorithm 3 at XLA's default level, the suite's slowest
+    program): the calibration with its budget already spent plans one chunk, then the probe's record."""
     rec = _run_script(smoke_cache, tmp_path, "--tiny", "--calibrate", "--calibration-steps", "20", "--budget-s", "1")
     cal = rec["calibration"]
     assert cal["steps_per_chunk"] == 20 and cal["seeds"] == 2 and cal["remaining_budget_s"] < 0
     assert cal["iterations_per_second_per_seed"] == pytest.approx(20 / cal["second_chunk_seconds"])
     assert rec["mstep_steps"] == 60  # one chunk of the smoke preset (eval_interval 60)
-
-
-@pytest.mark.slow
-def test_the_shell_script_runs_the_tiny_probe_and_writes_one_json(smoke_cache, tmp_path):
-    rec = _run_script(smoke_cache, tmp_path, "--tiny")
     assert rec["preset"] == "smoke" and rec["seeds"] == [0, 1] and rec["alphas"] == [0.0, 0.2]
     assert rec["mstep_steps"] == 60 and rec["paper_fraction_of_mstep"] == 60 / 500_000
     assert set(rec["scores"]) == {"0", "0.2"}

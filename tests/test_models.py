@@ -74,14 +74,19 @@ def test_unit_weights_give_exactly_the_erm_loss_and_fit():
     np.testing.assert_array_equal(h_erm.holdout_loss, h_one.holdout_loss)
 
 
-def test_weights_change_the_fit():
-    data = _toy()
+def test_weights_improve_the_weighted_held_out_loss():
+    """Weighted MLE minimises the weighted loss: on fresh rows weighted by the same rule (1.9 where x_0 > 0,
+    else 0.1) its elites' weighted NLL is lower than the ERM fit's and than a fit whose weights were
+    shuffled against the rows (same weights, wrong rows). Margins measured at seeds 3 and 4: 0.34 to 0.49
+    nats below either; the test asks 0.1."""
+    data, fresh = _toy(), _toy(n=400, seed=1)
+    rule = lambda d: np.where(d.observations[:, 0] > 0, 1.9, 0.1).astype(np.float32)  # noqa: E731
+    w = rule(data)
     key = jax.random.PRNGKey(3)
-    w = np.where(data.observations[:, 0] > 0, 1.9, 0.1).astype(np.float32)
-    m_erm, _ = models.fit(key, data, SMALL)
-    m_w, _ = models.fit(key, data, SMALL, weights=w)
-    diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree_util.tree_leaves(m_erm.params), jax.tree_util.tree_leaves(m_w.params)))
-    assert diff > 1e-3
+    fits = {"erm": models.fit(key, data, SMALL)[0], "weighted": models.fit(key, data, SMALL, weights=w)[0],
+            "shuffled": models.fit(key, data, SMALL, weights=np.random.default_rng(0).permutation(w))[0]}
+    loss = {k: float(np.mean(models.evaluate_nll(m, fresh, rule(fresh))[np.asarray(m.elites)])) for k, m in fits.items()}
+    assert loss["weighted"] < loss["erm"] - 0.1 and loss["weighted"] < loss["shuffled"] - 0.1, loss
 
 
 def test_bad_weights_are_refused_with_one_message():

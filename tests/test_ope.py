@@ -100,7 +100,8 @@ def test_evaluate_policy_api_errors_and_erm_result():
     for other in (1.0, 0.99):
         m2, _ = _direct_model_return(out.result.model, data, pol, gamma=other, horizon=20, episodes=512)
         assert abs(many.estimate - m2) > 4 * np.hypot(many.standard_error, se), (other, many.estimate, m2)
-    assert 0.0 <= out.diagnostics["diverged_fraction"] <= 1.0 and out.diagnostics["divergence_factor"] == 1.0
+    k = out.diagnostics["diverged_fraction"] * 16  # a whole number of the 16 episodes
+    assert k == pytest.approx(round(k), abs=1e-6) and out.diagnostics["divergence_factor"] == 1.0
     assert json.dumps(out.to_dict())
 
 
@@ -184,15 +185,21 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
             assert m[k]["mean"] == pytest.approx(v.mean(), rel=1e-9, abs=1e-12), k
             assert m[k]["std"] == pytest.approx(v.std(), rel=1e-9, abs=1e-12), k
         assert m["seconds"]["n"] == len(cfg.seeds) and m["seconds"]["mean"] > 0
+    cells = [json.loads((tmp_path / "out" / "partial" / f"hopper-medium_seed{s}.json").read_text()) for s in cfg.seeds]
     for name, m in d["methods"].items():
         if name == "fqe":  # no model episodes
             assert m["diverged_fraction"]["mean"] is None
             # estimates beyond [min r, max r] / (1 - gamma) of each seed's subsample, counted
             recs = [json.loads(p.read_text()) for p in sorted((tmp_path / "out" / "partial").glob("fqe_*.json"))]
             assert m["outside_value_bounds"]["of"] == len(recs) == len(cfg.seeds) * cfg.num_policies
-            assert 0 <= m["outside_value_bounds"]["count"] <= len(recs)
+            outside = [not dg["value_bounds"][0] <= e <= dg["value_bounds"][1] for c in cells
+                       for dg, e in zip(c["diagnostics"]["fqe"], c["estimates"]["fqe"])]
+            assert m["outside_value_bounds"]["count"] == sum(outside)
         else:
-            assert 0.0 <= m["diverged_fraction"]["mean"] <= 1.0 and "diverged_fraction" in m["per_seed"][0]
+            # per seed the mean over the target policies of each estimate's diverged fraction, then over seeds
+            per_seed = [np.mean([dg["diverged_fraction"] for dg in c["diagnostics"][name]]) for c in cells]
+            assert [p["diverged_fraction"] for p in m["per_seed"]] == pytest.approx(per_seed)
+            assert m["diverged_fraction"]["mean"] == pytest.approx(np.mean(per_seed))
     for f in ("summary.json", "report.md", "scatter.png"):
         assert (tmp_path / "out" / f).is_file()
     # resumable: a second run reads the partial results and gives the same summary

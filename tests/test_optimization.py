@@ -86,9 +86,11 @@ def test_smoke_run_writes_a_complete_run_directory(grid, alpha):
         assert sum(p["updates"] for p in curve) == cfg.mstep_steps - cfg.learning_starts
         assert 0 < sum(p["transitions"] for p in curve) <= cfg.mstep_steps * cfg.num_envs
         # diverged counts of the simulated-return evaluations (episodes mode: also of the training episodes)
-        assert all(0.0 <= p["simulated_diverged_fraction"] <= 1.0 for p in curve)
-        assert all(p["episode_diverged_fraction"] is None or 0.0 <= p["episode_diverged_fraction"] <= 1.0
-                   for p in curve)
+        # a whole number of the sim_eval_episodes episodes; diverged / ended training episodes of its chunk
+        for p in curve:
+            k = p["simulated_diverged_fraction"] * cfg.sim_eval_episodes
+            assert k == pytest.approx(round(k), abs=1e-6)
+            assert p["episode_diverged_fraction"] == (p["diverged"] / p["episodes"] if p["episodes"] else None)
     # files: config, metrics, checkpoints, plot
     with open(d / "config.json") as f:
         assert json.load(f)["config"] == cfg.to_dict()

@@ -128,8 +128,18 @@ def test_algorithm3_smoke_run_on_the_pendulum(tmp_path):
     s = res.summary
     assert s["task"] == "pendulum" and s["normalized_score"] is None
     assert np.isfinite(s["return_mean"]) and np.isfinite(s["discounted_return_mean"])
-    assert s["return_mean"] <= 0 and len(s["curves"]) == cfg.num_iterations
+    assert len(s["curves"]) == cfg.num_iterations
     assert (tmp_path / "run" / "summary.json").is_file() and (tmp_path / "run" / "fig2.png").is_file()
+    # the reported score is the returned policy's, and the published policy/ is that policy: each evaluated
+    # again (the final evaluation's episodes, seed 20,000 + seed) gives the summary's return
+    from wme.agents.sac import load_policy
+    from wme.algorithms.optimization.returns import real_returns
+
+    again = real_returns("pendulum", res.actor_params, res.spec, cfg, cfg.final_eval_episodes, 20_000)
+    assert again["mean"] == pytest.approx(s["return_mean"], rel=1e-6)
+    saved = load_policy(str(tmp_path / "run" / "policy"))[2]
+    assert real_returns("pendulum", saved, res.spec, cfg, cfg.final_eval_episodes, 20_000)["mean"] == \
+        pytest.approx(s["return_mean"], rel=1e-6)
     hopper_cfg = O.optimization_preset("smoke", model=wmodels.pendulum_model_config(max_epochs=2))
     with pytest.raises(ValueError, match="needs a task with a known reward"):
         O.optimize(0, data, task="hopper", config=hopper_cfg, progress=False)
