@@ -89,3 +89,34 @@ def in_smoke_cache(smoke_cache, monkeypatch):
     """Function-scoped: WME_DATA_DIR set to the shared smoke cache."""
     monkeypatch.setenv("WME_DATA_DIR", str(smoke_cache[0]))
     return smoke_cache
+
+
+def _shared_base(tmp_path_factory):
+    """The session's temporary root that every pytest-xdist worker of this run shares."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@pytest.fixture(scope="session")
+def ope_smoke_run(smoke_cache, tmp_path_factory):
+    """{"out", "stdout"}: ``wme bench ope --preset smoke --methods erm --out OUT --no-progress`` on the smoke
+    cache, run once per session (the first xdist worker to take the file lock runs it, the others read it). Its
+    users (tests/test_cli_commands.py::test_bench_ope, and as the uninterrupted reference
+    tests/test_kill_resume.py::test_ope_cell_killed_mid_cell_equals_an_uninterrupted_run) only read it."""
+    import subprocess
+
+    from filelock import FileLock
+
+    shared = _shared_base(tmp_path_factory)
+    out, done = shared / "ope_smoke", shared / "ope_smoke.stdout"
+    with FileLock(str(shared / "ope_smoke.lock")):
+        if not done.is_file():
+            shutil.rmtree(out, ignore_errors=True)
+            env = {**os.environ, "WME_DATA_DIR": str(smoke_cache[0])}
+            env.pop("WME_FAULT", None)
+            exe = os.path.join(os.path.dirname(sys.executable), "wme")
+            res = subprocess.run([exe, "bench", "ope", "--preset", "smoke", "--methods", "erm", "--out", str(out),
+                                  "--no-progress"], env=env, capture_output=True, text=True, timeout=1200)
+            assert res.returncode == 0, res.stderr[-3000:]
+            done.write_text(res.stdout)
+    return {"out": out, "stdout": done.read_text()}

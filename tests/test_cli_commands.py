@@ -196,16 +196,12 @@ def test_bench_ope_ray_backend_sends_one_task_per_cell(smoke_cache, tmp_path, mo
     assert ran == [("hopper-medium", "hopper", 400, 3, s) for s in cfg.seeds]
 
 
-def test_bench_ope(smoke_cache, tmp_path, monkeypatch):
-    """``wme bench ope`` end to end (local backend): the summary, the printed table and the files."""
+def test_bench_ope(ope_smoke_run):
+    """``wme bench ope --preset smoke --methods erm`` end to end (local backend; the session's run of it, see
+    conftest): the summary, the printed table and the files."""
     from wme.bench import ope
 
-    root = smoke_cache[0]  # the OPE smoke preset's dataset is the shared smoke hopper-medium
-    monkeypatch.setenv("WME_DATA_DIR", str(root))
-    out = tmp_path / "ope"
-    rc, stdout, err = _wme("bench", "ope", "--preset", "smoke", "--methods", "erm", "--out", out, "--no-progress",
-                           root=root)
-    assert rc == 0, err
+    out, stdout = ope_smoke_run["out"], ope_smoke_run["stdout"]
     cfg = ope.ope_preset("smoke", methods=("erm",))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["methods"] == ["erm"] and summary["config"]["num_policies"] == cfg.num_policies
@@ -223,16 +219,6 @@ def test_bench_ope(smoke_cache, tmp_path, monkeypatch):
     assert f"wrote {out / 'summary.json'}, report.md and scatter.png" in stdout
     assert "hopper-medium" in (out / "report.md").read_text()
     assert (out / "scatter.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # the seed record the Ray worker wrote, computed again by the local backend (true returns kept)
-    record = out / "partial" / "hopper-medium_seed0.json"
-    remote = json.loads(record.read_text())
-    record.unlink()
-    local = ope.run_ope_benchmark(cfg, str(out), progress=False, command="test")
-    assert json.loads(record.read_text())["rows"] == remote["rows"] == 400
-    np.testing.assert_allclose(local["datasets"]["hopper-medium"]["methods"]["erm"]["estimates"], est,
-                               rtol=1e-5, atol=1e-4)
-    assert local["datasets"]["hopper-medium"]["true_returns"] == d["true_returns"]
-
 
 # ------------------------------------------------------------------------------ bad inputs
 

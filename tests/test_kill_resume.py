@@ -106,11 +106,14 @@ def _ope(out):
     return [WME, "bench", "ope", "--preset", "smoke", "--methods", "erm", "--out", str(out), "--no-progress"]
 
 
-def test_ope_cell_killed_mid_cell_equals_an_uninterrupted_run(train_data, tmp_path):
-    """``wme bench ope``: a kill in the middle of a (dataset, seed) cell (during its ERM fit, after
-    the true returns were recorded) loses only that cell; the resumed summary equals the uninterrupted one."""
-    ref, run = tmp_path / "ref", tmp_path / "run"
-    _run(_ope(ref), _env(train_data), killed=False)
+def test_ope_cell_killed_mid_cell_equals_an_uninterrupted_run(train_data, ope_smoke_run, tmp_path):
+    """``wme bench ope``: a kill while the true returns are computed (after the first target policy's real
+    episodes were recorded, during the second's) loses only that policy's; a kill in the middle of a (dataset,
+    seed) cell (during its ERM fit, after the true returns were recorded) loses only that cell; the resumed
+    summary equals the uninterrupted one."""
+    ref, run = ope_smoke_run["out"], tmp_path / "run"
+    _run(_ope(run), _env(train_data, "true_return:2"), killed=True)
+    assert len(list((run / "partial").glob("true_*.json"))) == 1
     _run(_ope(run), _env(train_data, "model_fit:1"), killed=True)
     part = run / "partial"
     assert sorted(p.name for p in part.glob("true_*.json"))  # the true returns were kept

@@ -4,7 +4,11 @@ The comparison runs in a child process at XLA's default optimisation level: unde
 ``--xla_backend_optimization_level=0`` (conftest, for compilation speed) the vmapped M-step program turns
 SAC's parameters to NaN after some tens of iterations (on the pendulum and on the smoke hopper data alike),
 while the same program at the default level, and its op-by-op re-run under ``jax_debug_nans``, stay finite
-and match the sequential runs. The library's own runs always use the default level."""
+and match the sequential runs. The library's own runs always use the default level.
+
+This child is also where every compiled hot path runs at the default level, the level users run: the
+ensemble fit (the model stages), the SAC updates, the M-step and the model rollouts, both in ``optimize`` and
+vmapped over seeds in ``optimize_seeds``, compared seed by seed."""
 
 import json
 import os
@@ -34,7 +38,8 @@ def _data():
 
 
 _CHILD = textwrap.dedent("""
-    import json, sys
+    import json, os, sys
+    assert "optimization_level" not in os.environ.get("XLA_FLAGS", ""), "not at XLA's default level"
     sys.path.insert(0, {tests!r})
     from test_optimize_seeds import SEEDS, _cfg, _data
     from wme.algorithms import optimization as O

@@ -21,6 +21,7 @@ from wme.checked_io import read_checkpoint_index
 from wme.bench.ope.config import OPEConfig
 from wme.bench.ope.metrics import value_bounds
 from wme.precision import without_float32_precision
+from wme.rundir import fault_point
 
 
 def select_target_policies(index: list[dict], k: int) -> list[dict]:
@@ -105,6 +106,7 @@ class _Runner:
                "true_return_se": float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else None,
                "undiscounted_return": float(np.mean(und)), "episodes": int(d.size),
                "discounted_returns": have, "undiscounted_returns": und}
+        fault_point("true_return")  # a kill here loses this policy's episodes only: the resume redoes them
         _write_json(path, rec)
         return rec
 
