@@ -186,8 +186,20 @@ def test_cli_on_the_finished_study(smoke_run):
 
 
 def test_partial_rerun_recomputes_only_missing_and_is_deterministic(smoke_run):
+    """A (seed, method) record removed is recomputed, also after ``wme evaluate pendulum`` was killed while
+    it replaced that pair's model directory (``WME_FAULT=publish_swap``): a complete model directory is in
+    place, the record not yet written; the resume gives the first run's numbers."""
+    import os
+    import signal
+
     out, summary = smoke_run
     (out / "partial" / "seed0_full.json").unlink()
+    exe = str(Path(sys.executable).with_name("wme"))
+    res = subprocess.run([exe, "evaluate", "pendulum", "--preset", "smoke", "--out", str(out), "--no-progress"],
+                         capture_output=True, text=True, env={**os.environ, "WME_FAULT": "publish_swap:1"})
+    assert res.returncode == -signal.SIGKILL, res.stderr[-2000:]
+    assert not (out / "partial" / "seed0_full.json").exists()
+    assert (out / "partial" / "seed0_full_model" / "state.msgpack").is_file()
     again = run_pendulum_study(pendulum_preset("smoke"), str(out), progress=False, command="pytest smoke")
     # full was recomputed from the ERM model saved on disk: the same numbers as the first run
     assert again["methods"]["full"]["estimates"] == summary["methods"]["full"]["estimates"]

@@ -132,12 +132,13 @@ def test_two_jobs_taking_over_one_abandoned_claim_cannot_both_win(tmp_path, monk
 
 
 def test_two_processes_racing_for_an_abandoned_claim_one_wins(tmp_path):
-    """Real processes, many rounds: each round exactly one of two racing takers holds the cell."""
+    """Real processes (one round: the interleavings are the simulated test's job): exactly one of two racing
+    takers of an abandoned claim holds the cell."""
     ctx = mp.get_context("spawn")
     dead = ctx.Process(target=time.sleep, args=(0,))
     dead.start()
     dead.join()
-    for k in range(2):
+    for k in range(1):
         r = tmp_path / f"cell{k}.json"
         _write_claim(r, host=socket.gethostname(), pid=dead.pid, token="dead")
         q = ctx.Queue()

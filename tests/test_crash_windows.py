@@ -118,3 +118,17 @@ def test_a_kill_before_a_single_file_replace_keeps_the_old_file(tmp_path):
     assert json.loads(path.read_text()) == {"v": "old"}
     remove_temporaries(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
+
+
+def test_published_files_and_directories_get_the_umask_permissions(tmp_path):
+    """Unlike tempfile's private 0600 / 0700, what is published is as readable as a plainly written file."""
+    umask = os.umask(0o022)
+    try:
+        from wme.jsonio import write_json_atomic
+
+        write_json_atomic(tmp_path / "a.json", {"x": 1})
+        publish_dir(tmp_path / "d", lambda tmp: (tmp / "f").write_text("x"))
+        assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
+        assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+    finally:
+        os.umask(umask)

@@ -37,8 +37,8 @@ import hashlib
 import json
 import os
 import shutil
+import secrets
 import signal
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Callable, Iterator, Optional
@@ -121,6 +121,31 @@ def fsync_tree(root) -> None:
         fsync_dir(dirpath)
 
 
+def unique_file(directory, prefix: str, suffix: str = "") -> Path:
+    """Create and return a new empty file ``directory/PREFIX<random>SUFFIX`` (``O_CREAT | O_EXCL``: no other
+    process or thread gets the same one), with the permissions the umask gives (unlike ``tempfile``'s 0600)."""
+    for _ in range(100):
+        p = Path(directory) / f"{prefix}{secrets.token_hex(4)}{suffix}"
+        try:
+            os.close(os.open(p, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+            return p
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name {prefix}*{suffix} in {directory}")
+
+
+def unique_dir(directory, prefix: str) -> Path:
+    """Create and return a new empty directory ``directory/PREFIX<random>`` (the umask's permissions)."""
+    for _ in range(100):
+        p = Path(directory) / f"{prefix}{secrets.token_hex(4)}"
+        try:
+            p.mkdir(0o777)
+            return p
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name {prefix}* in {directory}")
+
+
 @contextlib.contextmanager
 def atomic_path(path, suffix: Optional[str] = None) -> Iterator[str]:
     """Yield a unique temporary path beside ``path`` (``.tmp-NAME-XXXXXXXX[suffix]``, suffix default
@@ -129,9 +154,7 @@ def atomic_path(path, suffix: Optional[str] = None) -> Iterator[str]:
     ``path`` as it was; a kill leaves a ``.tmp-*`` file that :func:`remove_temporaries` deletes."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-",
-                               suffix=path.suffix if suffix is None else suffix)
-    os.close(fd)
+    tmp = str(unique_file(path.parent, f".tmp-{path.name}-", path.suffix if suffix is None else suffix))
     try:
         yield tmp
         fsync_file(tmp)
@@ -213,7 +236,7 @@ def publish_dir(final, write: Callable[[Path], None]) -> Path:
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".tmp-{final.name}-"))
+    tmp = unique_dir(final.parent, f".tmp-{final.name}-")
     try:
         write(tmp)
     except BaseException:
@@ -235,7 +258,7 @@ def install_dir(tmp, final) -> Path:
         elif _exchange(tmp, final):
             fault_point("publish_swap")  # the new directory is in place, the old one under tmp's name
         else:
-            old = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".old-{final.name}-"))
+            old = unique_dir(final.parent, f".old-{final.name}-")
             os.rename(final, old)  # (an empty directory is replaced by rename on POSIX)
             fault_point("publish_swap")
             os.rename(tmp, final)
@@ -405,5 +428,5 @@ class JsonlLog:
 __all__ = [
     "CorruptRunError", "JsonlLog", "MANIFEST", "atomic_path", "fault_point", "fsync_dir", "fsync_file",
     "fsync_tree", "install_dir", "publish_dir", "publish_stage", "recover_dir", "remove_temporaries", "sha256_file", "step_dirs",
-    "validate_stage", "write_bytes_atomic", "write_manifest",
+    "unique_dir", "unique_file", "validate_stage", "write_bytes_atomic", "write_manifest",
 ]

@@ -20,7 +20,6 @@ import glob
 import json
 import os
 import socket
-import tempfile
 import threading
 import time
 import uuid
@@ -121,10 +120,10 @@ def _remove_abandoned(result: Path, who: dict) -> None:
 def try_claim(result: Path) -> bool:
     """Claim ``result`` for this process: True if it holds the claim now, False if another live job does."""
     p = claim_path(result)
-    fd, mine = tempfile.mkstemp(dir=p.parent, prefix=f".tmp-{p.name}-")  # unique, also across threads
-    with os.fdopen(fd, "w") as f:
-        f.write(json.dumps({**_me(), "time": time.time()}))
-    mine = Path(mine)
+    from wme.rundir import unique_file
+
+    mine = unique_file(p.parent, f".tmp-{p.name}-")  # unique, also across threads
+    mine.write_text(json.dumps({**_me(), "time": time.time()}))
     try:
         for _ in range(3):
             try:

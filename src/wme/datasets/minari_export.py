@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -51,7 +50,7 @@ def write_minari(data: Dataset, name: str, card: dict, root=None) -> Path:
 
     from minari.storage.datasets_root_dir import get_dataset_path
 
-    from wme.rundir import install_dir
+    from wme.rundir import install_dir, unique_dir
 
     task = card["task"]
     old = os.environ.get("MINARI_DATASETS_PATH")
@@ -59,7 +58,7 @@ def write_minari(data: Dataset, name: str, card: dict, root=None) -> Path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(root).resolve())
     dataset_id = minari_id(name)
     final_root = get_dataset_path()  # (MINARI_DATASETS_PATH, or Minari's default root)
-    staging = Path(tempfile.mkdtemp(dir=final_root, prefix=".tmp-minari-"))
+    staging = unique_dir(final_root, ".tmp-minari-")
     os.environ["MINARI_DATASETS_PATH"] = str(staging)
     try:
         env = gym.make(GYM_IDS[task], max_episode_steps=1000)
