@@ -37,9 +37,31 @@ def test_config_checks():
 
 @pytest.mark.slow
 def test_pendulum_control_smoke_grid(tmp_path):
+    """The smoke grid, first run as ``wme bench pendulum-control`` killed in its second cell (seed 0, alpha 0.2:
+    at its first E-step, ``WME_FAULT=estep:1``), then resumed here; the resumed cell equals an uninterrupted
+    run of it, and the summary's numbers are the cells'."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
     cfg = PC.pendulum_control_preset("smoke")
     out = tmp_path / "pc"
+    exe = str(Path(sys.executable).with_name("wme"))
+    res = subprocess.run([exe, "bench", "pendulum-control", "--preset", "smoke", "--out", str(out), "--no-progress"],
+                         capture_output=True, text=True, env={**os.environ, "WME_FAULT": "estep:1"})
+    assert res.returncode == -signal.SIGKILL, res.stderr[-2000:]
+    assert sorted(p.name for p in (out / "cells").iterdir()) == ["seed0_alpha0.json"]
     s = PC.run_pendulum_control(cfg, str(out), progress=False, command="test")
+    # the killed-and-resumed cell against an uninterrupted run of it (its iteration 0 copied from the same source)
+    ref = tmp_path / "ref"
+    shutil.copytree(out / "runs" / "seed0_alpha0", ref / "runs" / "seed0_alpha0")
+    want = PC.run_cell(cfg, ref, 0, 0.2)
+    got = json.loads((out / "cells" / "seed0_alpha0.2.json").read_text())
+    for k in ("true_return", "true_return_se", "curves", "b_hat", "penalty_relative"):
+        assert got[k] == want[k], k
     res = s["results"]
     assert set(res["alphas"]) == {"0", "0.2"}
     cells = {(c["seed"], c["alpha"]): c for c in (json.loads(p.read_text()) for p in (out / "cells").glob("*.json"))}
