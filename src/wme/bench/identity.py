@@ -11,7 +11,6 @@ two of them, so that reports of different runs are refused by ``merge_reports``.
 from __future__ import annotations
 
 import functools
-import os
 from pathlib import Path
 from typing import Optional
 

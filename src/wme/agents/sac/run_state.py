@@ -19,7 +19,6 @@ and falls back to the previous complete one, saying which file was bad.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import warnings
 from pathlib import Path
