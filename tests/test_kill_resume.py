@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from wme.rundir import sha256_file
+from wme.rundir import recover_dir, sha256_file
 
 WME = str(Path(sys.executable).with_name("wme"))
 
@@ -82,8 +82,10 @@ def test_train_killed_at_every_kind_of_place_equals_an_uninterrupted_run(train_d
     _run(_train(run), _env(train_data, "train_summary:1"), killed=True)
     assert (run / "policy" / "policy.msgpack").is_file() and not (run / "summary.json").exists()
     before = sha256_file(run / "policy" / "policy.msgpack")
-    # ... over the old one, killed in the middle of that swap: a complete policy/ is in place all along
+    # ... over the old one, killed in the middle of that swap: a complete policy/ is in place (with an atomic
+    # exchange at every moment; without one, the old one is put back by the reader's recovery)
     _run(_train(run), _env(train_data, "publish_swap:1"), killed=True)
+    recover_dir(run / "policy")
     assert sha256_file(run / "policy" / "policy.msgpack") == before and (run / "policy" / "sac_spec.json").is_file()
     # 6. a partial metrics line (a kill while appending), then the resume that finishes
     with open(run / "metrics.jsonl", "a") as f:

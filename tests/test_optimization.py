@@ -708,9 +708,10 @@ def test_grid_report_data_column_and_paired_difference(grid):
     assert D.last_mstep_mean({}) is None and D.last_mstep_mean({"curves": [{"real_normalized": [None]}]}) is None
 
 
-def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path):
+def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path, monkeypatch, capsys):
     """``report_only``: the finished smoke cells' report equals the grid's, a seed that has not run is listed as
-    not finished (not failed), a cell finished with another configuration does not count, nothing is trained."""
+    not finished (not failed), a cell finished with another configuration or on a dataset rebuilt since (another
+    sha256 under the same name) does not count and is named, nothing is trained."""
     out = tmp_path / "grid"
     shutil.copytree(grid["out"] / "cells", out / "cells")
     rep = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 2, "smoke", str(out), progress=False, report_only=True)
@@ -725,6 +726,20 @@ def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path):
     other = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(out), progress=False, report_only=True,
                             overrides={"mstep_steps": 60})
     assert all(o["n"] == 0 for o in other["rows"]["hopper-medium"]["ours"].values())
+    assert "config.mstep_steps 120 != 60" in other["rows"]["hopper-medium"]["ours"]["alpha=0"]["errors"]["1"]
+    # `wme data build hopper-medium --force --seed 1` as a new user would: same name, other rows
+    from wme.data import Dataset, load
+
+    rebuilt = tmp_path / "rebuilt"
+    rebuilt.mkdir()
+    d = load("hopper-medium")
+    Dataset(**{k: getattr(d, k) for k in ("observations", "actions", "next_observations", "terminals", "timeouts")},
+            rewards=d.rewards + 1.0).with_metadata(**d.metadata).save(rebuilt / "hopper-medium.hdf5")
+    monkeypatch.setenv("WME_DATA_DIR", str(rebuilt))
+    mixed = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(out), progress=False, report_only=True)
+    for o in mixed["rows"]["hopper-medium"]["ours"].values():
+        assert o["n"] == 0 and "(the dataset was rebuilt since the cell ran)" in o["errors"]["1"]
+    assert "left out: " in capsys.readouterr().err
 
 
 def test_cli_train_and_bench_resume_finished_cells(grid):
