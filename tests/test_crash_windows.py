@@ -43,6 +43,12 @@ def _publish_killed(final: Path, mode: str, fault: str) -> None:
 @pytest.mark.parametrize("mode", ["exchange", "fallback"])
 @pytest.mark.parametrize("fault", ["publish:1", "publish_swap:1"])
 def test_a_kill_while_a_directory_is_replaced_leaves_the_old_or_the_new_one(tmp_path, mode, fault):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "y").mkdir()
+    if mode == "exchange" and not rundir._exchange(tmp_path / "x", tmp_path / "y"):
+        mode = "fallback"  # this file system has no atomic exchange: the child falls back by itself
+    for p in ("x", "y"):
+        (tmp_path / p).rmdir()
     final = tmp_path / "policy"
     _old(final)
     _publish_killed(final, mode, fault)

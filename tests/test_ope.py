@@ -192,9 +192,15 @@ def test_ope_smoke_benchmark(tmp_path, in_smoke_cache):
             # estimates beyond [min r, max r] / (1 - gamma) of each seed's subsample, counted
             recs = [json.loads(p.read_text()) for p in sorted((tmp_path / "out" / "partial").glob("fqe_*.json"))]
             assert m["outside_value_bounds"]["of"] == len(recs) == len(cfg.seeds) * cfg.num_policies
-            outside = [not dg["value_bounds"][0] <= e <= dg["value_bounds"][1] for c in cells
-                       for dg, e in zip(c["diagnostics"]["fqe"], c["estimates"]["fqe"])]
-            assert m["outside_value_bounds"]["count"] == sum(outside)
+            # ... recounted here: each seed's subsample (the rows FQE saw), its bounds by hand
+            from wme.data import load
+
+            outside = 0
+            for s, est_s in zip(cfg.seeds, m["estimates"]):
+                r = ope.subsample_episodes(load("hopper-medium"), cfg.max_transitions, s).rewards
+                lo, hi = min(0.0, float(r.min())) / (1 - cfg.gamma), max(0.0, float(r.max())) / (1 - cfg.gamma)
+                outside += sum(not lo <= e <= hi for e in est_s)
+            assert m["outside_value_bounds"]["count"] == outside
         else:
             # per seed the mean over the target policies of each estimate's diverged fraction, then over seeds
             per_seed = [np.mean([dg["diverged_fraction"] for dg in c["diagnostics"][name]]) for c in cells]
