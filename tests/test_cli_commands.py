@@ -107,7 +107,7 @@ def test_model_fit(hopper_medium, tmp_path):
                                rtol=1e-5)
 
 
-def test_model_fit_out_is_replaced_whole_also_when_killed(hopper_medium, tmp_path):
+def test_model_fit_out_is_replaced_whole_also_when_killed(hopper_medium, tmp_path, capsys, monkeypatch):
     """``wme model fit --out`` over an earlier model: killed after writing, before the swap (``WME_FAULT``), the
     earlier model is there whole; the re-run replaces it whole; a directory of other files is refused."""
     from wme.rundir import sha256_file
@@ -129,7 +129,9 @@ def test_model_fit_out_is_replaced_whole_also_when_killed(hopper_medium, tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]  # no temporaries left
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep")
-    rc, _, err = _wme(*args[:-1], tmp_path / "mine", "--model.max_epochs", 1, root=root)
+    monkeypatch.setenv("WME_DATA_DIR", str(root))
+    rc = cli.main([str(a) for a in args[:-1]] + [str(tmp_path / "mine")])  # refused before any work
+    err = capsys.readouterr().err
     assert rc == 2 and "holds other files than a saved model (notes.txt)" in err, err
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
 

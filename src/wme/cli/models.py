@@ -52,6 +52,8 @@ class ModelFit:
         from wme import data as wdata
         from wme import models
 
+        if self.out:
+            _check_out(self.out)  # before any work
         if self.download:
             wdata.fetch_minari(self.data)
         ds = wdata.load(self.data, drop_invalid=self.drop_invalid)
@@ -76,6 +78,15 @@ class ModelFit:
 MODEL_FILES = {"config.json", "state.msgpack", "fit.json"}
 
 
+def _check_out(out: str) -> None:
+    """ValueError if ``out`` exists and holds anything but a saved model (it would be replaced whole)."""
+    if os.path.exists(out):
+        other = sorted(set(os.listdir(out)) - MODEL_FILES) if os.path.isdir(out) else [out]
+        if other:
+            raise ValueError(f"--out {out} holds other files than a saved model ({', '.join(other[:3])}); "
+                             "choose a new directory")
+
+
 def _publish_model(out: str, model, result: dict) -> None:
     """The model files and fit.json written whole into ``out`` (``wme.rundir.publish_dir``: a kill leaves the
     old model or the new one); an ``out`` holding anything else is refused, not replaced."""
@@ -90,11 +101,7 @@ def _publish_model(out: str, model, result: dict) -> None:
     parent, name = os.path.split(os.path.abspath(out))
     for left in glob.glob(os.path.join(glob.escape(parent), f".tmp-{glob.escape(name)}-*")):  # a killed fit's
         shutil.rmtree(left, ignore_errors=True)
-    if os.path.exists(out):
-        other = sorted(set(os.listdir(out)) - MODEL_FILES) if os.path.isdir(out) else [out]
-        if other:
-            raise ValueError(f"--out {out} holds other files than a saved model ({', '.join(other[:3])}); "
-                             "choose a new directory")
+    _check_out(out)
 
     def write(tmp):
         models.save_model(model, str(tmp))
