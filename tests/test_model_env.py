@@ -279,7 +279,8 @@ def test_sb3_sac_trains_in_the_model_env(model, data):
     before = [p.detach().clone() for p in agent.actor.parameters()]
     agent.learn(total_timesteps=200)
     assert env.num_steps == 200 and agent.num_timesteps == 200
-    assert agent._n_updates == len([t for t in range(51, 201) if t % 4 == 0])  # a step every train_freq after learning_starts
+    # one gradient step at every train_freq-th step after learning_starts
+    assert agent._n_updates == len([t for t in range(51, 201) if t % 4 == 0])
     assert any(not torch.equal(a, b) for a, b in zip(before, agent.actor.parameters()))
     action, _ = agent.predict(env.reset(seed=0)[0], deterministic=True)
     assert action.shape == (A,) and np.all(np.abs(action) <= 1.0)

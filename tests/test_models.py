@@ -85,7 +85,8 @@ def test_weights_improve_the_weighted_held_out_loss():
     key = jax.random.PRNGKey(3)
     fits = {"erm": models.fit(key, data, SMALL)[0], "weighted": models.fit(key, data, SMALL, weights=w)[0],
             "shuffled": models.fit(key, data, SMALL, weights=np.random.default_rng(0).permutation(w))[0]}
-    loss = {k: float(np.mean(models.evaluate_nll(m, fresh, rule(fresh))[np.asarray(m.elites)])) for k, m in fits.items()}
+    loss = {k: float(np.mean(models.evaluate_nll(m, fresh, rule(fresh))[np.asarray(m.elites)]))
+            for k, m in fits.items()}
     assert loss["weighted"] < loss["erm"] - 0.1 and loss["weighted"] < loss["shuffled"] - 0.1, loss
 
 

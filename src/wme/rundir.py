@@ -427,6 +427,7 @@ class JsonlLog:
 
 __all__ = [
     "CorruptRunError", "JsonlLog", "MANIFEST", "atomic_path", "fault_point", "fsync_dir", "fsync_file",
-    "fsync_tree", "install_dir", "publish_dir", "publish_stage", "recover_dir", "remove_temporaries", "sha256_file", "step_dirs",
+    "fsync_tree", "install_dir", "publish_dir", "publish_stage", "recover_dir", "remove_temporaries", "sha256_file",
+    "step_dirs",
     "unique_dir", "unique_file", "validate_stage", "write_bytes_atomic", "write_manifest",
 ]

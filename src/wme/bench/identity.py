@@ -108,7 +108,8 @@ def cell_mismatch(out, cfg, dataset_sha256: Optional[str] = None) -> Optional[st
         return "not finished (policy/ missing)"
     header = read_json_file(cfg_path, "a cell's configuration")
     old, new = _config_identity(header.get("config") or {}), _json_like(_config_identity(cfg.to_dict()))
-    diff = [f"config.{k} {old.get(k)!r} != {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    diff = [f"config.{k} {old.get(k)!r} != {new.get(k)!r}" for k in sorted(set(old) | set(new))
+            if old.get(k) != new.get(k)]
     if dataset_sha256 is not None and header.get("dataset_sha256") != dataset_sha256:
         diff.append(f"dataset_sha256 {str(header.get('dataset_sha256'))[:12]} != {dataset_sha256[:12]} "
                     "(the dataset was rebuilt since the cell ran)")

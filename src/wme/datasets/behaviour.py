@@ -226,7 +226,8 @@ def export_shipped(run_dir, task: str, dest_root=None, *, command: str | None = 
         from wme.checked_io import checked_file_name
 
         entry, rule_met = select_checkpoint(index, kind, task)
-        shutil.copytree(run_dir / "checkpoints" / checked_file_name(entry["name"], run_dir / "summary.json"), dest / kind)
+        name = checked_file_name(entry["name"], run_dir / "summary.json")
+        shutil.copytree(run_dir / "checkpoints" / name, dest / kind)
         selected[kind] = dict(entry, rule_met=bool(rule_met))
         for name in ("policy.msgpack", "sac_spec.json"):
             files[f"{kind}/{name}"] = sha256_file(dest / kind / name)

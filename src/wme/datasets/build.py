@@ -26,8 +26,9 @@ Rollouts sample actions from the stochastic policy in :func:`rollout_envs` envir
 consecutive episodes (:func:`wme.data.collect.collect_parallel`); episodes end at
 termination or at 1000 steps (``timeouts``); each environment's last episode, cut by its
 share, ends in a time-out. Each build writes ``<name>.hdf5`` (D4RL layout) and
-``<name>.card.json`` (which holds the file's sha256: a file that is not the card's is rebuilt) into the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"`` writes a
-Minari dataset instead (:mod:`wme.datasets.minari_export`). A build is deterministic for
+``<name>.card.json`` (which holds the file's sha256: a file that is not the card's is
+rebuilt) into the cache (:func:`wme.data.cache.data_dir`) or ``out_dir``; ``fmt="minari"``
+writes a Minari dataset instead (:mod:`wme.datasets.minari_export`). A build is deterministic for
 a seed on a given machine and software stack.
 """
 
