@@ -708,7 +708,7 @@ def test_grid_report_data_column_and_paired_difference(grid):
     assert D.last_mstep_mean({}) is None and D.last_mstep_mean({"curves": [{"real_normalized": [None]}]}) is None
 
 
-def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path, monkeypatch, capsys):
+def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path, monkeypatch, caplog):
     """``report_only``: the finished smoke cells' report equals the grid's, a seed that has not run is listed as
     not finished (not failed), a cell finished with another configuration or on a dataset rebuilt since (another
     sha256 under the same name) does not count and is named, nothing is trained."""
@@ -739,7 +739,7 @@ def test_report_only_reads_the_finished_cells_and_runs_nothing(grid, tmp_path, m
     mixed = D.run_d4rl_grid(["hopper-medium"], ALPHAS, 1, "smoke", str(out), progress=False, report_only=True)
     for o in mixed["rows"]["hopper-medium"]["ours"].values():
         assert o["n"] == 0 and "(the dataset was rebuilt since the cell ran)" in o["errors"]["1"]
-    assert "left out: " in capsys.readouterr().err
+    assert "left out: " in caplog.text
 
 
 def test_cli_train_and_bench_resume_finished_cells(grid):

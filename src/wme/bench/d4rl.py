@@ -19,8 +19,8 @@ resumable: a re-run skips finished stages and finished cells), ``grid.json`` (th
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Optional, Sequence, Union
@@ -258,7 +258,7 @@ def run_d4rl_grid(datasets: Sequence[str] = DEFAULT_DATASETS, alphas: Sequence[f
                     why = cell_mismatch(d, cfg, sha)
                     results[(ds, a, s)] = _read_json(d / "summary.json") if why is None else {"error": why}
                     if why is not None and not why.startswith("not finished"):
-                        print(f"wme: warning: {ds} alpha={a:g} seed={s} left out: {why}", file=sys.stderr)
+                        logging.getLogger(__name__).warning("%s alpha=%g seed=%s left out: %s", ds, a, s, why)
         return write_report(out, build_report(results, datasets, alphas, seeds, preset,
                                               identity=grid_identity(preset, alphas[0], overrides)))
     out.mkdir(parents=True, exist_ok=True)
