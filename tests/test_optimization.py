@@ -869,3 +869,16 @@ def test_ray_backend_against_a_local_ray_instance(grid, tmp_path):
     assert ours["failed"] == [] and ours["n"] == 1
     assert ours["values"] == pytest.approx(local["values"], rel=1e-5, abs=1e-4)
     assert (D.cell_dir(tmp_path, "hopper-medium", 0.0, 1) / "summary.json").is_file()
+
+
+def test_run_records_the_resolved_precision_in_config_and_summary(grid):
+    """config.json keeps the configured precisions ("auto" for the smoke ensemble and c_hat) and records what
+    each resolved to on this machine beside them; summary.json records the same."""
+    from wme.precision import resolve_precision, resolved_precisions
+
+    cfg = json.loads((_cell(grid, 0.2) / "config.json").read_text())
+    assert cfg["config"]["model"]["precision"] == "auto"
+    rp = cfg["resolved_precision"]
+    assert rp == resolved_precisions(cfg["config"]) and rp["model"] == resolve_precision("auto")
+    assert set(rp) == {"model", "ratio", "error_model", "sac"} and set(rp.values()) <= {"float32", "bf16"}
+    assert _summary(grid, 0.2)["resolved_precision"] == rp

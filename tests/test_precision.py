@@ -139,7 +139,7 @@ def _x(n=64, d=5, seed=0):
 def test_ensemble_network_precision():
     cfg32 = models.EnsembleConfig(num_members=3, num_elites=2, hidden_sizes=(32, 32, 32), precision="float32")
     cfg16 = dataclasses.replace(cfg32, precision="bf16")
-    assert models.EnsembleConfig().precision == "bf16"  # the default (docs/performance.md)
+    assert models.EnsembleConfig().precision == "auto"  # the default (bf16 where native, wme.precision)
     m32 = models.init_ensemble(jax.random.PRNGKey(0), 3, 2, cfg32)
     m16 = models.init_ensemble(jax.random.PRNGKey(0), 3, 2, cfg16)
     obs, act = _x(d=3), _x(d=2, seed=1)
@@ -360,3 +360,77 @@ def test_runs_written_before_the_precision_fields_still_resume(tmp_path):
         _RunDir(str(tmp_path), {"config": bf16.to_dict(), "dataset": "x"})
     assert without_float32_precision({"a": [{"precision": "bf16"}, {"precision": "float32", "b": 1}]}) == \
         {"a": [{"precision": "bf16"}, {"b": 1}]}
+
+
+# flags lines as /proc/cpuinfo prints them (trimmed): this project's AVX2 AMD EPYC VM, an Intel Sapphire
+# Rapids (AMX-BF16 and AVX512-BF16), a Cooper Lake (AVX512-BF16 only) and an ARM host (no flags lines)
+_AMD_AVX2 = ("processor\t: {i}\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC\n"
+             "flags\t\t: fpu sse sse2 ssse3 fma sse4_1 sse4_2 avx f16c avx2 bmi2 sha_ni clzero\n\n")
+_SPR = ("processor\t: {i}\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\n"
+        "flags\t\t: fpu sse sse2 avx avx2 avx512f avx512bw avx512_bf16 amx_bf16 amx_tile amx_int8\n\n")
+_CPL = "processor\t: {i}\nflags\t\t: fpu avx avx2 avx512f avx512_bf16 avx512_vnni\n\n"
+_AMX_ONLY = "processor\t: {i}\nflags\t\t: fpu avx avx2 avx512f amx_tile amx_bf16\n\n"
+_ARM = "processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd evtstrm aes pmull sha1 sha2 crc32 bf16\n\n"
+
+
+def test_native_bf16_is_read_from_the_cpu_flags_not_the_vendor(tmp_path, monkeypatch):
+    import wme.precision as P
+
+    two = lambda t: t.format(i=0) + t.format(i=1)  # noqa: E731
+    assert not P.cpuinfo_has_native_bf16(two(_AMD_AVX2))
+    assert P.cpuinfo_has_native_bf16(two(_SPR)) and P.cpuinfo_has_native_bf16(two(_CPL))
+    assert P.cpuinfo_has_native_bf16(two(_AMX_ONLY))
+    assert not P.cpuinfo_has_native_bf16(_SPR.format(i=0) + _AMD_AVX2.format(i=1))  # every processor must have it
+    assert not P.cpuinfo_has_native_bf16(_ARM) and not P.cpuinfo_has_native_bf16("")
+    # an AMD CPU that has the instruction (Zen 4's avx512_bf16) counts: the flag decides, not the vendor
+    assert P.cpuinfo_has_native_bf16(two(_AMD_AVX2.replace("clzero", "clzero avx512f avx512_bf16")))
+    # native_bf16 and resolve_precision("auto") follow the file on a CPU backend
+    monkeypatch.setattr(P.jax, "default_backend", lambda: "cpu")
+    P.native_bf16.cache_clear()
+    for name, text, expect in (("amd", two(_AMD_AVX2), False), ("spr", two(_SPR), True), ("arm", _ARM, False)):
+        (tmp_path / name).write_text(text)
+        assert P.native_bf16(str(tmp_path / name)) is expect
+    assert P.native_bf16(str(tmp_path / "missing")) is False
+    (tmp_path / "spr").write_text(two(_SPR))
+    monkeypatch.setattr(P, "native_bf16", lambda: P.cpuinfo_has_native_bf16((tmp_path / "spr").read_text()))
+    assert P.resolve_precision("auto") == "bf16"
+    monkeypatch.setattr(P, "native_bf16", lambda: P.cpuinfo_has_native_bf16((tmp_path / "amd").read_text()))
+    assert P.resolve_precision("auto") == "float32"
+    # any accelerator backend multiplies bfloat16 natively
+    monkeypatch.undo()
+    P.native_bf16.cache_clear()
+    monkeypatch.setattr(P.jax, "default_backend", lambda: "gpu")
+    assert P.native_bf16(str(tmp_path / "amd")) is True
+    monkeypatch.undo()
+    P.native_bf16.cache_clear()
+
+
+def test_auto_is_the_default_where_bf16_was_and_runs_resolve_it(monkeypatch):
+    """The D4RL-scale ensemble, c_hat and ratio MLP default to "auto"; the pendulum ones and SAC stay float32.
+    ``resolved_precisions`` lists every entry resolved; ``without_float32_precision`` (run ids) resolves "auto",
+    so an auto run is the same run as one that names what auto resolves to, on either kind of machine."""
+    import wme.precision as P
+    from wme.algorithms.optimization import optimization_preset
+    from wme.algorithms.optimization.run_directory import run_identity
+    from wme.models import EnsembleConfig, mopo_model_config, pendulum_model_config
+    from wme.models.error_model import ErrorModelConfig
+    from wme.ratio import RatioConfig
+    from wme.ratio.base import d4rl_ratio_config
+
+    assert EnsembleConfig().precision == mopo_model_config().precision == "auto"
+    assert ErrorModelConfig().precision == d4rl_ratio_config().precision == "auto"
+    assert pendulum_model_config().precision == RatioConfig().precision == SACConfig().precision == "float32"
+    cfg = optimization_preset("cpu").to_dict()
+    assert cfg["model"]["precision"] == cfg["error_model"]["precision"] == "auto"
+    for native, expect in ((False, "float32"), (True, "bf16")):
+        monkeypatch.setattr(P, "native_bf16", lambda native=native: native)
+        rp = P.resolved_precisions(cfg)
+        assert rp == {"model": expect, "ratio": cfg["ratio"]["precision"].replace("auto", expect),
+                      "error_model": expect, "sac": "float32"}
+        named = {**cfg, **{k: {**cfg[k], "precision": expect} for k in ("model", "error_model")}}
+        other = {**cfg, **{k: {**cfg[k], "precision": {"float32": "bf16", "bf16": "float32"}[expect]}
+                           for k in ("model", "error_model")}}
+        h = {"config": cfg, "resolved_precision": rp}
+        assert run_identity(h) == run_identity({"config": named}) != run_identity({"config": other})
+    assert P.resolved_precisions({"precision": "bf16", "a": {"b": {"precision": "float32"}}}) == \
+        {"": "bf16", "a.b": "float32"}

@@ -1,11 +1,12 @@
 """Mixed precision for the networks ``wme`` trains: the ``precision`` setting of the ensemble, the
 density-ratio MLP, the error model c_hat and SAC.
 
-``"float32"`` (default): every matrix product in float32 (flax's ``nn.Dense``).
-``"auto"``: ``"bf16"`` where the hardware multiplies bfloat16 natively (a GPU or TPU; a CPU with AMX-BF16
-or AVX512-BF16), else ``"float32"`` (:func:`resolve_precision`). On a CPU without them (the AVX2-only
-AMD VM) the bf16 products gain nothing measurable: 0.7-1.4x float32's rate over repeated runs of the
-ensemble step, benchmarks/RESULTS.md).
+``"float32"``: every matrix product in float32 (flax's ``nn.Dense``).
+``"auto"`` (the default of the D4RL-scale ensemble, error model c_hat and ratio MLP): ``"bf16"`` where the
+hardware multiplies bfloat16 natively (a GPU or TPU backend; a CPU whose /proc/cpuinfo flags include
+``amx_bf16`` or ``avx512_bf16``), else ``"float32"`` (:func:`resolve_precision`). A CPU without those
+instructions converts bfloat16 operands back to float32 in software, so there bf16 products cost time
+instead of saving it (docs/performance.md). Runs record the resolved value (:func:`resolved_precisions`).
 ``"bf16"``: the products of the HIDDEN-TO-HIDDEN layers take bfloat16 inputs and accumulate in float32:
 
     z = bf16(h) @ bf16(W) -> float32,    dh = bf16(g) @ bf16(W)^T -> float32,    dW = bf16(h)^T @ bf16(g) -> float32
@@ -48,18 +49,26 @@ def check_precision(precision: str) -> str:
     return precision
 
 
-@functools.lru_cache(maxsize=1)
-def native_bf16() -> bool:
-    """Whether JAX's default backend multiplies bfloat16 natively: any non-CPU backend; a CPU whose
-    /proc/cpuinfo flags include one of :data:`NATIVE_BF16_CPU_FLAGS` (False where the file is unreadable)."""
+def cpuinfo_has_native_bf16(cpuinfo: str) -> bool:
+    """Whether a /proc/cpuinfo text lists one of :data:`NATIVE_BF16_CPU_FLAGS` on a ``flags`` line of EVERY
+    processor it describes (a processor without them would run the products slowly); False for a text
+    without ``flags`` lines (e.g. an ARM cpuinfo, whose ``Features`` lines name no such flag)."""
+    per_cpu = [set(line.split(":", 1)[1].split()) for line in cpuinfo.splitlines()
+               if line.split(":", 1)[0].strip() == "flags" and ":" in line]
+    return bool(per_cpu) and all(any(f in flags for f in NATIVE_BF16_CPU_FLAGS) for flags in per_cpu)
+
+
+@functools.lru_cache(maxsize=4)
+def native_bf16(cpuinfo_path: str = "/proc/cpuinfo") -> bool:
+    """Whether JAX's default backend multiplies bfloat16 natively: any non-CPU backend (GPU, TPU); a CPU
+    whose ``cpuinfo_path`` says so (:func:`cpuinfo_has_native_bf16`; False where the file is unreadable)."""
     if jax.default_backend() != "cpu":
         return True
     try:
-        with open("/proc/cpuinfo") as f:
-            flags = {w for line in f if line.startswith("flags") for w in line.split(":", 1)[1].split()}
+        with open(cpuinfo_path) as f:
+            return cpuinfo_has_native_bf16(f.read())
     except OSError:
         return False
-    return any(flag in flags for flag in NATIVE_BF16_CPU_FLAGS)
 
 
 def resolve_precision(precision: str) -> str:
@@ -135,14 +144,35 @@ def hidden_precisions(num_hidden: int, precision: str) -> Sequence[str]:
     return ["float32"] + [resolve_precision(precision)] * max(0, num_hidden - 1)
 
 
+def resolved_precisions(config: dict, prefix: str = "") -> dict:
+    """``{path: "float32" | "bf16"}`` for every ``precision`` entry of ``config`` (nested dicts of a
+    config's JSON form), resolved (:func:`resolve_precision`), e.g. ``{"model": "float32", "sac": "float32"}``
+    for an OptimizationConfig's dict on a CPU without native bfloat16 ("" for a top-level entry; nested
+    paths joined by "."). What a run records beside its configuration, which keeps ``"auto"`` as given."""
+    out = {}
+    for k, v in config.items():
+        if k == "precision" and isinstance(v, str):
+            out[prefix] = resolve_precision(v)
+        elif isinstance(v, dict):
+            out.update(resolved_precisions(v, f"{prefix}.{k}" if prefix else k))
+    return out
+
+
 def without_float32_precision(obj):
-    """``obj`` (nested dicts / lists of a config's JSON form) with every ``"precision": "float32"`` entry
-    removed, for run ids, fingerprints and stored configs. Every run written before the ``precision``
-    fields existed was float32 and holds no such entry, so a float32 run still compares equal and resumes;
-    a bf16 one (the default of the D4RL-scale configs) is a different run."""
+    """``obj`` (nested dicts / lists of a config's JSON form) with every ``"precision": "auto"`` entry
+    replaced by what it resolves to here (:func:`resolve_precision`), then every ``"precision": "float32"``
+    entry removed, for run ids, fingerprints and stored configs. Every run written before the ``precision``
+    fields existed was float32 and holds no such entry, so a float32 run (or an ``"auto"`` one that resolves
+    to float32) still compares equal and resumes; a bf16 one is a different run, whether it says
+    ``"bf16"`` or ``"auto"`` on a machine with native bfloat16."""
     if isinstance(obj, dict):
-        return {k: without_float32_precision(v) for k, v in obj.items()
-                if not (k == "precision" and v == "float32")}
+        out = {}
+        for k, v in obj.items():
+            if k == "precision" and v == "auto":
+                v = resolve_precision(v)
+            if not (k == "precision" and v == "float32"):
+                out[k] = without_float32_precision(v)
+        return out
     if isinstance(obj, (list, tuple)):
         return type(obj)(without_float32_precision(v) for v in obj)
     return obj

@@ -52,10 +52,11 @@ class EnsembleConfig(EarlyStoppingConfig):
     """Standardise (s, a) with statistics of the training rows."""
     normalize_targets: bool = True
     """Standardise targets; log_prob is still reported in original units (Jacobian added)."""
-    precision: Precision = "bf16"
-    """Matrix products of the hidden-to-hidden layers: bf16 (bfloat16 inputs, float32 accumulation;
-    parameters, losses and optimiser state float32; wme.precision) or float32. bf16 by default: at the
-    D4RL sizes it trains faster with the same held-out NLL (docs/performance.md); the pendulum preset, whose one hidden layer has nothing to round, says float32."""
+    precision: Precision = "auto"
+    """Matrix products of the hidden-to-hidden layers: auto (bf16 where the hardware multiplies bfloat16
+    natively, float32 elsewhere; wme.precision.resolve_precision), bf16 (bfloat16 inputs, float32
+    accumulation; parameters, losses and optimiser state float32) or float32. The pendulum preset, whose one
+    hidden layer has nothing to round, says float32."""
 
     def __post_init__(self):
         check_precision(self.precision)

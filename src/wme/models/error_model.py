@@ -156,10 +156,10 @@ class ErrorModelConfig(EarlyStoppingConfig):
     """Upper bound on epochs."""
     max_holdout: int = 10_000
     """Cap on the held-out rows."""
-    precision: Precision = "bf16"
-    """Matrix products of the hidden-to-hidden layers: bf16 (bfloat16 inputs, float32 accumulation;
-    parameters, loss and optimiser state float32; wme.precision) or float32. bf16 by default: the
-    held-out MSE is the same as float32's (docs/performance.md)."""
+    precision: Precision = "auto"
+    """Matrix products of the hidden-to-hidden layers: auto (bf16 where the hardware multiplies bfloat16
+    natively, float32 elsewhere; wme.precision.resolve_precision), bf16 (bfloat16 inputs, float32
+    accumulation; parameters, loss and optimiser state float32) or float32."""
 
     def __post_init__(self):
         check_precision(self.precision)

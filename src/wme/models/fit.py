@@ -40,6 +40,7 @@ from wme.models.objective import (  # noqa: F401 (_make_steps, make_optimizer: r
     linear_term,
     make_optimizer,
 )
+from wme.precision import resolve_precision
 from wme.rundir import fault_point
 
 
@@ -61,9 +62,12 @@ class FitHistory:
     seconds: float
     num_train: int
     num_holdout: int
+    precision: str = "float32"
+    """the hidden products' precision the fit ran with, resolved ("float32" or "bf16"; wme.precision)"""
 
     def to_dict(self) -> dict:
         return {
+            "precision": self.precision,
             "epochs": self.epochs,
             "stopped_early": self.stopped_early,
             "best_holdout": self.best_holdout.tolist(),
@@ -214,6 +218,7 @@ def _finish(model: EnsembleModel, result: EarlyStoppingResult, log_jac: float, s
         seconds=seconds,
         num_train=int(arrays.x_tr.shape[0]),
         num_holdout=int(arrays.x_ho.shape[0]),
+        precision=resolve_precision(model.config.precision),
     )
     return fitted, history
 

@@ -139,8 +139,8 @@ def pendulum_ratio_config(**overrides) -> RatioConfig:
 
 def d4rl_ratio_config(**overrides) -> RatioConfig:
     """The authors' D4RL ratio model (experiments.md [E0]): MLP 4 x 256 tanh, Adam lr 1e-4, weight decay
-    1e-4, batch 512, 10% hold-out, patience 5; bf16 hidden products (the same accuracy on the
-    two-Gaussian test as float32, docs/performance.md; RatioConfig's own default, the pendulum's
+    1e-4, batch 512, 10% hold-out, patience 5; hidden products in precision "auto" (bf16 where the
+    hardware multiplies bfloat16 natively, float32 elsewhere; RatioConfig's own default, the pendulum's
     2 x 16 MLP, stays float32)."""
     base = RatioConfig(
         hidden_sizes=(256, 256, 256, 256),
@@ -150,7 +150,7 @@ def d4rl_ratio_config(**overrides) -> RatioConfig:
         batch_size=512,
         patience=5,
         epochs_per_chunk=2,
-        precision="bf16",
+        precision="auto",
     )
     return make_config(base, **overrides)
 

@@ -36,6 +36,7 @@ from wme.jsonio import write_json_atomic
 from wme.loggers import open_sinks
 from wme.models.ensemble import EnsembleModel
 from wme.models.error_model import ErrorModel
+from wme.precision import resolved_precisions
 from wme.rundir import fault_point, publish_dir
 
 
@@ -143,7 +144,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
     key_data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     header = {"config": cfg.to_dict(), "dataset": name, "task": task, "seed": seed,
               "key": np.asarray(key_data).tolist(), "dataset_size": data.size,
-              "dataset_sha256": dataset_sha256(data)}
+              "dataset_sha256": dataset_sha256(data), "resolved_precision": resolved_precisions(cfg.to_dict())}
     sinks = open_sinks(logger, out_dir, config=_as_json(header),
                        run_name=None if out_dir is None else os.path.basename(os.path.abspath(out_dir)),
                        step_of=functools.partial(metrics_step, mstep_steps=cfg.mstep_steps))
@@ -250,6 +251,7 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
             "penalty_relative": float(last_stage["penalty_relative"]),
             "penalty_relative_per_iteration": [float(h["penalty_relative"]) for h in history],
             "curves": curves, "history": history, "dataset_size": data.size,
+            "resolved_precision": header["resolved_precision"],
             "iteration0_from": run.iteration0_source(),
             "wme_version": __version__,
             "seconds": time.perf_counter() - t_run,

@@ -69,9 +69,10 @@ id and the resume check while at that value, so an older run directory still res
 
 
 def run_identity(header: dict) -> dict:
-    """The part of a run's header that identifies it: without float32 precision entries and without the
-    :data:`ADDED_LATER` fields at their old values."""
-    h = without_float32_precision(header)
+    """The part of a run's header that identifies it: "auto" precision entries resolved, without float32
+    precision entries (``without_float32_precision``), without the header's ``resolved_precision`` record
+    (the resolved entries say the same) and without the :data:`ADDED_LATER` fields at their old values."""
+    h = without_float32_precision({k: v for k, v in header.items() if k != "resolved_precision"})
     cfg = h.get("config")
     if isinstance(cfg, dict):
         h = {**h, "config": {k: v for k, v in cfg.items() if not (k in ADDED_LATER and v == ADDED_LATER[k])}}
