@@ -225,7 +225,7 @@ def main():
         base = with_precision(base, args.precision)
     full, name = opt_loop._resolve_data(args.dataset)
     data = subsample_episodes(full, args.max_rows, args.seed)
-    task = opt_loop._resolve_task(None, data, name)
+    task = opt_loop.resolve_task(None, data.metadata, name)
     termination_fn = get_termination_fn(task) if base.use_termination else None
     low, high = task_action_bounds(task)
     spec = make_spec(data.obs_dim, low, high, dataclasses.replace(base.sac, gamma=float(base.gamma)))

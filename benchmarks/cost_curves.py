@@ -133,7 +133,7 @@ def run_child(s: dict) -> dict:
         over["ratio"] = dataclasses.replace(base.ratio, max_epochs=s["ratio_epochs"], patience=s["ratio_epochs"] + 1)
     cfg = opt.optimization_preset(s["preset"], **over)
     cfg = a3.with_precision(cfg, s["precision"]) if s.get("precision") else cfg
-    task = opt_loop._resolve_task(None, data, used[0]["dataset"])
+    task = opt_loop.resolve_task(None, data.metadata, used[0]["dataset"])
     term = get_termination_fn(task) if cfg.use_termination else None
     low, high = task_action_bounds(task)
     spec = make_spec(data.obs_dim, low, high, dataclasses.replace(cfg.sac, gamma=float(cfg.gamma)))
