@@ -11,6 +11,8 @@ disturbs another's timing; each writes a JSON into ``--out``):
                                            (50,000 x 5 model steps), E-step and the fractions of peak, per precision
   cost_curves     cost_curves.py           ERM epoch, E-step and 10,000 M-step iterations at 100k ... 1M rows
   quality         precision_quality.py     float32 vs bf16: ensemble NLL, ratio accuracy, c_hat, SAC return
+  precision_auto  performance/precision_auto.py  "auto" vs float32 vs bf16 in one process (ensemble, ratio, SAC, M-step)
+  peers_row       peers/td3bc_row.py       d3rlpy TD3+BC updates/s and wme's cpu-preset M-step updates/s, same rows
 
 A step whose JSON is already in ``--out`` is skipped (``--force`` reruns it), so a killed run resumes.
 Datasets come from ``$WME_DATA_DIR`` (hopper-medium etc.; ``wme data build``), also with ``--quick`` for
@@ -62,6 +64,9 @@ def steps(out: str, quick: bool) -> list[tuple[str, str, list[str]]]:
                  ["cost_curves.py", "--precision", "bf16", "--out", os.path.join(out, "cost_curves.json")] + q))
     runs.append(("quality", "precision_quality.json",
                  ["precision_quality.py", "--json", os.path.join(out, "precision_quality.json")] + q))
+    runs.append(("precision_auto", "precision_auto.json",
+                 ["performance/precision_auto.py", "--json", os.path.join(out, "precision_auto.json")] + q))
+    runs.append(("peers_row", "peers_row.json", ["peers/td3bc_row.py", "--json", os.path.join(out, "peers_row.json")] + q))
     return runs
 
 
@@ -115,6 +120,13 @@ def summary(out: str) -> str:
         _load(os.path.join(out, f)) for f in sorted(os.listdir(out)) if f.startswith("precision_quality_")]
     tables = [q["table"] for q in parts if q]  # one run (this script), or runs of some --parts each
     text += "\n\nPrecision quality (precision_quality*.json):\n\n" + ("\n\n".join(tables) if tables else "not run")
+    pa = j["precision_auto.json"]
+    text += "\n\nPrecision auto (precision_auto.json): " + (pa["table"] if pa else "not run")
+    pr = j["peers_row.json"]
+    text += "\n\nPeers row (peers_row.json): " + (
+        f"d3rlpy TD3+BC {pr['td3bc']['updates_per_second']:.1f} updates/s, wme M-step (cpu preset) "
+        f"{pr['wme_mstep']['updates_per_second']:.1f} SAC updates/s ({pr['wme_over_td3bc']:.2f}x), same rows, one process"
+        if pr else "not run")
     return text
 
 

@@ -99,9 +99,10 @@ def sac_piece(steps: int, precision: str):
     return run
 
 
-def mstep_piece(iters: int, precision: str, max_rows: int, rollout_repeats: int = 0):
-    """SAC updates/s of the timed chunk of ``m_step`` (MOPO settings); with ``rollout_repeats`` also returns
-    ``rollout()``: the seconds of one rollout round (``algorithm3_throughput.time_rollout_round``)."""
+def mstep_piece(iters: int, precision: str, max_rows: int, rollout_repeats: int = 0, mopo: bool = True):
+    """SAC updates/s of the timed chunk of ``m_step`` (MOPO settings; ``mopo=False``: the ``cpu`` preset as it
+    is); with ``rollout_repeats`` also returns ``rollout()``: the seconds of one rollout round
+    (``algorithm3_throughput.time_rollout_round``, MOPO settings only)."""
     from wme.algorithms import optimization as opt
     from wme.algorithms.optimization import loop as opt_loop
     from wme.algorithms.optimization.penalty import penalty_scale
@@ -110,8 +111,13 @@ def mstep_piece(iters: int, precision: str, max_rows: int, rollout_repeats: int 
     from wme.models import error_model as werr
     import algorithm3_throughput as a3  # benchmarks/algorithm3_throughput.py
 
-    base = opt.optimization_preset("cpu", alpha=0.2, model=wmodels.mopo_model_config(max_epochs=1),
-                                   rollout_mode="branched", branch_every=1000, buffer_size=1_250_000, halt_factor=None)
+    if mopo:
+        base = opt.optimization_preset("cpu", alpha=0.2, model=wmodels.mopo_model_config(max_epochs=1),
+                                       rollout_mode="branched", branch_every=1000, buffer_size=1_250_000,
+                                       halt_factor=None)
+    else:
+        cpu = opt.optimization_preset("cpu", alpha=0.2)
+        base = dataclasses.replace(cpu, model=dataclasses.replace(cpu.model, max_epochs=1))
     base = a3.with_precision(base, precision)
     full, name = opt_loop._resolve_data("hopper-medium")
     data = a3.subsample_episodes(full, max_rows, 0)
@@ -120,7 +126,7 @@ def mstep_piece(iters: int, precision: str, max_rows: int, rollout_repeats: int 
     spec = make_spec(data.obs_dim, low, high, dataclasses.replace(base.sac, gamma=float(base.gamma)))
     reward_clip = base.reward_clip_factor * max(float(np.max(np.abs(data.rewards))), 1e-6)
     warm = max(1, -(-base.learning_starts // iters))
-    cfg = dataclasses.replace(base, eval_interval=iters, mstep_steps=(warm + 1) * iters, branch_every=iters)
+    cfg = dataclasses.replace(base, eval_interval=iters, mstep_steps=(warm + 1) * iters)
     model, _ = wmodels.fit(jax.random.PRNGKey(1), data, cfg.model)
     nll = werr.dataset_nll(model, data)
     b = penalty_scale(cfg.penalty_formula, cfg.bprime, nll)

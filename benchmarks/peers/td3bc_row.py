@@ -1,0 +1,88 @@
+"""The short peers row of ``make bench``: d3rlpy's TD3+BC updates/s and wme's M-step updates/s (the ``cpu``
+preset: SAC + BC on nine tenths data rows and a tenth model rows, model episodes included) on the same rows,
+in one process, from PyPI packages alone (the ``fqe`` extra brings d3rlpy and torch).
+
+  td3bc  ``d3rlpy.algos.TD3PlusBCConfig()`` (its defaults: alpha 2.5, batch 256, 2 x 256 networks) with a
+         standard observation scaler, ``fit`` for ``--steps`` updates; updates/s over the updates after the
+         first ``--warmup`` (timestamps from fit's per-step callback), torch on ``--threads`` threads
+  wme    ``m_step`` of the ``cpu`` preset (``benchmarks/performance/precision_auto.py``'s piece, default
+         precision "auto"), SAC updates/s of one timed chunk of ``--wme-iters`` iterations after the warm-up
+
+Rows: hopper-medium's first 100,000 rows from ``$WME_DATA_DIR`` (``--dataset``).
+
+    WME_DATA_DIR=... .venv/bin/python benchmarks/peers/td3bc_row.py --json benchmarks/results/peers_row.json
+    .venv/bin/python benchmarks/peers/td3bc_row.py --quick     # functionality check, not a measurement
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(os.path.dirname(HERE), "performance"))
+sys.path.insert(0, os.path.dirname(HERE))
+
+
+def td3bc_rate(data, steps: int, warmup: int, threads: int) -> dict:
+    import d3rlpy
+    import torch
+
+    torch.set_num_threads(threads)
+    ds = d3rlpy.dataset.MDPDataset(data.observations, data.actions, data.rewards[:, None],
+                                   data.terminals.astype(np.float32), timeouts=data.timeouts.astype(np.float32))
+    algo = d3rlpy.algos.TD3PlusBCConfig(observation_scaler=d3rlpy.preprocessing.StandardObservationScaler()).create(
+        device="cpu:0")
+    stamps = []
+    algo.fit(ds, n_steps=steps, n_steps_per_epoch=steps, show_progress=False, save_interval=10**9,
+             logger_adapter=d3rlpy.logging.NoopAdapterFactory(), with_timestamp=False,
+             callback=lambda a, epoch, total: stamps.append(time.perf_counter()))
+    t = np.asarray(stamps)
+    return {"updates_per_second": (len(t) - 1 - warmup) / (t[-1] - t[warmup]), "steps": steps, "warmup": warmup,
+            "threads": threads, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", default="hopper-medium")
+    p.add_argument("--rows", type=int, default=100_000)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--warmup", type=int, default=100)
+    p.add_argument("--threads", type=int, default=os.cpu_count())
+    p.add_argument("--wme-iters", type=int, default=1000)
+    p.add_argument("--json", default=None)
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args()
+    if args.quick:
+        args.steps, args.warmup, args.wme_iters, args.rows = 30, 5, 20, 3000
+    import jax
+
+    import precision_auto as PA  # benchmarks/performance/precision_auto.py
+    from ensemble_epoch import first_episodes  # benchmarks/ensemble_epoch.py
+    from wme import data as wdata
+    from wme.precision import resolve_precision
+
+    data = first_episodes(wdata.load(args.dataset), args.rows)
+    out = {"dataset": args.dataset, "rows": int(data.size), "jax": jax.__version__, "loadavg": {}}
+    out["loadavg"]["td3bc"] = os.getloadavg()[0]
+    out["td3bc"] = td3bc_rate(data, args.steps, args.warmup, args.threads)
+    print("d3rlpy TD3+BC", out["td3bc"], flush=True)
+    run = PA.mstep_piece(args.wme_iters, "auto", args.rows, mopo=False)
+    out["loadavg"]["wme"] = os.getloadavg()[0]
+    out["wme_mstep"] = {"updates_per_second": run(), "iterations": args.wme_iters, "preset": "cpu",
+                        "precision": "auto", "resolved_precision": resolve_precision("auto")}
+    print("wme M-step (cpu preset)", out["wme_mstep"], flush=True)
+    out["wme_over_td3bc"] = out["wme_mstep"]["updates_per_second"] / out["td3bc"]["updates_per_second"]
+    print(f"wme / TD3+BC updates/s: {out['wme_over_td3bc']:.2f}")
+    if args.quick:
+        print("(--quick: a functionality check; these numbers are not a measurement)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
