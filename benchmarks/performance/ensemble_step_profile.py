@@ -17,6 +17,8 @@ Pieces, each one jitted ``lax.scan`` of ``--steps`` steps (so no host work betwe
   fit_epoch   ``wme.early_stopping.run_chunk`` on ``wme.models.objective.ensemble_loop``: one real epoch of
               ``wme.models.fit`` (per-member permutations, gathers, steps, the hold-out evaluation), per step
   fit         ``wme.models.fit`` itself, ``--fit-epochs`` epochs, per step (includes the host loop over chunks)
+  fit_bf16    the same fit with ``precision="bf16"`` (the default before ``"auto"``; on a CPU without native
+              bfloat16 its products are converted back to float32), against the same float32 rate
 
 The shares of the step's time: products / step, (grad - forward-products) and so on are printed as the
 differences of the pieces' medians.
@@ -100,6 +102,7 @@ def main():
     p.add_argument("--steps", type=int, default=100, help="steps per timed call")
     p.add_argument("--rounds", type=int, default=5, help="interleaved rounds (medians reported)")
     p.add_argument("--fit-epochs", type=int, default=1)
+    p.add_argument("--pieces", nargs="+", default=None, help="a subset of the pieces (matmul always runs)")
     p.add_argument("--json", default=None)
     p.add_argument("--quick", action="store_true")
     args = p.parse_args()
@@ -165,8 +168,10 @@ def main():
         s = dataclasses.replace if False else None  # noqa: F841
         return run_chunk(state, fd, jnp.int32(10**6), jnp.int32(10**6), loop=loop, length=1)
 
-    def fit_call():
-        return models.fit(jax.random.PRNGKey(0), data, cfg)[1].epochs
+    def fit_call(c=cfg):
+        return models.fit(jax.random.PRNGKey(0), data, c)[1].epochs
+
+    cfg16 = dataclasses.replace(cfg, precision="bf16")
 
     pieces = {
         "matmul": (matmul_rate_fn(E, B, H, T), T),
@@ -177,7 +182,10 @@ def main():
         "step_gather": (lambda: step_gather(params, opt_state, idx), T),
         "fit_epoch": (fit_epoch, steps_per_epoch),
         "fit": (fit_call, steps_per_epoch * args.fit_epochs),
+        "fit_bf16": (lambda: fit_call(cfg16), steps_per_epoch * args.fit_epochs),
     }
+    if args.pieces:
+        pieces = {k: v for k, v in pieces.items() if k == "matmul" or k in args.pieces}
     for name, (fn, _) in pieces.items():  # compile
         jax.block_until_ready(fn())
     times = {k: [] for k in pieces}
@@ -198,8 +206,12 @@ def main():
     for k in med:
         frac = "" if k == "matmul" else f"  fraction of R {out['fraction_of_same_shape_rate'][k]:.3f}"
         print(f"  {k:12s} {1e3 * med[k]:8.2f} ms/step{frac}")
-    s = med["step_gather"]
-    shares = {"products": med["products"], "elementwise+loss (grad - products)": med["grad"] - med["products"],
+    if not {"products", "grad", "step", "step_gather", "fit_epoch", "fit"} <= set(med):
+        shares = {}
+    else:
+        shares = None
+    s = med.get("step_gather")
+    shares = shares if shares is not None else {"products": med["products"], "elementwise+loss (grad - products)": med["grad"] - med["products"],
               "optimiser (step - grad)": med["step"] - med["grad"],
               "gathers (step_gather - step)": med["step_gather"] - med["step"],
               "epoch bookkeeping (fit_epoch - step_gather)": med["fit_epoch"] - s,
@@ -208,6 +220,7 @@ def main():
     print("shares of one fit step (differences of medians, ms):")
     for k, v in shares.items():
         print(f"  {k:45s} {1e3 * v:8.2f}  ({100 * v / med['fit']:5.1f} %)")
+    out["loadavg_after"] = os.getloadavg()[0]
     if args.quick:
         print("(--quick: a functionality check; these numbers are not a measurement)")
     if args.json:
