@@ -2,9 +2,8 @@
 preset: SAC + BC on nine tenths data rows and a tenth model rows, model episodes included) on the same rows,
 in one process, from PyPI packages alone (the ``fqe`` extra brings d3rlpy and torch).
 
-  td3bc  ``d3rlpy.algos.TD3PlusBCConfig()`` (its defaults: alpha 2.5, batch 256, 2 x 256 networks) with a
-         standard observation scaler, ``fit`` for ``--steps`` updates; updates/s over the updates after the
-         first ``--warmup`` (timestamps from fit's per-step callback), torch on ``--threads`` threads
+  td3bc  d3rlpy's TD3+BC as ``wme bench peers`` trains it (``wme.bench.peers``: alpha 2.5, state
+         normalisation, batch 256), ``--steps`` updates after ``--warmup``, torch on ``--threads`` threads
   wme    ``m_step`` of the ``cpu`` preset (``benchmarks/performance/precision_auto.py``'s piece, default
          precision "auto"), SAC updates/s of one timed chunk of ``--wme-iters`` iterations after the warm-up
 
@@ -28,21 +27,25 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 
 def td3bc_rate(data, steps: int, warmup: int, threads: int) -> dict:
-    import d3rlpy
-    import torch
+    """d3rlpy TD3+BC as ``wme bench peers`` builds it (``wme.bench.peers.cell.build_peer``: its published
+    settings, scalers fitted on the rows; ``UniformSampler`` minibatches, sampling included), ``algo.update``
+    ``steps`` times after ``warmup`` untimed updates."""
+    from wme.bench.peers.algos import PEER_SETTINGS, import_peers
+    from wme.bench.peers.cell import UniformSampler, build_peer
 
+    d3rlpy, torch = import_peers()
     torch.set_num_threads(threads)
-    ds = d3rlpy.dataset.MDPDataset(data.observations, data.actions, data.rewards[:, None],
-                                   data.terminals.astype(np.float32), timeouts=data.timeouts.astype(np.float32))
-    algo = d3rlpy.algos.TD3PlusBCConfig(observation_scaler=d3rlpy.preprocessing.StandardObservationScaler()).create(
-        device="cpu:0")
-    stamps = []
-    algo.fit(ds, n_steps=steps, n_steps_per_epoch=steps, show_progress=False, save_interval=10**9,
-             logger_adapter=d3rlpy.logging.NoopAdapterFactory(), with_timestamp=False,
-             callback=lambda a, epoch, total: stamps.append(time.perf_counter()))
-    t = np.asarray(stamps)
-    return {"updates_per_second": (len(t) - 1 - warmup) / (t[-1] - t[warmup]), "steps": steps, "warmup": warmup,
-            "threads": threads, "d3rlpy": d3rlpy.__version__, "torch": torch.__version__}
+    d3rlpy.seed(1)
+    algo = build_peer("td3bc", data, 240_000)
+    sampler = UniformSampler(data, PEER_SETTINGS["td3bc"]["batch_size"])
+    for _ in range(warmup):
+        algo.update(sampler.sample(d3rlpy))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        algo.update(sampler.sample(d3rlpy))
+    secs = time.perf_counter() - t0
+    return {"updates_per_second": steps / secs, "steps": steps, "warmup": warmup, "threads": threads,
+            "d3rlpy": d3rlpy.__version__, "torch": torch.__version__}
 
 
 def main():
@@ -50,7 +53,7 @@ def main():
     p.add_argument("--dataset", default="hopper-medium")
     p.add_argument("--rows", type=int, default=100_000)
     p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--warmup", type=int, default=100)
+    p.add_argument("--warmup", type=int, default=50)
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--wme-iters", type=int, default=1000)
     p.add_argument("--json", default=None)
