@@ -8,7 +8,8 @@ SAC-N's). The patches: the rows come from an ``.npz`` (D4RL, gym and wandb, impo
 environments and log, are stand-in modules), ``jax.tree_map`` (removed from JAX after the versions they pin)
 is pointed at ``jax.tree_util.tree_map``, and timers wrap the calls:
 
-  ensemble    ``train_dynamics_model`` with ``num_epochs`` k+1 and 1: rows/s = training rows x k / time difference
+  ensemble    ``train_dynamics_model`` with ``num_epochs`` k+1 and 1, each timed on its second call (JAX's
+              persistent compilation cache holds the first call's program): rows/s = training rows x k / difference
   sac         ``sac_n.make_train_step`` scanned over ``--sac-steps`` steps (jitted; compile excluded), updates/s
   mstep       ``mopo.make_train_step`` (its rollout inside the step every 1,000 updates) scanned over
               ``--mstep-steps`` steps as its main loop does (jitted; compile excluded), updates/s
@@ -75,8 +76,17 @@ def main():
         return ts, elites
 
     if "ensemble" in args.parts:
+        # train_dynamics_model compiles on every call (its epoch function is a new closure each time); with JAX's
+        # persistent compilation cache the second call of each length finds the program compiled, so the timed
+        # calls are execution only
+        import tempfile
+
+        jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="unifloral_jax_cache_"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         times = {}
         for k in (1, 1 + args.epochs):
+            train(k)  # compiles into the cache
             out["loadavg"][f"ensemble_{k}"] = os.getloadavg()[0]
             t0 = time.perf_counter()
             ts, elites = train(k)
