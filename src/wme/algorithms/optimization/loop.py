@@ -204,7 +204,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 mr = m_step(k_m, sac_state, spec, model, em, stage["penalty_coef"], data, task, cfg,
                               termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
                               on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
-                              resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve),
+                              resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(
+                                  i, carry, curve, spec, {"dataset": name, "alpha": cfg.alpha, "seed": seed}),
                               uniform_warmup=cfg.uniform_warmup and fresh, reward_fn=reward_fn, init_obs=init_obs)
                 sac_state, curve = mr.sac_state, _as_json(mr.curve)
                 run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,

@@ -19,6 +19,8 @@ Run directory (``out_dir``)::
                                     (SAC state, model-rollout buffer, model episodes, keys), progress.json
                                     (the curve so far), manifest.json; the newest two are kept
   iter{i}/mstep/                    the finished M-step: policy/, sac_state.msgpack, mstep.json, manifest.json
+  snapshots/iter{i}_step{step}/     the actor at every evaluation point of every M-step (a policy directory;
+                                    :mod:`wme.algorithms.optimization.snapshots`)
   final_eval.json  policy/  fig2.png  summary.json (written last: marks the run finished)
 
 Iteration 0 (the ERM fit, c_hat, b_hat with unit weights, the first M-step) does not depend on alpha, so
@@ -54,6 +56,7 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme.agents.sac import SACSpec, save_policy
 from wme.agents.sac.agent import state_from_bytes, state_to_bytes
+from wme.algorithms.optimization.snapshots import copy_snapshots, remove_snapshots, save_snapshot
 from wme.checked_io import read_json_file, restore_msgpack
 from wme.jsonio import json_default, write_json_atomic
 from wme.loggers import row_step
@@ -209,6 +212,7 @@ class _RunDir:
         for n, p in step_dirs(self.root, "iter"):
             if n > i:
                 shutil.rmtree(p, ignore_errors=True)
+        remove_snapshots(self.root, i)
         for name in ("final_eval.json", "summary.json", "fig2.png"):
             (self.root / name).unlink(missing_ok=True)
         self.metrics.drop(lambda r: int(r.get("iteration", -1)) > i or
@@ -285,6 +289,7 @@ class _RunDir:
         for row in rows:
             if row.get("stage") == "mstep" and row.get("iteration") == 0:
                 self.metrics.add(row)
+        copy_snapshots(src_root, self.root, 0)
         self.publish_mstep(0, spec, sac_state, mres["curve"], mres["seconds"],
                            {"iteration": 0, "dataset": self.header.get("dataset"),
                             "alpha": (self.header.get("config") or {}).get("alpha")})
@@ -341,9 +346,13 @@ class _RunDir:
         self.metrics.drop(lambda r: r.get("stage") == "mstep" and r.get("iteration") == i)
         return None
 
-    def save_chunk(self, i: int, carry, curve: list) -> None:
+    def save_chunk(self, i: int, carry, curve: list, spec=None, meta: Optional[dict] = None) -> None:
+        """The M-step checkpoint after an evaluation chunk; with ``spec``, first the snapshot of the actor at
+        that evaluation point (``snapshots/``)."""
         if self.root is None:
             return
+        if spec is not None:
+            save_snapshot(self.root, i, spec, carry.sac.actor_params, curve[-1], meta)
         root = self.root / f"iter{i}" / "mstep_resume"
         step = int(curve[-1]["step"])
 
