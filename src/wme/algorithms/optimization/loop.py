@@ -195,8 +195,10 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                     sac_state = init_state(k_init, spec)
                 resume = run.latest_chunk(  # the template (a buffer of zeros) is built only if a checkpoint exists
                     i, lambda: init_mstep_carry(jax.random.PRNGKey(0), sac_state, spec, init_obs, cfg))
+                snap_meta = {"dataset": name, "alpha": cfg.alpha, "seed": seed}
                 if resume is not None:
                     log(f"[iter {i}] M-step resumes after step {resume[1][-1]['step']}")
+                    run.ensure_snapshot(i, spec, resume[0].sac.actor_params, resume[1][-1], snap_meta)
 
                 def on_eval(point, i=i):
                     run.metrics.add(_as_json({"stage": "mstep", "iteration": i, **point}))
@@ -204,8 +206,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 mr = m_step(k_m, sac_state, spec, model, em, stage["penalty_coef"], data, task, cfg,
                               termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
                               on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
-                              resume_from=resume, on_chunk=lambda carry, curve, i=i: run.save_chunk(
-                                  i, carry, curve, spec, {"dataset": name, "alpha": cfg.alpha, "seed": seed}),
+                              resume_from=resume,
+                              on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve, spec, snap_meta),
                               uniform_warmup=cfg.uniform_warmup and fresh, reward_fn=reward_fn, init_obs=init_obs)
                 sac_state, curve = mr.sac_state, _as_json(mr.curve)
                 run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,

@@ -56,7 +56,13 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme.agents.sac import SACSpec, save_policy
 from wme.agents.sac.agent import state_from_bytes, state_to_bytes
-from wme.algorithms.optimization.snapshots import copy_snapshots, remove_snapshots, save_snapshot
+from wme.algorithms.optimization.snapshots import (
+    SNAPSHOTS,
+    copy_snapshots,
+    remove_snapshots,
+    save_snapshot,
+    snapshot_name,
+)
 from wme.checked_io import read_json_file, restore_msgpack
 from wme.jsonio import json_default, write_json_atomic
 from wme.loggers import row_step
@@ -347,12 +353,21 @@ class _RunDir:
         return None
 
     def save_chunk(self, i: int, carry, curve: list, spec=None, meta: Optional[dict] = None) -> None:
-        """The M-step checkpoint after an evaluation chunk; with ``spec``, first the snapshot of the actor at
-        that evaluation point (``snapshots/``)."""
+        """The M-step checkpoint after an evaluation chunk; with ``spec``, then the snapshot of the actor at
+        that evaluation point (``snapshots/``; one lost to a kill in between is written on resume,
+        :meth:`ensure_snapshot`)."""
         if self.root is None:
             return
+        self._save_chunk(i, carry, curve)
         if spec is not None:
             save_snapshot(self.root, i, spec, carry.sac.actor_params, curve[-1], meta)
+
+    def ensure_snapshot(self, i: int, spec, actor_params, point: dict, meta: Optional[dict] = None) -> None:
+        """The snapshot of M-step ``i`` at ``point`` (a resumed checkpoint's newest), written if missing."""
+        if self.root is not None and not (self.root / SNAPSHOTS / snapshot_name(i, point["step"])).is_dir():
+            save_snapshot(self.root, i, spec, actor_params, point, meta)
+
+    def _save_chunk(self, i: int, carry, curve: list) -> None:
         root = self.root / f"iter{i}" / "mstep_resume"
         step = int(curve[-1]["step"])
 
