@@ -43,6 +43,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("model", "fit"): ("wme.cli.models:ModelFit", "fit the ensemble by maximum likelihood and report held-out NLL"),
     ("evaluate", "pendulum"): ("wme.cli.studies:EvaluatePendulum",
                                "ERM vs Algorithm 2 vs Algorithm 1 on the paper's pendulum (Fig. 1)"),
+    ("evaluate", "policy"): ("wme.cli.select:EvaluatePolicy", "estimate one policy's value from logged data (estimate, SE, diagnostics)"),
+    ("select",): ("wme.cli.select:Select", "choose among candidate policies by their off-policy estimates from logged data"),
     ("train",): ("wme.cli.train:Train",
                  "policy optimisation by weighted model estimation (Algorithm 3, EM) on an offline dataset"),
     ("bench", "ope"): ("wme.cli.studies:BenchOPE",

@@ -78,6 +78,9 @@ class Train:
     """Also log the metrics to TensorBoard (<out>/tensorboard) or W&B, with metrics.jsonl's names."""
     progress: bool = True
     """Progress bars (--no-progress: none)."""
+    select: Literal["last", "ope"] = "last"
+    """The run's policy: the last one, or the snapshot with the highest off-policy estimate (weighted model,
+    alpha 0.2, from the dataset alone); summary.json records both."""
     config: FlatConfig = OptimizationConfig()
 
     @classmethod
@@ -93,12 +96,20 @@ class Train:
         if self.download:
             fetch_minari(self.dataset)
         out = self.out or _default_out(self.dataset, cfg.alpha, self.seed, self.preset)
+        from wme.selection.run import select_run_policy
+
         res = optimize(self.seed, self.dataset, self.task, cfg, out_dir=out, progress=self.progress,
                        logger=self.logger)
+        res = select_run_policy(res, self.select, data=self.dataset, train_preset=self.preset,
+                                progress=self.progress)
         s = res.summary
         print(json.dumps({k: s[k] for k in ("dataset", "task", "alpha", "seed", "normalized_score", "return_mean",
                                              "return_std", "b_hat", "h_min")}, indent=2))
-        print(f"run directory: {out} (summary.json, metrics.jsonl, fig2.png, policy/)")
+        if self.select != "last":
+            sel = s["selection"]
+            print(f"policy: snapshot {sel['chosen']['snapshot']} (--select {self.select}; normalized score "
+                  f"{sel['chosen']['normalized_score']:.1f}, the last snapshot's {sel['last']['normalized_score']:.1f})")
+        print(f"run directory: {out} (summary.json, metrics.jsonl, fig2.png, policy/, snapshots/)")
         return 0
 
 

@@ -135,12 +135,7 @@ class _Runner:
 
     def _evaluation_kwargs(self, task: str) -> dict:
         """The keywords of :func:`wme.api.evaluate_policy` shared by every estimate of a cell."""
-        cfg = self.cfg
-        return dict(gamma=cfg.gamma, task=task, horizon=cfg.horizon, model_config=cfg.model_config(),
-                    ratio_config=cfg.ratio_config(), eval_episodes=cfg.model_episodes,
-                    num_iterations=cfg.num_iterations, refit_max_epochs=cfg.refit_max_epochs,
-                    num_sim_samples=cfg.num_sim_samples, sim_burn_in=cfg.sim_burn_in,
-                    divergence_factor=cfg.divergence_factor)  # the box of the seed's subsample
+        return self.cfg.evaluation_kwargs(task)  # the box of the seed's subsample
 
     def _estimate_policy(self, sub, pol, seed: int, key_seed: int, erm_model, common: dict, rows: dict,
                          diag: dict, secs: dict):

@@ -134,6 +134,16 @@ class OPEConfig:
     def ratio_config(self) -> wratio.RatioConfig:
         return wratio.d4rl_ratio_config(hidden_sizes=tuple(self.ratio_hidden), learning_rate=1e-3, max_epochs=200)
 
+    def evaluation_kwargs(self, task: Optional[str]) -> dict:
+        """The keywords of :func:`wme.evaluate_policy` for a model-based estimate with these settings (discount,
+        horizon, model and ratio networks, Algorithm 2's budget, the divergence box); ``task`` names the
+        termination rule of the model episodes."""
+        return dict(gamma=self.gamma, task=task, horizon=self.horizon, model_config=self.model_config(),
+                    ratio_config=self.ratio_config(), eval_episodes=self.model_episodes,
+                    num_iterations=self.num_iterations, refit_max_epochs=self.refit_max_epochs,
+                    num_sim_samples=self.num_sim_samples, sim_burn_in=self.sim_burn_in,
+                    divergence_factor=self.divergence_factor)
+
     def method_names(self) -> list[str]:
         names = ["erm"] if "erm" in self.methods else []
         if "simplified" in self.methods:

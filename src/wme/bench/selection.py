@@ -1,0 +1,168 @@
+"""The selection benchmark: how good is the policy each rule picks among a ``wme train`` run's snapshots?
+
+Per run (a run directory with ``snapshots/``, :mod:`wme.algorithms.optimization.snapshots`), the candidates
+are its K snapshots and each rule chooses one:
+
+- ``last``: the last snapshot (what ``wme train`` returned before ``--select``);
+- ``wme``: the highest weighted-model estimate (Algorithm 2, alpha 0.2; :func:`wme.selection.select_policy`);
+- ``erm``: the highest ERM-model estimate (alpha 0);
+- ``fqe``: the highest FQE estimate (d3rlpy; optional extra);
+- ``oracle``: the highest real score in hindsight, from the real evaluations the run recorded at every
+  evaluation point (``real_normalized``, ``eval_episodes`` episodes each).
+
+regret(rule) = oracle's recorded score - the chosen snapshot's recorded score (normalised score points, >= 0;
+both from the same recorded evaluations, so the oracle's max over noisy evaluations is optimistic: the
+regret of a perfect estimator is not 0 but the winner's curse of those evaluations). Per dataset: mean and
+std over runs, the paired differences between rules with Student-t intervals
+(:func:`wme.bench.stats.paired_difference`), and per run the Spearman rank correlation of each estimate with
+the recorded real scores over the snapshots (:func:`wme.bench.ope.metrics.spearman`). The cost of one
+selection (model fit plus K estimates) is recorded per method.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from wme.algorithms.optimization.snapshots import list_snapshots
+from wme.bench.ope.metrics import spearman
+from wme.bench.stats import paired_difference
+
+RULES = {"wme": ("simplified", 0.2), "erm": ("erm", 0.0), "fqe": ("fqe", 0.0)}
+"""The estimator rules: name -> (select_policy method, alpha)."""
+PAIRS = (("wme", "last"), ("wme", "fqe"), ("wme", "erm"), ("erm", "last"), ("fqe", "last"))
+"""Paired regret differences reported (a - b: negative = a chooses better)."""
+
+
+def run_selection(run_dir, rules: Sequence[str], preset: str, out, seed: int = 0, progress: bool = False,
+                  dataset=None) -> dict:
+    """Every rule's choice on one run: {run, dataset, alpha, seed, snapshots: [...], oracle, rules: {rule: {chosen,
+    score, regret, spearman, estimates, seconds, model_fit_seconds}}}; the selections cached in ``out``."""
+    from wme.selection import select_policy
+
+    run_dir = Path(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    snaps = list_snapshots(run_dir)
+    if not snaps:
+        raise ValueError(f"{run_dir} has no snapshots/ (trained before wme kept them)")
+    real = [s["real_normalized"] for s in snaps]
+    if any(r is None for r in real):
+        raise ValueError(f"{run_dir}: some snapshots have no recorded real evaluation (task without one)")
+    names = [s["name"] for s in snaps]
+    best = int(np.argmax(real))
+    rec = {"run": str(run_dir), "dataset": summary["dataset"], "alpha": summary["alpha"], "seed": summary["seed"],
+           "snapshots": [{"name": s["name"], "real_normalized": s["real_normalized"]} for s in snaps],
+           "oracle": {"chosen": names[best], "score": real[best]},
+           "rules": {"last": {"chosen": names[-1], "score": real[-1], "regret": real[best] - real[-1]}}}
+    for rule in rules:
+        if rule == "last":
+            continue
+        method, alpha = RULES[rule]
+        t0 = time.perf_counter()
+        sel = select_policy(dataset or summary["dataset"], [s["path"] for s in snaps], method, alpha=alpha,
+                            preset=preset, seed=seed, out=Path(out), task=summary["task"], progress=progress)
+        by_src = {Path(r["source"]).name: r for r in sel.ranking}
+        est = [by_src[n]["estimate"] for n in names]
+        j = names.index(Path(sel.ranking[0]["source"]).name)
+        rec["rules"][rule] = {"chosen": names[j], "score": real[j], "regret": real[best] - real[j],
+                              "spearman": spearman(est, real), "estimates": est,
+                              "standard_errors": [by_src[n]["standard_error"] for n in names],
+                              "model_fit_seconds": sel.model_fit_seconds,
+                              "estimate_seconds": float(sum(by_src[n]["seconds"] for n in names)),
+                              "call_seconds": time.perf_counter() - t0}
+    return rec
+
+
+def summarize(records: list[dict], rules: Sequence[str]) -> dict:
+    """Per dataset: regret mean / std / n per rule, paired differences (:data:`PAIRS`), mean Spearman."""
+    out = {}
+    for ds in sorted({r["dataset"] for r in records}):
+        rs = [r for r in records if r["dataset"] == ds]
+        row = {"runs": len(rs), "regret": {}, "paired": {}, "spearman": {}, "cost_seconds": {}}
+        for rule in ["last", *[q for q in rules if q != "last"]]:
+            reg = [r["rules"][rule]["regret"] for r in rs if rule in r["rules"]]
+            row["regret"][rule] = {"mean": float(np.mean(reg)) if reg else None,
+                                   "std": float(np.std(reg, ddof=1)) if len(reg) > 1 else None, "n": len(reg),
+                                   "per_run": reg}
+            sp = [r["rules"][rule].get("spearman") for r in rs if rule in r["rules"]]
+            sp = [s for s in sp if s is not None]
+            if rule != "last":
+                row["spearman"][rule] = {"mean": float(np.mean(sp)) if sp else None, "per_run": sp}
+                cost = [r["rules"][rule]["model_fit_seconds"] + r["rules"][rule]["estimate_seconds"] for r in rs
+                        if rule in r["rules"]]
+                row["cost_seconds"][rule] = float(np.mean(cost)) if cost else None
+        for a, b in PAIRS:
+            if a in row["regret"] and b in row["regret"]:
+                ra = [r["rules"][a]["regret"] if a in r["rules"] else None for r in rs]
+                rb = [r["rules"][b]["regret"] if b in r["rules"] else None for r in rs]
+                row["paired"][f"{a}-{b}"] = paired_difference(ra, rb)
+        out[ds] = row
+    return out
+
+
+def _f(x, spec=".1f") -> str:
+    return "—" if x is None else format(x, spec)
+
+
+def report_markdown(summary: dict, records: list[dict], meta: dict) -> str:
+    """selection.md: the regret table, the paired differences, Spearman and the cost."""
+    rules = sorted({k for row in summary.values() for k in row["regret"]}, key=lambda k: ["last", "wme", "erm",
+                                                                                          "fqe"].index(k))
+    lines = ["# Offline policy selection among a run's snapshots", "",
+             f"Command: `{meta.get('command', '')}`; machine: {meta.get('machine', '')}; date: {meta.get('date', '')}.",
+             "Regret = best snapshot's recorded real normalised score (oracle) - the chosen snapshot's; "
+             "mean ± std over runs (seeds).", "",
+             "| dataset | runs | K | " + " | ".join(f"regret {r}" for r in rules) + " |",
+             "|---|---:|---:|" + "---:|" * len(rules)]
+    for ds, row in summary.items():
+        k = len(next(r for r in records if r["dataset"] == ds)["snapshots"])
+        cells = [f"{_f(row['regret'][r]['mean'])} ± {_f(row['regret'][r]['std'])}" for r in rules]
+        lines.append(f"| {ds} | {row['runs']} | {k} | " + " | ".join(cells) + " |")
+    lines += ["", "Paired differences of regret (a - b; negative: a chooses better), 95 % Student-t interval:", "",
+              "| dataset | pair | mean | 95 % CI | n |", "|---|---|---:|---|---:|"]
+    for ds, row in summary.items():
+        for pair, d in row["paired"].items():
+            ci = "—" if d["ci"] is None else f"[{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}]"
+            lines.append(f"| {ds} | {pair} | {_f(d['mean'], '+.1f')} | {ci} | {d['n']} |")
+    lines += ["", "Spearman of each estimate with the recorded real scores over the snapshots (mean over runs) "
+              "and the compute of one selection (model fit + K estimates, seconds, mean over runs):", "",
+              "| dataset | " + " | ".join(f"Spearman {r}" for r in rules if r != "last") + " | "
+              + " | ".join(f"seconds {r}" for r in rules if r != "last") + " |",
+              "|---|" + "---:|" * (2 * (len(rules) - 1))]
+    for ds, row in summary.items():
+        sp = [_f(row["spearman"][r]["mean"], ".2f") for r in rules if r != "last"]
+        cs = [_f(row["cost_seconds"][r], ".0f") for r in rules if r != "last"]
+        lines.append(f"| {ds} | " + " | ".join(sp + cs) + " |")
+    lines += ["", "The oracle and every chosen score come from the same recorded evaluations (a few episodes per "
+              "snapshot), so the oracle is optimistic: even a perfect estimator has a positive regret.", ""]
+    return "\n".join(lines)
+
+
+def run_benchmark(run_dirs: Sequence, rules: Sequence[str] = ("wme", "erm", "fqe"), preset: str = "cpu",
+                  out="runs/selection", seed: int = 0, progress: bool = False, meta: Optional[dict] = None) -> dict:
+    """Every run of ``run_dirs`` (each selection cached in ``out/<run name>/``), summarised; writes
+    ``out/selection.json`` and ``out/selection.md``. Resumable."""
+    from wme.bench.common import _write_json
+
+    bad = [r for r in rules if r not in ("last", *RULES)]
+    if bad:
+        raise ValueError(f"unknown rules {bad}; choose from last, {', '.join(RULES)}")
+    out = Path(out)
+    records = []
+    for rd in run_dirs:
+        rd = Path(rd)
+        records.append(run_selection(rd, rules, preset, out / f"{rd.parent.name}__{rd.name}", seed=seed,
+                                     progress=progress))
+    summary = summarize(records, rules)
+    meta = dict(meta or {})
+    res = {"meta": meta, "preset": preset, "seed": seed, "summary": summary, "runs": records}
+    _write_json(out / "selection.json", res)
+    (out / "selection.md").write_text(report_markdown(summary, records, meta))
+    return res
+
+
+__all__ = ["PAIRS", "RULES", "report_markdown", "run_benchmark", "run_selection", "summarize"]
