@@ -60,7 +60,7 @@ def d3rlpy_policy(path, obs_dim: Optional[int] = None, act_dim: Optional[int] = 
     ``algo.predict`` as a JAX-traceable ``(obs, key) -> action`` (a host callback; the key is unused)."""
     from wme.baselines.fqe import _import_d3rlpy
 
-    d3rlpy = _import_d3rlpy()
+    d3rlpy, _ = _import_d3rlpy()
     algo = d3rlpy.load_learnable(os.fspath(path), device="cpu:0")
     s = int(np.prod(algo.impl.observation_shape))
     a = int(algo.impl.action_size)
