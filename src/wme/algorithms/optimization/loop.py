@@ -207,7 +207,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                               termination_fn=termination_fn, reward_clip=reward_clip, eval_seed=10_000 + (seed or 0),
                               on_eval=on_eval, progress=progress, desc=f"M-step {i + 1}/{cfg.num_iterations}",
                               resume_from=resume,
-                              on_chunk=lambda carry, curve, i=i: run.save_chunk(i, carry, curve, spec, snap_meta),
+                              on_chunk=lambda carry, curve, i=i: (run.save_chunk(i, carry, curve),
+                                                                  run.save_snapshot(i, spec, carry, curve, snap_meta)),
                               uniform_warmup=cfg.uniform_warmup and fresh, reward_fn=reward_fn, init_obs=init_obs)
                 sac_state, curve = mr.sac_state, _as_json(mr.curve)
                 run.publish_mstep(i, spec, sac_state, curve, mr.seconds, {"iteration": i, "dataset": name,

@@ -352,14 +352,11 @@ class _RunDir:
         self.metrics.drop(lambda r: r.get("stage") == "mstep" and r.get("iteration") == i)
         return None
 
-    def save_chunk(self, i: int, carry, curve: list, spec=None, meta: Optional[dict] = None) -> None:
-        """The M-step checkpoint after an evaluation chunk; with ``spec``, then the snapshot of the actor at
-        that evaluation point (``snapshots/``; one lost to a kill in between is written on resume,
-        :meth:`ensure_snapshot`)."""
-        if self.root is None:
-            return
-        self._save_chunk(i, carry, curve)
-        if spec is not None:
+    def save_snapshot(self, i: int, spec, carry, curve: list, meta: Optional[dict] = None) -> None:
+        """The snapshot of the actor at the newest evaluation point of M-step ``i`` (``snapshots/``), written
+        after that point's chunk checkpoint (:meth:`save_chunk`); one lost to a kill in between is written on
+        resume (:meth:`ensure_snapshot`)."""
+        if self.root is not None:
             save_snapshot(self.root, i, spec, carry.sac.actor_params, curve[-1], meta)
 
     def ensure_snapshot(self, i: int, spec, actor_params, point: dict, meta: Optional[dict] = None) -> None:
@@ -367,7 +364,9 @@ class _RunDir:
         if self.root is not None and not (self.root / SNAPSHOTS / snapshot_name(i, point["step"])).is_dir():
             save_snapshot(self.root, i, spec, actor_params, point, meta)
 
-    def _save_chunk(self, i: int, carry, curve: list) -> None:
+    def save_chunk(self, i: int, carry, curve: list) -> None:
+        if self.root is None:
+            return
         root = self.root / f"iter{i}" / "mstep_resume"
         step = int(curve[-1]["step"])
 
