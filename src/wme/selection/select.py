@@ -89,9 +89,9 @@ def _check(method: str, alpha: float, preset: str, seed) -> float:
     if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not (math.isfinite(alpha) and alpha >= 0):
         raise ValueError(f"alpha must be a finite number >= 0, got {alpha!r}")
     if method == "fqe":
-        from wme.baselines.fqe import _import_d3rlpy
+        from wme.baselines.fqe import require_fqe
 
-        _import_d3rlpy()  # ImportError with the install line, before any work
+        require_fqe()  # ImportError with the install line, before any work
     return 0.0 if method != "simplified" else float(alpha)
 
 
@@ -160,7 +160,7 @@ def select_policy(dataset, candidates, method: str = "simplified", *, alpha: flo
     data = load(dataset)
     name = str(data.metadata.get("name") or (os.fspath(dataset) if isinstance(dataset, (str, os.PathLike))
                                               else "dataset"))
-    task = task or _task_from(data, dataset)
+    task = _task_from(data, dataset, task)
     cands = resolve_candidates(candidates, data)
     cfg = ope_preset(preset)
     sub = subsample_episodes(data, cfg.max_transitions, seed)
