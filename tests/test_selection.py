@@ -14,6 +14,7 @@ from wme.agents.sac import load_policy
 from wme.algorithms.optimization.snapshots import list_snapshots
 from wme.cli.main import main
 from wme.data import load
+from wme.selection import select_run_policy
 
 OVERRIDES = dict(num_iterations=2, mstep_steps=60, eval_interval=30)
 """Two EM iterations of two evaluation points each: four snapshots."""
@@ -46,6 +47,7 @@ def test_every_evaluation_point_has_a_snapshot(run):
     # the last snapshot is the run's final policy
     _, _, last, _ = load_policy(snaps[-1]["path"])
     assert _params_equal(last, res.actor_params)
+    res = select_run_policy(res, "last")
     assert res.summary["selection"]["rule"] == "last"
     assert res.summary["selection"]["chosen"]["snapshot"] == snaps[-1]["name"]
 
@@ -53,7 +55,8 @@ def test_every_evaluation_point_has_a_snapshot(run):
 def test_select_ope_returns_the_best_estimated_snapshot(run, in_smoke_cache):
     res, out = run
     last_score = res.summary["normalized_score"]
-    r2 = wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=out, progress=False, select="ope", **OVERRIDES)
+    r2 = select_run_policy(wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=out, progress=False,
+                                     **OVERRIDES), "ope", train_preset="smoke")
     sel = r2.summary["selection"]
     ranking = json.loads((out / "selection" / "ranking.json").read_text())
     best = max(ranking["ranking"], key=lambda r: r["estimate"])
@@ -65,25 +68,28 @@ def test_select_ope_returns_the_best_estimated_snapshot(run, in_smoke_cache):
     _, _, chosen, _ = load_policy(str(out / "snapshots" / sel["chosen"]["snapshot"]))
     assert _params_equal(params, chosen)
     # resumed: the model and the estimates come from the cache
-    r3 = wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=out, progress=False, select="ope", **OVERRIDES)
+    r3 = select_run_policy(wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=out, progress=False,
+                                     **OVERRIDES), "ope", train_preset="smoke")
     assert r3.summary["selection"]["model_fit_seconds"] == 0.0
     assert r3.summary["selection"]["estimates"] == sel["estimates"]
     # back to last: the final M-step's policy again
-    r4 = wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=out, progress=False, **OVERRIDES)
+    r4 = select_run_policy(wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=out, progress=False,
+                                     **OVERRIDES), "last", train_preset="smoke")
     assert r4.summary["normalized_score"] == last_score
     _, _, params, _ = load_policy(str(out / "policy"))
     assert _params_equal(params, res.actor_params)
 
 
 def test_select_bad_choice_and_no_snapshots(run, in_smoke_cache, tmp_path, capsys):
-    _, out = run
-    with pytest.raises(ValueError, match="unknown select 'best'"):
-        wme.train("hopper-medium", 0.2, preset="smoke", out=tmp_path / "x", select="best")
+    res, out = run
+    with pytest.raises(ValueError, match="unknown --select 'best'"):
+        select_run_policy(res, "best")
     old = tmp_path / "old_run"  # a run directory from before snapshots
     shutil.copytree(out, old)
     shutil.rmtree(old / "snapshots")
     with pytest.raises(ValueError, match="has no policy snapshots"):
-        wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=old, progress=False, select="ope", **OVERRIDES)
+        select_run_policy(wme.train("hopper-medium", 0.2, preset="smoke", seed=1, out=old, progress=False,
+                                    **OVERRIDES), "ope", train_preset="smoke")
     rc = main(["train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "smoke", "--select", "best"])
     assert rc == 2
 

@@ -265,7 +265,6 @@ def train(
     out: Optional[Union[str, os.PathLike]] = None,
     progress: bool = True,
     logger: str = "none",
-    select: str = "last",
     **overrides,
 ):
     """Policy optimisation by weighted model estimation (Algorithm 3) on logged ``dataset``: ``wme train``
@@ -282,9 +281,6 @@ def train(
       out: run directory, as ``wme train --out`` writes it (config.json, metrics.jsonl, summary.json,
         fig2.png, policy/); re-running with the same ``out`` resumes. None: nothing is written.
       logger: "none", "tensorboard" or "wandb": the metrics also go there (needs ``out``; :mod:`wme.loggers`).
-      select: "last" (the final policy) or "ope" (the snapshot with the highest weighted-model estimate from
-        the dataset, alpha 0.2; needs ``out``): the run's policy; summary["selection"] records both
-        (:func:`wme.selection.select_run_policy`).
       **overrides: fields of :class:`~wme.algorithms.optimization.OptimizationConfig` over the preset
         (``bprime=0.05``, ``mstep_steps=10_000``, ...); a nested config (model, ratio, error_model, sac)
         is a config object, or a dict of its fields over the preset's (``sac={"batch_size": 128}``).
@@ -305,12 +301,5 @@ def train(
         raise ValueError(f"unknown task {task!r}; choose one of {list(MUJOCO_TASKS)} (or None: from the dataset)")
     if not isinstance(dataset, (Dataset, str, os.PathLike)):
         raise ValueError(f"dataset must be a wme.data.Dataset, a dataset name or a path, got {type(dataset).__name__}")
-    from wme.selection.run import SELECT_RULES, select_run_policy
-
-    if select not in SELECT_RULES:
-        raise ValueError(f"unknown select {select!r}; choose one of {list(SELECT_RULES)}")
-    if select != "last" and out is None:
-        raise ValueError("select='ope' needs out (the run directory keeps the snapshots it chooses from)")
-    res = optimize(int(seed), dataset, task, config, out_dir=None if out is None else os.fspath(out),
-                   progress=progress, logger=logger)
-    return select_run_policy(res, select, data=dataset, train_preset=preset, progress=progress)
+    return optimize(int(seed), dataset, task, config, out_dir=None if out is None else os.fspath(out),
+                    progress=progress, logger=logger)
