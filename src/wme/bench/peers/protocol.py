@@ -12,6 +12,7 @@ update counts; :func:`evaluate_actions` runs them with ``wme.eval``'s episode lo
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Callable, Optional
 
 import numpy as np
@@ -115,5 +116,11 @@ def evaluate_actions(task: str, act: Callable[[np.ndarray], np.ndarray], episode
     return out
 
 
-__all__ = ["EVAL_SEED_OFFSET", "EvalProtocol", "FINAL_SEED_OFFSET", "evaluate_actions", "mstep_eval_steps",
+__all__ = ["EVAL_SEED_OFFSET", "EvalProtocol", "dataset_key", "FINAL_SEED_OFFSET", "evaluate_actions", "mstep_eval_steps",
            "wme_protocol"]
+
+
+def dataset_key(dataset: str) -> str:
+    """The name a dataset's cells are filed under (its file name without the extension)."""
+    return os.path.basename(str(dataset).rstrip("/")).rsplit(".", 1)[0] if str(dataset).endswith(
+        (".hdf5", ".h5", ".npz")) else os.path.basename(str(dataset).rstrip("/"))

@@ -22,7 +22,7 @@ import numpy as np
 
 from wme.bench.common import _clean, _write_json, machine_info
 from wme.bench.peers.algos import PEER_SETTINGS
-from wme.bench.peers.protocol import EvalProtocol, mstep_eval_steps
+from wme.bench.peers.protocol import EvalProtocol, dataset_key, mstep_eval_steps
 from wme.bench.peers.wme_rows import curve_mean
 
 
@@ -85,7 +85,6 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
     (:func:`wme.bench.peers.wme_rows.read_wme_grid`)."""
     from wme.algorithms.optimization.run_directory import dataset_sha256
     from wme.bench.d4rl_report import data_score
-    from wme.bench.peers.grid import dataset_key
     from wme.data import load
 
     want_protocol = _clean(dataclasses.asdict(protocol))
