@@ -90,7 +90,7 @@ def test_inconsistent_parts_are_refused():
 
 
 def test_merge_script_writes_the_merged_report(tmp_path):
-    """benchmarks/d4rl_merge_reports.py on two report.json files, keeping one dataset: report.{json,md,png}."""
+    """benchmarks/d4rl/d4rl_merge_reports.py on two report.json files, keeping one dataset: report.{json,md,png}."""
     import subprocess
     import sys
     from pathlib import Path
@@ -104,7 +104,7 @@ def test_merge_script_writes_the_merged_report(tmp_path):
     for i, rep in enumerate((first, second)):
         paths.append(tmp_path / f"part{i}.json")
         paths[-1].write_text(json.dumps(rep))
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "d4rl_merge_reports.py"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "d4rl" / "d4rl_merge_reports.py"
     out = tmp_path / "merged"
     subprocess.run([sys.executable, str(script), *map(str, paths), "--datasets", "x", "--out", str(out)],
                    check=True, capture_output=True, text=True)

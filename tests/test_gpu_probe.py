@@ -1,4 +1,4 @@
-"""benchmarks/gpu/table1_probe.{sh,py}: the GPU script's logic, run on the CPU with --tiny."""
+"""benchmarks/d4rl/gpu/table1_probe.{sh,py}: the GPU script's logic, run on the CPU with --tiny."""
 
 import json
 import os
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks" / "gpu"))
+sys.path.insert(0, str(ROOT / "benchmarks" / "d4rl" / "gpu"))
 import table1_probe  # noqa: E402
 
 
@@ -27,7 +27,7 @@ def _run_script(smoke_cache, out: Path, *args) -> dict:
     # the vmapped M-step needs XLA's default optimisation level (see tests/test_optimize_seeds.py)
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "optimization_level" not in f)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu" / "table1_probe.sh"), *args], check=True, env=env,
+    subprocess.run(["bash", str(ROOT / "benchmarks" / "d4rl" / "gpu" / "table1_probe.sh"), *args], check=True, env=env,
                    timeout=900, cwd=out)
     return json.loads((out / "table1_probe.json").read_text())
 

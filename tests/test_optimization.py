@@ -485,14 +485,14 @@ def test_mstep_halts_where_the_elites_disagree_more_than_on_the_data(grid):
 
 
 def test_model_drift_script_on_a_finished_run(grid, tmp_path):
-    """benchmarks/model_drift.py reads a finished run, rolls its policy in the real task and writes its
+    """benchmarks/d4rl/model_drift.py reads a finished run, rolls its policy in the real task and writes its
     one-step and k-step error summary."""
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "drift.json"
-    subprocess.run([sys.executable, str(root / "benchmarks" / "model_drift.py"), str(_cell(grid, 0.2)),
+    subprocess.run([sys.executable, str(root / "benchmarks" / "d4rl" / "model_drift.py"), str(_cell(grid, 0.2)),
                     "--rows", "200", "--steps", "300", "--json", str(out)], check=True, capture_output=True)
     res = json.loads(out.read_text())
     assert res["iteration"] == 1 and res["dataset"] == "hopper-medium"

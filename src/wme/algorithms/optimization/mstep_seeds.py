@@ -3,7 +3,7 @@
 
 For small runs (the pendulum; smoke settings) one seed's M-step keeps the CPU's cores idle between tiny
 matmuls; S seeds in one program do S times the arithmetic per step of the scan. Whether that is faster on a
-given machine is what ``benchmarks/mstep_seeds.py`` measures (a first probe on a busy 2-core CPU, 4 seeds x
+given machine is what ``benchmarks/performance/mstep_seeds.py`` measures (a first probe on a busy 2-core CPU, 4 seeds x
 2,000 iterations: 0.80x, i.e. slower; the M-step is already one scan without host round trips). Each seed
 keeps its own keys, SAC state, buffer, model, c_hat and data, and its result equals its own :func:`m_step`
 up to floating-point reordering: equal to 1e-5 after 120 iterations (tested); over thousands of SAC updates

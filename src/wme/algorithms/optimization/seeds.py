@@ -1,6 +1,6 @@
 """Algorithm 3 for several seeds (and alphas) at once, the M-steps of all seeds in one vmapped program
 (:func:`~wme.algorithms.optimization.mstep_seeds.m_step_seeds`): for accelerators, where one seed's M-step
-leaves most of the device idle, and for the GPU probe ``benchmarks/gpu/table1_probe.py``.
+leaves most of the device idle, and for the GPU probe ``benchmarks/d4rl/gpu/table1_probe.py``.
 
 Per seed s the randomness is :func:`~wme.algorithms.optimization.loop.optimize`'s for ``key = PRNGKey(s)``
 (the same key splits, SAC initialisation, evaluation seeds 10,000 + s and 20,000 + s), so seed s's result

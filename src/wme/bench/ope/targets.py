@@ -12,7 +12,7 @@ On disk (in the package, next to the behaviour policies)::
     datasets/policies/<task>/targets/targets.json     the set: entries, screening values, sha256s, command
     datasets/policies/<task>/targets/<step_name>/     policy.msgpack + sac_spec.json (wme.agents.sac)
 
-``benchmarks/ope_policy_set.py`` writes them from the behaviour runs; :func:`shipped_targets` reads them
+``benchmarks/ope/ope_policy_set.py`` writes them from the behaviour runs; :func:`shipped_targets` reads them
 (checking every file's sha256).
 """
 
@@ -131,7 +131,7 @@ def shipped_targets(task: str) -> list[dict]:
     path = root / TARGETS_FILE
     if not path.is_file():
         raise FileNotFoundError(f"no shipped OPE target set for {task!r} at {root} "
-                                f"(write one with benchmarks/ope_policy_set.py)")
+                                f"(write one with benchmarks/ope/ope_policy_set.py)")
     doc = read_json_file(path, "an OPE target-policy set")
     out = []
     for e in doc["targets"]:

@@ -2,7 +2,7 @@
 after a VM was replaced and its cells' directories were lost) into one report: the union of the finished cells,
 paired differences over every seed both alphas finished (`wme.bench.d4rl_report.merge_reports`).
 
-    python benchmarks/d4rl_merge_reports.py PART1/report.json PART2/report.json --datasets walker2d-medium \
+    python benchmarks/d4rl/d4rl_merge_reports.py PART1/report.json PART2/report.json --datasets walker2d-medium \
         --out DIR          # writes DIR/report.{json,md,png}
 
 Refused: parts of different presets, a dataset whose data score differs between parts (another build), a cell

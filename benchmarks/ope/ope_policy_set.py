@@ -1,6 +1,6 @@
 """Write the OPE benchmark's shipped target-policy sets (11 per task) from the behaviour runs.
 
-    python benchmarks/ope_policy_set.py --runs /work/cache/behaviour [--tasks hopper walker2d halfcheetah]
+    python benchmarks/ope/ope_policy_set.py --runs /work/cache/behaviour [--tasks hopper walker2d halfcheetah]
         [--early-tasks hopper walker2d] [--k 11] [--episodes 5] [--dest src/wme/datasets/policies] [--scratch DIR]
 
 For each task, the behaviour run ``<runs>/<task>-d4rl-seed<S>-<steps>`` whose seed and length match the
@@ -52,10 +52,10 @@ def main(argv=None) -> None:
     p.add_argument("--k", type=int, default=11)
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--gamma", type=float, default=0.99)
-    p.add_argument("--dest", default=str(Path(__file__).resolve().parents[1] / "src" / "wme" / "datasets" / "policies"))
+    p.add_argument("--dest", default=str(Path(__file__).resolve().parents[2] / "src" / "wme" / "datasets" / "policies"))
     p.add_argument("--scratch", default="/tmp/wme-ope-policy-set")
     a = p.parse_args(argv)
-    command = "python benchmarks/ope_policy_set.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
+    command = "python benchmarks/ope/ope_policy_set.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
     scratch = Path(a.scratch)
     scratch.mkdir(parents=True, exist_ok=True)
     for task in a.tasks:

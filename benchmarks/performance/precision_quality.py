@@ -17,9 +17,9 @@ t-interval (95 %):
 4. ``sac``: online SAC (2 x 256) on gymnasium ``--sac-env`` for ``--sac-steps`` environment steps
    (``online_preset("cpu")`` otherwise), mean return of 10 deterministic episodes at the end.
 
-    WME_DATA_DIR=... .venv/bin/python benchmarks/precision_quality.py [--parts ensemble ratio error_model sac]
+    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/precision_quality.py [--parts ensemble ratio error_model sac]
         [--seeds 0 1 2] [--json benchmarks/results/precision_quality.json]
-    .venv/bin/python benchmarks/precision_quality.py --quick     # functionality check, not a measurement
+    .venv/bin/python benchmarks/performance/precision_quality.py --quick     # functionality check, not a measurement
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ from wme.models import error_model as werr
 from wme.models.config import mopo_model_config
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import ensemble_epoch  # noqa: E402  (benchmarks/ensemble_epoch.py: first_episodes, synthetic)
-import machine_peak  # noqa: E402  (benchmarks/machine_peak.py: write_result)
+import ensemble_epoch  # noqa: E402  (benchmarks/performance/ensemble_epoch.py: first_episodes, synthetic)
+import machine_peak  # noqa: E402  (benchmarks/performance/machine_peak.py: write_result)
 
 PRECISIONS = ("float32", "bf16")
 

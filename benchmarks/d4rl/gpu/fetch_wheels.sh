@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Downloads, into .whl/ (git-ignored via .git/info/exclude), the wheels the device machine lacks for
-# benchmarks/gpu/table1_probe.sh: its image has JAX (CUDA), flax, optax, h5py, tqdm, matplotlib, rich and
+# benchmarks/d4rl/gpu/table1_probe.sh: its image has JAX (CUDA), flax, optax, h5py, tqdm, matplotlib, rich and
 # typing-extensions, but not tyro, gymnasium or mujoco. Python 3.12, manylinux x86_64; run from the repo root.
 set -euo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/../../.."
 grep -qx '/.whl/' .git/info/exclude 2>/dev/null || echo '/.whl/' >> .git/info/exclude
 mkdir -p .whl
 plat=(--platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64

@@ -3,7 +3,7 @@ that escaped (within 5 of the true return), the paired difference of the absolut
 bootstrap 95 % interval, and the stationarity figures of the returned models (||grad (L_hat + R)|| and L_hat under
 fresh weights, from the study's records).
 
-    python benchmarks/pendulum_stationarity.py RUN_DIR [--json OUT]
+    python benchmarks/pendulum/pendulum_stationarity.py RUN_DIR [--json OUT]
 
 RUN_DIR is a `wme evaluate pendulum --out` directory (finished or partial: the per-(seed, method) records in
 RUN_DIR/partial are read)."""

@@ -2,8 +2,8 @@
 the dataset's states are from the logged ones) beside each method's absolute error, from a finished
 ``wme bench ope`` run.
 
-    WME_DATA_DIR=... python benchmarks/ope_error_vs_distance.py --run /work/runs/issue16/ope-cpu \
-        [--out benchmarks/results/ope_cpu11_error_vs_distance]
+    WME_DATA_DIR=... python benchmarks/ope/ope_error_vs_distance.py --run /work/runs/issue16/ope-cpu \
+        [--out benchmarks/ope/results/ope_cpu11_error_vs_distance]
 
 Distance of a policy pi on a dataset: the root-mean-square over the dataset's rows and action dimensions of
 pi(s_n) - a_n (deterministic actions, the action box [-1, 1]). Per dataset the table lists every policy's
@@ -43,7 +43,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "ope_cpu11_error_vs_distance"))
     args = p.parse_args(argv)
     summary = json.loads((Path(args.run) / "summary.json").read_text())
-    out = {"command": "python benchmarks/ope_error_vs_distance.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:])),
+    out = {"command": "python benchmarks/ope/ope_error_vs_distance.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:])),
            "run": summary.get("command"), "machine": machine_info(), "datasets": {}}
     lines = ["# OPE error against the target policy's distance from the data", "",
              f"- from: `{summary.get('command')}` ({summary.get('date')})",

@@ -6,7 +6,7 @@ Conventions (all functions below):
   and one add per term). Bias additions, activations, losses, Adam / Polyak updates, minibatch
   gathers and random numbers are *not* counted: they are O(parameters) or O(batch x width) work,
   small next to the products at these widths, and they are not what a matmul peak measures.
-  ``python benchmarks/flops.py`` shows how small: it prints XLA's own total (``cost_analysis``, which
+  ``python benchmarks/performance/flops.py`` shows how small: it prints XLA's own total (``cost_analysis``, which
   includes the element-wise work) beside the analytic count.
 * A dense layer l with fan-in i_l and fan-out o_l on a batch of B rows:
     forward                          F_l = 2 B i_l o_l
@@ -20,7 +20,7 @@ Conventions (all functions below):
   S + A input width (XLA forms g W_1^T for the concatenated input, then slices the action part).
 * Members (ensemble members, twin critics) multiply everything by their number.
 
-``python benchmarks/flops.py`` is a self-check: it compares these formulas with the matmul FLOPs
+``python benchmarks/performance/flops.py`` is a self-check: it compares these formulas with the matmul FLOPs
 found in the HLO that JAX/XLA produce for the library's real functions (one plain MLP forward+backward,
 one model-ensemble training step, one SAC update, one M-step iteration), and prints XLA's
 ``cost_analysis()['flops']`` beside them (exit status 1 if an analytic count differs).

@@ -22,12 +22,12 @@ calibrated so that one repeat takes about ``--min-time`` seconds; the figure rep
 (times the member count).
 
 The peak of a precision is the best rate over all its cases. Prints a table and writes JSON
-(``--out``, default ``benchmarks/results/machine_peak.json``) with the machine (CPU model, cores,
+(``--out``, default ``benchmarks/performance/results/machine_peak.json``) with the machine (CPU model, cores,
 memory, JAX version, device), the date and the command. Other benchmarks import :func:`load_peak`
 / :func:`resolve_peak` (and :func:`measure_peak` for an in-process estimate).
 
-    .venv/bin/python benchmarks/machine_peak.py [--repeats 5] [--min-time 1.0] [--sizes 1024 2048 4096]
-    .venv/bin/python benchmarks/machine_peak.py --quick      # a functionality check (seconds; not a measurement)
+    .venv/bin/python benchmarks/performance/machine_peak.py [--repeats 5] [--min-time 1.0] [--sizes 1024 2048 4096]
+    .venv/bin/python benchmarks/performance/machine_peak.py --quick      # a functionality check (seconds; not a measurement)
 """
 
 from __future__ import annotations
@@ -273,7 +273,7 @@ def resolve_peak(dtype: str = "float32", path: str = DEFAULT_OUT, *, quick_sizes
     return (float(best["gflops_best"]), f"{dtype} peak {best['gflops_best']:.1f} GFLOP/s measured in-process "
             f"(quick estimate: best of {quick_repeats} x ~{quick_min_time} s loops of n^3 products, "
             f"n in {list(quick_sizes)}, best at {best['name']}; {_show(path)} {why}; "
-            f"run benchmarks/machine_peak.py for the real ceiling)", {"results": rows})
+            f"run benchmarks/performance/machine_peak.py for the real ceiling)", {"results": rows})
 
 
 def peak_with_shape_rate(path: str, hidden: Sequence[int], *, batch: int, m: int):

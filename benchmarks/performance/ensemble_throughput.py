@@ -9,11 +9,11 @@ and the matmul throughput of each variant in GFLOP/s and as a fraction of the ma
 FLOPs per gradient step (``flops.ensemble_train_step_flops``, matrix products only):
     E * (3 F - F_1),  F = 2 B sum_l i_l o_l over (S+A) -> hidden -> 2D,  F_1 = 2 B (S+A) h_1
 (forward + weight gradients + input gradients of every layer but the first, whose input is data);
-1.362 GFLOP for the defaults. The peak is the float32 one of ``benchmarks/results/machine_peak.json``
+1.362 GFLOP for the defaults. The peak is the float32 one of ``benchmarks/performance/results/machine_peak.json``
 (``--peak``) if present, else a quick in-process estimate (``machine_peak.resolve_peak``).
 
-    .venv/bin/python benchmarks/ensemble_throughput.py [--steps 200] [--members 7]
-    .venv/bin/python benchmarks/ensemble_throughput.py --quick    # functionality check, not a measurement
+    .venv/bin/python benchmarks/performance/ensemble_throughput.py [--steps 200] [--members 7]
+    .venv/bin/python benchmarks/performance/ensemble_throughput.py --quick    # functionality check, not a measurement
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ from wme.models.ensemble import _member_forward
 from wme.models.losses import gaussian_nll, logvar_bound_penalty
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import flops as bflops  # noqa: E402  (benchmarks/flops.py)
-import machine_peak  # noqa: E402  (benchmarks/machine_peak.py)
+import flops as bflops  # noqa: E402  (benchmarks/performance/flops.py)
+import machine_peak  # noqa: E402  (benchmarks/performance/machine_peak.py)
 
 
 def scanned_steps(train_step, x, y, w):

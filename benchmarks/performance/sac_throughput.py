@@ -10,11 +10,11 @@ on B rows, Fa1 / Fc1 their first layers, C = 2 critics):
     critic loss: actor fwd on s' (Fa) + target critics fwd (C Fc) + critics fwd+bwd on (s, a) (C (3 Fc - Fc1))
     actor loss : actor fwd+bwd (3 Fa - Fa1) + critics fwd on (s, a_pi) (C Fc) + their input gradients (C Fc)
     total      = 4 Fa - Fa1 + C (6 Fc - Fc1)      (0.564 GFLOP for the defaults)
-The peak is the float32 one of ``benchmarks/results/machine_peak.json`` (``--peak``) if present, else a
+The peak is the float32 one of ``benchmarks/performance/results/machine_peak.json`` (``--peak``) if present, else a
 quick in-process estimate (``machine_peak.resolve_peak``).
 
-    .venv/bin/python benchmarks/sac_throughput.py [--steps 1000] [--repeats 3]
-    .venv/bin/python benchmarks/sac_throughput.py --quick    # functionality check, not a measurement
+    .venv/bin/python benchmarks/performance/sac_throughput.py [--steps 1000] [--repeats 3]
+    .venv/bin/python benchmarks/performance/sac_throughput.py --quick    # functionality check, not a measurement
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ import jax.numpy as jnp
 from wme.agents.sac import SACConfig, init_state, make_spec, make_train_steps, make_update
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import flops as bflops  # noqa: E402  (benchmarks/flops.py)
-import machine_peak  # noqa: E402  (benchmarks/machine_peak.py)
+import flops as bflops  # noqa: E402  (benchmarks/performance/flops.py)
+import machine_peak  # noqa: E402  (benchmarks/performance/machine_peak.py)
 
 
 def main():

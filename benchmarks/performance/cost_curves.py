@@ -34,9 +34,9 @@ Output: ``--out`` (JSON: records, machine, date, command; written atomically aft
 there are skipped on a rerun unless ``--force``, so a killed run resumes), ``.md`` (table, slopes) and
 ``.png`` (log-log) beside it. Slope = least squares of log(y) on log(rows); > 1.1 = faster than linear.
 
-    WME_DATA_DIR=/work/cache/d4rl-200k .venv/bin/python benchmarks/cost_curves.py [--sizes 100000 ...]
+    WME_DATA_DIR=/work/cache/d4rl-200k .venv/bin/python benchmarks/performance/cost_curves.py [--sizes 100000 ...]
         [--preset cpu] [--alpha 0.2] [--erm-epochs 3] [--refit-epochs 3] [--mstep-iters 10000] [--force]
-    WME_DATA_DIR=/work/cache/d4rl-200k .venv/bin/python benchmarks/cost_curves.py --quick   # functionality check
+    WME_DATA_DIR=/work/cache/d4rl-200k .venv/bin/python benchmarks/performance/cost_curves.py --quick   # functionality check
 """
 
 from __future__ import annotations

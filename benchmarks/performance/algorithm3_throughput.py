@@ -20,8 +20,8 @@ dataset (``wme.data.load``), with the library's own entry points and nothing re-
    breakdown measured by timing wrappers around the three calls e_step makes
    (``simulate_sac_state_actions``, ``wme.ratio.fit``, ``wme.models.fit``). The first repeat
    includes compilation, as in a real run (the paper runs one E-step).
-4. Matmul throughput (``benchmarks/flops.py``; matrix products only, float32) in GFLOP/s and as a
-   fraction of the machine's float32 peak (``benchmarks/results/machine_peak.json`` via ``--peak``, else
+4. Matmul throughput (``benchmarks/performance/flops.py``; matrix products only, float32) in GFLOP/s and as a
+   fraction of the machine's float32 peak (``benchmarks/performance/results/machine_peak.json`` via ``--peak``, else
    a quick in-process estimate):
    - M-step chunk: length * upi * sac_update(B) + rows * (Fa + E F_model + F_err)(1 row), where
      sac_update = 4 Fa - Fa1 + 2 (6 Fc - Fc1) (``flops.sac_update_flops``) and rows = the model transitions
@@ -32,9 +32,9 @@ dataset (``wme.data.load``), with the library's own entry points and nothing re-
    - E-step weighted re-fit: the same formula with the re-fit's epochs and rows. The simulation, the
      ratio fit, c_hat and b_hat are not counted.
 
-    WME_DATA_DIR=... .venv/bin/python benchmarks/algorithm3_throughput.py [--preset cpu]
+    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/algorithm3_throughput.py [--preset cpu]
         [--dataset hopper-medium] [--max-rows 50000] [--chunk-iters N] [--chunks 3]
-    WME_DATA_DIR=... .venv/bin/python benchmarks/algorithm3_throughput.py --quick   # functionality check
+    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/algorithm3_throughput.py --quick   # functionality check
 """
 
 from __future__ import annotations
@@ -63,8 +63,8 @@ from wme.envs.termination import get_termination_fn
 from wme.models import error_model as werr
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import flops as bflops  # noqa: E402  (benchmarks/flops.py)
-import machine_peak  # noqa: E402  (benchmarks/machine_peak.py)
+import flops as bflops  # noqa: E402  (benchmarks/performance/flops.py)
+import machine_peak  # noqa: E402  (benchmarks/performance/machine_peak.py)
 
 
 def subsample_episodes(data, max_rows: int, seed: int):
@@ -318,7 +318,7 @@ def main():
                              if e.get("weighted_refit") else None)
     peak, peak_source, _ = machine_peak.resolve_peak("float32", args.peak)
     flops_res = {
-        "counted": "matrix products only (2 m k n each), float32; see benchmarks/flops.py",
+        "counted": "matrix products only (2 m k n each), float32; see benchmarks/performance/flops.py",
         "sac_update": chunk_flops[0]["sac_update_each"],
         "mstep_chunk_flops": [f["total"] for f in chunk_flops],
         "mstep_chunk_model_transition_flops": [f["model_transitions"] for f in chunk_flops],
@@ -372,7 +372,7 @@ def main():
               f"{e.get('weighted_refit', 0.0):.2f} ({e['refit_epochs']} epochs) + other {e['other']:.2f}; "
               f"ESS {e['ess_fraction']:.3f}")
     fr = flops_res
-    print(f"matmul FLOPs (benchmarks/flops.py; products only): SAC update {fr['sac_update'] / 1e9:.4f} GFLOP, "
+    print(f"matmul FLOPs (benchmarks/performance/flops.py; products only): SAC update {fr['sac_update'] / 1e9:.4f} GFLOP, "
           f"M-step chunk {fr['mstep_chunk_flops'][0] / 1e9:.2f} GFLOP (of which model transitions "
           f"{fr['mstep_chunk_model_transition_flops'][0] / 1e9:.3f}), ERM fit {erm_flops / 1e9:.1f} GFLOP")
     print(f"peak: {peak_source}")

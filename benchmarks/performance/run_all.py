@@ -21,8 +21,8 @@ script runs its own functionality check on tiny or synthetic inputs (seconds to 
 not a measurement) and writes into a temporary folder unless ``--out`` is given. Tests never time anything:
 this is the place where speed is measured.
 
-    WME_DATA_DIR=... .venv/bin/python benchmarks/run_all.py [--only ensemble_epoch sac] [--out benchmarks/results]
-    .venv/bin/python benchmarks/run_all.py --quick
+    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/run_all.py [--only ensemble_epoch sac] [--out benchmarks/results]
+    .venv/bin/python benchmarks/performance/run_all.py --quick
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Build the 15 D4RL-protocol datasets from the shipped behaviour policies and tabulate them.
 
-    python benchmarks/dataset_table.py --size 200000 --out /work/cache/d4rl-200k \
-        --cards benchmarks/results/dataset_cards --md benchmarks/results/datasets.md
+    python benchmarks/datasets/dataset_table.py --size 200000 --out /work/cache/d4rl-200k \
+        --cards benchmarks/datasets/results/dataset_cards --md benchmarks/datasets/results/datasets.md
 
 Each dataset is built by ``wme.datasets.build_dataset`` (re-running resumes: finished files
 with the same settings are kept), its card is copied to ``--cards``, and a markdown table

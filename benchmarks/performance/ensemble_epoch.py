@@ -16,9 +16,9 @@ split, initialisation and minibatch order), and the paired difference bf16 - flo
 Data: the first whole episodes of ``--dataset`` (default hopper-medium from $WME_DATA_DIR) up to
 ``--rows`` rows (default 100,000); without a dataset, ``--synthetic`` rows (normal inputs, a smooth target).
 
-    WME_DATA_DIR=... .venv/bin/python benchmarks/ensemble_epoch.py [--rows 100000] [--epochs 3]
-        [--precision float32 bf16] [--seeds 0 1 2] [--json benchmarks/results/ensemble_epoch.json]
-    .venv/bin/python benchmarks/ensemble_epoch.py --quick      # functionality check, not a measurement
+    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/ensemble_epoch.py [--rows 100000] [--epochs 3]
+        [--precision float32 bf16] [--seeds 0 1 2] [--json benchmarks/performance/results/ensemble_epoch.json]
+    .venv/bin/python benchmarks/performance/ensemble_epoch.py --quick      # functionality check, not a measurement
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from wme.data.dataset import Dataset
 from wme.models.config import mopo_model_config
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import machine_peak  # noqa: E402  (benchmarks/machine_peak.py: write_result)
+import machine_peak  # noqa: E402  (benchmarks/performance/machine_peak.py: write_result)
 
 
 def first_episodes(data, rows: int):

@@ -4,13 +4,13 @@
 #
 # On the device machine, from the repository root (JAX with CUDA, flax, optax, h5py, tqdm and matplotlib are
 # preinstalled there; tyro, gymnasium, mujoco and their small dependencies travel as wheels in .whl/, made here
-# by `bash benchmarks/gpu/fetch_wheels.sh`):
-#     bash benchmarks/gpu/table1_probe.sh                      # defaults of benchmarks/gpu/table1_probe.py
-#     bash benchmarks/gpu/table1_probe.sh --budget-s 300       # any of its options
+# by `bash benchmarks/d4rl/gpu/fetch_wheels.sh`):
+#     bash benchmarks/d4rl/gpu/table1_probe.sh                      # defaults of benchmarks/d4rl/gpu/table1_probe.py
+#     bash benchmarks/d4rl/gpu/table1_probe.sh --budget-s 300       # any of its options
 # The dataset is built there from the shipped behaviour policies unless $WME_DATA_DIR already holds it.
-# On a CPU, `bash benchmarks/gpu/table1_probe.sh --tiny` checks the logic in about a minute.
+# On a CPU, `bash benchmarks/d4rl/gpu/table1_probe.sh --tiny` checks the logic in about a minute.
 set -euo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/../../.."
 OUT="${OUT:-runs/gpu}"
 mkdir -p "$OUT"
 PY="${PYTHON:-python3}"
@@ -25,4 +25,4 @@ export PYTHONUNBUFFERED=1
 export WME_DATA_DIR="${WME_DATA_DIR:-$OUT/data}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 "$PY" -c "import jax; print('jax', jax.__version__, jax.devices())"
-"$PY" benchmarks/gpu/table1_probe.py --out "$OUT/table1_probe.json" "$@" 2>&1 | tee "$OUT/table1_probe.log"
+"$PY" benchmarks/d4rl/gpu/table1_probe.py --out "$OUT/table1_probe.json" "$@" 2>&1 | tee "$OUT/table1_probe.log"

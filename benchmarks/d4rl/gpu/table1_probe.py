@@ -13,12 +13,12 @@ the vmapped M-step's rate; its second chunk (compiled already) sets
 (``--erm-max-epochs``, default the preset's) and every other setting are the preset's. The JSON records the
 fraction of the paper's M-step that ran, the calibration, wall seconds per phase and per-seed scores.
 
-    python benchmarks/gpu/table1_probe.py [--dataset hopper-medium] [--alphas 0 0.2] [--seeds 1 2 3]
+    python benchmarks/d4rl/gpu/table1_probe.py [--dataset hopper-medium] [--alphas 0 0.2] [--seeds 1 2 3]
         [--budget-s 480] [--out table1_probe.json]
-    python benchmarks/gpu/table1_probe.py --tiny --out /tmp/t.json   # CPU check of the logic (smoke preset;
+    python benchmarks/d4rl/gpu/table1_probe.py --tiny --out /tmp/t.json   # CPU check of the logic (smoke preset;
                                                                      # needs the smoke datasets in $WME_DATA_DIR)
 
-``benchmarks/gpu/table1_probe.sh`` is the device-machine entry point (installs carried wheels, then runs this).
+``benchmarks/d4rl/gpu/table1_probe.sh`` is the device-machine entry point (installs carried wheels, then runs this).
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ def main(argv=None) -> dict:
     data, how = _load_or_build(a.dataset, a.size, build=not a.tiny)
     task = resolve_task(None, data.metadata, a.dataset)
     print(f"{a.dataset}: {data.size} rows ({how}); device {_device()['device']}", flush=True)
-    record = {"script": "benchmarks/gpu/table1_probe.py", "argv": list(argv) if argv is not None else None,
+    record = {"script": "benchmarks/d4rl/gpu/table1_probe.py", "argv": list(argv) if argv is not None else None,
               "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "machine": _device(), "dataset": a.dataset, "dataset_rows": int(data.size), "dataset_source": how,
               "preset": a.preset, "alphas": a.alphas, "seeds": a.seeds, "budget_s": a.budget_s}

@@ -5,7 +5,7 @@ Each round times one epoch-length scan (371 steps) of the fused bf16 ensemble st
 100,000 rows of hopper-medium (7 x 4 x 200 SiLU, batch 256, bf16, patience off), and prints both rates in rows/s
 and their ratio; interleaving cancels most of the machine's drift.
 
-    WME_DATA_DIR=... .venv/bin/python benchmarks/ensemble_fit_vs_step.py
+    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/ensemble_fit_vs_step.py
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from wme.models import objective
 from wme.models.config import mopo_model_config
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import ensemble_epoch  # noqa: E402  (benchmarks/ensemble_epoch.py: first_episodes)
-import ensemble_throughput  # noqa: E402  (benchmarks/ensemble_throughput.py: scanned_steps)
+import ensemble_epoch  # noqa: E402  (benchmarks/performance/ensemble_epoch.py: first_episodes)
+import ensemble_throughput  # noqa: E402  (benchmarks/performance/ensemble_throughput.py: scanned_steps)
 
 ROUNDS, STEPS, ROWS = 4, 371, 95_000  # 371 steps of 7 x 256 rows = one epoch over 95,000 training rows
 

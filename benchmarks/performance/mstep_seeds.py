@@ -2,8 +2,8 @@
 same S in one vmapped program (``m_step_seeds``), in one process, with the same inputs; the speed-up and the
 largest difference of the resulting SAC parameters.
 
-    .venv/bin/python benchmarks/mstep_seeds.py [--seeds 10] [--steps 4000] [--repeats 2] [--out FILE]
-    .venv/bin/python benchmarks/mstep_seeds.py --quick     # a functionality check (seconds; not a measurement)
+    .venv/bin/python benchmarks/performance/mstep_seeds.py [--seeds 10] [--steps 4000] [--repeats 2] [--out FILE]
+    .venv/bin/python benchmarks/performance/mstep_seeds.py --quick     # a functionality check (seconds; not a measurement)
 
 Settings: ``wme bench pendulum-control``'s quick preset (SAC 2 x 64, 8 model episodes in parallel, the
 pendulum study's 1 x 8 tanh model with the known reward), ``--steps`` M-step iterations each, evaluations

@@ -17,7 +17,7 @@ and implementation: final and best evaluated return (mean +- std over seeds) and
 environment steps per second of training (evaluation time excluded).
 
     pip install -c constraints.txt -e ".[bench]"     # stable-baselines3 + torch (CPU)
-    python benchmarks/sac_parity.py --out /work/runs/sac-parity --workers 2
+    python benchmarks/peers/sac_parity.py --out /work/runs/sac-parity --workers 2
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ policy's real states as small as on the data and every real fall predicted, yet 
 higher torso and keep walking where the real walker sinks and falls: the error the policy exploits is a
 compounding bias, which no one-step quantity (c_hat, disagreement) can see.
 
-    WME_DATA_DIR=/work/cache/d4rl-200k .venv/bin/python benchmarks/model_drift.py RUN_DIR [--iteration 1]
+    WME_DATA_DIR=/work/cache/d4rl-200k .venv/bin/python benchmarks/d4rl/model_drift.py RUN_DIR [--iteration 1]
 """
 
 from __future__ import annotations
