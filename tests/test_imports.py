@@ -42,9 +42,10 @@ def _is_type_checking(test: ast.expr) -> bool:
         isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
-def _import_nodes(tree: ast.AST, lazy_getattr: bool):
-    """The Import / ImportFrom nodes of ``tree`` (any depth), without ``if TYPE_CHECKING:`` bodies and,
-    with ``lazy_getattr``, without the body of a module-level ``__getattr__``."""
+def _import_nodes(tree: ast.AST, lazy_getattr: bool, type_checking: bool = False):
+    """The Import / ImportFrom nodes of ``tree`` (any depth), without ``if TYPE_CHECKING:`` bodies (with
+    them when ``type_checking``) and, with ``lazy_getattr``, without the body of a module-level
+    ``__getattr__``."""
     stack = list(ast.iter_child_nodes(tree))
     if lazy_getattr:
         stack = [n for n in stack if not (isinstance(n, ast.FunctionDef) and n.name == "__getattr__")]
@@ -52,7 +53,7 @@ def _import_nodes(tree: ast.AST, lazy_getattr: bool):
         node = stack.pop()
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             yield node
-        elif isinstance(node, ast.If) and _is_type_checking(node.test):
+        elif isinstance(node, ast.If) and _is_type_checking(node.test) and not type_checking:
             stack.extend(node.orelse)
         else:
             stack.extend(ast.iter_child_nodes(node))
@@ -104,13 +105,14 @@ def _targets(module: str, node) -> set[str]:
     return out
 
 
-def import_graph() -> dict[str, dict[str, int]]:
-    """module -> {imported wme module: line of the first such import}."""
+def import_graph(type_checking: bool = False) -> dict[str, dict[str, int]]:
+    """module -> {imported wme module: line of the first such import} (with ``type_checking``, also the
+    imports under ``if TYPE_CHECKING:``, which a type checker and the API reference's resolver follow)."""
     graph = {}
     for module, path in MODULES.items():
         tree = ast.parse(path.read_text(), filename=str(path))
         edges: dict[str, int] = {}
-        for node in _import_nodes(tree, lazy_getattr=(module == "wme")):
+        for node in _import_nodes(tree, lazy_getattr=(module == "wme"), type_checking=type_checking):
             for t in _targets(module, node):
                 edges[t] = min(edges.get(t, node.lineno), node.lineno)
         graph[module] = edges
@@ -223,6 +225,19 @@ def test_cycle_finder_reports_the_path():
 def test_no_import_cycles():
     cycles = _cycles(GRAPH)
     assert not cycles, "import cycles between wme modules:\n  " + "\n  ".join(_fmt_path(c) for c in cycles)
+
+
+def test_no_import_cycles_counting_type_checking_imports():
+    """A cycle closed only by an ``if TYPE_CHECKING:`` import is still a circle of the design (the two modules
+    know each other); none is allowed either."""
+    graph = import_graph(type_checking=True)
+    assert _cycles(graph) == [], _cycles(graph)
+
+
+def test_type_checking_imports_are_seen():
+    tree = ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from wme import models\n")
+    assert [n.module for n in _import_nodes(tree, False)] == ["typing"]
+    assert sorted(n.module for n in _import_nodes(tree, False, type_checking=True)) == ["typing", "wme"]
 
 
 def _in(module: str, layer: str) -> bool:

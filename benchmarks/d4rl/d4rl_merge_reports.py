@@ -1,4 +1,6 @@
-"""Merge the Table-1 reports of a `wme bench d4rl` grid run in parts (other output directories or machines, e.g.
+"""Merges the Table-1 reports of a `wme bench d4rl` grid run in parts into one report (the grids of docs/results.md, learning a policy).
+
+Merge the Table-1 reports of a `wme bench d4rl` grid run in parts (other output directories or machines, e.g.
 after a VM was replaced and its cells' directories were lost) into one report: the union of the finished cells,
 paired differences over every seed both alphas finished (`wme.bench.d4rl_report.merge_reports`).
 

@@ -1,4 +1,6 @@
-"""Where a run's dynamics model is wrong for the policy it trained: one-step and k-step errors on real episodes.
+"""Measures where a run's dynamics model is wrong for its policy: one-step and k-step errors on real episodes (shown in docs/experiments.md).
+
+Where a run's dynamics model is wrong for the policy it trained: one-step and k-step errors on real episodes.
 
 For a finished ``wme train`` run directory (its ``policy/`` and ``iterK/stage/model``) and its dataset:
 

@@ -1,4 +1,6 @@
-"""Build the 15 D4RL-protocol datasets from the shipped behaviour policies and tabulate them.
+"""Builds the 15 D4RL-protocol datasets and tabulates their size and data score (shown in docs/datasets.md and docs/results.md).
+
+Build the 15 D4RL-protocol datasets from the shipped behaviour policies and tabulate them.
 
     python benchmarks/datasets/dataset_table.py --size 200000 --out /work/cache/d4rl-200k \
         --cards benchmarks/datasets/results/dataset_cards --md benchmarks/datasets/results/datasets.md

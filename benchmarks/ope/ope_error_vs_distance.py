@@ -1,4 +1,6 @@
-"""Where each OPE method goes wrong: per target policy, its distance from the data (how far its actions on
+"""Measures each OPE method's error against each target policy's distance from the data (shown in docs/results.md, off-policy evaluation).
+
+Where each OPE method goes wrong: per target policy, its distance from the data (how far its actions on
 the dataset's states are from the logged ones) beside each method's absolute error, from a finished
 ``wme bench ope`` run.
 

@@ -1,4 +1,6 @@
-"""Write the OPE benchmark's shipped target-policy sets (11 per task) from the behaviour runs.
+"""Screens the behaviour runs and writes the OPE benchmark's shipped target-policy sets (their values are listed in docs/datasets.md).
+
+Write the OPE benchmark's shipped target-policy sets (11 per task) from the behaviour runs.
 
     python benchmarks/ope/ope_policy_set.py --runs /work/cache/behaviour [--tasks hopper walker2d halfcheetah]
         [--early-tasks hopper walker2d] [--k 11] [--episodes 5] [--dest src/wme/datasets/policies] [--scratch DIR]

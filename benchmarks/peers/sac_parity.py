@@ -1,4 +1,6 @@
-"""SAC parity: wme's SAC and Stable-Baselines3's SAC side by side on gymnasium MuJoCo tasks.
+"""Measures wme's SAC against Stable-Baselines3's on MuJoCo: returns and environment steps per second (shown in docs/results.md, peers).
+
+SAC parity: wme's SAC and Stable-Baselines3's SAC side by side on gymnasium MuJoCo tasks.
 
 Both implementations get the same settings: hidden sizes (actor and each of the twin
 critics), batch size, learning rates (3e-4 for actor, critics and the entropy

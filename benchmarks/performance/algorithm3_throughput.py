@@ -1,4 +1,6 @@
-"""Algorithm 3 (SPEC 3.6) throughput: the M-step's fused model-rollout + SAC loop and one E-step.
+"""Measures Algorithm 3's throughput: the M-step's SAC updates/s with model rollouts, and one E-step (shown in docs/performance.md).
+
+Algorithm 3 (SPEC 3.6) throughput: the M-step's fused model-rollout + SAC loop and one E-step.
 
 For an optimisation preset (``wme.algorithms.optimization.optimization_preset``) on an offline
 dataset (``wme.data.load``), with the library's own entry points and nothing re-implemented:

@@ -1,4 +1,6 @@
-"""Cost curves of Algorithm 3 against the dataset size N (default 100k, 200k, 400k and 1M rows, D4RL's size):
+"""Measures Algorithm 3's wall time and peak memory against the dataset size (shown in docs/performance.md).
+
+Cost curves of Algorithm 3 against the dataset size N (default 100k, 200k, 400k and 1M rows, D4RL's size):
 wall time and peak memory of the ERM fit (per epoch), one E-step (simulation, ratio fit, weighted re-fit) and
 10,000 M-step iterations, as a table, a log-log plot and fitted log-log slopes.
 

@@ -1,4 +1,6 @@
-"""Ensemble training in rows per second, measured as ``wme.models.fit`` runs it, and the held-out NLL it reaches.
+"""Measures ensemble training in rows per second as `wme.models.fit` runs it (shown in docs/performance.md).
+
+Ensemble training in rows per second, measured as ``wme.models.fit`` runs it, and the held-out NLL it reaches.
 
 The setting of issue 17's comparison table (OfflineRL-Kit / unifloral / wme): 7 members of 4 x 200 SiLU
 (``mopo_model_config``), batch 256 per member, Hopper sizes (S = 11, A = 3, reward learned), one epoch =

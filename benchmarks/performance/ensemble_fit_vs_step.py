@@ -1,4 +1,6 @@
-"""How much of the bare training step's rate ``wme.models.fit`` keeps: interleaved rounds in one process.
+"""Measures how much of the bare ensemble training step's rate `wme.models.fit` keeps (shown in docs/performance.md).
+
+How much of the bare training step's rate ``wme.models.fit`` keeps: interleaved rounds in one process.
 
 Each round times one epoch-length scan (371 steps) of the fused bf16 ensemble step on random minibatches
 (``wme.models.objective._make_steps``, the step ``fit`` runs) and then a 3-epoch ``wme.models.fit`` on the first

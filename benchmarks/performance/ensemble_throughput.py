@@ -1,4 +1,6 @@
-"""Training throughput of the vmapped ensemble versus a loop over separately jitted members.
+"""Measures the vmapped ensemble's training throughput against a loop over members (shown in docs/performance.md).
+
+Training throughput of the vmapped ensemble versus a loop over separately jitted members.
 
 Hopper sizes (S=11, A=3, reward learned), 7 members of 4 x 200 SiLU, batch 256 per member.
 Both variants run the same Adam update on the same data; the baseline calls one jitted

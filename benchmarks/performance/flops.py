@@ -1,4 +1,6 @@
-"""Analytic matrix-multiply FLOP counts of the project's hot loops (used by the throughput benchmarks).
+"""Counts the matrix-multiply FLOPs of the hot loops, for the fractions of peak in docs/performance.md.
+
+Analytic matrix-multiply FLOP counts of the project's hot loops (used by the throughput benchmarks).
 
 Conventions (all functions below):
 

@@ -1,4 +1,6 @@
-"""Sustained matrix-multiply throughput of this machine with JAX (the ceiling the other benchmarks are
+"""Measures this machine's sustained matmul throughput with JAX, the ceiling in docs/performance.md.
+
+Sustained matrix-multiply throughput of this machine with JAX (the ceiling the other benchmarks are
 compared with).
 
 For float32 (float32 inputs and accumulation) and bfloat16 (bfloat16 inputs, float32 accumulation:

@@ -1,4 +1,6 @@
-"""Seeds in one compiled program: S pendulum M-steps one after the other (``m_step`` per seed) against the
+"""Measures S pendulum M-steps vmapped in one program against one after another (shown in docs/performance.md).
+
+Seeds in one compiled program: S pendulum M-steps one after the other (``m_step`` per seed) against the
 same S in one vmapped program (``m_step_seeds``), in one process, with the same inputs; the speed-up and the
 largest difference of the resulting SAC parameters.
 

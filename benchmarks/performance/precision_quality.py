@@ -1,4 +1,6 @@
-"""What bf16 matmuls (``precision="bf16"``, ``wme.precision``) do to quality: float32 vs bf16, same seeds.
+"""Measures what bf16 matmuls do to quality: float32 against bf16 with the same seeds (shown in docs/performance.md).
+
+What bf16 matmuls (``precision="bf16"``, ``wme.precision``) do to quality: float32 vs bf16, same seeds.
 
 Four measurements, each with the same seed for both precisions (same data, split, initialisation and
 minibatch order), reported as mean +- std over seeds and the paired difference bf16 - float32 with a

@@ -1,4 +1,6 @@
-"""SAC gradient steps per second: updates fused in one ``lax.scan`` call versus one jitted
+"""Measures SAC updates per second, fused in one `lax.scan` against one call per update (shown in docs/performance.md).
+
+SAC gradient steps per second: updates fused in one ``lax.scan`` call versus one jitted
 call per update (the same update and the same in-graph minibatch sampling in both).
 
 Hopper sizes (S=11, A=3), actor and twin critics of 256 x 256, batch 256, a replay buffer

@@ -1,4 +1,6 @@
-"""Table 1 on one GPU: Algorithm 3 with the ``paper`` preset, or the largest part of it that fits a time
+"""Measures Table 1 (Algorithm 3, paper preset) on one GPU within a time budget, seeds vmapped (results go to docs/results.md when run).
+
+Table 1 on one GPU: Algorithm 3 with the ``paper`` preset, or the largest part of it that fits a time
 budget, for one dataset, both alphas and several seeds, the seeds' M-steps vmapped
 (:func:`wme.algorithms.optimization.seeds.optimize_seeds`); results and timings in one JSON file.
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 12 item 5: Algorithm 3 with the paper preset (or the largest part that fits) on one GPU, one dataset,
+# Measures Table 1 on one GPU (docs/results.md when run): Algorithm 3 with the paper preset (or the largest part that fits) on one GPU, one dataset,
 # alphas 0 and 0.2, seeds vmapped; results and timings in one JSON file ($OUT/table1_probe.json).
 #
 # On the device machine, from the repository root (JAX with CUDA, flax, optax, h5py, tqdm and matplotlib are

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import TYPE_CHECKING, Callable, Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -43,9 +43,6 @@ from wme.algorithms.full_surrogate import (
 )
 from wme.algorithms.model_rollouts import model_return_stats, simulate_state_actions
 from wme.types import InitialStateFn, Policy, TerminationFn
-
-if TYPE_CHECKING:
-    from wme.algorithms.evaluation import EvaluationConfig
 
 FULL_SCHEMES = ("descent", "weighted_fit", "previous", "authors")
 """Algorithm 1's schemes (module doc)."""
@@ -67,7 +64,7 @@ class WeightedLoop:
     resolved ``scheme``. :meth:`run` gives theta_0 (ERM) .. theta_K, each scored by
     L_hat(theta_i) = -(1/N) sum_n w_i,n ln P_theta_i(s'_n|s_n,a_n)."""
 
-    cfg: EvaluationConfig
+    cfg: "wme.algorithms.evaluation.EvaluationConfig"  # not imported: evaluation imports this module
     data: object
     x_off: np.ndarray
     policy: Policy
