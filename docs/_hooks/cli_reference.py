@@ -1,5 +1,8 @@
-"""MkDocs hook: the command-line reference page ``reference/cli.md``, generated at build time from the
-commands' own ``--help`` (``wme.cli.main.COMMANDS``), so that it cannot drift from the code."""
+"""MkDocs hook: pages generated at build time, so that they cannot drift from their source.
+
+- ``reference/cli.md``: the command-line reference, from the commands' own ``--help``
+  (``wme.cli.main.COMMANDS``);
+- ``changelog.md``: the repository's ``CHANGELOG.md``."""
 
 from __future__ import annotations
 
@@ -8,9 +11,12 @@ import importlib
 import io
 import os
 
+from pathlib import Path
+
 from mkdocs.structure.files import File
 
 PAGE = "reference/cli.md"
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _help(main, words: list[str]) -> str:
@@ -43,4 +49,6 @@ def cli_reference() -> str:
 
 def on_files(files, config):
     files.append(File.generated(config, PAGE, content=cli_reference()))
+    changelog = (ROOT / "CHANGELOG.md").read_text()
+    files.append(File.generated(config, "changelog.md", content=changelog.replace("](docs/", "](")))
     return files

@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import weakref
-from typing import TYPE_CHECKING, Callable, Optional, Union
+from typing import TYPE_CHECKING, Any, Callable, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -128,7 +128,7 @@ def _task_from(data: Dataset, name, task: Optional[str] = None) -> Optional[str]
 
 def evaluate_policy(
     dataset: Union[Dataset, str, os.PathLike],
-    policy,
+    policy: Union[Callable, str, os.PathLike],
     method: str = "simplified",
     *,
     alpha: float = DEFAULT_ALPHA,
@@ -138,10 +138,10 @@ def evaluate_policy(
     seed: int = 0,
     model_config: Optional[wmodels.EnsembleConfig] = None,
     ratio_config: Optional[wratio.RatioConfig] = None,
-    erm_model=None,
+    erm_model: Optional[wmodels.EnsembleModel] = None,
     deterministic: bool = True,
     progress: bool = False,
-    **config_overrides,
+    **config_overrides: Any,
 ) -> PolicyEvaluation:
     """Estimate the discounted return of ``policy`` from logged ``dataset`` with a learned model.
 
@@ -265,7 +265,7 @@ def train(
     out: Optional[Union[str, os.PathLike]] = None,
     progress: bool = True,
     logger: str = "none",
-    **overrides,
+    **overrides: Any,
 ):
     """Policy optimisation by weighted model estimation (Algorithm 3) on logged ``dataset``: ``wme train``
     from Python.

@@ -292,7 +292,7 @@ def _selected_result(cfg: EvaluationConfig, history: list, checkpoints: list, er
 
 
 def evaluate(
-    key,
+    key: jax.Array,
     data,
     policy: Policy,
     init_fn: InitialStateFn,

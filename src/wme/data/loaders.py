@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from typing import Union
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +43,7 @@ SUPPORTED_FORMATS = (
 
 
 # --------------------------------------------------------------------- public entry
-def load(path_or_name, *, drop_invalid: bool = False) -> Dataset:
+def load(path_or_name: Union[str, os.PathLike, Dataset], *, drop_invalid: bool = False) -> Dataset:
     """Load an offline dataset as a :class:`Dataset`.
 
     Args:

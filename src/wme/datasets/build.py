@@ -202,7 +202,7 @@ def build_dataset(
     train_missing: bool = True,
     progress: bool = True,
     force: bool = False,
-    out_dir=None,
+    out_dir: str | os.PathLike | None = None,
     fmt: str = "hdf5",
     command: str | None = None,
 ) -> tuple[Path, dict]:

@@ -262,7 +262,7 @@ def _rollout_random(key: PRNGKey, low: Array, high: Array, *, num_episodes: int,
 
 
 def generate_offline_dataset(seed: int = 0, num_episodes: int = 5, episode_length: int = EPISODE_LENGTH,
-                             *, low_torque: float = -MAX_TORQUE, high_torque: float = MAX_TORQUE):
+                             *, low_torque: float = -MAX_TORQUE, high_torque: float = MAX_TORQUE) -> "wme.data.Dataset":
     """The paper's offline pendulum data (experiments.md [E0]): random-torque episodes.
 
     ``num_episodes`` episodes of ``episode_length`` steps, each started from
@@ -273,8 +273,8 @@ def generate_offline_dataset(seed: int = 0, num_episodes: int = 5, episode_lengt
 
     Returns:
       ``wme.data.Dataset`` with ``N = num_episodes * episode_length`` rows
-      (default 1000): observations ``(N, 2)``, actions ``(N, 1)``, rewards ``(N,)``
-      (:func:`pendulum_reward` of the observation), next_observations ``(N, 2)``.
+        (default 1000), observations ``(N, 2)``, actions ``(N, 1)``, rewards ``(N,)``
+        (:func:`pendulum_reward` of the observation) and next_observations ``(N, 2)``.
     """
     if num_episodes < 1 or episode_length < 1:
         raise ValueError(f"num_episodes and episode_length must be >= 1, got "

@@ -10,11 +10,13 @@ import jax.numpy as jnp
 LOG_2PI = float(jnp.log(2.0 * jnp.pi))
 
 
-def gaussian_nll(mean, logvar, target):
+def gaussian_nll(mean: jnp.ndarray, logvar: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
     """Per-sample NLL of a diagonal Gaussian.
 
     Args:
-      mean, logvar, target: (..., D).
+      mean: (..., D).
+      logvar: (..., D).
+      target: (..., D).
     Returns:
       (...,) = 0.5 * sum_d [ (target - mean)^2 exp(-logvar) + logvar + log(2 pi) ].
     """

@@ -159,7 +159,10 @@ def restart_chain(
 
     Args:
       key: PRNG key.
-      step_fn, policy, init_fn, termination_fn: see the module docstring (static).
+      step_fn: see the module docstring (static).
+      policy: see the module docstring (static).
+      init_fn: see the module docstring (static).
+      termination_fn: see the module docstring (static).
       gamma: discount factor in [0, 1).
       num_chains: C, number of parallel chains.
       num_steps: T, number of recorded steps per chain.
