@@ -32,7 +32,7 @@ SHIPPED_KINDS = ("random", "medium", "expert")
 RUN_FILE = "run.json"
 
 # Per-task behaviour settings of the shipped runs (chosen for speed on a 2-core CPU; see
-# the README's dataset section for the runs that led to them).
+# docs/experiments.md for the runs that led to them).
 D4RL_BEHAVIOUR = {
     "hopper": dict(total_steps=500_000, hidden_sizes=(128, 128), batch_size=128, seed=1),
     "walker2d": dict(total_steps=450_000, hidden_sizes=(256, 256), batch_size=256, seed=0),

@@ -347,8 +347,8 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
       TD3+BC's alpha 2.5): with the authors' half the policy exploits the walker2d-medium model's compounding
       bias and ends far below its data (5 seeds x 2 alphas, 10 of 10 runs); whether the tenth of model rows
       helps against all-offline minibatches is not decided (two seeds: ahead in both M-steps' means on both,
-      the finals split; docs/experiments.md [E2] probes 26-29, benchmarks/RESULTS.md). One run takes 15-20
-      minutes on about one core beside another (walker2d-medium, alpha 0; benchmarks/RESULTS.md).
+      the finals split; docs/experiments.md [E2] probes 26-29). One run takes 15-20
+      minutes on about one core beside another (walker2d-medium, alpha 0; docs/results.md).
     - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
     """
