@@ -24,6 +24,8 @@ plugins:
         python:
           paths: [src]
           options:
+            extensions:
+              - docs/_hooks/sphinx_roles.py:SphinxRoles
             docstring_style: google
             show_source: false
             show_root_heading: true

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import contextlib
+import html
 import importlib
 import io
 import os
@@ -33,7 +34,7 @@ def _help(main, words: list[str]) -> str:
 
 def cli_reference() -> str:
     """The page's markdown: ``wme --help``, then one section per command with its ``--help``."""
-    os.environ.setdefault("COLUMNS", "100")
+    os.environ["COLUMNS"] = "88"  # the width of the site's code blocks, whatever the terminal's
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     cli = importlib.import_module("wme.cli.main")
     parts = ["# Command line", "",
@@ -42,7 +43,7 @@ def cli_reference() -> str:
              "```text", _help(cli.main, []), "```", ""]
     for words, (_, summary) in cli.COMMANDS.items():
         name = " ".join(words)
-        parts += [f"## wme {name}", "", summary[:1].upper() + summary[1:] + ".", "",
+        parts += [f"## wme {name}", "", html.escape(summary[:1].upper() + summary[1:]) + ".", "",
                   "```text", _help(cli.main, list(words)), "```", ""]
     return "\n".join(parts)
 
