@@ -20,7 +20,7 @@ t-interval (95 %):
    (``online_preset("cpu")`` otherwise), mean return of 10 deterministic episodes at the end.
 
     WME_DATA_DIR=... .venv/bin/python benchmarks/performance/precision_quality.py [--parts ensemble ratio error_model sac]
-        [--seeds 0 1 2] [--json benchmarks/results/precision_quality.json]
+        [--seeds 0 1 2] [--json benchmarks/performance/results/precision_quality.json]
     .venv/bin/python benchmarks/performance/precision_quality.py --quick     # functionality check, not a measurement
 """
 

@@ -23,7 +23,7 @@ script runs its own functionality check on tiny or synthetic inputs (seconds to 
 not a measurement) and writes into a temporary folder unless ``--out`` is given. Tests never time anything:
 this is the place where speed is measured.
 
-    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/run_all.py [--only ensemble_epoch sac] [--out benchmarks/results]
+    WME_DATA_DIR=... .venv/bin/python benchmarks/performance/run_all.py [--only ensemble_epoch sac] [--out benchmarks/performance/results]
     .venv/bin/python benchmarks/performance/run_all.py --quick
 """
 
@@ -136,7 +136,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     names = sorted({s for s, _, _ in steps(".", False)})
     p.add_argument("--only", nargs="+", choices=names, default=None, help="run these steps only")
-    p.add_argument("--out", default=None, help="folder of the JSONs (default benchmarks/results; --quick: a temp dir)")
+    p.add_argument("--out", default=None, help="folder of the JSONs (default benchmarks/performance/results; --quick: a temp dir)")
     p.add_argument("--force", action="store_true", help="rerun steps whose JSON exists")
     p.add_argument("--quick", action="store_true", help="every script's functionality check (not a measurement)")
     p.add_argument("--summary-only", action="store_true", help="print the summary of --out and run nothing")
