@@ -58,6 +58,7 @@ nav:
       - Evaluating a policy: evaluating.md
       - Learning a policy: learning.md
       - Datasets: datasets.md
+      - Beside other offline RL libraries: peers.md
   - Background:
       - The method: method.md
       - The choices: choices.md
@@ -69,6 +70,7 @@ nav:
       - Experiment log: experiments.md
   - Reference:
       - Command line: reference/cli.md
+      - Command-line conventions: cli.md
       - "wme (top level)": api/wme.md
       - wme.data: api/data.md
       - wme.models: api/models.md

@@ -1,7 +1,7 @@
 """The front door: the README and the documentation site.
 
 - the README stays short, and each figure of its tables appears in docs/results.md (the current results);
-- every ``wme ...`` command in the README and the docs' user pages parses with today's command line;
+- (that every ``wme ...`` command in the README and the docs parses: tests/test_documented_commands.py);
 - no issue numbers in the README, the docs' user pages, the sources' help texts and package data, pyproject;
 - each benchmark script's first docstring line names the docs page that shows its result;
 - ``mkdocs build --strict`` (what ``make docs`` runs) passes: broken links, references and docstring
@@ -13,7 +13,6 @@ from __future__ import annotations
 import ast
 import os
 import re
-import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -57,39 +56,6 @@ def test_readme_figures_appear_in_results():
 def test_missing_figure_is_caught():
     assert missing_figures("| ERM | -75.18 ± 5.00 |", "ERM -75.19 ± 5.00") == [("-75.18", "| ERM | -75.18 ± 5.00 |")]
     assert missing_figures("| x | 7,495.8 |", "7,495.8") == []
-
-
-def _bash_commands(text: str) -> list[str]:
-    """The ``wme ...`` lines of the ```bash blocks (comments cut, env assignments dropped)."""
-    out, block = [], False
-    for line in text.splitlines():
-        if line.startswith("```"):
-            block = line.strip() in ("```bash", "```sh", "```console") if not block else False
-            continue
-        if block:
-            cmd = line.split(" # ")[0].strip()
-            cmd = re.sub(r"^(?:[A-Z_]+=\S+\s+)+", "", cmd)
-            if cmd.startswith("wme "):
-                out.append(cmd)
-    return out
-
-
-def _doc_commands() -> list[tuple[str, str]]:
-    pages = [ROOT / "README.md"] + USER_PAGES
-    return [(p.name, c) for p in pages for c in _bash_commands(p.read_text())]
-
-
-def test_doc_commands_are_found():
-    names = {c.split()[1] for _, c in _doc_commands()}
-    assert {"data", "evaluate", "train", "bench"} <= names
-
-
-@pytest.mark.parametrize("page,command", _doc_commands(), ids=[f"{p}:{c[:60]}" for p, c in _doc_commands()])
-def test_doc_commands_parse(page, command):
-    from wme.cli.main import parse_command
-
-    parsed = parse_command(shlex.split(command)[1:])
-    assert callable(getattr(parsed, "run", None)), (page, command)
 
 
 ISSUE = re.compile(r"issue[ #-]?[0-9]", re.I)

@@ -15,6 +15,13 @@ from wme.cli import COMMANDS, parse_command
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("**/*.md"))]
+HISTORY = "## History: results as they were recorded"
+"""docs/experiments.md from this heading on keeps the commands as they were run (old spellings included)."""
+
+
+def _current_part(path: Path) -> str:
+    text = path.read_text()
+    return text.split(HISTORY)[0] if path.name == "experiments.md" else text
 
 PLACEHOLDERS = {"PATH": "data.hdf5", "DIR": "runs/x", "D": "hopper-medium", "S": "1", "N": "2", "F": "1.0",
                 "A": "0.2", "NAME": "hopper-medium", "<task>": "hopper", "<name>": "hopper-medium",
@@ -75,7 +82,7 @@ def _words(cmd: str) -> tuple[list[str], bool]:
 def _documented():
     seen = []
     for path in DOCS:
-        for line, cmd in _candidates(path.read_text()):
+        for line, cmd in _candidates(_current_part(path)):
             words, elided = _words(cmd)
             if not words or words[0] not in WORDS:  # prose ("wme does ...") or a shell pipe
                 continue

@@ -1,4 +1,6 @@
-"""Updates per second of the ``wme bench peers`` peers (d3rlpy, one torch thread) on a wme dataset: the cost of
+"""Measures the peers' training updates per second, the cost of a `wme bench peers` grid (shown in docs/peers.md).
+
+Updates per second of the ``wme bench peers`` peers (d3rlpy, one torch thread) on a wme dataset: the cost of
 a 240,000-update cell and of the 5-seed x 3-dataset grid in core-hours.
 
     WME_DATA_DIR=/work/cache/d4rl-200k python benchmarks/peers/update_rate.py --dataset hopper-medium \
