@@ -37,6 +37,12 @@ from wme.bench.peers.protocol import EvalProtocol, evaluate_actions
 from wme.rundir import fault_point
 
 
+def dataset_key(dataset: str) -> str:
+    """The name a dataset's cells are filed under (its file name without the extension)."""
+    return os.path.basename(str(dataset).rstrip("/")).rsplit(".", 1)[0] if str(dataset).endswith(
+        (".hdf5", ".h5", ".npz")) else os.path.basename(str(dataset).rstrip("/"))
+
+
 class UniformSampler:
     """Minibatches of d3rlpy's ``TransitionMiniBatch`` from a wme Dataset: B row indices ~ U{0..N-1} (numpy's
     global generator), rewards and terminals as (B, 1) float32, intervals 1."""
@@ -220,4 +226,4 @@ def run_peer_cell(algo_name: str, dataset: str, seed: int, out, protocol: EvalPr
     return _read_json(out / "summary.json")
 
 
-__all__ = ["UniformSampler", "build_peer", "cell_identity", "last_evals_mean", "run_peer_cell"]
+__all__ = ["UniformSampler", "build_peer", "cell_identity", "dataset_key", "last_evals_mean", "run_peer_cell"]

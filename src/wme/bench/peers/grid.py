@@ -17,19 +17,13 @@ from typing import Optional, Sequence
 
 from wme.bench.common import _write_json
 from wme.bench.peers.algos import check_peers, import_peers
-from wme.bench.peers.cell import run_peer_cell
+from wme.bench.peers.cell import dataset_key, run_peer_cell
 from wme.bench.peers.protocol import EvalProtocol, wme_protocol
 
 log = logging.getLogger(__name__)
 
 DEFAULT_DATASETS = ("hopper-medium", "walker2d-medium", "walker2d-medium-expert")
 """The datasets of the comparison."""
-
-
-def dataset_key(dataset: str) -> str:
-    """The name a dataset's cells are filed under (its file name without the extension)."""
-    return os.path.basename(str(dataset).rstrip("/")).rsplit(".", 1)[0] if str(dataset).endswith(
-        (".hdf5", ".h5", ".npz")) else os.path.basename(str(dataset).rstrip("/"))
 
 
 def peer_cell_dir(out_dir, algo: str, dataset: str, seed: int) -> Path:

@@ -85,7 +85,7 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
     (:func:`wme.bench.peers.wme_rows.read_wme_grid`)."""
     from wme.algorithms.optimization.run_directory import dataset_sha256
     from wme.bench.d4rl_report import data_score
-    from wme.bench.peers.grid import dataset_key
+    from wme.bench.peers.cell import dataset_key
     from wme.data import load
 
     want_protocol = _clean(dataclasses.asdict(protocol))
