@@ -1,4 +1,6 @@
-"""OfflineRL-Kit's MOPO pieces timed on wme's rows (run in OfflineRL-Kit's own environment, see README.md here).
+"""Measures OfflineRL-Kit's MOPO pieces on wme's rows, for the speed comparison (shown in docs/peers.md).
+
+OfflineRL-Kit's MOPO pieces timed on wme's rows (run in OfflineRL-Kit's own environment, see README.md here).
 
 Nothing of OfflineRL-Kit is changed or copied: this script builds its objects exactly as its
 ``run_example/run_mopo.py`` does (7 x 4 x 200 ensemble, SAC 2 x 256, batch 256, rollouts of 50,000 x 5 every

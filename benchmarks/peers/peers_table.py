@@ -1,4 +1,6 @@
-"""The peers' table from one ``run_peers.sh`` job: ``python benchmarks/peers/peers_table.py OUT`` reads
+"""Tabulates one peers speed job's results, wme beside OfflineRL-Kit and unifloral (shown in docs/peers.md).
+
+The peers' table from one ``run_peers.sh`` job: ``python benchmarks/peers/peers_table.py OUT`` reads
 OUT/{orlkit,unifloral,wme}.json and OUT/machine.txt, prints a markdown table (with wme's ratio to each peer and
 the 1-minute load average beside every figure) and writes OUT/table.md."""
 

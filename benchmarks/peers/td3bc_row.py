@@ -1,4 +1,6 @@
-"""The short peers row of ``make bench``: d3rlpy's TD3+BC updates/s and wme's M-step updates/s (the ``cpu``
+"""Measures d3rlpy's TD3+BC updates/s beside wme's M-step updates/s, the peers row of `make bench` (shown in docs/performance.md).
+
+The short peers row of ``make bench``: d3rlpy's TD3+BC updates/s and wme's M-step updates/s (the ``cpu``
 preset: SAC + BC on nine tenths data rows and a tenth model rows, model episodes included) on the same rows,
 in one process, from PyPI packages alone (the ``fqe`` extra brings d3rlpy and torch).
 

@@ -1,4 +1,6 @@
-"""unifloral's MOPO pieces timed on wme's rows (run in unifloral's own environment, see README.md here).
+"""Measures unifloral's MOPO pieces on wme's rows, for the speed comparison (shown in docs/peers.md).
+
+unifloral's MOPO pieces timed on wme's rows (run in unifloral's own environment, see README.md here).
 
 Nothing of unifloral is changed or copied: its single-file scripts ``algorithms/dynamics.py``, ``mopo.py`` and
 ``sac_n.py`` are imported as modules and their functions called as their ``__main__`` blocks call them, with

@@ -1,4 +1,6 @@
-"""wme's side of the peers' job: the same four figures as ``offlinerlkit_speed.py`` and ``unifloral_speed.py``
+"""Measures wme's side of the peers speed job, the same four figures as the peers' scripts (shown in docs/peers.md).
+
+wme's side of the peers' job: the same four figures as ``offlinerlkit_speed.py`` and ``unifloral_speed.py``
 on the same rows (an ``.npz`` of them for the ensemble; hopper-medium's first 100,000 rows from
 ``$WME_DATA_DIR`` for the M-step, which needs the dataset's episodes), with the default ``precision="auto"``.
 

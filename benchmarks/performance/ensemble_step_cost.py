@@ -1,4 +1,6 @@
-"""XLA's own cost analysis of one training step of the dynamics ensemble: FLOPs, transcendentals and bytes
+"""Measures XLA's own cost analysis of one ensemble training step (shown in docs/performance.md).
+
+XLA's own cost analysis of one training step of the dynamics ensemble: FLOPs, transcendentals and bytes
 accessed per step of each piece, from the compiled programs (no timing, so a loaded machine gives the same
 answer). What it shows: how far the step is from its matrix products in memory traffic.
 

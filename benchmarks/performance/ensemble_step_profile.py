@@ -1,4 +1,6 @@
-"""Where one training step of the dynamics ensemble spends its time, against the float32 batched-matmul
+"""Measures where one ensemble training step spends its time against the batched-matmul rate (shown in docs/performance.md).
+
+Where one training step of the dynamics ensemble spends its time, against the float32 batched-matmul
 rate of its own layer shape, all measured in ONE process with the pieces interleaved (medians of rounds).
 
 Setting: ``mopo_model_config`` (7 members of 4 x 200 SiLU, batch 256 per member, learned reward), Hopper

@@ -1,4 +1,6 @@
-"""``precision="auto"`` against ``"float32"`` and ``"bf16"`` on this machine, in ONE process, interleaved.
+"""Measures precision auto against float32 and bf16 in one process (shown in docs/performance.md).
+
+``precision="auto"`` against ``"float32"`` and ``"bf16"`` on this machine, in ONE process, interleaved.
 
 Each round runs every piece once per precision (the order rotated from round to round); the report gives
 per piece and precision the median rate over rounds and the ratios auto / float32 and auto / bf16, beside the
