@@ -1,4 +1,4 @@
-"""Measures OfflineRL-Kit's MOPO pieces on wme's rows, for the speed comparison (shown in docs/peers.md).
+"""Measures OfflineRL-Kit's MOPO pieces on wme's rows, for the speed comparison (results in benchmarks/peers/README.md; their place on the site: docs/performance.md).
 
 OfflineRL-Kit's MOPO pieces timed on wme's rows (run in OfflineRL-Kit's own environment, see README.md here).
 

@@ -1,4 +1,4 @@
-"""Tabulates one peers speed job's results, wme beside OfflineRL-Kit and unifloral (shown in docs/peers.md).
+"""Tabulates one peers speed job's results, wme beside OfflineRL-Kit and unifloral (results in benchmarks/peers/README.md; their place on the site: docs/performance.md).
 
 The peers' table from one ``run_peers.sh`` job: ``python benchmarks/peers/peers_table.py OUT`` reads
 OUT/{orlkit,unifloral,wme}.json and OUT/machine.txt, prints a markdown table (with wme's ratio to each peer and

@@ -1,4 +1,4 @@
-"""Measures unifloral's MOPO pieces on wme's rows, for the speed comparison (shown in docs/peers.md).
+"""Measures unifloral's MOPO pieces on wme's rows, for the speed comparison (results in benchmarks/peers/README.md; their place on the site: docs/performance.md).
 
 unifloral's MOPO pieces timed on wme's rows (run in unifloral's own environment, see README.md here).
 

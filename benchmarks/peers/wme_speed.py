@@ -1,4 +1,4 @@
-"""Measures wme's side of the peers speed job, the same four figures as the peers' scripts (shown in docs/peers.md).
+"""Measures wme's side of the peers speed job, the same four figures as the peers' scripts (results in benchmarks/peers/README.md; their place on the site: docs/performance.md).
 
 wme's side of the peers' job: the same four figures as ``offlinerlkit_speed.py`` and ``unifloral_speed.py``
 on the same rows (an ``.npz`` of them for the ensemble; hopper-medium's first 100,000 rows from
