@@ -17,8 +17,8 @@ from typing import Optional, Sequence
 
 from wme.bench.common import _write_json
 from wme.bench.peers.algos import check_peers, import_peers
-from wme.bench.peers.cell import run_peer_cell
-from wme.bench.peers.protocol import EvalProtocol, dataset_key, wme_protocol
+from wme.bench.peers.cell import dataset_key, run_peer_cell
+from wme.bench.peers.protocol import EvalProtocol, wme_protocol
 
 log = logging.getLogger(__name__)
 
