@@ -57,6 +57,7 @@ nav:
   - Jobs:
       - Evaluating a policy: evaluating.md
       - Learning a policy: learning.md
+      - Choosing a policy: selection.md
       - Datasets: datasets.md
       - Beside other offline RL libraries: peers.md
   - Background:
