@@ -1,4 +1,4 @@
-"""FQE's behaviour-policy sanity check and convergence curve (wme.bench.ope.fqe_check).
+"""Measures FQE against the behaviour policy's own returns, and its convergence curve (shown in docs/selection.md).
 
     WME_DATA_DIR=/work/cache/d4rl-200k python benchmarks/ope/fqe_check.py --dataset hopper-medium \
         --steps 100000 --scalers none standard --max-transitions 20000 --out /work/runs/iss35/fqe_check

@@ -1,5 +1,7 @@
-"""The selection benchmark (wme.bench.selection): per `wme train` run, the real score of the snapshot chosen
-by the last snapshot, wme's weighted-model OPE (alpha 0.2), ERM and FQE against the best snapshot in hindsight.
+"""Measures the regret of policy-selection rules over a run's snapshots (shown in docs/selection.md).
+
+Per `wme train` run (wme.bench.selection), the real score of the snapshot chosen by the last snapshot,
+wme's weighted-model OPE (alpha 0.2), ERM and FQE against the best snapshot in hindsight.
 
     WME_DATA_DIR=/work/cache/d4rl-200k python benchmarks/ope/selection.py --runs RUN [RUN ...] \
         --rules wme erm fqe --preset cpu --out /work/runs/iss35/selection
