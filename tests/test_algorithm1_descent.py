@@ -366,3 +366,96 @@ def test_authors_variant(full, shared, results):
     # its outer fixed point is Algorithm 2's
     long = ac.authors_variant(pb.erm, pb.callbacks, learning_rate=0.1, num_iterations=200, step_tol=1e-10)
     assert long.converged and float(jnp.linalg.norm(long.theta - alg2.theta)) < 1e-7
+
+
+# ----------------------------------------------------------------------------------------------
+# the acceptance test accepts only a measured decrease
+
+
+def _uphill_callbacks(pb, factor=3.0):
+    """The exact problem with a corrupted z-term: c' = c + factor * grad L_hat, so the surrogate's gradient
+    at theta_i is (1 - factor) grad L_hat and its minimiser moves UP L_hat while predicting a decrease."""
+
+    def wz(theta):
+        info = pb.weights_and_z(theta)
+        return ad.LocalInfo(info.weights, info.linear_term + factor * pb.grad(theta))
+
+    return ad.WeightedLossProblem(weighted_nll=pb.weighted_nll, weights_and_z=wz, objective=pb.callbacks.objective)
+
+
+def test_uphill_candidate_is_rejected_with_exact_weights_and_z(shared):
+    """Exact d, weights and z; a candidate built to raise L_hat (the surrogate of a corrupted z-term predicts
+    a decrease there) is rejected at every rho: the run ends at theta_0 without an accepted step."""
+    pb = shared
+    cb = _uphill_callbacks(pb)
+    info = cb.weights_and_z(pb.erm)
+    cand = pb.minimiser(pb.erm, info, 1.0)
+    pred = float(pb.weighted_nll(pb.erm, info.weights) - ad.surrogate_value(pb.weighted_nll, cand, pb.erm, info))
+    assert pred > 0 and float(pb.loss(cand)) > float(pb.loss(pb.erm))  # the construction: predicted down, goes up
+    res = ad.algorithm1_descent(pb.erm, cb, pb.minimiser, ad.DescentConfig(max_backtracks=8))
+    assert res.reason == "max_backtracks" and len(res.history) == 1
+    np.testing.assert_array_equal(np.asarray(res.theta), np.asarray(pb.erm))
+
+
+def _noisy_pair(pb, rng, replicates, noise):
+    """objective_pair of an ESTIMATED L_hat: replicate r shares an offset e_r at theta_i and theta_c (common
+    random numbers) and adds independent noise of std ``noise`` to the candidate's side (the noise of the
+    difference); the margin is paired_decrease's one-sided 95 % Student-t bound."""
+
+    def pair(theta_i, theta_c):
+        e = rng.normal(scale=0.1, size=replicates)
+        ref = float(pb.loss(theta_i)) + e
+        cand = float(pb.loss(theta_c)) + e + rng.normal(scale=noise, size=replicates)
+        return ad.paired_decrease(ref, cand, confidence=0.95)
+
+    return pair
+
+
+def test_uphill_step_is_rejected_under_estimation_noise(shared):
+    """A step that raises the exact L_hat by less than the noise of its estimate: the old slack rule
+    (accept if act >= 0.1 pred - 2 sd) accepts it in most trials; the measured-decrease test (2 replicates,
+    one-sided 95 %) accepts it in at most 5 % of them (here: the exact rate of the t-test is below 5 % since
+    the step goes up). A step down by many noise units is accepted in most trials (the test can pass)."""
+    pb = shared
+    g = pb.grad(pb.erm)
+    up = pb.erm + 1e-3 * g / jnp.linalg.norm(g)
+    rise = float(pb.loss(up) - pb.loss(pb.erm))
+    assert rise > 0
+    noise = 5 * rise
+    rng = np.random.default_rng(1)
+    pred = 10 * rise  # what a wrong surrogate would predict
+    n_trials = 400
+    new_accepts = old_accepts = 0
+    for _ in range(n_trials):
+        ref, cand, margin = _noisy_pair(pb, rng, 2, noise)(pb.erm, up)
+        act = ref - cand
+        new_accepts += act - margin >= 1e-4 * pred
+        old = _noisy_pair(pb, rng, 1, noise)(pb.erm, up)
+        old_accepts += (old[0] - old[1]) >= 0.1 * pred - 2 * noise
+    assert new_accepts <= 0.05 * n_trials, new_accepts
+    assert old_accepts >= 0.5 * n_trials, old_accepts
+    # the driver with that objective_pair and a surrogate that proposes the uphill step
+    res = ad.algorithm1_descent(pb.erm, pb.callbacks, lambda centre, inf, rho: up, ad.DescentConfig(max_backtracks=3),
+                                objective_pair=_noisy_pair(pb, np.random.default_rng(2), 2, noise))
+    assert len(res.history) == 1 and res.reason == "max_backtracks"
+    down = pb.erm - 1e-2 * g / jnp.linalg.norm(g)
+    drop = float(pb.loss(pb.erm) - pb.loss(down))
+    accepts_down = 0
+    pair = _noisy_pair(pb, rng, 2, drop / 20)
+    for _ in range(100):
+        ref, cand, margin = pair(pb.erm, down)
+        accepts_down += (ref - cand) - margin >= 1e-4 * drop
+    assert accepts_down >= 80, accepts_down
+
+
+def test_paired_decrease():
+    ref, cand, margin = ad.paired_decrease([1.0, 1.2], [0.5, 0.9])
+    assert ref == pytest.approx(1.1) and cand == pytest.approx(0.7)
+    from scipy import stats
+
+    d = np.array([0.5, 0.3])
+    assert margin == pytest.approx(stats.t.ppf(0.95, 1) * d.std(ddof=1) / np.sqrt(2))
+    assert ad.paired_decrease([1.0], [0.5])[2] == 0.0
+    assert ad.paired_decrease([1.0, 1.2], [0.5, 0.9], factor=0.0)[2] == 0.0
+    with pytest.raises(ValueError, match="confidence"):
+        ad.paired_decrease([1.0, 1.2], [0.5, 0.9], confidence=1.0)

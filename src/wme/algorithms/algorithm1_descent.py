@@ -23,8 +23,10 @@ trust-region ratio test). At iterate theta_i:
  (d) predicted decrease pred = S_i(theta_i) - S_i(theta_c) (>= (rho/2)||theta_c - theta_i||^2 > 0 for an
      exact minimiser; ``decrease_model="linear"`` uses -g_i . (theta_c - theta_i), the Armijo form),
      actual decrease act = L_hat(theta_i) - L_hat(theta_c) with L_hat RE-ESTIMATED at theta_c.
-     Accept if act >= accept_ratio * pred - noise_tolerance; then rho *= decrease when
-     act / pred >= good_ratio. Otherwise rho *= increase and retry from theta_i (backtracking).
+     Accept if act - margin >= accept_ratio * pred - noise_tolerance, margin >= 0 the noise of an
+     estimated act (:func:`paired_decrease`: a one-sided Student-t bound over replicate estimates,
+     so only a MEASURED decrease passes); then rho *= decrease when act / pred >= good_ratio.
+     Otherwise rho *= increase and retry from theta_i (backtracking).
  Stop when ||g_i|| <= max(grad_tol, grad_rtol ||g_0||), or when the iteration / backtrack / rho
  budget is spent.
 
@@ -36,7 +38,10 @@ as rho -> infinity (so act / pred -> 1 and backtracking always terminates for sm
 tends to the surrogate's Newton-type step as rho -> 0. Growing rho is the same one-parameter
 family the existing ``full`` method already uses, only the centre changes from theta_wfit to
 theta_i, so the fixed point is grad L_hat = 0 instead of grad L_hat = -rho (theta* - theta_wfit*).
-With noise_tolerance = 0 every accepted step strictly decreases the objective the driver sees.
+With noise_tolerance = 0 every accepted step strictly decreases the objective the driver sees; with an
+estimated objective and the margin of :func:`paired_decrease`, an accepted step's decrease exceeds the
+one-sided ``confidence`` bound of its replicate estimates (for Gaussian replicate noise a step that does
+not decrease the expected objective passes with probability at most 1 - confidence).
 
 Comparison schemes (Algorithm 2, the old weighted-fit-centred scheme, the authors' variant)
 are in :mod:`wme.algorithms.algorithm1_comparisons`. For the neural dynamics model (L_hat estimated
@@ -114,7 +119,9 @@ class DescentConfig:
     decrease_model: str = "surrogate"
     """pred = S_i(theta_i) - S_i(theta_c) ("surrogate") or -g_i . (theta_c - theta_i) ("linear")."""
     noise_tolerance: float = 0.0
-    """Slack for an estimated L_hat (e.g. 2 standard errors of the paired difference); 0: exact."""
+    """A fixed LOOSENING of the test (act >= accept_ratio * pred - noise_tolerance); 0 (the default) for
+    every scheme of wme: the noise of an estimated L_hat enters as ``objective_pair``'s margin instead,
+    which TIGHTENS it."""
     grad_tol: float = 0.0
     grad_rtol: float = 1e-6
     """Stop when ||g_i|| <= max(grad_tol, grad_rtol * ||g_0||)."""
@@ -166,8 +173,9 @@ def algorithm1_descent(
       acceptance test instead of the cached L_hat(theta_i) and objective(theta_c): for an
       estimated L_hat the paired difference is far less noisy than two independent estimates.
       The history's objective is then the pair's second value at each accepted candidate. It may
-      return a third value, a noise slack of this comparison (e.g. 2 standard errors of the paired
-      difference), added to ``config.noise_tolerance`` in the acceptance test.
+      return a third value, a margin >= 0 by which the measured decrease must exceed the test's
+      threshold (act - margin >= accept_ratio * pred - noise_tolerance; e.g. :func:`paired_decrease`'s
+      one-sided Student-t bound over replicate key pairs), recorded as the row's ``tolerance``.
     rho_floor: optional ``(theta_i, info_i) -> rho`` lower bound applied at the start of each
       iteration (e.g. the weight-space trust region of evaluation.full_proximal_coefficient).
     on_accept: optional callback with each history row as soon as it is recorded (theta0's row
@@ -223,8 +231,8 @@ def algorithm1_descent(
                     ref, obj_c = obj, float(problem.objective(cand))
                 n_evals += 1
                 act = ref - obj_c
-                tolerance = cfg.noise_tolerance + slack
-                if math.isfinite(act) and act >= cfg.accept_ratio * pred - tolerance:
+                tolerance = slack
+                if math.isfinite(act) and act - slack >= cfg.accept_ratio * pred - cfg.noise_tolerance:
                     accepted = True
                     break
             backtracks += 1
@@ -253,6 +261,35 @@ def algorithm1_descent(
             reason = "converged"
     return DescentResult(theta=theta, history=history, converged=reason == "converged", reason=reason,
                          num_objective_evals=n_evals)
+
+
+def paired_decrease(reference_values, candidate_values, *, confidence: float = 0.95,
+                    factor: float = 1.0) -> tuple[float, float, float]:
+    """The measured decrease of an estimated objective over R replicate comparisons.
+
+    reference_values, candidate_values (R,): estimates of F(theta_i) and F(theta_c), replicate r from
+    its own independent keys (simulation, ratio fit) and the SAME keys on both sides (common random
+    numbers), so d_r = F_r(theta_i) - F_r(theta_c) are R independent draws of the estimated decrease.
+    Returns (mean_r F_r(theta_i), mean_r F_r(theta_c), margin) with
+
+        margin = factor * t_{confidence, R-1} * sd(d) / sqrt(R)      (sd with ddof 1; 0 for R = 1),
+
+    so ``mean(d) - margin > 0`` is the one-sided Student-t test that the expected decrease is positive
+    (``algorithm1_descent``'s acceptance test with the margin of ``objective_pair``). factor 0: no margin."""
+    from scipy import stats
+
+    ref = np.asarray(reference_values, np.float64)
+    cand = np.asarray(candidate_values, np.float64)
+    if ref.shape != cand.shape or ref.ndim != 1 or ref.size < 1:
+        raise ValueError(f"need two (R,) arrays of one shape, got {ref.shape} and {cand.shape}")
+    if not 0.5 <= confidence < 1 or factor < 0:
+        raise ValueError(f"need confidence in [0.5, 1) and factor >= 0, got {confidence}, {factor}")
+    r = ref.size
+    margin = 0.0
+    if r > 1 and factor > 0:
+        d = ref - cand
+        margin = float(factor * stats.t.ppf(confidence, r - 1) * d.std(ddof=1) / math.sqrt(r))
+    return float(ref.mean()), float(cand.mean()), margin
 
 
 def make_newton_minimiser(weighted_nll: WeightedNLL, *, tol: float = 1e-13, max_iter: int = 100,
@@ -320,5 +357,6 @@ __all__ = [
     "history_array",
     "loss_gradient",
     "make_newton_minimiser",
+    "paired_decrease",
     "surrogate_value",
 ]

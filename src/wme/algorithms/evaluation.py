@@ -61,6 +61,8 @@ from wme.types import InitialStateFn, Policy, TerminationFn
 
 METHODS = ("erm", "simplified", "full")
 FULL_SCHEMES = _FULL_SCHEMES
+FULL_STARTS = ("simplified", "erm")
+"""Where Algorithm 1's descent starts (EvaluationConfig.full_start)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +81,11 @@ class EvaluationConfig:
     """Simulated (s, a) ~ d^pi_theta per iteration for the density ratio (N_S)."""
     sim_burn_in: Optional[int] = None
     """Burn-in steps of the restart chain (None: smallest n with gamma^n <= 1e-3)."""
+    sim_num_chains: Optional[int] = None
+    """Restart chains behind the num_sim_samples draws (None: one draw per chain, num_sim_samples chains;
+    C: ceil(num_sim_samples / C) draws per chain, sim_stride steps apart, at a cost of C (burn-in + steps))."""
+    sim_stride: int = 1
+    """Steps between the recorded draws of one chain (with sim_num_chains)."""
     ratio_method: Literal["logistic", "rbf", "rff", "mlp", "ulsif"] = "mlp"
     """Density-ratio estimator: logistic, rbf, rff, mlp, ulsif (authors: MLP 2 x 16 tanh)."""
     ratio_warm_start: bool = True
@@ -139,12 +146,21 @@ class EvaluationConfig:
     full_descent_accept_ratio: float = 0.1
     """descent: accept theta_c if the re-estimated decrease >= this x the surrogate's predicted
     decrease - slack (in [0, 1))."""
-    full_descent_noise_factor: float = 2.0
-    """descent: slack = this x the standard error over the offline rows of the paired difference
-    w_c,n nll_c,n - w_i,n nll_i,n (or x the spread over replicate key pairs, if larger); 0: none."""
-    full_descent_noise_replicates: int = 0
-    """descent: extra key pairs per comparison whose spread of the paired difference can widen the
-    slack (each costs a simulation and a ratio fit at theta_i and at theta_c)."""
+    full_descent_noise_factor: float = 1.0
+    """descent: the margin by which a measured decrease must clear the test is this x the one-sided
+    Student-t bound t_{full_descent_confidence, R-1} sd_r(d_r) / sqrt(R) of the decreases d_r measured with R
+    independent key pairs (wme.algorithms.algorithm1_descent.paired_decrease); 0: no margin."""
+    full_descent_noise_replicates: int = 2
+    """descent: R, independent (simulation, ratio-fit) key pairs per comparison (common random numbers within
+    a pair; each costs a simulation and a ratio fit at theta_i and at theta_c); at least 2 unless
+    full_descent_noise_factor is 0."""
+    full_descent_confidence: float = 0.95
+    """descent: the one-sided level of the measured-decrease test (in [0.5, 1))."""
+    full_descent_iterations: Optional[int] = None
+    """descent: accepted steps at most (None: num_iterations)."""
+    full_start: Literal["simplified", "erm"] = "simplified"
+    """descent: where Algorithm 1 starts: simplified (Algorithm 2's num_iterations iterations first, or the
+    ``start_model`` given to evaluate; the descent refines its returned model) or erm (the ERM fit)."""
     full_descent_resolution: Optional[float] = None
     """descent: stop when the predicted decrease is at most this (None: 16 float32 eps x |L_hat|)."""
     full_authors_proximal: float = 0.0
@@ -194,6 +210,10 @@ class EvaluationResult:
     checkpoint_models: list = dataclasses.field(default_factory=list)
     checkpoint_weights: list = dataclasses.field(default_factory=list)
     """The weights (N,) of every checkpoint (those of its weighted_loss)."""
+    start_history: list = dataclasses.field(default_factory=list)
+    """Algorithm 1 from Algorithm 2 (full_start="simplified"): the history of the Algorithm 2 iterations it
+    ran first (empty when they were given as start_model, or for another method); history then holds the
+    descent's checkpoints, the first of which is Algorithm 2's returned model."""
 
     def to_dict(self) -> dict:
         return {
@@ -202,6 +222,7 @@ class EvaluationResult:
             "standard_error": self.standard_error,
             "selected_iteration": self.selected_iteration,
             "history": self.history,
+            "start_history": self.start_history,
             "config": dataclasses.asdict(self.config),
         }
 
@@ -221,8 +242,17 @@ def _check_config(cfg: EvaluationConfig) -> str:
                              f"{cfg.full_descent_max_backtracks}, {cfg.full_descent_rho_increase}")
         if not 0 <= cfg.full_descent_accept_ratio < 1:
             raise ValueError(f"full_descent_accept_ratio must be in [0, 1), got {cfg.full_descent_accept_ratio}")
-        if cfg.full_descent_noise_factor < 0 or cfg.full_descent_noise_replicates < 0:
-            raise ValueError("full_descent_noise_factor and full_descent_noise_replicates must be >= 0")
+        if cfg.full_descent_noise_factor < 0 or cfg.full_descent_noise_replicates < 1:
+            raise ValueError("need full_descent_noise_factor >= 0 and full_descent_noise_replicates >= 1")
+        if cfg.full_descent_noise_factor > 0 and cfg.full_descent_noise_replicates < 2:
+            raise ValueError("full_descent_noise_replicates must be >= 2 (the margin is a spread over replicates) "
+                             "unless full_descent_noise_factor is 0")
+        if not 0.5 <= cfg.full_descent_confidence < 1:
+            raise ValueError(f"full_descent_confidence must be in [0.5, 1), got {cfg.full_descent_confidence}")
+        if cfg.full_descent_iterations is not None and cfg.full_descent_iterations < 0:
+            raise ValueError(f"full_descent_iterations must be >= 0 or None, got {cfg.full_descent_iterations}")
+        if cfg.full_start not in FULL_STARTS:
+            raise ValueError(f"full_start must be one of {FULL_STARTS}, got {cfg.full_start!r}")
     if cfg.full_authors_keep not in ("best", "last"):
         raise ValueError(f"full_authors_keep must be best or last, got {cfg.full_authors_keep!r}")
     if cfg.full_authors_proximal < 0:
@@ -269,12 +299,16 @@ def _refit_config(erm_model: EnsembleModel, cfg: EvaluationConfig) -> wmodels.En
     return dataclasses.replace(erm_model.config, **refit_over)
 
 
+def _selected_index(cfg: EvaluationConfig, history: list) -> int:
+    """The selected checkpoint: lowest weighted loss (best_loss) or the last."""
+    if cfg.select == "best_loss":
+        return int(np.argmin([h["weighted_loss"] for h in history]))
+    return len(history) - 1
+
+
 def _selected_result(cfg: EvaluationConfig, history: list, checkpoints: list, erm_model) -> EvaluationResult:
     """The result of the selected checkpoint (lowest weighted loss, or the last)."""
-    if cfg.select == "best_loss":
-        sel = int(np.argmin([h["weighted_loss"] for h in history]))
-    else:
-        sel = len(history) - 1
+    sel = _selected_index(cfg, history)
     chosen, w_sel = checkpoints[sel]
     return EvaluationResult(
         method=cfg.method,
@@ -303,6 +337,7 @@ def evaluate(
     reward_fn: Optional[Callable] = None,
     termination_fn: Optional[TerminationFn] = None,
     erm_model: Optional[EnsembleModel] = None,
+    start_model: Optional[EnsembleModel] = None,
     action_bounds: Optional[tuple] = None,
     task: Optional[str] = None,
     progress: bool = False,
@@ -319,6 +354,9 @@ def evaluate(
       reward_fn: known reward ``(obs, actions) -> (B,)`` (then the model predicts delta s only).
       erm_model: a previously fitted ERM model to start from (skips the ERM fit; lets several
         methods share one ERM start, as in Fig. 1(b)).
+      start_model: Algorithm 1 with ``full_start="simplified"``: Algorithm 2's returned model for the same
+        key, data and ERM model (skips its iterations; ``method="simplified"``'s result is that model);
+        ignored otherwise.
       action_bounds: optional (low, high) of the action space (scalars or (A,) arrays); ``task``
         only names them in messages. Before any fit the policy is called once on a few dataset states:
         actions of the wrong shape, non-finite actions and (with bounds) actions outside them
@@ -350,8 +388,18 @@ def evaluate(
     loop = WeightedLoop(cfg=cfg, data=data, x_off=data.inputs(), policy=policy, init_fn=init_fn, reward_fn=reward_fn,
                         termination_fn=termination_fn, bounds=bounds, ratio_config=ratio_config,
                         refit_cfg=_refit_config(erm_model, cfg), scheme=scheme)
-    history, checkpoints = loop.run(k_loop, erm_model, erm_epochs, progress)
+    start_history = []
+    if cfg.method == "full" and scheme == "descent" and cfg.alpha != 0.0 and cfg.full_start == "simplified":
+        # Algorithm 1 from Algorithm 2's result: its iterations (the keys of method="simplified") unless given
+        if start_model is None:
+            alg2 = dataclasses.replace(loop, cfg=dataclasses.replace(cfg, method="simplified"))
+            start_history, start_checkpoints = alg2.run(k_loop, erm_model, erm_epochs, progress)
+            start_model = start_checkpoints[_selected_index(cfg, start_history)][0]
+        history, checkpoints = loop.run(jax.random.fold_in(k_loop, 1), start_model, 0, progress)
+    else:
+        history, checkpoints = loop.run(k_loop, erm_model, erm_epochs, progress)
     result = _selected_result(cfg, history, checkpoints, erm_model)
+    result.start_history = start_history
     # called here, not in a helper: the warning names evaluate's caller (stacklevel)
     wrollout.warn_if_diverged(
         history[result.selected_iteration]["diverged_fraction"],

@@ -21,7 +21,7 @@ from jax.flatten_util import ravel_pytree
 from wme import lsdg as wlsdg
 from wme import models as wmodels
 from wme import rollout as wrollout
-from wme.algorithms.algorithm1_descent import LocalInfo
+from wme.algorithms.algorithm1_descent import LocalInfo, paired_decrease
 from wme.algorithms.model_rollouts import _simulate
 from wme.early_stopping import kernel_mask
 
@@ -239,29 +239,31 @@ class FullDescent:
         return self._ref[k]
 
     def objective_pair(self, theta_i, theta_c):
-        """(L_hat(theta_i) + R, L_hat(theta_c) + R, slack) re-estimated with common random numbers (class doc);
-        slack = full_descent_noise_factor x max(standard error over n of the paired difference
-        w_c,n nll_c,n - w_i,n nll_i,n, spread (std) of the difference over 1 + full_descent_noise_replicates
-        key pairs)."""
+        """(L_hat(theta_i) + R, L_hat(theta_c) + R, margin) re-estimated with common random numbers (class doc)
+        over R = full_descent_noise_replicates independent (simulation, ratio-fit) key pairs (replicate r: step
+        j's keys folded with r; both sides of a replicate share its keys): the means over the replicates and
+        the margin of :func:`wme.algorithms.algorithm1_descent.paired_decrease` (full_descent_confidence,
+        full_descent_noise_factor), so a candidate is accepted only on a measured decrease. An accepted
+        candidate keeps the mean of its replicates' weights (renormalised to mean 1)."""
         cfg, cur = self.cfg, self.cur
         if _tag(theta_i) != cur["tag"]:
             raise ValueError("objective_pair: theta_i is not the current iterate")
         j = cur["index"] + 1
         theta_c = jnp.asarray(theta_c)
         reg_i, reg_c = float(self._reg(cur["theta"])), float(self._reg(theta_c))
-        diffs, se = [], 0.0
-        for r in range(1 + int(cfg.full_descent_noise_replicates)):
+        ref_vals, cand_vals, ws, est0 = [], [], [], None
+        for r in range(max(1, int(cfg.full_descent_noise_replicates))):
             t_i = self._ref_terms(j, r)
             w_c, est_c = self._weights(theta_c, j, cur["ratio"], r)
             t_c = self._terms(theta_c, w_c)
-            d = np.asarray(t_c, np.float64) - np.asarray(t_i, np.float64)
-            diffs.append(float(d.mean()) + reg_c - reg_i)
-            if r == 0:
-                se = float(d.std(ddof=1) / math.sqrt(d.size))
-                value_i, value_c = float(jnp.mean(t_i)) + reg_i, float(jnp.mean(t_c)) + reg_c
-                self.cand = dict(tag=_tag(theta_c), w=w_c, ratio=est_c)
-        spread = float(np.std(diffs, ddof=1)) if len(diffs) > 1 else 0.0
-        return value_i, value_c, cfg.full_descent_noise_factor * max(se, spread)
+            ref_vals.append(float(np.mean(np.asarray(t_i, np.float64))) + reg_i)
+            cand_vals.append(float(np.mean(np.asarray(t_c, np.float64))) + reg_c)
+            ws.append(np.asarray(w_c, np.float64))
+            est0 = est_c if est0 is None else est0
+        w_mean = np.mean(ws, axis=0)
+        self.cand = dict(tag=_tag(theta_c), w=jnp.asarray((w_mean / w_mean.mean()).astype(np.float32)), ratio=est0)
+        return paired_decrease(ref_vals, cand_vals, confidence=cfg.full_descent_confidence,
+                               factor=cfg.full_descent_noise_factor)
 
     def gradients(self, theta, info):
         """(g (P,), g_L (P,)): g = grad (L_hat + R) = grad weighted_nll(theta, w) - c and g_L = g - grad R."""

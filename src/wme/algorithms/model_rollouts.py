@@ -99,11 +99,26 @@ def model_return(model, key, policy, init_fn, *, gamma, horizon, num_episodes, r
 
 
 def simulate_state_actions(model, key, policy, init_fn, *, gamma, num_samples, burn_in=None,
-                           reward_fn=None, termination_fn=None, max_abs_state=1e10, state_bounds=None) -> np.ndarray:
-    """num_samples (s, a) pairs ~ d_{P_theta}^pi, one per restart chain after burn-in: (n, S+A).
-    A diverged step (``state_bounds`` (low (S,), high (S,)) or |s| > max_abs_state) restarts its chain."""
+                           reward_fn=None, termination_fn=None, max_abs_state=1e10, state_bounds=None,
+                           num_chains=None, stride: int = 1) -> np.ndarray:
+    """num_samples (s, a) pairs ~ d_{P_theta}^pi after burn-in: (n, S+A).
+
+    ``num_chains`` None (or >= num_samples): one sample per restart chain (num_samples independent
+    chains). A number C: C chains, each recorded every ``stride`` steps for ceil(n / C) samples
+    (T = (ceil(n / C) - 1) stride + 1 recorded steps): every sample is still a draw of d (up to TV
+    gamma^burn_in), samples of one chain are correlated, and the cost falls from n (burn_in + 1) to
+    C (burn_in + T) model steps. A diverged step (``state_bounds`` (low (S,), high (S,)) or
+    |s| > max_abs_state) restarts its chain."""
     burn = wrollout.default_burn_in(gamma) if burn_in is None else int(burn_in)
+    n = int(num_samples)
+    if int(stride) < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    chains = n if num_chains is None else max(1, min(int(num_chains), n))
+    per_chain = -(-n // chains)
+    steps = (per_chain - 1) * int(stride) + 1
     cs = _simulate(model, key, policy=policy, init_fn=init_fn, reward_fn=reward_fn, termination_fn=termination_fn,
-                   gamma=gamma, num_chains=int(num_samples), num_steps=1, burn_in=burn, max_abs_state=max_abs_state,
+                   gamma=gamma, num_chains=chains, num_steps=steps, burn_in=burn, max_abs_state=max_abs_state,
                    state_bounds=state_bounds)
-    return np.concatenate([np.asarray(cs.obs[0]), np.asarray(cs.actions[0])], axis=1)
+    obs, act = np.asarray(cs.obs[::int(stride)]), np.asarray(cs.actions[::int(stride)])  # (per_chain, C, .)
+    x = np.concatenate([obs, act], axis=-1).reshape(-1, obs.shape[-1] + act.shape[-1])
+    return x[:n]

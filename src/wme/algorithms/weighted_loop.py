@@ -9,7 +9,9 @@ Algorithm 1's schemes (``scheme``, EvaluationConfig.full_scheme):
   L_hat + R (R: the regulariser the fits minimise), with the callbacks of
   :class:`wme.algorithms.full_surrogate.FullDescent`: candidate theta_c = argmin_theta
   S_i(theta) + (rho/2)||theta - theta_i||^2 (one surrogate re-fit warm-started and centred at theta_i),
-  accepted when L_hat re-estimated with common random numbers decreases enough, else rho *= increase.
+  accepted when L_hat re-estimated with common random numbers over independent replicate key pairs shows a
+  measured decrease (one-sided Student-t bound), else rho *= increase. It starts from Algorithm 2's result
+  (full_start="simplified", run first by evaluate) or from ERM (full_start="erm").
   Each accepted iterate is a checkpoint (:meth:`WeightedLoop.run_descent`); its fixed points have
   grad (L_hat + R) = 0.
 - "weighted_fit": theta_wfit = Algorithm 2's weighted re-fit, then argmin S_i + (rho/2)||theta - theta_wfit||^2
@@ -95,7 +97,8 @@ class WeightedLoop:
             # w^0 = 1 exactly: the weighted loss is the ERM loss (no ratio needed)
             return np.ones((n,), np.float32), ratio_est
         x_sim = simulate_state_actions(model, k_sim, self.policy, self.init_fn, gamma=cfg.gamma,
-                                       num_samples=cfg.num_sim_samples, burn_in=cfg.sim_burn_in, **self.rollout_kw())
+                                       num_samples=cfg.num_sim_samples, burn_in=cfg.sim_burn_in, num_chains=cfg.sim_num_chains,
+                                       stride=cfg.sim_stride, **self.rollout_kw())
         ratio_est = wratio.fit(self.x_off, x_sim, cfg.ratio_method, key=k_ratio, config=self.ratio_config,
                                init=ratio_est if cfg.ratio_warm_start else None)
         w = np.asarray(wratio.compute_weights(ratio_est, self.x_off, alpha=cfg.alpha,
@@ -212,23 +215,30 @@ class WeightedLoop:
         return DescentConfig(rho0=rho0, rho_min=cfg.full_proximal, increase=cfg.full_descent_rho_increase,
                              accept_ratio=cfg.full_descent_accept_ratio, noise_tolerance=0.0, grad_tol=0.0,
                              grad_rtol=0.0, resolution=cfg.full_descent_resolution,
-                             max_iterations=cfg.num_iterations, max_backtracks=cfg.full_descent_max_backtracks)
+                             max_iterations=self.descent_steps(), max_backtracks=cfg.full_descent_max_backtracks)
+
+    def descent_steps(self) -> int:
+        """The descent's budget of accepted steps: full_descent_iterations, or num_iterations."""
+        cfg = self.cfg
+        return int(cfg.num_iterations if cfg.full_descent_iterations is None else cfg.full_descent_iterations)
 
     def run_descent(self, key, erm_model, erm_epochs: int, progress: bool) -> tuple[list, list]:
-        """Algorithm 1 as a descent on L_hat + R from the ERM model (module doc): checkpoint j is the j-th
-        accepted iterate (at most num_iterations; fewer when a step runs out of backtracks or hits the
+        """Algorithm 1 as a descent on L_hat + R from ``erm_model`` (the ERM fit, or Algorithm 2's result with
+        full_start="simplified"; module doc): checkpoint j is the j-th
+        accepted iterate (at most :meth:`descent_steps`; fewer when a step runs out of backtracks or hits the
         resolution). Rows: as :meth:`run`'s, plus grad_norm (||g_j||, g_j = grad weighted_nll(theta_j; w_j) - c_j,
         R included), grad_norm_unregularised, lsdg_coef_norm, lsdg_dlogw, rho (of the accepted step; the
         floor at theta_j for the next: rho_floor), backtracks, accepted (False for theta_0),
         descent_objective / descent_reference (L_hat + R at theta_j and at theta_{j-1}, both with step j's
-        common random numbers), descent_predicted / descent_actual / descent_tolerance of the test;
+        common random numbers), descent_predicted / descent_actual of the test and descent_tolerance (the margin the
+        measured decrease had to clear, :func:`wme.algorithms.algorithm1_descent.paired_decrease`);
         refit_epochs (of the accepted candidate's fit, on the row it started from) and
         descent_fit_epochs (every candidate's); the last row has descent_stop (the driver's reason)."""
         cfg = self.cfg
-        keys = jax.random.split(key, cfg.num_iterations + 1)
+        keys = jax.random.split(key, self.descent_steps() + 1)
         fd = FullDescent(self, erm_model, keys)
         history, checkpoints = [], []
-        bar = tqdm(total=cfg.num_iterations + 1, desc="full (descent) iterations", disable=not progress, leave=False)
+        bar = tqdm(total=self.descent_steps() + 1, desc="full (descent) iterations", disable=not progress, leave=False)
         clock = [time.perf_counter()]
         info0 = fd.weights_and_z(fd.theta0)
         rho0 = fd.rho_floor(fd.theta0, info0)

@@ -24,13 +24,15 @@ from matplotlib.figure import Figure
 METHOD_LABELS = {
     "erm": "ERM",
     "simplified": "Alg. 2 (simplified)",
-    "full": "Alg. 1 (full, descent on L_hat)",
+    "full": "Alg. 1 (full, descent on L_hat from Alg. 2)",
+    "full_from_erm": "Alg. 1 (descent from ERM)",
     "full_authors": "Alg. 1 (authors' variant)",
     "full_weighted_fit": "Alg. 1 (old weighted-fit-centred scheme)",
 }
 """Legend labels of the evaluation methods."""
 
-_METHOD_COLORS = {"erm": "tab:gray", "simplified": "tab:blue", "full": "tab:red", "full_authors": "tab:orange",
+_METHOD_COLORS = {"erm": "tab:gray", "simplified": "tab:blue", "full": "tab:red", "full_from_erm": "tab:pink",
+                  "full_authors": "tab:orange",
                   "full_weighted_fit": "tab:purple"}
 
 

@@ -21,8 +21,9 @@ Flat = tyro.conf.arg(name="")
 
 @dataclasses.dataclass(frozen=True)
 class EvaluatePendulum:
-    """ERM vs Algorithm 2 (simplified) vs Algorithm 1 (full: ours, a descent method on L_hat; full_authors:
-    the authors' variant; full_weighted_fit: the old scheme) on the paper's pendulum (Fig. 1): estimates
+    """ERM vs Algorithm 2 (simplified) vs Algorithm 1 (full: ours, a descent method on L_hat from Algorithm 2's
+    result; full_from_erm: the descent from ERM; full_authors: the authors' variant; full_weighted_fit: the
+    old scheme) on the paper's pendulum (Fig. 1): estimates
     of the swing-up controller's return from random-torque data, per seed and method.
     Re-running with the same --out resumes."""
 

@@ -128,16 +128,18 @@ class _Study:
     def load_model(self, seed: int, method: str):
         return wmodels.load_model(str(self._paths(seed, method)[1]))
 
-    def run_stage(self, seed: int, method: str, data, key, erm_model) -> tuple[dict, Any]:
+    def run_stage(self, seed: int, method: str, data, key, erm_model, start_model=None) -> tuple[dict, Any]:
         """Run one (seed, method), save its model and record; returns (record, model). The record's
         ``stationarity`` is :func:`estimate_stationarity` of the returned model with the seed's
         stationarity key (the same for every method; None when ``config.stationarity`` is off) and
-        ``stationarity_seconds`` its time."""
+        ``stationarity_seconds`` its time. ``start_model``: Algorithm 2's model of the seed, the start of
+        method "full" (evaluate's start_model; None: it runs Algorithm 2's iterations itself)."""
         t0 = time.perf_counter()
         cfg = self.config.evaluation_config(method)
         res = evaluate(key, data, self.policy, envs.evaluation_initial_states, config=cfg,
                        model_config=self.model_config, ratio_config=self.ratio_config,
-                       reward_fn=envs.pendulum_reward, erm_model=erm_model, progress=False)
+                       reward_fn=envs.pendulum_reward, erm_model=erm_model, start_model=start_model,
+                       progress=False)
         t1 = time.perf_counter()
         stat = None
         if self.config.stationarity:
@@ -147,7 +149,8 @@ class _Study:
         rec = {
             "seed": int(seed), "method": method, "estimate": res.estimate,
             "standard_error": res.standard_error, "selected_iteration": res.selected_iteration,
-            "history": res.history, "weights": np.asarray(res.weights, np.float64),
+            "history": res.history, "start_history": res.start_history,
+            "weights": np.asarray(res.weights, np.float64),
             "stationarity": stat, "seconds": t1 - t0, "stationarity_seconds": time.perf_counter() - t1,
         }
         js, md = self._paths(seed, method)
@@ -182,7 +185,8 @@ class _Study:
         bounds = wrollout.divergence_bounds(data.observations, cfg.divergence_factor,
                                             next_observations=data.next_observations)  # as evaluate()
         sim_kw = dict(gamma=cfg.gamma, num_samples=self.config.num_sim_samples, burn_in=cfg.sim_burn_in,
-                      reward_fn=envs.pendulum_reward, max_abs_state=cfg.max_abs_state, state_bounds=bounds)
+                      reward_fn=envs.pendulum_reward, max_abs_state=cfg.max_abs_state, state_bounds=bounds,
+                      num_chains=cfg.sim_num_chains, stride=cfg.sim_stride)
         x_off = data.inputs()
         erm_sim = simulate_state_actions(get("erm"), k_sim_erm, self.policy, envs.evaluation_initial_states, **sim_kw)
         # the ERM model's own weights w_theta_0 (its density ratio; not stored by evaluate)

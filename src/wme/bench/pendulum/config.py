@@ -14,14 +14,17 @@ from wme import models as wmodels
 from wme import ratio as wratio
 from wme.algorithms.evaluation import EvaluationConfig
 
-StudyMethod = Literal["erm", "simplified", "full", "full_authors", "full_weighted_fit"]
+StudyMethod = Literal["erm", "simplified", "full", "full_from_erm", "full_authors", "full_weighted_fit"]
 STUDY_METHODS = typing.get_args(StudyMethod)
 """The study's method names, in report order: erm, simplified (Algorithm 2), full (Algorithm 1, the
-descent scheme), full_authors (Algorithm 1 as the authors' code: the z-term only in the early-stopping
-score), full_weighted_fit (the earlier scheme centred at Algorithm 2's re-fit, an ablation)."""
+descent scheme from Algorithm 2's result), full_from_erm (the descent from the ERM fit, an ablation),
+full_authors (Algorithm 1 as the authors' code: the z-term only in the early-stopping score),
+full_weighted_fit (the earlier scheme centred at Algorithm 2's re-fit, an ablation)."""
 
-_FULL_SCHEME_OF = {"full": None, "full_authors": "authors", "full_weighted_fit": "weighted_fit"}
-"""Study method -> EvaluationConfig.full_scheme (None: the library default, descent)."""
+_FULL_SCHEME_OF = {"full": {}, "full_from_erm": {"full_start": "erm"}, "full_authors": {"full_scheme": "authors"},
+                   "full_weighted_fit": {"full_scheme": "weighted_fit"}}
+"""Study method -> the EvaluationConfig fields that select it (empty: the library default, the descent
+from Algorithm 2's result)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +58,11 @@ class PendulumStudyConfig:
     num_sim_samples: int = 1000
     """Simulated (s, a) ~ d^pi_theta per iteration for the density ratio (also the number of
     simulated states drawn in Fig. 1(c))."""
+    sim_num_chains: Optional[int] = None
+    """Restart chains behind the num_sim_samples draws (None: one draw per chain; C: ceil(num_sim_samples / C)
+    draws per chain, sim_stride steps apart)."""
+    sim_stride: int = 1
+    """Steps between the recorded draws of one chain (with sim_num_chains)."""
     lsdg_num_chains: int = 500
     """Algorithm 1: restart chains of the LSDG estimate of z."""
     lsdg_num_steps: int = 200
@@ -104,7 +112,7 @@ class PendulumStudyConfig:
             raise ValueError(f"noise_std must be >= 0, got {self.noise_std}")
         positive = ("num_offline_episodes", "num_iterations", "erm_max_epochs", "refit_max_epochs",
                     "eval_episodes", "num_sim_samples", "lsdg_num_chains", "lsdg_num_steps",
-                    "ratio_max_epochs", "plot_real_episodes")
+                    "ratio_max_epochs", "sim_stride", "plot_real_episodes")
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -112,12 +120,15 @@ class PendulumStudyConfig:
             raise ValueError(f"model_hidden_sizes must be positive widths, got {self.model_hidden_sizes}")
         if self.true_return_episodes < 2:
             raise ValueError(f"true_return_episodes must be >= 2 (for a standard error), got {self.true_return_episodes}")
+        if self.sim_num_chains is not None and self.sim_num_chains < 1:
+            raise ValueError(f"sim_num_chains must be >= 1 or None, got {self.sim_num_chains}")
         if self.full_refit_max_epochs is not None and self.full_refit_max_epochs < 1:
             raise ValueError(f"full_refit_max_epochs must be >= 1 or None, got {self.full_refit_max_epochs}")
         valid = {f.name for f in dataclasses.fields(EvaluationConfig)}
         own = {"method", "num_iterations", "refit_max_epochs", "full_refit_max_epochs", "eval_episodes",
-               "num_sim_samples", "lsdg_num_chains", "lsdg_num_steps", "divergence_factor"}
-        schemes = {"full_scheme", "full_proximal_centre"}
+               "num_sim_samples", "sim_num_chains", "sim_stride", "lsdg_num_chains", "lsdg_num_steps",
+               "divergence_factor"}
+        schemes = {"full_scheme", "full_proximal_centre", "full_start"}
         for item in self.evaluation_overrides:
             if not (isinstance(item, tuple) and len(item) == 2):
                 raise ValueError(f"evaluation_overrides must be (field, value) pairs, got {item!r}")
@@ -127,7 +138,7 @@ class PendulumStudyConfig:
                 raise ValueError(f"evaluation_overrides: set {item[0]!r} with the PendulumStudyConfig field instead")
             if item[0] in schemes:
                 raise ValueError(f"evaluation_overrides: {item[0]!r} is chosen by the method name "
-                                 "(full, full_authors, full_weighted_fit)")
+                                 "(full, full_from_erm, full_authors, full_weighted_fit)")
 
     @property
     def run_methods(self) -> tuple[str, ...]:
@@ -135,17 +146,17 @@ class PendulumStudyConfig:
         return ("erm",) + tuple(m for m in STUDY_METHODS[1:] if m in self.methods)
 
     def evaluation_config(self, method: str) -> EvaluationConfig:
-        """The EvaluationConfig of study method ``method`` (full_authors / full_weighted_fit: method
-        "full" with that full_scheme)."""
+        """The EvaluationConfig of study method ``method`` (full_from_erm / full_authors / full_weighted_fit:
+        method "full" with full_start "erm" / that full_scheme)."""
         if method not in STUDY_METHODS:
             raise ValueError(f"unknown method {method!r}; choose from {STUDY_METHODS}")
-        scheme = _FULL_SCHEME_OF.get(method)
-        extra = {} if scheme is None else {"full_scheme": scheme}
+        extra = dict(_FULL_SCHEME_OF.get(method, {}))
         return dataclasses.replace(
             EvaluationConfig(), method="full" if method in _FULL_SCHEME_OF else method, **extra,
             num_iterations=int(self.num_iterations),
             refit_max_epochs=int(self.refit_max_epochs), full_refit_max_epochs=self.full_refit_max_epochs,
             eval_episodes=int(self.eval_episodes), num_sim_samples=int(self.num_sim_samples),
+            sim_num_chains=self.sim_num_chains, sim_stride=int(self.sim_stride),
             lsdg_num_chains=int(self.lsdg_num_chains), lsdg_num_steps=int(self.lsdg_num_steps),
             divergence_factor=self.divergence_factor, **dict(self.evaluation_overrides),
         )
@@ -169,7 +180,11 @@ _PRESETS = {
     # stopping with patience 20 ends the fits long before them on this data).
     # make demo (at most 5 minutes on 2 cores): ERM, Algorithm 2 and ours; the authors' variant and the old
     # scheme are ablations (--methods erm simplified full full_authors full_weighted_fit).
+    # The weights from 10,000 simulated draws (1,000 restart chains, 10 draws each 10 steps apart: about the
+    # simulation cost of 1,000 independent chains; benchmarks/pendulum/sim_samples.py measures 1,000 / 10,000 /
+    # 50,000 draws).
     "quick": dict(seeds=(0, 1, 2, 3, 4), erm_max_epochs=10_000, refit_max_epochs=2_000,
+                  num_sim_samples=10_000, sim_num_chains=1_000, sim_stride=10,
                   methods=("erm", "simplified", "full")),
     # The authors' full settings (experiments.md [E0]), 10 seeds as their Fig. 1(b).
     "paper": dict(seeds=tuple(range(10))),

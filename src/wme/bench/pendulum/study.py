@@ -22,9 +22,9 @@ from wme.bench.pendulum.report import _method_summary, format_report, method_lab
 
 
 def _figure_method(methods: tuple[str, ...]) -> Optional[str]:
-    """The weighted method of Fig. 1(c): the first of full, full_authors, full_weighted_fit, simplified
-    that was run, else None (ERM only)."""
-    for m in ("full", "full_authors", "full_weighted_fit", "simplified"):
+    """The weighted method of Fig. 1(c): the first of full, full_from_erm, full_authors, full_weighted_fit,
+    simplified that was run, else None (ERM only)."""
+    for m in ("full", "full_from_erm", "full_authors", "full_weighted_fit", "simplified"):
         if m in methods:
             return m
     return None
@@ -48,7 +48,13 @@ def _run_seed(study: _Study, seed: int, alg_method: Optional[str], records: dict
                 if seed_models.get("erm") is None:
                     seed_models["erm"] = study.load_model(seed, "erm")
                 erm = seed_models["erm"]
-                rec, model = study.run_stage(seed, m, data, k_weighted, erm)
+                start = None
+                if m == "full" and "simplified" in config.run_methods:
+                    # Algorithm 1 starts where Algorithm 2 ends: the simplified cell's model (same keys)
+                    if seed_models.get("simplified") is None:
+                        seed_models["simplified"] = study.load_model(seed, "simplified")
+                    start = seed_models["simplified"]
+                rec, model = study.run_stage(seed, m, data, k_weighted, erm, start)
             status = "ran"
         if model is not None:
             seed_models[m] = model
