@@ -338,6 +338,7 @@ def evaluate(
     termination_fn: Optional[TerminationFn] = None,
     erm_model: Optional[EnsembleModel] = None,
     start_model: Optional[EnsembleModel] = None,
+    start_iteration: Optional[int] = None,
     action_bounds: Optional[tuple] = None,
     task: Optional[str] = None,
     progress: bool = False,
@@ -356,7 +357,8 @@ def evaluate(
         methods share one ERM start, as in Fig. 1(b)).
       start_model: Algorithm 1 with ``full_start="simplified"``: Algorithm 2's returned model for the same
         key, data and ERM model (skips its iterations; ``method="simplified"``'s result is that model);
-        ignored otherwise.
+        ignored otherwise. start_iteration: that result's selected_iteration (its Monte-Carlo key is then
+        the descent's, so a start the descent does not move keeps Algorithm 2's estimate exactly).
       action_bounds: optional (low, high) of the action space (scalars or (A,) arrays); ``task``
         only names them in messages. Before any fit the policy is called once on a few dataset states:
         actions of the wrong shape, non-finite actions and (with bounds) actions outside them
@@ -394,8 +396,12 @@ def evaluate(
         if start_model is None:
             alg2 = dataclasses.replace(loop, cfg=dataclasses.replace(cfg, method="simplified"))
             start_history, start_checkpoints = alg2.run(k_loop, erm_model, erm_epochs, progress)
-            start_model = start_checkpoints[_selected_index(cfg, start_history)][0]
-        history, checkpoints = loop.run(jax.random.fold_in(k_loop, 1), start_model, 0, progress)
+            start_iteration = _selected_index(cfg, start_history)
+            start_model = start_checkpoints[start_iteration][0]
+        eval_key = None
+        if start_iteration is not None:  # the Monte-Carlo key of Algorithm 2's selected checkpoint (WeightedLoop.run)
+            eval_key = jax.random.split(jax.random.split(k_loop, cfg.num_iterations + 1)[int(start_iteration)], 5)[0]
+        history, checkpoints = loop.run(jax.random.fold_in(k_loop, 1), start_model, 0, progress, eval_key=eval_key)
     else:
         history, checkpoints = loop.run(k_loop, erm_model, erm_epochs, progress)
     result = _selected_result(cfg, history, checkpoints, erm_model)

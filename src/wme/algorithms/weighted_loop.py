@@ -176,12 +176,13 @@ class WeightedLoop:
                 "diverged_fraction": mc["diverged_fraction"], "weighted_loss": lw, "nll": l1,
                 "ess": float(wratio.effective_sample_size(w)) / self.x_off.shape[0], "max_weight": float(np.max(w))}
 
-    def run(self, key, erm_model, erm_epochs: int, progress: bool) -> tuple[list, list]:
+    def run(self, key, erm_model, erm_epochs: int, progress: bool, eval_key=None) -> tuple[list, list]:
         """Checkpoints theta_0 (ERM) .. theta_K: (history rows, [(model, w)]), one PRNG key per checkpoint
-        split into (eval, sim, ratio, lsdg, fit) keys. Algorithm 1's "descent" (alpha > 0): :meth:`run_descent`."""
+        split into (eval, sim, ratio, lsdg, fit) keys. Algorithm 1's "descent" (alpha > 0): :meth:`run_descent`
+        (``eval_key``: its checkpoints' Monte-Carlo key)."""
         cfg = self.cfg
         if cfg.method == "full" and self.scheme == "descent" and cfg.alpha != 0.0:
-            return self.run_descent(key, erm_model, erm_epochs, progress)
+            return self.run_descent(key, erm_model, erm_epochs, progress, eval_key=eval_key)
         model, ratio_est = erm_model, None
         history, checkpoints = [], []
         iters = 0 if cfg.method == "erm" else cfg.num_iterations
@@ -222,7 +223,7 @@ class WeightedLoop:
         cfg = self.cfg
         return int(cfg.num_iterations if cfg.full_descent_iterations is None else cfg.full_descent_iterations)
 
-    def run_descent(self, key, erm_model, erm_epochs: int, progress: bool) -> tuple[list, list]:
+    def run_descent(self, key, erm_model, erm_epochs: int, progress: bool, eval_key=None) -> tuple[list, list]:
         """Algorithm 1 as a descent on L_hat + R from ``erm_model`` (the ERM fit, or Algorithm 2's result with
         full_start="simplified"; module doc): checkpoint j is the j-th
         accepted iterate (at most :meth:`descent_steps`; fewer when a step runs out of backtracks or hits the
@@ -233,7 +234,10 @@ class WeightedLoop:
         common random numbers), descent_predicted / descent_actual of the test and descent_tolerance (the margin the
         measured decrease had to clear, :func:`wme.algorithms.algorithm1_descent.paired_decrease`);
         refit_epochs (of the accepted candidate's fit, on the row it started from) and
-        descent_fit_epochs (every candidate's); the last row has descent_stop (the driver's reason)."""
+        descent_fit_epochs (every candidate's); the last row has descent_stop (the driver's reason).
+        ``eval_key``: one Monte-Carlo key for every checkpoint (common random numbers; evaluate passes that of
+        Algorithm 2's selected checkpoint, so an unmoved start has Algorithm 2's estimate exactly); None: the
+        eval key of checkpoint j's keys."""
         cfg = self.cfg
         keys = jax.random.split(key, self.descent_steps() + 1)
         fd = FullDescent(self, erm_model, keys)
@@ -247,7 +251,7 @@ class WeightedLoop:
             j, cur = h["iteration"], fd.cur
             model = erm_model if j == 0 else fd.model_at(h["theta"])
             w = np.asarray(cur["w"])
-            row = self._checkpoint_row(j, model, w, fd.checkpoint_keys(j)[0])
+            row = self._checkpoint_row(j, model, w, fd.checkpoint_keys(j)[0] if eval_key is None else eval_key)
             g, g_l = fd.gradients(cur["theta"], cur["info"])
             row.update(grad_norm=h["grad_norm"], grad_norm_unregularised=float(jnp.linalg.norm(g_l)),
                        lsdg_coef_norm=float(jnp.linalg.norm(cur["info"].linear_term)), lsdg_dlogw=cur["dlogw"],

@@ -128,18 +128,20 @@ class _Study:
     def load_model(self, seed: int, method: str):
         return wmodels.load_model(str(self._paths(seed, method)[1]))
 
-    def run_stage(self, seed: int, method: str, data, key, erm_model, start_model=None) -> tuple[dict, Any]:
+    def run_stage(self, seed: int, method: str, data, key, erm_model, start_model=None,
+                  start_iteration=None) -> tuple[dict, Any]:
         """Run one (seed, method), save its model and record; returns (record, model). The record's
         ``stationarity`` is :func:`estimate_stationarity` of the returned model with the seed's
         stationarity key (the same for every method; None when ``config.stationarity`` is off) and
         ``stationarity_seconds`` its time. ``start_model``: Algorithm 2's model of the seed, the start of
-        method "full" (evaluate's start_model; None: it runs Algorithm 2's iterations itself)."""
+        method "full" (evaluate's start_model, with its record's selected iteration start_iteration; None: it
+        runs Algorithm 2's iterations itself)."""
         t0 = time.perf_counter()
         cfg = self.config.evaluation_config(method)
         res = evaluate(key, data, self.policy, envs.evaluation_initial_states, config=cfg,
                        model_config=self.model_config, ratio_config=self.ratio_config,
                        reward_fn=envs.pendulum_reward, erm_model=erm_model, start_model=start_model,
-                       progress=False)
+                       start_iteration=start_iteration, progress=False)
         t1 = time.perf_counter()
         stat = None
         if self.config.stationarity:

@@ -48,13 +48,13 @@ def _run_seed(study: _Study, seed: int, alg_method: Optional[str], records: dict
                 if seed_models.get("erm") is None:
                     seed_models["erm"] = study.load_model(seed, "erm")
                 erm = seed_models["erm"]
-                start = None
+                start = start_it = None
                 if m == "full" and "simplified" in config.run_methods:
                     # Algorithm 1 starts where Algorithm 2 ends: the simplified cell's model (same keys)
                     if seed_models.get("simplified") is None:
                         seed_models["simplified"] = study.load_model(seed, "simplified")
-                    start = seed_models["simplified"]
-                rec, model = study.run_stage(seed, m, data, k_weighted, erm, start)
+                    start, start_it = seed_models["simplified"], int(seed_records["simplified"]["selected_iteration"])
+                rec, model = study.run_stage(seed, m, data, k_weighted, erm, start, start_it)
             status = "ran"
         if model is not None:
             seed_models[m] = model
