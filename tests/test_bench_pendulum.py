@@ -106,11 +106,13 @@ def test_smoke_outputs(smoke_run):
         assert len(s["final_grad_norms"]) == len(cfg.seeds) and all(_finite(g) and g > 0 for g in s["final_grad_norms"])
         assert all(_finite(v) for v in s["final_weighted_losses"] + s["final_grad_norms_unregularised"])
         assert s["final_grad_norm_mean"] == pytest.approx(np.mean(s["final_grad_norms"]))
-    # the weighted methods start from the same ERM model with the same keys: checkpoint 0 agrees
+    # the weighted methods start from the same ERM model with the same keys: checkpoint 0 agrees; Algorithm 1
+    # (full) starts at Algorithm 2's returned model, with its Monte-Carlo estimate
     h_s = summary["methods"]["simplified"]["histories"][0][0]
-    for m in WEIGHTED[1:]:
+    for m in WEIGHTED[2:]:
         h_f = summary["methods"][m]["histories"][0][0]
         assert h_s["estimate"] == h_f["estimate"] and h_s["weighted_loss"] == h_f["weighted_loss"], m
+    assert summary["methods"]["full"]["histories"][0][0]["estimate"] == summary["methods"]["simplified"]["estimates"][0]
     # ... and its unweighted NLL is the ERM model's
     np.testing.assert_allclose(h_s["nll"], summary["methods"]["erm"]["histories"][0][0]["nll"], rtol=1e-6)
     # the ERM estimate is its saved model's return: the same loop with the model's steps agrees
@@ -130,7 +132,7 @@ def test_smoke_outputs(smoke_run):
         data = (out / name).read_bytes()
         assert len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n", name
     report = (out / "report.md").read_text()
-    assert "pytest smoke" in report and "| Alg. 1 (full, descent on L_hat) estimate |" in report
+    assert "pytest smoke" in report and "| Alg. 1 (full, descent on L_hat from Alg. 2) estimate |" in report
     assert "| Alg. 1 (authors' variant) estimate |" in report and "## Stationarity of the returned models" in report
     # the package's copy of the paper's numbers always exists (cross-check with the project's shared
     # copy: tests/test_eval_scores.py), and the report quotes them
@@ -259,9 +261,15 @@ def test_presets():
     assert paper.evaluation_config("simplified").num_sim_samples == 1000
     assert quick.methods == ("erm", "simplified", "full") and paper.methods == ("erm", "simplified", "full", "full_authors")
     # Algorithm 1's schemes by method name: full = descent (default), full_authors, full_weighted_fit
-    for m, scheme in (("full", "descent"), ("full_authors", "authors"), ("full_weighted_fit", "weighted_fit")):
+    for m, scheme, start in (("full", "descent", "simplified"), ("full_from_erm", "descent", "erm"),
+                             ("full_authors", "authors", "simplified"), ("full_weighted_fit", "weighted_fit", "simplified")):
         ev = quick.evaluation_config(m)
-        assert (ev.method, ev.full_scheme) == ("full", scheme)
+        assert (ev.method, ev.full_scheme, ev.full_start) == ("full", scheme, start)
+    # the quick preset's weights come from 10,000 simulated draws (1,000 chains, 10 draws 10 steps apart)
+    ev = quick.evaluation_config("full")
+    assert (ev.num_sim_samples, ev.sim_num_chains, ev.sim_stride) == (10_000, 1_000, 10)
+    with pytest.raises(ValueError, match="chosen by the method name"):
+        PendulumStudyConfig(evaluation_overrides=(("full_start", "erm"),))
     # a two-layer model and a longer descent can be asked for (the presets' numbers are unchanged)
     big = pendulum_preset("quick", model_hidden_sizes=(8, 8), num_iterations=40)
     assert big.model_config().hidden_sizes == (8, 8) and big.evaluation_config("full").num_iterations == 40

@@ -192,7 +192,7 @@ def test_full_descent_scheme(setup, simplified):
     from wme.algorithms.full_surrogate import flat_weighted_nll
 
     policy, data, erm = setup
-    cfg = dataclasses.replace(SMOKE, num_iterations=3, full_descent_noise_factor=0.0)
+    cfg = dataclasses.replace(SMOKE, num_iterations=3, full_descent_noise_factor=0.0, full_start="erm")
     res = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, config=cfg, model_config=MODEL,
                    ratio_config=RATIO, reward_fn=_reward, method="full", erm_model=erm.model)
     assert cfg.full_scheme == "descent"
@@ -224,6 +224,34 @@ def test_full_descent_scheme(setup, simplified):
     assert res.selected_iteration == int(np.argmin([h["weighted_loss"] for h in hist]))
     assert res.model is res.checkpoint_models[res.selected_iteration]
 
+
+
+def test_full_descent_starts_where_algorithm2_ends(setup, simplified):
+    """full_start="simplified" (the default): Algorithm 1 runs Algorithm 2's iterations with the same keys (its
+    start_history is Algorithm 2's history) and descends from its returned model: checkpoint 0 is that model
+    with Algorithm 2's Monte-Carlo estimate; given as start_model (with its selected iteration) the run is the
+    same. Every accepted step cleared the measured-decrease margin of 2 replicate key pairs."""
+    policy, data, erm = setup
+    kw = dict(config=SMOKE, model_config=MODEL, ratio_config=RATIO, reward_fn=_reward, method="full",
+              erm_model=erm.model)
+    assert SMOKE.full_start == "simplified" and SMOKE.full_descent_noise_replicates == 2
+    res = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, **kw)
+    assert [h["weighted_loss"] for h in res.start_history] == [h["weighted_loss"] for h in simplified.history]
+    for a, b in zip(_leaves(res.checkpoint_models[0]), _leaves(simplified.model)):
+        np.testing.assert_array_equal(a, b)
+    assert res.history[0]["estimate"] == simplified.estimate
+    for h in res.history[1:]:
+        assert h["descent_tolerance"] > 0
+        assert h["descent_actual"] - h["descent_tolerance"] >= SMOKE.full_descent_accept_ratio * h["descent_predicted"]
+    given = evaluate(jax.random.PRNGKey(1), data, policy, evaluation_initial_states, start_model=simplified.model,
+                     start_iteration=simplified.selected_iteration, **kw)
+    assert given.start_history == [] and given.estimate == res.estimate
+    assert [h["weighted_loss"] for h in given.history] == [h["weighted_loss"] for h in res.history]
+    for kw2, match in [(dict(full_start="nope"), "full_start must"),
+                       (dict(full_descent_noise_replicates=1), "full_descent_noise_replicates must be >= 2"),
+                       (dict(full_descent_confidence=1.0), "full_descent_confidence")]:
+        with pytest.raises(ValueError, match=match):
+            evaluate(jax.random.PRNGKey(0), data, policy, evaluation_initial_states, **{**kw, **kw2})
 
 
 def test_full_authors_scheme_runs(setup, simplified):
