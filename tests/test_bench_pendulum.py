@@ -262,7 +262,8 @@ def test_presets():
     assert quick.methods == ("erm", "simplified", "full") and paper.methods == ("erm", "simplified", "full", "full_authors")
     # Algorithm 1's schemes by method name: full = descent (default), full_authors, full_weighted_fit
     for m, scheme, start in (("full", "descent", "simplified"), ("full_from_erm", "descent", "erm"),
-                             ("full_authors", "authors", "simplified"), ("full_weighted_fit", "weighted_fit", "simplified")):
+                             ("full_authors", "authors", "simplified"),
+                             ("full_weighted_fit", "weighted_fit", "simplified")):
         ev = quick.evaluation_config(m)
         assert (ev.method, ev.full_scheme, ev.full_start) == ("full", scheme, start)
     # the quick preset's weights come from 10,000 simulated draws (1,000 chains, 10 draws 10 steps apart)

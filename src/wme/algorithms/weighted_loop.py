@@ -97,8 +97,8 @@ class WeightedLoop:
             # w^0 = 1 exactly: the weighted loss is the ERM loss (no ratio needed)
             return np.ones((n,), np.float32), ratio_est
         x_sim = simulate_state_actions(model, k_sim, self.policy, self.init_fn, gamma=cfg.gamma,
-                                       num_samples=cfg.num_sim_samples, burn_in=cfg.sim_burn_in, num_chains=cfg.sim_num_chains,
-                                       stride=cfg.sim_stride, **self.rollout_kw())
+                                       num_samples=cfg.num_sim_samples, burn_in=cfg.sim_burn_in,
+                                       num_chains=cfg.sim_num_chains, stride=cfg.sim_stride, **self.rollout_kw())
         ratio_est = wratio.fit(self.x_off, x_sim, cfg.ratio_method, key=k_ratio, config=self.ratio_config,
                                init=ratio_est if cfg.ratio_warm_start else None)
         w = np.asarray(wratio.compute_weights(ratio_est, self.x_off, alpha=cfg.alpha,
