@@ -459,3 +459,17 @@ def test_paired_decrease():
     assert ad.paired_decrease([1.0, 1.2], [0.5, 0.9], factor=0.0)[2] == 0.0
     with pytest.raises(ValueError, match="confidence"):
         ad.paired_decrease([1.0, 1.2], [0.5, 0.9], confidence=1.0)
+
+
+def test_descent_from_algorithm2_fixed_point_only_improves_on_it(shared, results):
+    """Algorithm 1 started where Algorithm 2 ends (evaluation's full_start="simplified"), exactly: every accepted
+    iterate lowers L_hat below Algorithm 2's fixed point, and the end point is stationary (where Algorithm 2's
+    is not, test_algorithm2_fixed_point_is_not_stationary)."""
+    pb = shared
+    alg2 = results["shared"][1]
+    res = ad.algorithm1_descent(alg2.theta, pb.callbacks, pb.minimiser, CFG)
+    losses = ad.history_array(res.history, "objective")
+    assert losses[0] == pytest.approx(float(pb.loss(alg2.theta)), rel=1e-14)
+    assert len(losses) > 1 and np.all(np.diff(losses) < 0)
+    assert res.converged and pb.gnorm(res.theta) <= pb.tol
+    assert pb.gnorm(alg2.theta) > 100 * pb.tol
