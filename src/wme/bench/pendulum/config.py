@@ -38,7 +38,8 @@ class PendulumStudyConfig:
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     """Seeds of the offline data and of the fits; one estimate per seed and method."""
     methods: tuple[StudyMethod, ...] = ("erm", "simplified", "full", "full_authors")
-    """Methods to run (subset of STUDY_METHODS: erm, simplified, full, full_authors, full_weighted_fit).
+    """Methods to run (subset of STUDY_METHODS: erm, simplified, full, full_from_erm, full_authors,
+    full_weighted_fit).
     ERM is always fitted and reported: it is the common start of the weighted methods."""
     noise_std: float = 0.0
     """Std of the Gaussian torque noise of the target swing-up policy (0 = deterministic)."""
