@@ -10,13 +10,21 @@ Epoch t = 1, 2, ... of :func:`fit_with_early_stopping` (theta the parameters, ``
         theta, opt_state = optimizer step on g               # optax
     v_t = score(theta, data)                                # held-out score, () or (E,): lower is better
     where improved(v_best, v_t):  (v_best, theta_best, t_best) <- (v_t, theta, t)
-    stop once t - t_best >= patience (for every member), and never run more than max_epochs epochs.
+    stop once t - max(t_best, grace) >= patience (for every member), and never run more than max_epochs epochs.
 
 theta_best starts at the initial parameters with v_best = their score, so the result is exactly "the
 best held-out parameters, stopping after ``patience`` epochs without improvement". A score of shape
 (E,) (one per ensemble member, the members stacked on the leading axis of every parameter leaf) is
 tracked per member: each member keeps its own best parameters and best epoch, and the fit stops when
 every member's patience has run out.
+
+``grace`` (default 0) epochs at the start never count against the patience. With ``grace = patience + 1``
+and ``init_score = +inf`` the rule is the authors' D4RL ensemble rule (numahha/wmopo,
+``d4rl_experiments/model_env/model_dyna_nn_torch.py``): a counter of epochs in which no member's
+hold-out loss improved on its best, reset by any member's improvement, incremented only from the
+(0-based) epoch ``patience + 1`` on, and the fit stops when it reaches ``patience``: at least
+2 patience + 1 epochs. (Stopping when t - max_e t_best,e >= patience is the same as stopping when
+every member's own t - t_best,e is.)
 
 ``epochs_per_chunk`` epochs are one jitted ``lax.scan`` (epochs after the stop or the cap are skipped
 by ``lax.cond``), so the result does not depend on the chunk size; the host only loops over chunks
@@ -231,7 +239,7 @@ class EarlyStoppingResult:
     last_params: Any = None
 
 
-def _epoch(loop: TrainingLoop, patience, state: StoppingState, data):
+def _epoch(loop: TrainingLoop, patience, state: StoppingState, data, grace=0):
     """One epoch: the SGD scan over ``loop.draw``'s minibatches, then the held-out bookkeeping."""
     key, batches = loop.draw(state.key, data)
 
@@ -252,22 +260,22 @@ def _epoch(loop: TrainingLoop, patience, state: StoppingState, data):
         best_score=jnp.where(improved, score, state.best_score),
         best_epoch=best_epoch,
         epoch=epoch,
-        stopped=jnp.all(epoch - best_epoch >= patience),
+        stopped=jnp.all(epoch - jnp.maximum(best_epoch, grace) >= patience),
     )
     return new, (jnp.mean(records, axis=0), score)
 
 
 @partial(jax.jit, static_argnames=("loop", "length"))
-def run_chunk(state: StoppingState, data, max_epochs, patience, *, loop: TrainingLoop, length: int):
+def run_chunk(state: StoppingState, data, max_epochs, patience, grace=0, *, loop: TrainingLoop, length: int):
     """``length`` epochs in one ``lax.scan``; an epoch runs only while not stopped and epoch < max_epochs.
 
-    max_epochs, patience: int32 scalars. Returns (state, (train (length, ...), score (length, ...),
+    max_epochs, patience, grace: int32 scalars. Returns (state, (train (length, ...), score (length, ...),
     active (length,) bool)); skipped epochs leave the state unchanged and report NaN.
     """
 
     def body(s: StoppingState, _):
         def run(s):
-            s, (train, score) = _epoch(loop, patience, s, data)
+            s, (train, score) = _epoch(loop, patience, s, data, grace)
             return s, (train, score, jnp.array(True))
 
         def skip(s):
@@ -289,6 +297,7 @@ def fit_with_early_stopping(
     patience: int,
     epochs_per_chunk: int,
     init_score=None,
+    grace: int = 0,
     on_chunk: Optional[Callable[[int, np.ndarray, np.ndarray], None]] = None,
 ) -> EarlyStoppingResult:
     """Train ``params`` by ``loop`` from a fresh ``loop.optimizer`` state (see the module docstring).
@@ -296,7 +305,8 @@ def fit_with_early_stopping(
     key: PRNG key of the minibatch order (``loop.draw`` splits it once per epoch).
     data: pytree of (device) arrays handed to ``loop``'s functions (traced, not baked in).
     init_score: the held-out score of ``params`` (the value to beat); default ``loop.score(params,
-      data)``, called outside jit.
+      data)``, called outside jit (+inf: the first epoch always improves).
+    grace: epochs at the start that never count against the patience (module docstring).
     on_chunk(epochs so far, train (k, ...), score (k, ...)): host callback after each chunk with its
       k active epochs (progress bars, fault injection).
     """
@@ -312,7 +322,7 @@ def fit_with_early_stopping(
         epoch=jnp.array(0, jnp.int32),
         stopped=jnp.array(False),
     )
-    caps = (jnp.int32(max_epochs), jnp.int32(patience))
+    caps = (jnp.int32(max_epochs), jnp.int32(patience), jnp.int32(grace))
     train, scores = [], []
     epochs = 0
     while epochs < max_epochs and not bool(state.stopped):

@@ -21,7 +21,7 @@ import tyro
 from wme.algorithms.optimization import OptimizationConfig, optimization_preset
 from wme.cli.data import Logger
 
-Preset = Literal["smoke", "cpu", "paper"]
+Preset = Literal["smoke", "cpu", "paper", "authors"]
 """wme.algorithms.optimization.PRESETS."""
 FlatConfig = Annotated[OptimizationConfig, tyro.conf.arg(name="")]
 
@@ -56,7 +56,7 @@ class Train:
     w^alpha) + M-step, SAC in the penalised model MDP. --dataset and --alpha are required.
     Re-running with the same --out resumes."""
 
-    PRESETS = ("smoke", "cpu", "paper")
+    PRESETS = ("smoke", "cpu", "paper", "authors")
     DEFAULT_PRESET = "cpu"
     HELP_FIRST = ("dataset", "alpha", "preset", "seed", "out", "logger", "mstep_steps")
 
@@ -64,7 +64,8 @@ class Train:
     """Dataset: a name in the cache (e.g. hopper-medium), a file path, or a Minari id (e.g.
     mujoco/hopper/medium-v0, read from $MINARI_DATASETS_PATH)."""
     preset: Preset = "cpu"
-    """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
+    """smoke (seconds), cpu (this machine), paper (the authors' settings), authors (the authors' code at a
+    CPU-sized M-step)."""
     seed: int = 0
     """PRNG seed of the run."""
     task: Optional[str] = None
@@ -119,7 +120,7 @@ class BenchD4RL:
     report.json with our scores beside the paper's Table 1. Build the datasets first:
     `wme data build hopper-medium`. The config options override the preset in every cell."""
 
-    PRESETS = ("smoke", "cpu", "paper")
+    PRESETS = ("smoke", "cpu", "paper", "authors")
     DEFAULT_PRESET = "cpu"
     HELP_FIRST = ("datasets", "alphas", "seeds", "preset", "out", "workers", "logger", "mstep_steps")
 
@@ -131,7 +132,8 @@ class BenchD4RL:
     """Seeds of the runs (the authors': 1-5; a grid's later seeds, e.g. 4 5, run in parts; a range A-B
     works too)."""
     preset: Preset = "cpu"
-    """smoke (seconds), cpu (this machine), paper (the authors' settings)."""
+    """smoke (seconds), cpu (this machine), paper (the authors' settings), authors (the authors' code at a
+    CPU-sized M-step)."""
     backend: Literal["local", "ray"] = "local"
     """Run the cells here, or as Ray tasks."""
     ray_address: Optional[str] = None

@@ -52,6 +52,20 @@ class EnsembleConfig(EarlyStoppingConfig):
     """Standardise (s, a) with statistics of the training rows."""
     normalize_targets: bool = True
     """Standardise targets; log_prob is still reported in original units (Jacobian added)."""
+    stopping: Literal["best", "authors"] = "best"
+    """Early-stopping rule. "best": keep each member's best held-out parameters, stop once no member has
+    improved on its best for ``patience`` epochs (the initial parameters' score is the first best), elites
+    by best held-out loss. "authors" (numahha/wmopo ``d4rl_experiments/model_env/model_dyna_nn_torch.py``):
+    the first epoch always improves (best starts at +inf), epochs before the (patience + 2)-th never count
+    against the patience (so at least 2 patience + 1 epochs), the LAST parameters are kept and the elites
+    are the members of lowest hold-out loss in the last epoch."""
+    weight_decay_scale: Literal["per_member", "authors"] = "per_member"
+    """How ``weight_decay`` is normalised against the data term. "per_member": member e's loss is
+    mean_b w_b NLL_e + (weight_decay / 2) ||kernels_e||^2 (NLL summed over the D output dimensions).
+    "authors" (``model_dyna_nn_torch.py``): the loss is mean over members x rows x output dimensions of
+    w (err^2 exp(-logvar) + logvar) + (weight_decay / 2) sum_e ||kernels_e||^2, whose gradient is that of
+    the per-member loss with weight_decay x E D / 2 (E members, D output dimensions): applied so (Adam
+    ignores the overall scale)."""
     precision: Precision = "auto"
     """Matrix products of the hidden-to-hidden layers: auto (bf16 where the hardware multiplies bfloat16
     natively, float32 elsewhere; wme.precision.resolve_precision), bf16 (bfloat16 inputs, float32

@@ -129,6 +129,7 @@ def fit(
       gradient steps are exactly those without them.
     keep: "best" (the parameters of the best held-out score, per member) or "last" (those after
       the last epoch run; the history's best_holdout / best_epoch still describe the best score).
+      ``config.stopping="authors"`` always keeps the last (and picks the elites by the last epoch's score).
     Returns the fitted model (elites by best held-out loss) and a :class:`FitHistory`.
     """
     if keep not in ("best", "last"):
@@ -142,7 +143,7 @@ def fit(
     log_jac = float(np.sum(np.log(np.asarray(model.target_norm.std))))
     t0 = time.perf_counter()
     result = _train(k_train, model, arrays, max_epochs, log_jac, progress, desc, linear_in_loss)
-    if keep == "last":
+    if keep == "last" or config.stopping == "authors":
         result.best_params = result.last_params
     return _finish(model, result, log_jac, time.perf_counter() - t0, arrays)
 
@@ -192,19 +193,28 @@ def _train(key, model: EnsembleModel, arrays: FitData, max_epochs: int, log_jac:
         if len(holdout):
             bar.set_postfix(holdout=float(np.min(holdout[-1])) + log_jac)
 
+    rule = {}
+    if config.stopping == "authors":  # best starts at +inf; the first patience + 1 epochs never count
+        rule = dict(init_score=jnp.full((config.num_members,), jnp.inf, jnp.float32), grace=config.patience + 1)
+    elif config.stopping != "best":
+        raise ValueError(f"EnsembleConfig.stopping must be best or authors, got {config.stopping!r}")
     try:
         return fit_with_early_stopping(loop, model.params, key, arrays, max_epochs=max_epochs,
-                                       patience=config.patience, epochs_per_chunk=chunk, on_chunk=on_chunk)
+                                       patience=config.patience, epochs_per_chunk=chunk, on_chunk=on_chunk, **rule)
     finally:
         bar.close()
 
 
 def _finish(model: EnsembleModel, result: EarlyStoppingResult, log_jac: float, seconds: float,
             arrays: FitData) -> tuple[EnsembleModel, FitHistory]:
-    """The fitted model (best parameters, the num_elites members of lowest held-out loss as elites)
-    and its history in original units (+ log_jac, the target normaliser's log-Jacobian)."""
+    """The fitted model (best parameters, the num_elites members of lowest held-out loss as elites: the best
+    loss, or with ``stopping="authors"`` the last epoch's) and its history in original units (+ log_jac, the
+    target normaliser's log-Jacobian)."""
     best_loss = np.asarray(result.best_score) + log_jac
-    order = np.argsort(best_loss)
+    select = best_loss
+    if model.config.stopping == "authors" and result.epochs > 0:
+        select = np.asarray(result.score[-1]) + log_jac
+    order = np.argsort(select)
     elites = np.sort(order[: model.config.num_elites]).astype(np.int32)
     fitted = model.replace(params=result.best_params, elites=jnp.asarray(elites))
     history = FitHistory(

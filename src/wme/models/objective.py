@@ -34,9 +34,25 @@ from wme.models.ensemble import EnsembleModel, _member_forward, make_network
 from wme.models.losses import gaussian_nll, logvar_bound_penalty
 
 
-def make_optimizer(config: EnsembleConfig, params) -> optax.GradientTransformation:
-    """Adam with PyTorch-style (coupled) L2 weight decay on the dense kernels of ``params``."""
-    return adam_l2(config.learning_rate, config.weight_decay, mask=kernel_mask(params))
+def effective_weight_decay(config: EnsembleConfig, target_dim: int) -> float:
+    """The coupled L2 coefficient on each member's kernels, against the member's data term mean_b w_b NLL_e:
+    ``weight_decay`` ("per_member"), or ``weight_decay * E * D / 2`` ("authors": their loss averages the
+    squared-error-plus-log-variance term over E members and D = ``target_dim`` output dimensions, without the
+    1/2 of the NLL, and adds weight_decay / 2 times the sum of squared kernels of all members)."""
+    if config.weight_decay_scale == "authors":
+        return float(config.weight_decay) * config.num_members * int(target_dim) / 2.0
+    if config.weight_decay_scale != "per_member":
+        raise ValueError(f"weight_decay_scale must be per_member or authors, got {config.weight_decay_scale!r}")
+    return float(config.weight_decay)
+
+
+def make_optimizer(config: EnsembleConfig, params, target_dim: Optional[int] = None) -> optax.GradientTransformation:
+    """Adam with PyTorch-style (coupled) L2 weight decay on the dense kernels of ``params``, of coefficient
+    :func:`effective_weight_decay` (``target_dim`` needed with ``weight_decay_scale="authors"``)."""
+    if config.weight_decay_scale != "per_member" and target_dim is None:
+        raise ValueError("weight_decay_scale='authors' needs the target dimension D")
+    wd = effective_weight_decay(config, target_dim or 0) if target_dim is not None else float(config.weight_decay)
+    return adam_l2(config.learning_rate, wd, mask=kernel_mask(params))
 
 
 def _linear(c, p):
@@ -114,7 +130,7 @@ def _objective(config: EnsembleConfig, in_dim: int, target_dim: int, has_linear:
         return jax.vmap(one, in_axes=(0, c_axis))(params, c)
 
     template = jax.eval_shape(lambda k: net.init(k, jnp.zeros((1, in_dim)))["params"], jax.random.PRNGKey(0))
-    return total_loss, jax.jit(eval_fn), make_optimizer(config, template)
+    return total_loss, jax.jit(eval_fn), make_optimizer(config, template, target_dim)
 
 
 @functools.lru_cache(maxsize=32)
@@ -153,6 +169,8 @@ def ensemble_loop(config: EnsembleConfig, in_dim: int, target_dim: int, has_line
         return key, batches(jax.random.split(k_perm, e)).transpose(1, 0, 2)
 
     def improved(best, new):
+        if config.min_rel_improvement == 0:  # also right for best = +inf (the "authors" rule's start)
+            return new < best
         return (best - new) > config.min_rel_improvement * jnp.abs(best)
 
     return TrainingLoop(loss=loss, score=score, draw=draw, optimizer=opt, improved=improved)

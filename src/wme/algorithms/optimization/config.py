@@ -69,7 +69,11 @@ class OptimizationConfig:
     refit_max_epochs: Optional[int] = None
     """Epoch cap of the warm-started E-step re-fit (None: model.max_epochs)."""
     refit_holdout_fraction: Optional[float] = None
-    """Held-out fraction of the E-step re-fit (None: model.holdout_fraction; weights travel with rows)."""
+    """Held-out fraction of the E-step re-fit (None: model.holdout_fraction; weights travel with rows). The
+    re-fit draws its own random hold-out (its key is not the ERM fit's), as the authors' code does."""
+    refit_stopping: Optional[Literal["best", "authors"]] = None
+    """Early-stopping rule of the E-step re-fit (None: model.stopping; ``wme.models.EnsembleConfig.stopping``).
+    "authors": the authors' patience rule with the last parameters kept, capped at ``refit_max_epochs``."""
     ratio_method: wratio.RatioMethod = "mlp"
     """Density-ratio estimator of wme.ratio (authors: MLP classifier)."""
     ratio: wratio.RatioConfig = wratio.d4rl_ratio_config()
@@ -135,6 +139,11 @@ class OptimizationConfig:
     """Capacity of the model-rollout replay buffer (circular; fresh for each M-step; authors: 1M)."""
     warm_start_policy: bool = True
     """M-steps i >= 1 continue from the previous SAC state (actor, critics, optimisers)."""
+    restart_mstep_state: bool = False
+    """With ``warm_start_policy``: every M-step i >= 1 keeps the actor and the critics but starts its target
+    critics at the first M-step's initial critic parameters (a random initialisation) and its optimiser
+    states (and update counter) fresh, as the authors' code does (each M-step is a new process that loads
+    only the actor and the critic, re-seeded like the first). False: all of the SAC state carries over."""
     start_states: StartStates = "data"
     """Start states of every model episode (E-step simulation, M-step episodes, simulated returns): "data":
     the dataset's episode starts (the authors' D4RL code: real initial states); "task": a fixed sample of
@@ -177,6 +186,12 @@ class OptimizationConfig:
     model states and up on the data's own actions, so model states whose error the ensemble does not see are
     worth no more than the data unless the Bellman targets say so. 0 (the authors, the paper): off. Needs
     0 < real_ratio < 1 (both kinds of rows in every minibatch)."""
+
+    reload_elites: Literal["validated", "first"] = "validated"
+    """Elites of the kept ERM model in iterations i >= 1 with alpha = 0. "validated": those chosen on the
+    hold-out. "first" (an ablation, never a default: the authors' code does not save elite indices, so its
+    alpha = 0 run reloads the ERM model with members 0 .. num_elites - 1): the first num_elites members,
+    whose NLL then gives h_min, b_hat and the offline rows' penalty (c_hat is kept)."""
 
     # ---- evaluation -----------------------------------------------------------------------
     eval_interval: int = 10_000
@@ -244,6 +259,12 @@ class OptimizationConfig:
             raise ValueError(f"num_sim_samples must be >= 2 or None, got {self.num_sim_samples}")
         if self.sim_burn_in is not None and self.sim_burn_in < 0:
             raise ValueError(f"sim_burn_in must be >= 0 or None, got {self.sim_burn_in}")
+        if self.refit_stopping not in (None, "best", "authors"):
+            raise ValueError(f"refit_stopping must be None, best or authors, got {self.refit_stopping!r}")
+        if self.reload_elites not in ("validated", "first"):
+            raise ValueError(f"reload_elites must be validated or first, got {self.reload_elites!r}")
+        if self.restart_mstep_state and not self.warm_start_policy:
+            raise ValueError("restart_mstep_state applies to warm-started M-steps (warm_start_policy=True)")
         if self.refit_max_epochs is not None and self.refit_max_epochs < 1:
             raise ValueError(f"refit_max_epochs must be >= 1 or None, got {self.refit_max_epochs}")
         if self.halt_factor is not None:
@@ -327,7 +348,26 @@ def _paper(**kw) -> OptimizationConfig:
     return OptimizationConfig(**kw)
 
 
-PRESETS: dict[str, Callable[..., OptimizationConfig]] = {"smoke": _smoke, "cpu": _cpu, "paper": _paper}
+AUTHORS_MAX_EPOCHS = 200
+"""The ``authors`` preset's epoch cap of the ERM fit and of each E-step re-fit (the authors: 10,000)."""
+
+
+def _authors(**kw) -> OptimizationConfig:
+    model = wmodels.EnsembleConfig(stopping="authors", weight_decay_scale="authors", max_epochs=AUTHORS_MAX_EPOCHS,
+                                   max_holdout=10**9, normalize_targets=False, precision="float32")
+    base = dict(
+        model=model, refit_max_epochs=AUTHORS_MAX_EPOCHS, restart_mstep_state=True,
+        ratio=wratio.d4rl_ratio_config(max_epochs=100, precision="float32"),
+        error_model=ErrorModelConfig(precision="float32"),
+        divergence_factor=None, sim_burn_in=0,
+        mstep_steps=120_000, buffer_size=200_000,
+    )
+    base.update(kw)
+    return OptimizationConfig(**base)
+
+
+PRESETS: dict[str, Callable[..., OptimizationConfig]] = {"smoke": _smoke, "cpu": _cpu, "paper": _paper,
+                                                         "authors": _authors}
 
 
 def optimization_preset(name: str, **overrides) -> OptimizationConfig:
@@ -351,6 +391,15 @@ def optimization_preset(name: str, **overrides) -> OptimizationConfig:
       minutes on about one core beside another (walker2d-medium, alpha 0; docs/results.md).
     - ``paper``: the authors' D4RL settings (experiments.md [E0]): 7 x (6 x 256) ensemble, 2 x 500,000 SAC
       steps of batch 512, evaluation every 10,000 steps (GPU scale).
+    - ``authors``: the authors' D4RL code (numahha/wmopo ``d4rl_experiments/``, docs/choices.md) in every
+      respect this machine allows, at 2 x 120,000 M-step steps (their 2 x 500,000): 7 members (5 elites) of
+      6 x 256 SiLU, float32, raw targets, their weight-decay normalisation; ERM and every E-step re-fit run to
+      their patience rule (a fresh random 10 % hold-out, the last parameters kept, elites by the last epoch),
+      capped at :data:`AUTHORS_MAX_EPOCHS` epochs (theirs: 10,000); the ratio fit capped at 100 epochs; their
+      SAC (2 x 256, batch 512, half of every minibatch offline rows, no behaviour cloning, no HALT state),
+      their penalty (b = 0.5 B' / (sum w (nll - h_min))^(1/4), no (1-gamma), offline rows penalised), their
+      divergence rule (non-finite, |s| > 1e10, |r_hat| > 10 max|r|) and simulation (recorded from the first
+      step), and their M-step restart (target critics re-initialised, optimisers fresh).
     """
     if name not in PRESETS:
         raise ValueError(f"unknown optimization preset {name!r}; choose one of {sorted(PRESETS)}")

@@ -43,10 +43,14 @@ def estimate_weights(key, model: EnsembleModel, actor_params, spec: SACSpec, dat
 
 
 def refit_model_config(config: OptimizationConfig, model_config: wmodels.EnsembleConfig) -> wmodels.EnsembleConfig:
-    """The ensemble config of the E-step re-fit: ``model_config`` with ``refit_holdout_fraction``."""
-    if config.refit_holdout_fraction is None:
-        return model_config
-    return dataclasses.replace(model_config, holdout_fraction=config.refit_holdout_fraction)
+    """The ensemble config of the E-step re-fit: ``model_config`` with ``refit_holdout_fraction`` and
+    ``refit_stopping`` where they are set."""
+    over = {}
+    if config.refit_holdout_fraction is not None:
+        over["holdout_fraction"] = config.refit_holdout_fraction
+    if config.refit_stopping is not None:
+        over["stopping"] = config.refit_stopping
+    return dataclasses.replace(model_config, **over) if over else model_config
 
 
 @dataclasses.dataclass

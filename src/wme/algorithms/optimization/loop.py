@@ -19,6 +19,7 @@ from wme import __version__
 from wme.agents.sac import SACSpec, init_state, make_policy, make_spec, save_policy
 from wme.algorithms.optimization.config import OptimizationConfig, optimization_preset
 from wme.algorithms.optimization.mstep import init_mstep_carry, m_step
+from wme.algorithms.optimization.restart import restart_sac_state
 from wme.algorithms.optimization.returns import plot_curves, real_returns
 from wme.algorithms.optimization.run_directory import _as_json, _RunDir, dataset_sha256, metrics_step
 from wme.algorithms.optimization.stage import model_stage
@@ -195,6 +196,8 @@ def optimize(key, data, task: Optional[str] = None, config: Optional[Optimizatio
                 fresh = sac_state is None or not cfg.warm_start_policy
                 if fresh:
                     sac_state = init_state(k_init, spec)
+                elif cfg.restart_mstep_state:  # the authors' new process: only actor and critics carried
+                    sac_state = restart_sac_state(sac_state, spec, jax.random.split(iter_keys[0], 5)[3])
                 resume = run.latest_chunk(  # the template (a buffer of zeros) is built only if a checkpoint exists
                     i, lambda: init_mstep_carry(jax.random.PRNGKey(0), sac_state, spec, init_obs, cfg))
                 snap_meta = {"dataset": name, "alpha": cfg.alpha, "seed": seed}

@@ -72,9 +72,13 @@ from wme.rundir import CorruptRunError, JsonlLog, publish_stage, remove_temporar
 
 KEEP_CHUNKS = 2
 
-ADDED_LATER = {"start_states": "data", "model_episode_starts": "initial", "bc_weight": 0.0, "cql_weight": 0.0}
+ADDED_LATER = {"start_states": "data", "model_episode_starts": "initial", "bc_weight": 0.0, "cql_weight": 0.0,
+               "refit_stopping": None, "restart_mstep_state": False, "reload_elites": "validated"}
 """OptimizationConfig fields added after runs were written, with the value those runs had: left out of the run
 id and the resume check while at that value, so an older run directory still resumes."""
+
+MODEL_ADDED_LATER = {"stopping": "best", "weight_decay_scale": "per_member"}
+"""The same for the fields of the ensemble's config (``config["model"]``)."""
 
 
 def run_identity(header: dict) -> dict:
@@ -84,7 +88,11 @@ def run_identity(header: dict) -> dict:
     h = without_float32_precision({k: v for k, v in header.items() if k != "resolved_precision"})
     cfg = h.get("config")
     if isinstance(cfg, dict):
-        h = {**h, "config": {k: v for k, v in cfg.items() if not (k in ADDED_LATER and v == ADDED_LATER[k])}}
+        cfg = {k: v for k, v in cfg.items() if not (k in ADDED_LATER and v == ADDED_LATER[k])}
+        if isinstance(cfg.get("model"), dict):
+            cfg["model"] = {k: v for k, v in cfg["model"].items()
+                            if not (k in MODEL_ADDED_LATER and v == MODEL_ADDED_LATER[k])}
+        h = {**h, "config": cfg}
     return h
 
 

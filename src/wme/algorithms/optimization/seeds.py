@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from wme.agents.sac import init_state, make_spec
+from wme.algorithms.optimization.restart import restart_sac_state
 from wme.algorithms.optimization.config import OptimizationConfig
 from wme.algorithms.optimization.mstep_seeds import m_step_seeds
 from wme.algorithms.optimization.returns import real_returns
@@ -135,6 +136,9 @@ def optimize_seeds(seeds: Sequence[int], data, config: OptimizationConfig, *, al
             if not cfg.warm_start_policy:
                 for s, st in zip(seeds, states):
                     st.sac_state = init_state(keys_of(s, i)[3], spec)
+            elif cfg.restart_mstep_state:
+                for s, st in zip(seeds, states):
+                    st.sac_state = restart_sac_state(st.sac_state, spec, keys_of(s, 0)[3])
             t0 = time.perf_counter()
             msteps(cfg, i, states, fresh=not cfg.warm_start_policy)
             t_m += time.perf_counter() - t0

@@ -33,6 +33,15 @@ def penalty_size(rewards, nll, coef: float, h_min: float, reward_clip: float) ->
     return {"offline_penalty_mean": pen, "reward_abs_mean": mean_abs, "penalty_relative": pen / max(mean_abs, 1e-12)}
 
 
+def first_members_as_elites(model: EnsembleModel) -> EnsembleModel:
+    """``model`` with elites 0 .. num_elites - 1 (``OptimizationConfig.reload_elites="first"``: the authors'
+    code saves no elite indices, so a reloaded model uses its first num_elites members)."""
+    import jax.numpy as jnp
+
+    k = int(model.config.num_elites)
+    return model.replace(elites=jnp.arange(k, dtype=jnp.int32))
+
+
 @dataclasses.dataclass
 class StageResult:
     """What :func:`model_stage` returns: ``stage`` (the JSON-able record: h_min, weighted_loss, b_hat and
@@ -83,6 +92,9 @@ def model_stage(i: int, keys, data, config: OptimizationConfig, spec: SACSpec, *
             stage["fit"] = es.history.to_dict()
         model = es.model
         weights = es.weights
+        if es.skipped and cfg.reload_elites == "first":  # the authors' reloaded ERM model: members 0 .. k-1
+            model = first_members_as_elites(model)
+            stage["elites"] = np.asarray(model.elites).tolist()
     keep_chat = i > 0 and cfg.alpha == 0  # theta_{i+1} = theta_i: its c_hat too (the authors' code)
     nll = werr.dataset_nll(model, data)
     h_min = werr.h_hat_min(nll)
@@ -116,4 +128,4 @@ def model_stage(i: int, keys, data, config: OptimizationConfig, spec: SACSpec, *
                        bhat_weights=w_b)
 
 
-__all__ = ["StageResult", "model_stage", "penalty_size"]
+__all__ = ["StageResult", "first_members_as_elites", "model_stage", "penalty_size"]
