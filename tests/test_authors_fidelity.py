@@ -5,6 +5,7 @@ and the ``authors`` preset."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -160,3 +161,86 @@ def test_restart_gives_the_first_initial_critic_as_target_and_fresh_optimisers()
     for a, b in zip(leaves((out.actor_opt, out.critic_opt, out.alpha_opt, out.steps)),
                     leaves((first.actor_opt, first.critic_opt, first.alpha_opt, first.steps))):
         np.testing.assert_array_equal(a, b)
+
+
+def test_restart_and_first_elites_inside_optimize(in_smoke_cache, monkeypatch):
+    """In a run: the second M-step starts from the first M-step's actor and critics, the first M-step's initial
+    critic as target and fresh optimisers; with alpha = 0 and reload_elites="first" the kept ERM model's elites
+    are members 0, 1 and h_min comes from them."""
+    from wme.agents.sac import init_state
+    from wme.algorithms import optimization as O
+    from wme.algorithms.optimization import loop as L
+    from wme.data import load
+    from wme.models import error_model as werr
+
+    smoke = O.optimization_preset("smoke")
+    cfg = O.optimization_preset("smoke", alpha=0.0, restart_mstep_state=True, reload_elites="first",
+                                model=dataclasses.replace(smoke.model, num_members=4, num_elites=2))
+    calls = []
+    real_m_step = L.m_step
+
+    def spy(key, sac_state, spec, *a, **kw):
+        out = real_m_step(key, sac_state, spec, *a, **kw)
+        calls.append((sac_state, out.sac_state, spec))
+        return out
+
+    monkeypatch.setattr(L, "m_step", spy)
+    res = O.optimize(3, "hopper-medium", config=cfg, progress=False)
+    (start0, end0, spec), (start1, _, _) = calls
+    k_init0 = jax.random.split(jax.random.split(jax.random.PRNGKey(3), cfg.num_iterations + 1)[0], 5)[3]
+    leaves = lambda t: [np.asarray(v) for v in jax.tree_util.tree_leaves(t)]  # noqa: E731
+    for a, b in zip(leaves(start1.target_params), leaves(init_state(k_init0, spec).critic_params)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(leaves(start1.target_params), leaves(start0.target_params)):
+        np.testing.assert_array_equal(a, b)  # = the first M-step's initial critic
+    for a, b in zip(leaves((start1.actor_params, start1.critic_params)), leaves((end0.actor_params, end0.critic_params))):
+        np.testing.assert_array_equal(a, b)
+    assert not any(np.array_equal(a, b) for a, b in zip(leaves(end0.target_params), leaves(start1.target_params)))
+    for a, b in zip(leaves((start1.actor_opt, start1.critic_opt, start1.steps)),
+                    leaves((start0.actor_opt, start0.critic_opt, start0.steps))):
+        np.testing.assert_array_equal(a, b)
+    assert res.history[1]["elites"] == [0, 1] and np.asarray(res.model.elites).tolist() == [0, 1]
+    nll = werr.dataset_nll(res.model, load("hopper-medium"))
+    assert res.history[1]["h_min"] == pytest.approx(werr.h_hat_min(nll))
+    # without the settings: the validated elites, the carried target critics
+    calls.clear()
+    base = O.optimize(3, "hopper-medium", config=dataclasses.replace(cfg, restart_mstep_state=False,
+                                                                     reload_elites="validated"), progress=False)
+    assert "elites" not in base.history[1]
+    assert np.asarray(base.model.elites).tolist() == base.history[0]["fit"]["elites"]
+    for a, b in zip(leaves(calls[1][0].target_params), leaves(calls[0][1].target_params)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_authors_preset_resolves_and_runs(in_smoke_cache, tmp_path):
+    """``wme train --preset authors`` and ``wme bench d4rl --preset authors`` resolve to the preset, and the
+    preset runs end to end (smoke-sized overrides of its sizes, its rules kept)."""
+    from wme.algorithms import optimization as O
+    from wme.cli import parse_command
+
+    a = O.optimization_preset("authors")
+    assert (a.model.num_members, a.model.num_elites, a.model.hidden_sizes, a.model.activation) == (7, 5, (256,) * 6, "silu")
+    assert (a.model.stopping, a.model.weight_decay_scale, a.model.precision, a.refit_stopping) == (
+        "authors", "authors", "float32", None)
+    assert (a.resolved_real_ratio, a.bc_weight, a.halt_factor, a.penalty_formula, a.restart_mstep_state,
+            a.reload_elites) == (0.5, 0.0, None, "authors", True, "validated")
+    assert a.mstep_steps >= 120_000 and a.num_iterations == 2
+    assert parse_command(["bench", "d4rl", "--preset", "authors"]).config == a
+    small = ["--model.hidden_sizes", "16", "16", "--model.max_epochs", "13", "--refit_max_epochs", "13",
+             "--ratio.hidden_sizes", "16", "--ratio.max_epochs", "3", "--error.hidden_sizes", "16",
+             "--error.max_epochs", "3", "--sac.hidden_sizes", "16", "16", "--sac.batch_size", "32",
+             "--num_sim_samples", "300", "--sim_num_chains", "20", "--mstep_steps", "60", "--learning_starts", "20",
+             "--eval_interval", "30", "--buffer_size", "500", "--max_episode_steps", "50",
+             "--eval_max_episode_steps", "50", "--eval_episodes", "1", "--sim_eval_episodes", "1",
+             "--final_eval_episodes", "1"]
+    cmd = parse_command(["train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "authors",
+                         "--seed", "1", "--out", str(tmp_path / "run"), "--no-progress", *small])
+    c = cmd.config
+    assert (c.model.stopping, c.model.weight_decay_scale, c.model.num_members, c.restart_mstep_state, c.alpha) == (
+        "authors", "authors", 7, True, 0.2)
+    assert cmd.run("wme train") == 0
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    for h in s["history"]:
+        fit = h["fit"]
+        assert fit["epochs"] == 13 or (fit["stopped_early"] and fit["epochs"] >= 11)
+    assert len(s["curves"]) == 2 and np.isfinite(s["return_mean"])
