@@ -188,10 +188,11 @@ class OptimizationConfig:
     0 < real_ratio < 1 (both kinds of rows in every minibatch)."""
 
     reload_elites: Literal["validated", "first"] = "validated"
-    """Elites of the kept ERM model in iterations i >= 1 with alpha = 0. "validated": those chosen on the
-    hold-out. "first" (an ablation, never a default: the authors' code does not save elite indices, so its
-    alpha = 0 run reloads the ERM model with members 0 .. num_elites - 1): the first num_elites members,
-    whose NLL then gives h_min, b_hat and the offline rows' penalty (c_hat is kept)."""
+    """Elites of the previous model theta_i at the start of iterations i >= 1. "validated": those chosen on
+    the hold-out. "first" (an ablation, never a default): members 0 .. num_elites - 1, as in the authors'
+    code, which saves no elite indices, so a reloaded model uses its first members: with alpha = 0 (theta_i
+    kept) they give h_min, b_hat, the offline rows' penalty and the M-step's rollouts (c_hat is kept); with
+    alpha > 0 they simulate the E-step's weights, and the re-fit picks its own elites."""
 
     # ---- evaluation -----------------------------------------------------------------------
     eval_interval: int = 10_000

@@ -80,6 +80,9 @@ def model_stage(i: int, keys, data, config: OptimizationConfig, spec: SACSpec, *
         weights = None
         stage["fit"] = hist.to_dict()
     else:
+        if cfg.reload_elites == "first":  # the authors' reloaded model theta_i: members 0 .. k-1 as elites
+            model = first_members_as_elites(model)
+            stage["elites"] = np.asarray(model.elites).tolist()
         prev_nll = werr.dataset_nll(model, data)
         es = e_step(k_model, model, actor_params, spec, data, init_obs, cfg, termination_fn=termination_fn,
                     reward_clip=reward_clip, ratio_init=ratio_est, reward_fn=reward_fn)
@@ -92,9 +95,6 @@ def model_stage(i: int, keys, data, config: OptimizationConfig, spec: SACSpec, *
             stage["fit"] = es.history.to_dict()
         model = es.model
         weights = es.weights
-        if es.skipped and cfg.reload_elites == "first":  # the authors' reloaded ERM model: members 0 .. k-1
-            model = first_members_as_elites(model)
-            stage["elites"] = np.asarray(model.elites).tolist()
     keep_chat = i > 0 and cfg.alpha == 0  # theta_{i+1} = theta_i: its c_hat too (the authors' code)
     nll = werr.dataset_nll(model, data)
     h_min = werr.h_hat_min(nll)
