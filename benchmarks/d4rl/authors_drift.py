@@ -49,8 +49,12 @@ from wme.envs.termination import get_termination_fn
 ENV_IDS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5"}
 
 
-def erm_model(setting: str, data, seed: int, out: Path, max_epochs=None):
-    """(model, fit record) of the ERM fit of ``setting``'s model config, key as optimize's iteration 0."""
+def erm_model(setting: str, data, seed: int, out: Path, max_epochs=None, run_dir=None):
+    """(model, fit record) of the ERM fit of ``setting``'s model config, key as optimize's iteration 0; with
+    ``run_dir`` (a ``wme train`` run of that preset and seed): its iteration-0 model, not refitted."""
+    if run_dir is not None:
+        stage = json.loads((Path(run_dir) / "iter0" / "stage" / "stage.json").read_text())
+        return wmodels.load_model(str(Path(run_dir) / "iter0" / "stage" / "model")), {**stage["fit"], "run_dir": str(run_dir)}
     cfg = optimization_preset(setting)
     mcfg = cfg.model if max_epochs is None else dataclasses.replace(cfg.model, max_epochs=int(max_epochs))
     path, rec = out / setting / "model", out / setting / "fit.json"
@@ -103,6 +107,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--k", type=int, default=100)
     p.add_argument("--max-epochs", type=int, default=None, help="epoch cap of every ERM fit (default: the preset's)")
+    p.add_argument("--model-from", nargs="*", default=[], metavar="SETTING=RUN_DIR",
+                   help="take SETTING's ERM model from a finished iteration 0 of a run of that preset and --seed")
     p.add_argument("--out", default="runs/authors_drift")
     args = p.parse_args()
     out = Path(args.out)
@@ -116,8 +122,11 @@ def main() -> None:
     root = resources.files("wme.datasets") / "policies" / task
     res = {"dataset": args.dataset, "task": task, "seed": args.seed, "episodes": args.episodes, "k": args.k,
            "jax": jax.__version__, "settings": {}}
+    runs = dict(x.split("=", 1) for x in args.model_from)
+    old = json.loads((out / "drift.json").read_text()) if (out / "drift.json").is_file() else {}
+    res["settings"].update({k: v for k, v in old.get("settings", {}).items() if k not in args.settings})
     for setting in args.settings:
-        model, fit = erm_model(setting, data, args.seed, out, args.max_epochs)
+        model, fit = erm_model(setting, data, args.seed, out, args.max_epochs, runs.get(setting))
         cfg = dataclasses.replace(optimization_preset(setting), sim_eval_episodes=args.episodes,
                                   divergence_factor=None)
         rows = {}
