@@ -244,3 +244,21 @@ def test_authors_preset_resolves_and_runs(in_smoke_cache, tmp_path):
         fit = h["fit"]
         assert fit["epochs"] == 13 or (fit["stopped_early"] and fit["epochs"] >= 11)
     assert len(s["curves"]) == 2 and np.isfinite(s["return_mean"])
+
+
+def test_new_settings_at_their_defaults_leave_run_identities_unchanged():
+    """A run directory written before these settings existed (no such keys) has the identity of today's
+    default config; a setting away from its default is a different run."""
+    from wme.algorithms import optimization as O
+    from wme.algorithms.optimization.run_directory import run_identity
+
+    for preset in ("smoke", "cpu", "paper"):
+        cfg = O.optimization_preset(preset).to_dict()
+        old = {k: v for k, v in cfg.items() if k not in ("refit_stopping", "restart_mstep_state", "reload_elites")}
+        old["model"] = {k: v for k, v in cfg["model"].items() if k not in ("stopping", "weight_decay_scale")}
+        assert run_identity({"config": cfg}) == run_identity({"config": old})
+    for change in (dict(restart_mstep_state=True), dict(reload_elites="first"), dict(refit_stopping="authors"),
+                   dict(model=dataclasses.replace(O.optimization_preset("cpu").model, stopping="authors")),
+                   dict(model=dataclasses.replace(O.optimization_preset("cpu").model, weight_decay_scale="authors"))):
+        other = O.optimization_preset("cpu", **change).to_dict()
+        assert run_identity({"config": other}) != run_identity({"config": O.optimization_preset("cpu").to_dict()})
