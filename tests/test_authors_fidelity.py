@@ -262,3 +262,15 @@ def test_new_settings_at_their_defaults_leave_run_identities_unchanged():
                    dict(model=dataclasses.replace(O.optimization_preset("cpu").model, weight_decay_scale="authors"))):
         other = O.optimization_preset("cpu", **change).to_dict()
         assert run_identity({"config": other}) != run_identity({"config": O.optimization_preset("cpu").to_dict()})
+
+
+def test_ablation_flags_parse():
+    from wme.algorithms import optimization as O
+    from wme.cli import parse_command
+
+    c = parse_command(["bench", "d4rl", "--preset", "authors", "--restart_mstep_state", "False",
+                       "--reload_elites", "first", "--refit_stopping", "best"]).config
+    assert (c.restart_mstep_state, c.reload_elites, c.refit_stopping) == (False, "first", "best")
+    assert c == O.optimization_preset("authors", restart_mstep_state=False, reload_elites="first", refit_stopping="best")
+    with pytest.raises(ValueError, match="reload_elites"):
+        O.optimization_preset("cpu", reload_elites="last")
