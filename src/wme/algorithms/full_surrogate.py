@@ -110,7 +110,7 @@ def flat_weighted_nll(model, data, fit_config):
 
         terms(theta, w) (N,)     = -w_n ln P_theta(s'_n|s_n,a_n)                (original units),
         regulariser(theta) ()    = logvar_bound_coef (sum max_logvar - sum min_logvar)
-                                   + (weight_decay / 2) ||kernels||^2,
+                                   + (lambda / 2) ||kernels||^2,  lambda = effective_weight_decay
         weighted_nll(theta, w) () = mean_n terms_n + regulariser(theta).
 
     The regulariser is what ``wmodels.fit`` adds to the weighted NLL (the log-variance bound penalty in
@@ -123,7 +123,9 @@ def flat_weighted_nll(model, data, fit_config):
     params = unravel(theta)
     mask = ravel_pytree(jax.tree_util.tree_map(lambda m, p: jnp.full(p.shape, float(m), p.dtype),
                                                kernel_mask(params), params))[0]
-    coef, decay = float(fit_config.logvar_bound_coef), float(fit_config.weight_decay)
+    from wme.models.objective import effective_weight_decay
+
+    coef, decay = float(fit_config.logvar_bound_coef), effective_weight_decay(fit_config, model.target_dim)
 
     def regulariser(th):
         p = unravel(th)
