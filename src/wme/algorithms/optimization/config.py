@@ -360,6 +360,7 @@ def _authors(**kw) -> OptimizationConfig:
         model=model, refit_max_epochs=AUTHORS_MAX_EPOCHS, restart_mstep_state=True,
         ratio=wratio.d4rl_ratio_config(max_epochs=100, precision="float32"),
         error_model=ErrorModelConfig(precision="float32"),
+        sac=dataclasses.replace(_paper_sac(), precision="float32"),
         divergence_factor=None, sim_burn_in=0,
         mstep_steps=120_000, buffer_size=200_000,
     )
