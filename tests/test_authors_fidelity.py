@@ -225,7 +225,7 @@ def test_authors_preset_resolves_and_runs(in_smoke_cache, tmp_path):
     assert (a.resolved_real_ratio, a.bc_weight, a.halt_factor, a.penalty_formula, a.restart_mstep_state,
             a.reload_elites) == (0.5, 0.0, None, "authors", True, "validated")
     assert a.mstep_steps >= 120_000 and a.num_iterations == 2
-    assert parse_command(["bench", "d4rl", "--preset", "authors"]).config == a
+    assert parse_command(["bench", "d4rl", "--preset", "authors"]).config.to_dict() == a.to_dict()
     small = ["--model.hidden_sizes", "16", "16", "--model.max_epochs", "13", "--refit_max_epochs", "13",
              "--ratio.hidden_sizes", "16", "--ratio.max_epochs", "3", "--error.hidden_sizes", "16",
              "--error.max_epochs", "3", "--sac.hidden_sizes", "16", "16", "--sac.batch_size", "32",
@@ -271,6 +271,7 @@ def test_ablation_flags_parse():
     c = parse_command(["bench", "d4rl", "--preset", "authors", "--restart_mstep_state", "False",
                        "--reload_elites", "first", "--refit_stopping", "best"]).config
     assert (c.restart_mstep_state, c.reload_elites, c.refit_stopping) == (False, "first", "best")
-    assert c == O.optimization_preset("authors", restart_mstep_state=False, reload_elites="first", refit_stopping="best")
+    assert c.to_dict() == O.optimization_preset("authors", restart_mstep_state=False, reload_elites="first",
+                                                refit_stopping="best").to_dict()
     with pytest.raises(ValueError, match="reload_elites"):
         O.optimization_preset("cpu", reload_elites="last")
