@@ -1,4 +1,6 @@
-"""Is a better-trained model less exploitable? ERM models of two settings, no M-step, probed with fixed policies.
+"""Measures whether a better-trained model is less exploitable (shown in docs/experiments.md).
+
+Is a better-trained model less exploitable? ERM models of two settings, no M-step, probed with fixed policies.
 
 For each model setting (``--settings``: the model of an Algorithm 3 preset, e.g. ``cpu`` and ``authors``) an
 ERM fit of the dataset with that preset's ``model`` config and the key of ``wme train --seed S``'s iteration 0

@@ -1,4 +1,6 @@
-"""The ``authors``-preset grid (alphas 0, 0.001, 0.2): its Table-1 report, the paired differences that separate
+"""Measures the authors-preset grid on walker2d-medium-expert (shown in docs/experiments.md).
+
+The ``authors``-preset grid (alphas 0, 0.001, 0.2): its Table-1 report, the paired differences that separate
 weighting from extra training, and per-cell times and patience-stop epochs, as small files for the repository.
 
 alpha = 0.001 gives the E-step re-fit's extra training with weights within a hair of 1, so

@@ -1,4 +1,6 @@
-"""The reading of a pendulum study directory for Algorithm 1 against Algorithm 2: per method the estimate, the
+"""Measures Algorithm 1 against Algorithm 2 in a pendulum study (shown in docs/experiments.md).
+
+The reading of a pendulum study directory for Algorithm 1 against Algorithm 2: per method the estimate, the
 mean absolute error, the seeds that escaped (within 5 of the true return), the paired difference of the absolute
 error to Algorithm 2 with a Student-t 95 % interval, the median ||grad L_hat|| and ||grad (L_hat + R)|| of the
 returned model under fresh weights and the mean L_hat there (the study's stationarity records), and the goal:

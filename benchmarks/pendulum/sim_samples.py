@@ -1,4 +1,6 @@
-"""How many simulated samples the weights need: the density-ratio weights w_theta^alpha and the weighted
+"""Measures how many simulated samples the weights need (shown in docs/experiments.md).
+
+How many simulated samples the weights need: the density-ratio weights w_theta^alpha and the weighted
 loss L_hat(theta) = -(1/N) sum_n w_n ln P_theta(s'_n|s_n,a_n) of the pendulum study, estimated from
 N_S = 1,000 / 10,000 / 50,000 draws of d_theta^pi (JAX restart chains) and a ratio fitted from scratch.
 
