@@ -67,7 +67,7 @@ def test_train_result_has_a_policy_and_a_model(in_smoke_cache, trained):
     (dict(alpha=-0.5), "alpha must be finite and >= 0"),
     (dict(alpha=float("nan")), "alpha must be finite and >= 0"),
     (dict(alpha="lots"), "alpha must be a number"),
-    (dict(preset="gpu"), r"unknown preset 'gpu'; choose one of \['cpu', 'paper', 'smoke'\]"),
+    (dict(preset="gpu"), r"unknown preset 'gpu'; choose one of \['authors', 'cpu', 'paper', 'smoke'\]"),
     (dict(bogus=1, mstep_step=5), r"unknown OptimizationConfig field\(s\) \['bogus', 'mstep_step'\]; valid fields: "
                                   r"\[.*'mstep_steps'"),
     (dict(sac={"batchsize": 64}), r"unknown SACConfig field\(s\) \['batchsize'\] in sac=.*'batch_size'"),

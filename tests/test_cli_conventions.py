@@ -183,7 +183,7 @@ def _command_fields(cls, prefix=""):
             yield prefix + f.name, base
 
 
-FREE_TEXT = {"dataset", "datasets", "path", "name", "data", "out", "task", "ray_address", "fqe.device", "wme",
+FREE_TEXT = {"dataset", "datasets", "path", "name", "policy", "policies", "data", "out", "task", "ray_address", "fqe.device", "wme",
              "config.fqe.device", "evaluation_overrides", "study.evaluation_overrides"}
 """String options whose values are not a fixed set (names, paths, addresses); ``task`` of wme train is
 checked against the known tasks with a "did you mean"."""

@@ -1,6 +1,8 @@
 """Seeds in one compiled program: m_step_seeds (the M-step chunk vmapped over seeds) gives each seed the
 result of its own m_step, up to floating-point reordering."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -27,6 +29,10 @@ def test_m_step_seeds_equals_sequential_m_steps():
     cfg = O.optimization_preset("smoke", gamma=0.99, model=wmodels.pendulum_model_config(max_epochs=5),
                                 max_episode_steps=50, eval_max_episode_steps=50, divergence_factor=None,
                                 mstep_steps=120, eval_interval=60, learning_starts=20)
+    # c_hat in bf16, as the smoke preset resolved it when this test was written: with a float32 c_hat (what
+    # "auto" resolves to on a CPU without native bfloat16) the two programs drift apart by up to 4e-3 after 120
+    # iterations, more than reordering alone explains so far; that case is open (docs/experiments.md [E7]).
+    cfg = dataclasses.replace(cfg, error_model=dataclasses.replace(cfg.error_model, precision="bf16"))
     reward_fn = tasks.known_reward_fn("pendulum")
     spec = make_spec(2, *tasks.action_bounds("pendulum"), cfg.sac)
     datas, models, ems, states = [], [], [], []

@@ -6,7 +6,8 @@ matmuls; S seeds in one program do S times the arithmetic per step of the scan. 
 given machine is what ``benchmarks/performance/mstep_seeds.py`` measures (a first probe on a busy 2-core CPU, 4 seeds x
 2,000 iterations: 0.80x, i.e. slower; the M-step is already one scan without host round trips). Each seed
 keeps its own keys, SAC state, buffer, model, c_hat and data, and its result equals its own :func:`m_step`
-up to floating-point reordering: equal to 1e-5 after 120 iterations (tested); over thousands of SAC updates
+up to floating-point reordering: equal to 1e-5 after 120 iterations with a bf16
+c_hat (tested; with a float32 c_hat they drift apart by up to 4e-3, an open case); over thousands of SAC updates
 the reordering differences grow as any perturbation of SAC's training does (largest parameter difference
 0.47 after 2,000 iterations in that probe). The only other difference: ``lax.cond`` on a per-seed predicate
 becomes a select, so before ``learning_starts`` the SAC updates are computed and discarded. The evaluations after each chunk
