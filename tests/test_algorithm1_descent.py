@@ -20,6 +20,8 @@ gradients of 1e-6 and finite differences with eps 1e-6) are below float32's reso
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -280,9 +282,14 @@ def test_descent_budget_and_config_errors(shared):
     def ascent(centre, info, rho):  # a "minimiser" that always goes uphill
         return centre + (centre - shared.minimiser(centre, info, rho))
 
-    res = ad.algorithm1_descent(shared.erm, shared.callbacks, ascent, ad.DescentConfig(max_backtracks=5))
+    res = ad.algorithm1_descent(shared.erm, shared.callbacks, ascent,
+                                ad.DescentConfig(max_backtracks=5, fallback="none"))
     assert res.reason == "max_backtracks" and len(res.history) == 1
     np.testing.assert_array_equal(np.asarray(res.theta), np.asarray(shared.erm))
+    # with the default fallback the uphill candidates are replaced by proximal gradient steps, which descend
+    res = ad.algorithm1_descent(shared.erm, shared.callbacks, ascent, ad.DescentConfig(max_iterations=3))
+    assert len(res.history) == 4 and {h["candidate"] for h in res.history[1:]} == {"gradient"}
+    assert np.all(np.diff(ad.history_array(res.history, "objective")) < 0)
     with pytest.raises(ValueError, match="decrease_model"):
         ad.DescentConfig(decrease_model="nope")
     with pytest.raises(ValueError, match="rho_min"):
@@ -435,7 +442,8 @@ def test_uphill_step_is_rejected_under_estimation_noise(shared):
     assert new_accepts <= 0.05 * n_trials, new_accepts
     assert old_accepts >= 0.5 * n_trials, old_accepts
     # the driver with that objective_pair and a surrogate that proposes the uphill step
-    res = ad.algorithm1_descent(pb.erm, pb.callbacks, lambda centre, inf, rho: up, ad.DescentConfig(max_backtracks=3),
+    res = ad.algorithm1_descent(pb.erm, pb.callbacks, lambda centre, inf, rho: up,
+                                ad.DescentConfig(max_backtracks=3, fallback="none"),
                                 objective_pair=_noisy_pair(pb, np.random.default_rng(2), 2, noise))
     assert len(res.history) == 1 and res.reason == "max_backtracks"
     down = pb.erm - 1e-2 * g / jnp.linalg.norm(g)
@@ -473,3 +481,29 @@ def test_descent_from_algorithm2_fixed_point_only_improves_on_it(shared, results
     assert len(losses) > 1 and np.all(np.diff(losses) < 0)
     assert res.converged and pb.gnorm(res.theta) <= pb.tol
     assert pb.gnorm(alg2.theta) > 100 * pb.tol
+
+
+def test_stalled_minimiser_falls_back_to_the_proximal_gradient_step(shared, results):
+    """A surrogate minimiser that returns its warm start (an early-stopped fit that kept its initial
+    parameters, the stall seen on the pendulum) gives no predicted decrease: with ``fallback="none"`` the
+    run stops at Algorithm 2's fixed point ("resolution"); with the default "gradient" it takes the proximal
+    gradient steps theta_i - g_i / rho instead, every accepted one lowering the exact L_hat."""
+    pb = shared
+    alg2 = results["shared"][1]
+
+    def stalled(centre, info, rho):
+        return jnp.asarray(centre)
+
+    cfg = ad.DescentConfig(grad_rtol=1e-6, max_iterations=40)
+    stuck = ad.algorithm1_descent(alg2.theta, pb.callbacks, stalled, dataclasses.replace(cfg, fallback="none"))
+    assert stuck.reason == "resolution" and len(stuck.history) == 1
+    res = ad.algorithm1_descent(alg2.theta, pb.callbacks, stalled, cfg)
+    losses = ad.history_array(res.history, "objective")
+    assert len(losses) > 5 and np.all(np.diff(losses) < 0), losses
+    assert {h["candidate"] for h in res.history[1:]} == {"gradient"}
+    np.testing.assert_allclose(losses[-1], float(pb.loss(res.theta)), rtol=1e-14)
+    assert pb.gnorm(res.theta) < 0.5 * pb.gnorm(alg2.theta), (pb.gnorm(res.theta), pb.gnorm(alg2.theta))
+    # the exact minimiser's steps are still the minimiser's (no fallback where it makes progress)
+    assert {h["candidate"] for h in results["shared"][0].history[1:]} == {"minimiser"}
+    with pytest.raises(ValueError, match="fallback"):
+        ad.DescentConfig(fallback="sometimes")

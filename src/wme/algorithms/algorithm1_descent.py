@@ -131,10 +131,18 @@ class DescentConfig:
     max_iterations: int = 1000
     max_backtracks: int = 40
     """Rejected candidates allowed in one iteration before the run stops."""
+    fallback: str = "gradient"
+    """What to try when the surrogate minimiser returns a candidate without a predicted decrease above the
+    resolution (an early-stopped fit that kept its warm start, a non-finite or uphill fit): "gradient" the
+    proximal gradient step theta_i - g_i / rho (the large-rho limit of the proximal candidate; its
+    predicted decrease is ||g_i||^2 / rho to first order) for this and the iteration's later backtracks;
+    "none" stop with reason "resolution" (round-off) or backtrack (uphill), as before."""
 
     def __post_init__(self):
         if self.decrease_model not in ("surrogate", "linear"):
             raise ValueError(f"decrease_model must be surrogate or linear, got {self.decrease_model!r}")
+        if self.fallback not in ("gradient", "none"):
+            raise ValueError(f"fallback must be gradient or none, got {self.fallback!r}")
         if not (0 < self.rho_min <= self.rho0 <= self.rho_max) or self.increase <= 1 or not 0 < self.decrease <= 1:
             raise ValueError("need 0 < rho_min <= rho0 <= rho_max, increase > 1, 0 < decrease <= 1")
 
@@ -145,7 +153,8 @@ class DescentResult:
     (iteration 0 = theta0) with objective, grad_norm, rho (of the accepted step), backtracks,
     ratio (act / pred), predicted, actual, reference (the L_hat(theta_i) the step was compared
     with: the cached value, or the pair's first), tolerance (the noise slack of its test),
-    step_norm, theta (the iterate, (P,)); reason: converged, max_iterations,
+    step_norm, theta (the iterate, (P,)), candidate ("minimiser" or "gradient": which made the accepted step);
+    reason: converged, max_iterations,
     max_backtracks, rho_max or resolution; num_objective_evals counts calls of ``objective``
     (or of ``objective_pair``)."""
 
@@ -194,7 +203,8 @@ def algorithm1_descent(
     tol = max(cfg.grad_tol, cfg.grad_rtol * gnorm)
     rho = cfg.rho0
     history = [dict(iteration=0, objective=obj, grad_norm=gnorm, rho=None, backtracks=0, ratio=None,
-                    predicted=None, actual=None, reference=None, tolerance=None, step_norm=0.0, theta=theta)]
+                    predicted=None, actual=None, reference=None, tolerance=None, step_norm=0.0, theta=theta,
+                    candidate=None)]
     if on_accept is not None:
         on_accept(history[0])
     reason = "max_iterations"
@@ -209,14 +219,19 @@ def algorithm1_descent(
             rho = max(rho, float(rho_floor(theta, info)))
         accepted = False
         backtracks = 0
+        kind = "minimiser"
         while True:
-            cand = jnp.asarray(surrogate_minimiser(theta, info, rho))
+            cand = (jnp.asarray(surrogate_minimiser(theta, info, rho)) if kind == "minimiser"
+                    else theta - g / rho)
             step = cand - theta
             if cfg.decrease_model == "surrogate":
                 pred = s_i - float(surrogate_value(nll, cand, theta, info))
             else:
                 pred = -float(jnp.dot(g, step))
             finite = math.isfinite(pred) and bool(jnp.all(jnp.isfinite(cand)))
+            if kind == "minimiser" and cfg.fallback == "gradient" and not (finite and pred > res):
+                kind = "gradient"  # the minimiser made no predicted progress: the proximal gradient step instead
+                continue
             if finite and abs(pred) <= res:
                 reason = "resolution"
                 break
@@ -251,7 +266,7 @@ def algorithm1_descent(
         gnorm = float(jnp.linalg.norm(g))
         history.append(dict(iteration=it, objective=obj, grad_norm=gnorm, rho=rho, backtracks=backtracks,
                             ratio=ratio, predicted=pred, actual=act, reference=ref, tolerance=tolerance,
-                            step_norm=float(jnp.linalg.norm(step)), theta=theta))
+                            step_norm=float(jnp.linalg.norm(step)), theta=theta, candidate=kind))
         if on_accept is not None:
             on_accept(history[-1])
         if ratio >= cfg.good_ratio:

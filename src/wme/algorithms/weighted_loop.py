@@ -258,7 +258,7 @@ class WeightedLoop:
                        rho=h["rho"], rho_floor=fd.rho_floor(cur["theta"], cur["info"]), backtracks=h["backtracks"],
                        accepted=j > 0, descent_objective=h["objective"], descent_reference=h["reference"],
                        descent_predicted=h["predicted"], descent_actual=h["actual"],
-                       descent_tolerance=h["tolerance"])
+                       descent_tolerance=h["tolerance"], descent_candidate=h["candidate"])
             if j == 0:
                 row["erm_epochs"] = erm_epochs
             else:  # the fits of step j, tried from theta_{j-1}: on that row, as the other schemes' refit_epochs
