@@ -256,3 +256,36 @@ def test_cli_data_build_out_and_errors(fake_shipped, tmp_path):
     assert f"wrote {out / 'hopper-random.hdf5'}" in res.stdout
     bad = subprocess.run([exe, "data", "build", "hopper-great", "--out", str(out)], capture_output=True, text=True, env=env)
     assert bad.returncode == 2 and "unknown dataset name 'hopper-great'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("fault", ["publish:1", "publish_swap:1"])
+def test_a_killed_minari_re_export_leaves_a_whole_dataset(fake_shipped, tmp_path, monkeypatch, fault):
+    """A forced seed-1 re-export killed before its swap (``publish``) leaves the seed-0 Minari dataset whole;
+    killed just after the swap (``publish_swap``) leaves the whole new one: never a missing or partial one."""
+    import signal
+    import subprocess
+    import sys
+
+    import minari
+
+    monkeypatch.setenv("WME_SHIPPED_POLICIES", str(fake_shipped))
+    monkeypatch.setenv("WME_DATA_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "data"
+    B.build_dataset("hopper-medium", size=300, out_dir=out, fmt="minari", progress=False)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out))
+
+    def observations():
+        return np.concatenate([e.observations[:-1] for e in minari.load_dataset("wme/hopper-medium-v0").iterate_episodes()])
+
+    old = observations()
+    code = ("import sys; from wme.datasets import build_dataset; build_dataset('hopper-medium', size=300, seed=1, "
+            "out_dir=sys.argv[1], fmt='minari', force=True, progress=False)")
+    res = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True,
+                         env={**os.environ, "WME_FAULT": fault})
+    assert res.returncode == -signal.SIGKILL, res.stderr[-2000:]
+    now = observations()
+    assert now.shape == old.shape and minari.load_dataset("wme/hopper-medium-v0").total_steps == 300
+    if fault.startswith("publish:"):
+        np.testing.assert_array_equal(now, old)
+    else:
+        assert not np.array_equal(now, old)

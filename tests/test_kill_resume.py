@@ -6,6 +6,7 @@ wall-clock fields (``*seconds``, ``iterations_per_second``) may differ and are l
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -126,3 +127,27 @@ def test_ope_cell_killed_mid_cell_equals_an_uninterrupted_run(train_data, ope_sm
     assert _strip_timing(a["datasets"]) == _strip_timing(b["datasets"])
     assert _strip_timing(json.loads((ref / "partial" / "hopper-medium_seed0.json").read_text())) == \
         _strip_timing(json.loads((part / "hopper-medium_seed0.json").read_text()))
+
+
+def test_ope_killed_during_fqe_equals_an_uninterrupted_run(train_data, ope_smoke_run, tmp_path):
+    """``wme bench ope --methods erm fqe`` on a copy of the shared ERM run (its true returns and ERM cell are
+    reused, so only FQE runs): a kill after the first target policy's FQE record keeps that record and no
+    other; the resumed run's summary equals an uninterrupted one's, FQE estimates included."""
+    ref = ope_smoke_run["out"]
+    runs = {}
+    for name in ("killed", "uninterrupted"):
+        runs[name] = tmp_path / name
+        shutil.copytree(ref, runs[name])
+        (runs[name] / "summary.json").unlink()
+
+    def cmd(out):
+        return [WME, "bench", "ope", "--preset", "smoke", "--methods", "erm", "fqe", "--out", str(out), "--no-progress"]
+
+    _run(cmd(runs["killed"]), _env(train_data, "fqe:1"), killed=True)
+    assert len(list((runs["killed"] / "partial").glob("fqe_*.json"))) == 1
+    assert not (runs["killed"] / "summary.json").exists()
+    _run(cmd(runs["killed"]), _env(train_data), killed=False)
+    _run(cmd(runs["uninterrupted"]), _env(train_data), killed=False)
+    a, b = (json.loads((runs[n] / "summary.json").read_text()) for n in ("killed", "uninterrupted"))
+    assert "fqe" in a["datasets"]["hopper-medium"]["methods"]
+    assert _strip_timing(a["datasets"]) == _strip_timing(b["datasets"])

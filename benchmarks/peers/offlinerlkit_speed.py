@@ -148,11 +148,18 @@ def main():
         stamps = []
         real_tqdm = mb_policy_trainer.tqdm
 
-        def timed_tqdm(iterable, **kw):  # the timer patch: a timestamp per step of the trainer's loop
-            for item in real_tqdm(iterable, disable=True, **kw):
+        class timed_tqdm:  # the timer patch: a timestamp per step of the trainer's loop (a silent progress bar)
+            def __init__(self, iterable, **kw):
+                self.bar = real_tqdm(iterable, disable=True, **kw)
+
+            def __iter__(self):
+                for item in self.bar:
+                    stamps.append(time.perf_counter())
+                    yield item
                 stamps.append(time.perf_counter())
-                yield item
-            stamps.append(time.perf_counter())
+
+            def set_postfix(self, *a, **kw):
+                pass
 
         mb_policy_trainer.tqdm = timed_tqdm
         trainer = MBPolicyTrainer(policy=policy, eval_env=_EndEnv(), real_buffer=real_buffer, fake_buffer=fake_buffer,

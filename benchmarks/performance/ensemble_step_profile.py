@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import json
 import os
 import platform
@@ -82,18 +83,23 @@ def products_fn(E, B, widths, T):
 
     @jax.jit
     def run(hs, ws):
-        def body(c, _):
-            acc = c
+        # every product's whole output feeds the next step's operands (a 1e-9 perturbation), so XLA can
+        # neither drop nor slice any of them (a scalar read of one element lets it shrink the product)
+        def body(carry, _):
+            dhs, dws = carry
+            new_h = [jnp.zeros_like(h) for h in hs]
+            new_w = []
             for l, w in enumerate(ws):
-                h, g = hs[l] + acc, hs[l + 1]
-                z = jnp.einsum("ebi,eio->ebo", h, w)
-                dw = jnp.einsum("ebi,ebo->eio", h, g)
-                acc = acc + 1e-9 * (z[0, 0, 0] + dw[0, 0, 0])
+                h, g, w = hs[l] + dhs[l], hs[l + 1], w + dws[l]
+                new_h[l + 1] = new_h[l + 1] + 1e-9 * jnp.einsum("ebi,eio->ebo", h, w)
+                new_w.append(1e-9 * jnp.einsum("ebi,ebo->eio", h, g))
                 if l > 0:
-                    acc = acc + 1e-9 * jnp.einsum("ebo,eio->ebi", g, w)[0, 0, 0]
-            return acc, None
+                    new_h[l] = new_h[l] + 1e-9 * jnp.einsum("ebo,eio->ebi", g, w)
+            return (new_h, new_w), None
 
-        return jax.lax.scan(body, jnp.float32(0), None, length=T)[0]
+        init = ([jnp.zeros_like(h) for h in hs], [jnp.zeros_like(w) for w in ws])
+        (dhs, dws), _ = jax.lax.scan(body, init, None, length=T)
+        return sum(jnp.sum(d) for d in dhs) + sum(jnp.sum(d) for d in dws)
 
     return lambda: run(hs, ws)
 
@@ -203,7 +209,9 @@ def main():
     out = {"rate_same_shape_gflops": rate, "step_flops": step_flops, "steps": T, "rounds": args.rounds,
            "loadavg_1min": loads, "seconds_per_step_median": med, "seconds_per_step_all": times,
            "fraction_of_same_shape_rate": {k: step_flops / med[k] / 1e9 / rate for k in med if k != "matmul"},
-           "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "rows": args.rows}
+           "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "rows": args.rows,
+           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
+           "command": " ".join(["python"] + sys.argv)}
     print(f"same-shape float32 rate R = {rate:.1f} GFLOP/s (median of {args.rounds}); load {loads}")
     for k in med:
         frac = "" if k == "matmul" else f"  fraction of R {out['fraction_of_same_shape_rate'][k]:.3f}"

@@ -13,8 +13,8 @@ disturbs another's timing; each writes a JSON into ``--out``):
                                            (50,000 x 5 model steps), E-step and the fractions of peak, per precision
   cost_curves     cost_curves.py           ERM epoch, E-step and 10,000 M-step iterations at 100k ... 1M rows
   quality         precision_quality.py     float32 vs bf16: ensemble NLL, ratio accuracy, c_hat, SAC return
-  precision_auto  performance/precision_auto.py  "auto" vs float32 vs bf16 in one process (ensemble, ratio, SAC, M-step)
-  peers_row       peers/td3bc_row.py       d3rlpy TD3+BC updates/s and wme's cpu-preset M-step updates/s, same rows
+  precision_auto  precision_auto.py        "auto" vs float32 vs bf16 in one process (ensemble, ratio, SAC, M-step)
+  peers_row       ../peers/td3bc_row.py    d3rlpy TD3+BC and SAC updates/s beside wme's cpu-preset M-step and SAC, one process
 
 A step whose JSON is already in ``--out`` is skipped (``--force`` reruns it), so a killed run resumes.
 Datasets come from ``$WME_DATA_DIR`` (hopper-medium etc.; ``wme data build``), also with ``--quick`` for
@@ -44,6 +44,7 @@ PRECISIONS = ("float32", "bf16")
 def steps(out: str, quick: bool) -> list[tuple[str, str, list[str]]]:
     """(step, output JSON, argv) of every benchmark run, in order."""
     q = ["--quick"] if quick else []
+    peak = os.path.join(out, "machine_peak.json")  # this run's peak (step "peak"), not another machine's
     runs = [("peak", "machine_peak.json",
              ["machine_peak.py", "--out", os.path.join(out, "machine_peak.json")] + (q or ["--repeats", "5"])),
             ("ensemble_epoch", "ensemble_epoch.json",
@@ -51,15 +52,15 @@ def steps(out: str, quick: bool) -> list[tuple[str, str, list[str]]]:
              + (q or ["--epochs", "5", "--seeds", "0", "1", "2"]))]
     for p in PRECISIONS:
         runs.append(("ensemble_step", f"ensemble_throughput_{p}.json",
-                     ["ensemble_throughput.py", "--precision", p, "--json", os.path.join(out, f"ensemble_throughput_{p}.json")]
+                     ["ensemble_throughput.py", "--precision", p, "--peak", peak, "--json", os.path.join(out, f"ensemble_throughput_{p}.json")]
                      + (q or ["--repeats", "5"])))
     for p in PRECISIONS:
         runs.append(("sac", f"sac_throughput_{p}.json",
-                     ["sac_throughput.py", "--precision", p, "--json", os.path.join(out, f"sac_throughput_{p}.json")]
+                     ["sac_throughput.py", "--precision", p, "--peak", peak, "--json", os.path.join(out, f"sac_throughput_{p}.json")]
                      + (q or ["--steps", "500", "--repeats", "3"])))
     for p in PRECISIONS:
         runs.append(("mstep", f"algorithm3_mopo_{p}.json",
-                     ["algorithm3_throughput.py", "--mopo", "--precision", p,
+                     ["algorithm3_throughput.py", "--mopo", "--precision", p, "--peak", peak,
                       "--json", os.path.join(out, f"algorithm3_mopo_{p}.json")]
                      + (q or ["--preset", "cpu", "--max-rows", "100000", "--chunks", "3"])))
     runs.append(("cost_curves", "cost_curves.json",
@@ -67,8 +68,8 @@ def steps(out: str, quick: bool) -> list[tuple[str, str, list[str]]]:
     runs.append(("quality", "precision_quality.json",
                  ["precision_quality.py", "--json", os.path.join(out, "precision_quality.json")] + q))
     runs.append(("precision_auto", "precision_auto.json",
-                 ["performance/precision_auto.py", "--json", os.path.join(out, "precision_auto.json")] + q))
-    runs.append(("peers_row", "peers_row.json", ["peers/td3bc_row.py", "--json", os.path.join(out, "peers_row.json")] + q))
+                 ["precision_auto.py", "--json", os.path.join(out, "precision_auto.json")] + q))
+    runs.append(("peers_row", "peers_row.json", [os.path.join("..", "peers", "td3bc_row.py"), "--json", os.path.join(out, "peers_row.json")] + q))
     return runs
 
 
@@ -128,6 +129,8 @@ def summary(out: str) -> str:
     text += "\n\nPeers row (peers_row.json): " + (
         f"d3rlpy TD3+BC {pr['td3bc']['updates_per_second']:.1f} updates/s, wme M-step (cpu preset) "
         f"{pr['wme_mstep']['updates_per_second']:.1f} SAC updates/s ({pr['wme_over_td3bc']:.2f}x), same rows, one process"
+        + (f"; d3rlpy SAC {pr['d3rlpy_sac']['updates_per_second']:.1f} updates/s, wme SAC "
+           f"{pr['wme_sac']['updates_per_second']:.1f} ({pr['wme_sac_over_d3rlpy_sac']:.2f}x)" if "wme_sac" in pr else "")
         if pr else "not run")
     return text
 

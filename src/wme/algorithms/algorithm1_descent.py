@@ -153,7 +153,8 @@ class DescentResult:
     (iteration 0 = theta0) with objective, grad_norm, rho (of the accepted step), backtracks,
     ratio (act / pred), predicted, actual, reference (the L_hat(theta_i) the step was compared
     with: the cached value, or the pair's first), tolerance (the noise slack of its test),
-    step_norm, theta (the iterate, (P,)), candidate ("minimiser" or "gradient": which made the accepted step);
+    step_norm, theta (the iterate, (P,)), candidate ("minimiser" or "gradient": which made the accepted step),
+    attempts (every candidate of that step, the accepted one last: candidate, rho, predicted, actual, tolerance);
     reason: converged, max_iterations,
     max_backtracks, rho_max or resolution; num_objective_evals counts calls of ``objective``
     (or of ``objective_pair``)."""
@@ -163,6 +164,9 @@ class DescentResult:
     converged: bool
     reason: str
     num_objective_evals: int
+    final_attempts: list = dataclasses.field(default_factory=list)
+    """The candidates tried in the step that ended the run without an accepted one (each a dict of candidate,
+    rho, predicted, actual, tolerance; actual None where it was not measured); empty when the budget ended it."""
 
 
 def algorithm1_descent(
@@ -208,6 +212,7 @@ def algorithm1_descent(
     if on_accept is not None:
         on_accept(history[0])
     reason = "max_iterations"
+    rejected = []
     for it in range(1, cfg.max_iterations + 1):
         if gnorm <= tol:
             reason = "converged"
@@ -220,6 +225,7 @@ def algorithm1_descent(
         accepted = False
         backtracks = 0
         kind = "minimiser"
+        attempts = []
         while True:
             cand = (jnp.asarray(surrogate_minimiser(theta, info, rho)) if kind == "minimiser"
                     else theta - g / rho)
@@ -229,6 +235,8 @@ def algorithm1_descent(
             else:
                 pred = -float(jnp.dot(g, step))
             finite = math.isfinite(pred) and bool(jnp.all(jnp.isfinite(cand)))
+            attempt = dict(candidate=kind, rho=rho, predicted=pred, actual=None, tolerance=None)
+            attempts.append(attempt)
             if kind == "minimiser" and cfg.fallback == "gradient" and not (finite and pred > res):
                 kind = "gradient"  # the minimiser made no predicted progress: the proximal gradient step instead
                 continue
@@ -247,6 +255,7 @@ def algorithm1_descent(
                 n_evals += 1
                 act = ref - obj_c
                 tolerance = slack
+                attempt.update(actual=act, tolerance=tolerance)
                 if math.isfinite(act) and act - slack >= cfg.accept_ratio * pred - cfg.noise_tolerance:
                     accepted = True
                     break
@@ -256,6 +265,7 @@ def algorithm1_descent(
                 reason = "max_backtracks" if backtracks > cfg.max_backtracks else "rho_max"
                 break
         if not accepted:
+            rejected = attempts
             break
         ratio = act / pred
         theta = cand
@@ -266,7 +276,8 @@ def algorithm1_descent(
         gnorm = float(jnp.linalg.norm(g))
         history.append(dict(iteration=it, objective=obj, grad_norm=gnorm, rho=rho, backtracks=backtracks,
                             ratio=ratio, predicted=pred, actual=act, reference=ref, tolerance=tolerance,
-                            step_norm=float(jnp.linalg.norm(step)), theta=theta, candidate=kind))
+                            step_norm=float(jnp.linalg.norm(step)), theta=theta, candidate=kind,
+                            attempts=attempts))
         if on_accept is not None:
             on_accept(history[-1])
         if ratio >= cfg.good_ratio:
@@ -275,7 +286,7 @@ def algorithm1_descent(
         if gnorm <= tol:
             reason = "converged"
     return DescentResult(theta=theta, history=history, converged=reason == "converged", reason=reason,
-                         num_objective_evals=n_evals)
+                         num_objective_evals=n_evals, final_attempts=rejected)
 
 
 def paired_decrease(reference_values, candidate_values, *, confidence: float = 0.95,

@@ -258,7 +258,8 @@ class WeightedLoop:
                        rho=h["rho"], rho_floor=fd.rho_floor(cur["theta"], cur["info"]), backtracks=h["backtracks"],
                        accepted=j > 0, descent_objective=h["objective"], descent_reference=h["reference"],
                        descent_predicted=h["predicted"], descent_actual=h["actual"],
-                       descent_tolerance=h["tolerance"], descent_candidate=h["candidate"])
+                       descent_tolerance=h["tolerance"], descent_candidate=h["candidate"],
+                       descent_attempts=h.get("attempts"))
             if j == 0:
                 row["erm_epochs"] = erm_epochs
             else:  # the fits of step j, tried from theta_{j-1}: on that row, as the other schemes' refit_epochs
@@ -277,7 +278,8 @@ class WeightedLoop:
                                  objective_pair=fd.objective_pair, rho_floor=fd.rho_floor, on_accept=on_accept)
         bar.close()
         # the rejected candidates of the step that ended the run (none when the budget was spent)
-        history[-1].update(descent_stop=res.reason, descent_fit_epochs=list(fd.cur["fit_epochs"]))
+        history[-1].update(descent_stop=res.reason, descent_fit_epochs=list(fd.cur["fit_epochs"]),
+                           descent_final_attempts=res.final_attempts)
         return history, checkpoints
 
 

@@ -230,6 +230,7 @@ class _Runner:
                                    "standard_error": r.standard_error,
                                    "seconds": r.seconds, "losses": r.losses, "estimate_curve": r.estimate_curve,
                                    "steps": r.steps, "fqe_config": want, "rows": sub.size})
+            fault_point("fqe")  # a kill after a policy's FQE record: the resume fits only the policies left
             bar.update(1)
 
         # several jobs on one out dir split the policies (claim files) instead of fitting the same ones
