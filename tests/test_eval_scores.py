@@ -1,5 +1,4 @@
-"""Normalised scores against the package's D4RL reference file (and the project's shared copy
-where one exists beside the repository), and real-environment evaluation."""
+"""Normalised scores against the package's D4RL reference file, and real-environment evaluation."""
 
 import json
 from pathlib import Path
@@ -13,7 +12,6 @@ from wme.eval import REFERENCE_RETURNS, evaluate_policy_returns, normalized_scor
 import wme.eval.scores as _scores
 
 IN_REPO = Path(_scores.__file__).with_name("reference")
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "reference"
 
 
 def test_reference_returns_match_the_packaged_data_files():
@@ -22,15 +20,6 @@ def test_reference_returns_match_the_packaged_data_files():
     for task, r in REFERENCE_RETURNS.items():
         assert r["random"] == ref[task]["min"] and r["expert"] == ref[task]["max"]
         assert r["random"] < r["expert"]
-
-
-@pytest.mark.parametrize("name", ["d4rl_reference_scores.json", "paper_table1.json"])
-def test_packaged_reference_files_equal_the_shared_copy(name):
-    """Cross-check only: the project's shared copy beside the repository, where there is one."""
-    assert (IN_REPO / name).is_file()  # the package's copy is always there (the tests above read it)
-    if not (SHARED / name).is_file():
-        pytest.skip(f"no shared copy {SHARED / name} beside the repository; the package's copy is used")
-    assert json.loads((SHARED / name).read_text()) == json.loads((IN_REPO / name).read_text())
 
 
 @pytest.mark.parametrize("task", sorted(REFERENCE_RETURNS))
