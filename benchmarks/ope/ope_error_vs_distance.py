@@ -4,7 +4,7 @@ Where each OPE method goes wrong: per target policy, its distance from the data 
 the dataset's states are from the logged ones) beside each method's absolute error, from a finished
 ``wme bench ope`` run.
 
-    WME_DATA_DIR=... python benchmarks/ope/ope_error_vs_distance.py --run /work/runs/issue16/ope-cpu \
+    WME_DATA_DIR=... python benchmarks/ope/ope_error_vs_distance.py --run RUN_DIR \
         [--out benchmarks/ope/results/ope_cpu11_error_vs_distance]
 
 Distance of a policy pi on a dataset: the root-mean-square over the dataset's rows and action dimensions of

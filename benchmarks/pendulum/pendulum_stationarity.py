@@ -1,6 +1,6 @@
 """Measures how close each pendulum method's models are to a stationary point of L_hat (shown in docs/experiments.md, Algorithm 1 as a descent method).
 
-Issue 13's reading of a pendulum study directory: per method the estimate, the absolute error, the seeds
+The stationarity reading of a pendulum study directory: per method the estimate, the absolute error, the seeds
 that escaped (within 5 of the true return), the paired difference of the absolute error to Algorithm 2 with a
 bootstrap 95 % interval, and the stationarity figures of the returned models (||grad (L_hat + R)|| and L_hat under
 fresh weights, from the study's records).

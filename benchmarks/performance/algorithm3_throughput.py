@@ -190,7 +190,7 @@ def main():
     p.add_argument("--estep-repeats", type=int, default=1,
                    help="E-steps timed (the first includes compilation; later ones reuse the compiled code)")
     p.add_argument("--mopo", action="store_true",
-                   help="the MOPO settings of issue 17's comparison table: 7 x (4 x 200) ensemble with batch 256 "
+                   help="the MOPO settings of the peers' comparison table: 7 x (4 x 200) ensemble with batch 256 "
                         "(mopo_model_config), branched rollouts of 50,000 x 5 steps every 1,000 iterations into a "
                         "1.25M-row buffer (5 rounds, MOPO's model_retain_epochs), "
                         "chunks of 1,000 iterations (the preset's SAC: 2 x 256, batch 256)")

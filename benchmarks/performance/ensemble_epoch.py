@@ -2,7 +2,7 @@
 
 Ensemble training in rows per second, measured as ``wme.models.fit`` runs it, and the held-out NLL it reaches.
 
-The setting of issue 17's comparison table (OfflineRL-Kit / unifloral / wme): 7 members of 4 x 200 SiLU
+The setting of the peers' comparison table (OfflineRL-Kit / unifloral / wme): 7 members of 4 x 200 SiLU
 (``mopo_model_config``), batch 256 per member, Hopper sizes (S = 11, A = 3, reward learned), one epoch =
 every member takes one pass over the training rows in its own random order. rows/s = training rows x
 epochs / wall seconds of the fit (an epoch over 95,000 rows is 95,000 rows whatever the member count, as in

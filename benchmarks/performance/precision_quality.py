@@ -6,7 +6,7 @@ Four measurements, each with the same seed for both precisions (same data, split
 minibatch order), reported as mean +- std over seeds and the paired difference bf16 - float32 with a
 t-interval (95 %):
 
-1. ``ensemble``: the dynamics ensemble at the issue's setting (``mopo_model_config``: 7 x 4 x 200 SiLU,
+1. ``ensemble``: the dynamics ensemble at the peers' comparison setting (``mopo_model_config``: 7 x 4 x 200 SiLU,
    batch 256) fitted for ``--ensemble-epochs`` epochs (patience off) on the first ``--rows`` rows (whole
    episodes) of ``--dataset``; its mean-over-members NLL (original units) on the fit's hold-out rows and
    on a TEST set: the next whole episodes of the dataset (up to 20,000 rows), never seen by the fit.

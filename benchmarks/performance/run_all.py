@@ -1,6 +1,6 @@
 """Runs every performance benchmark in one go and summarises them (`make bench`; shown in docs/performance.md).
 
-Every performance benchmark of issue 17 in one run, and one summary of them (``make bench``).
+Every performance benchmark in one run, and one summary of them (``make bench``).
 
 Steps (each a script of this folder, run as a subprocess in this order, one at a time so that none
 disturbs another's timing; each writes a JSON into ``--out``):

@@ -92,7 +92,7 @@ def _versus(methods: dict, m: str) -> dict:
 
 
 def versus_fqe(dataset_summary: dict) -> Optional[dict]:
-    """The issue's goal on one dataset: does the best weighted method (lowest mean absolute error among
+    """The OPE benchmark's goal on one dataset: does the best weighted method (lowest mean absolute error among
     ``simplified_alpha*``, chosen on these same seeds, which favours it) have a lower absolute error and a
     higher Spearman than FQE? ``per_alpha`` holds every weighted method against FQE. None without FQE or
     a weighted method."""
