@@ -21,6 +21,10 @@ def pytest_configure(config):
         _OWN_CACHE = tempfile.mkdtemp(prefix="wme-test-jax-cache-")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    # torch (d3rlpy's FQE, TD3+BC, IQL; SB3) on one thread: the suite runs one pytest-xdist worker per core, and
+    # torch's default of one thread per core in each of them oversubscribes the cores (the FQE tests ran about
+    # three times slower that way). Set before torch is imported, so the subprocesses inherit it too.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
     # compile the tests' many small XLA programs with LLVM's lowest optimisation level: compilation is
     # most of the suite's CPU time and the programs are small (about 25 % faster in all; XLA's CPU

@@ -75,14 +75,15 @@ def d3rlpy_transition_picker():
 def test_fqe_matches_the_closed_form_and_moves_with_the_policy():
     """gamma 0.5: eta = -c^2 / (1 - gamma) = 0 for c = 0 and -1.62 for c = 0.9 (exact, any start state)."""
     data = _cost_of_action_data()
-    cfg = FQEConfig(n_steps=3000, hidden_sizes=(32, 32), target_update_interval=50, learning_rate=1e-3,
+    # 1,000 steps = 20 target updates: the error of the fixed point is below 0.5^20; seeds 0-2 land within 0.03
+    cfg = FQEConfig(n_steps=1000, hidden_sizes=(32, 32), target_update_interval=50, learning_rate=1e-3,
                     batch_size=64)
     got = {c: fqe_evaluate(data, _constant(c), gamma=0.5, seed=0, config=cfg) for c in (0.0, 0.9)}
     assert got[0.0].estimate == pytest.approx(0.0, abs=0.1)
     assert got[0.9].estimate == pytest.approx(-0.81 / 0.5, abs=0.15)
     r = got[0.9]
     assert r.initial_values.shape == (data.num_episodes,) and np.all(np.isfinite(r.initial_values))
-    assert len(r.losses) == len(r.estimate_curve) == 10 and r.seconds > 0 and r.steps == 3000
+    assert len(r.losses) == len(r.estimate_curve) == 10 and r.seconds > 0 and r.steps == 1000
     assert r.estimate_curve[-1] == pytest.approx(r.estimate, abs=1e-6)
 
 

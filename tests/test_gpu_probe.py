@@ -24,8 +24,10 @@ def test_plan_fits_the_budget_in_whole_chunks_between_one_chunk_and_the_paper():
 
 def _run_script(smoke_cache, out: Path, *args) -> dict:
     env = dict(os.environ, OUT=str(out), WME_DATA_DIR=str(smoke_cache[0]), PYTHON=sys.executable)
-    # the vmapped M-step needs XLA's default optimisation level (see tests/test_optimize_seeds.py)
-    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "optimization_level" not in f)
+    # the vmapped M-step miscompiles at the suite's LLVM level 0 (benchmarks/performance/xla_level0_probe.py);
+    # level 1 compiles it correctly and faster than the default (tests/test_optimize_seeds.py runs the default)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "optimization_level" not in f]
+    env["XLA_FLAGS"] = " ".join(flags + ["--xla_backend_optimization_level=1"])
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     subprocess.run(["bash", str(ROOT / "benchmarks" / "d4rl" / "gpu" / "table1_probe.sh"), *args], check=True, env=env,
                    timeout=900, cwd=out)
@@ -34,12 +36,13 @@ def _run_script(smoke_cache, out: Path, *args) -> dict:
 
 @pytest.mark.slow
 def test_the_shell_script_runs_the_tiny_probe_and_writes_one_json(smoke_cache, tmp_path):
-    """The script once (it compiles the vmapped Algorithm 3 at XLA's default level, the suite's slowest
-    program): the calibration with its budget already spent plans one chunk, then the probe's record."""
-    rec = _run_script(smoke_cache, tmp_path, "--tiny", "--calibrate", "--calibration-steps", "20", "--budget-s", "1")
+    """The script once (it compiles the vmapped Algorithm 3, the suite's slowest program): the calibration
+    with its budget already spent plans one chunk, then the probe's record. The calibration chunk has the
+    smoke preset's length, so the probe's M-steps reuse its compiled program."""
+    rec = _run_script(smoke_cache, tmp_path, "--tiny", "--calibrate", "--calibration-steps", "60", "--budget-s", "1")
     cal = rec["calibration"]
-    assert cal["steps_per_chunk"] == 20 and cal["seeds"] == 2 and cal["remaining_budget_s"] < 0
-    assert cal["iterations_per_second_per_seed"] == pytest.approx(20 / cal["second_chunk_seconds"])
+    assert cal["steps_per_chunk"] == 60 and cal["seeds"] == 2 and cal["remaining_budget_s"] < 0
+    assert cal["iterations_per_second_per_seed"] == pytest.approx(60 / cal["second_chunk_seconds"])
     assert rec["mstep_steps"] == 60  # one chunk of the smoke preset (eval_interval 60)
     assert rec["preset"] == "smoke" and rec["seeds"] == [0, 1] and rec["alphas"] == [0.0, 0.2]
     assert rec["mstep_steps"] == 60 and rec["paper_fraction_of_mstep"] == 60 / 500_000

@@ -2,9 +2,14 @@
 
 The comparison runs in a child process at XLA's default optimisation level: under the suite's
 ``--xla_backend_optimization_level=0`` (conftest, for compilation speed) the vmapped M-step program turns
-SAC's parameters to NaN after some tens of iterations (on the pendulum and on the smoke hopper data alike),
-while the same program at the default level, and its op-by-op re-run under ``jax_debug_nans``, stay finite
-and match the sequential runs. The library's own runs always use the default level.
+some of SAC's actor parameters to NaN after some tens of iterations. Isolated by
+``benchmarks/performance/xla_level0_probe.py`` (docs/experiments.md, "The test suite"): from one saved state,
+one iteration of the jitted vmapped program at level 0 returns 1,746 non-finite entries, while the same
+iteration op by op, each seed's program alone, and the vmapped program at levels 1, 2 and the default are
+finite; the sub-computation that turns non-finite (the SAC-update scan) is finite when compiled alone on the
+inputs captured from the failing program. The HLO is the same at every level (the flag selects LLVM's
+passes), so the fault is in XLA's CPU code generation at -O0, not in the library's arithmetic, which the
+library never compiles at that level.
 
 This child is also where every compiled hot path runs at the default level, the level users run: the
 ensemble fit (the model stages), the SAC updates, the M-step and the model rollouts, both in ``optimize`` and
