@@ -1,4 +1,4 @@
-"""The paired sign-flip test of the benchmark reports, against counts by hand."""
+"""The benchmark reports' helpers: the paired sign-flip test against counts by hand, and the machine record."""
 
 import numpy as np
 import pytest
@@ -18,3 +18,18 @@ def test_sign_flip_p_counts_the_sign_vectors_by_hand():
     assert sign_flip_p([1.0, 2.0, 3.0], max_exact=2, reps=200_000) == pytest.approx(0.25, abs=0.005)
     with pytest.raises(ValueError, match="finite"):
         sign_flip_p([1.0, np.nan])
+
+
+def test_machine_info_names_the_cpu_model():
+    """Benchmark records name the CPU: on Linux ``platform.processor()`` is empty, so the model comes from
+    /proc/cpuinfo."""
+    import os
+
+    from wme.bench.common import cpu_model, machine_info
+
+    info = machine_info()
+    assert info["cpu_model"] == cpu_model() and info["cpu_model"]
+    if os.path.exists("/proc/cpuinfo"):
+        names = [line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")]
+        if names:
+            assert info["cpu_model"] == names[0]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import shlex
 import sys
@@ -31,10 +32,11 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import jax
 
+    from wme.bench.common import cpu_model
     from wme.bench.selection import report_markdown, run_benchmark
 
     meta = {"command": shlex.join(["python", "benchmarks/ope/selection.py", *(sys.argv[1:] if argv is None else argv)]),
-            "machine": f"{platform.processor() or platform.machine()}, {platform.platform()}, jax {jax.__version__}",
+            "machine": f"{cpu_model()} ({os.cpu_count()} cores), {platform.platform()}, jax {jax.__version__}",
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
     res = run_benchmark(a.runs, a.rules, a.preset, a.out, seed=a.seed, progress=a.progress, meta=meta)
     sys.stdout.write(report_markdown(res["summary"], res["runs"], meta))

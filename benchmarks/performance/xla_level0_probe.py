@@ -29,7 +29,6 @@ import hashlib
 import json
 import os
 import pickle
-import platform
 import subprocess
 import sys
 import tempfile
@@ -135,14 +134,6 @@ def _child(mode: str, level: str, state_path: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown"
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=None, help="write the findings as JSON here")
@@ -166,9 +157,11 @@ def main(argv=None) -> int:
 
     import jax
 
+    from wme.bench.common import machine_info
+
     report.update(jax=jax.__version__, command="python " + " ".join(sys.argv),
                   date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%MZ"),
-                  machine={"processor": _cpu_model(), "machine": platform.machine(), "cpu_count": os.cpu_count()})
+                  machine=machine_info())
     if a.out:
         with open(a.out, "w") as f:
             json.dump(report, f, indent=1)
