@@ -11,7 +11,8 @@ where, in child processes (XLA's flags are per process):
    iteration, and that iteration's input state is saved.
 2. ``replay`` at levels 0, 1, 2 and XLA's default: that one iteration from the saved state, three ways: the
    vmapped program jitted (as the library runs it), each seed's program jitted alone, and the vmapped
-   program op by op (``jax.disable_jit``). Printed: the number of non-finite entries of the new carry.
+   program op by op (``jax.disable_jit``). Printed: the number of non-finite entries of the new carry, and the
+   seconds XLA takes to compile the vmapped program at that level (no persistent cache).
 
 The same state gives NaN only in the jitted vmapped program at level 0; its op-by-op run and the per-seed
 programs at level 0 are finite, as is every program at the other levels. The optimised HLO is the same at
@@ -32,6 +33,7 @@ import pickle
 import subprocess
 import sys
 import tempfile
+import time
 
 LEVELS = ("0", "1", "2", "default")
 
@@ -112,8 +114,10 @@ def _replay(state_path: str) -> dict:
         s = pickle.load(f)
     step = _chunk_fn(s["static"], 1)
     carry, inp = s["carry"], s["inp"]
-    compiled = jax.jit(jax.vmap(step)).lower(carry, inp).compile()
-    res = {"vmapped_jit": _nonfinite(compiled(carry, inp)[0]),
+    lowered = jax.jit(jax.vmap(step)).lower(carry, inp)
+    t0 = time.perf_counter()
+    compiled = lowered.compile()
+    res = {"compile_seconds": time.perf_counter() - t0, "vmapped_jit": _nonfinite(compiled(carry, inp)[0]),
            "optimised_hlo_sha256": hashlib.sha256(compiled.as_text().encode()).hexdigest()}
     n = jax.tree_util.tree_leaves(carry)[0].shape[0]
     res["per_seed_jit"] = [_nonfinite(jax.jit(step)(tree_index(carry, i), tree_index(inp, i))[0]) for i in range(n)]
