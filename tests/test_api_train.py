@@ -14,9 +14,10 @@ import pytest
 import wme
 from wme.algorithms.optimization import OptimizationResult, optimization_preset
 from wme.data import load
+from _smoke import TRAIN_OVERRIDES
 
 ALPHA = 0.2
-OVERRIDES = dict(bprime=0.02, sac={"tau": 0.01}, num_iterations=1, mstep_steps=60, eval_interval=30)
+OVERRIDES = dict(bprime=0.02, sac={"init_alpha": 0.1}, num_iterations=1, **TRAIN_OVERRIDES)
 """Overrides of the shared run: flat fields (one short EM iteration keeps the module fast) and a
 nested one given as a dict over the preset's."""
 
@@ -49,8 +50,8 @@ def test_train_returns_the_summary_it_writes(trained):
 def test_train_runs_the_preset_with_the_overrides(trained):
     res, out = trained
     base = optimization_preset("smoke")
-    expected = optimization_preset("smoke", alpha=ALPHA, bprime=0.02, sac=dataclasses.replace(base.sac, tau=0.01),
-                                   num_iterations=1, mstep_steps=60, eval_interval=30)
+    expected = optimization_preset("smoke", alpha=ALPHA, bprime=0.02, sac=dataclasses.replace(base.sac, init_alpha=0.1),
+                                   num_iterations=1, **TRAIN_OVERRIDES)
     assert json.loads((out / "config.json").read_text())["config"] == expected.to_dict()
 
 

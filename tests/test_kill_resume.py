@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from wme.rundir import recover_dir, sha256_file
+from _smoke import TRAIN_ARGS
 
 WME = str(Path(sys.executable).with_name("wme"))
 
@@ -58,7 +59,7 @@ def _train(out):
     # three EM iterations: the third E-step warm-starts its density ratio from the second's
     # (M-steps of two 30-iteration chunks: half the smoke preset's, enough for a chunk checkpoint)
     return [WME, "train", "--dataset", "hopper-medium", "--alpha", "0.2", "--preset", "smoke", "--seed", "1",
-            "--num_iterations", "3", "--mstep_steps", "60", "--eval_interval", "30", "--learning_starts", "10",
+            "--num_iterations", "3", *TRAIN_ARGS,
             "--out", str(out), "--no-progress"]
 
 

@@ -15,8 +15,9 @@ from wme.algorithms.optimization.snapshots import list_snapshots
 from wme.cli.main import main
 from wme.data import load
 from wme.selection import select_run_policy
+from _smoke import TRAIN_ARGS, TRAIN_OVERRIDES
 
-OVERRIDES = dict(num_iterations=2, mstep_steps=60, eval_interval=30)
+OVERRIDES = dict(num_iterations=2, **TRAIN_OVERRIDES)
 """Two EM iterations of two evaluation points each: four snapshots."""
 
 
@@ -226,7 +227,7 @@ def test_a_kill_between_checkpoint_and_snapshot_is_repaired_on_resume(run, smoke
     _, ref = run
     out = tmp_path / "killed"
     cmd = [str(Path(sys.executable).with_name("wme")), "train", "--dataset", "hopper-medium", "--alpha", "0.2",
-           "--preset", "smoke", "--seed", "1", "--num_iterations", "2", "--mstep_steps", "60", "--eval_interval", "30",
+           "--preset", "smoke", "--seed", "1", "--num_iterations", "2", *TRAIN_ARGS,
            "--out", str(out), "--no-progress"]
     env = {**os.environ, "WME_DATA_DIR": str(smoke_cache[0]), "WME_FAULT": "publish:3"}
     env["PYTHONPATH"] = os.pathsep.join([str(Path(wme.__file__).parents[1]), env.get("PYTHONPATH", "")])
