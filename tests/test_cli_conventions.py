@@ -260,14 +260,16 @@ def test_fqe_left_out_of_the_default_methods_without_its_extra(monkeypatch, capl
     from wme.cli.conventions import UsageError
 
     monkeypatch.setattr(fqe, "fqe_available", lambda: False)
-    c = parse_command(["bench", "ope", "--preset", "smoke"])
+    # the jax backend (the default) needs no extra: fqe stays
+    assert "fqe" in parse_command(["bench", "ope", "--preset", "smoke"]).resolved_config("wme bench ope").methods
+    c = parse_command(["bench", "ope", "--preset", "smoke", "--fqe.backend", "d3rlpy"])
     assert "fqe" in c.config.methods
     with caplog.at_level(logging.INFO, logger="wme"):
         cfg = c.resolved_config("wme bench ope --preset smoke")
     assert "fqe" not in cfg.methods and cfg.methods == tuple(m for m in c.config.methods if m != "fqe")
     said = [r.getMessage() for r in caplog.records if "fqe" in r.getMessage()]
     assert len(said) == 1 and "pip install 'wme[fqe]'" in said[0]
-    explicit = parse_command(["bench", "ope", "--preset", "smoke", "--methods", "erm", "fqe"])
+    explicit = parse_command(["bench", "ope", "--preset", "smoke", "--methods", "erm", "fqe", "--fqe.backend", "d3rlpy"])
     with pytest.raises(UsageError, match=r"pip install 'wme\[fqe\]'"):
         explicit.resolved_config("wme bench ope --preset smoke --methods erm fqe")
     monkeypatch.setattr(fqe, "fqe_available", lambda: True)

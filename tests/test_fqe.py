@@ -72,12 +72,13 @@ def d3rlpy_transition_picker():
 
 
 @pytest.mark.slow
-def test_fqe_matches_the_closed_form_and_moves_with_the_policy():
+@pytest.mark.parametrize("backend", ["jax", "d3rlpy"])
+def test_fqe_matches_the_closed_form_and_moves_with_the_policy(backend):
     """gamma 0.5: eta = -c^2 / (1 - gamma) = 0 for c = 0 and -1.62 for c = 0.9 (exact, any start state)."""
     data = _cost_of_action_data()
     # 1,000 steps = 20 target updates: the error of the fixed point is below 0.5^20; seeds 0-2 land within 0.03
     cfg = FQEConfig(n_steps=1000, hidden_sizes=(32, 32), target_update_interval=50, learning_rate=1e-3,
-                    batch_size=64)
+                    batch_size=64, backend=backend)
     got = {c: fqe_evaluate(data, _constant(c), gamma=0.5, seed=0, config=cfg) for c in (0.0, 0.9)}
     assert got[0.0].estimate == pytest.approx(0.0, abs=0.1)
     assert got[0.9].estimate == pytest.approx(-0.81 / 0.5, abs=0.15)
@@ -173,8 +174,15 @@ def test_without_the_extra_fqe_says_how_to_get_it_and_the_model_methods_do_not_n
     monkeypatch.setitem(sys.modules, "d3rlpy", None)  # import d3rlpy -> ImportError, as without the extra
     with pytest.raises(ImportError, match=r"pip install 'wme\[fqe\]'"):
         F._import_d3rlpy()
+    d3 = F.FQEConfig(n_steps=300, hidden_sizes=(32, 32), target_update_interval=20, backend="d3rlpy")
     with pytest.raises(ImportError, match="or leave fqe out of --methods"):
-        ope.run_ope_benchmark(ope.ope_preset("smoke"), str(tmp_path), progress=False)
+        ope.run_ope_benchmark(ope.ope_preset("smoke", fqe=d3), str(tmp_path), progress=False)
+    with pytest.raises(ImportError, match=r"pip install 'wme\[fqe\]'"):
+        F.fqe_evaluate(_cost_of_action_data(n_episodes=2, length=30), _constant(0.5), config=d3)
+    # the jax backend (the default) needs no extra
+    r = F.fqe_evaluate(_cost_of_action_data(n_episodes=2, length=30), _constant(0.5), gamma=0.9,
+                       config=F.FQEConfig(n_steps=20, hidden_sizes=(8,)))
+    assert np.isfinite(r.estimate)
     data = _cost_of_action_data(n_episodes=2, length=30)
     out = wme.evaluate_policy(data, _constant(0.5), "erm", gamma=0.9, horizon=20, eval_episodes=4, divergence_factor=None,
                               model_config=wme.models.mopo_model_config(num_members=2, num_elites=1, hidden_sizes=(8,),

@@ -1,7 +1,7 @@
 """Measures FQE against the behaviour policy's own returns, and its convergence curve (shown in docs/selection.md).
 
     WME_DATA_DIR=/work/cache/d4rl-200k python benchmarks/ope/fqe_check.py --dataset hopper-medium \
-        --steps 100000 --scalers none standard --max-transitions 20000 --out /work/runs/iss35/fqe_check
+        --steps 200000 --scalers none standard --max-transitions 20000 --out runs/fqe_check
 
 The behaviour policy is the shipped checkpoint the dataset was built from (stochastic, as it logged the
 data); the rows are the OPE benchmark's cpu subsample (whole episodes to --max-transitions, seed 0).
@@ -27,6 +27,9 @@ def main(argv=None) -> int:
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--max-transitions", type=int, default=20_000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", default="jax", choices=["jax", "d3rlpy"])
+    p.add_argument("--action-samples", type=int, default=16, help="the jax backend's draws of the behaviour "
+                   "policy's action per state (d3rlpy draws fresh ones at every update)")
     p.add_argument("--torch-threads", type=int, default=1)
     p.add_argument("--out", default="runs/fqe_check")
     a = p.parse_args(argv)
@@ -34,6 +37,7 @@ def main(argv=None) -> int:
 
     from wme.agents.sac import load_policy
     from wme.baselines.fqe import FQEConfig
+    from wme.bench.common import cpu_model
     from wme.bench.common import _write_json
     from wme.bench.ope.cells import subsample_episodes
     from wme.bench.ope.fqe_check import behaviour_check, plot_curves
@@ -44,14 +48,14 @@ def main(argv=None) -> int:
     task, kind = parse_name(a.dataset)
     data = subsample_episodes(load(a.dataset), a.max_transitions, a.seed)
     pol = load_policy(str(shipped_policy(task, kind)[0]), deterministic=False)[0]
-    configs = {f"{s}, {a.steps} steps": FQEConfig(n_steps=a.steps, observation_scaler=None if s == "none" else s,
-                                                  hidden_sizes=tuple(a.hidden), torch_threads=a.torch_threads)
+    configs = {f"{s}, {a.steps} steps, {a.backend}": FQEConfig(n_steps=a.steps, observation_scaler=None if s == "none" else s,
+                                                  hidden_sizes=tuple(a.hidden), torch_threads=a.torch_threads,
+                                                  backend=a.backend)
                for s in a.scalers}
-    res = behaviour_check(data, pol, configs, seed=a.seed)
+    res = behaviour_check(data, pol, configs, seed=a.seed, action_samples=a.action_samples)
     res["meta"] = {"command": shlex.join(["python", "benchmarks/ope/fqe_check.py", *(sys.argv[1:] if argv is None
                                                                                     else argv)]),
-                   "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-                              f"jax {jax.__version__}",
+                   "machine": f"{cpu_model()} ({os.cpu_count()} cores), {platform.platform()}, jax {jax.__version__}",
                    "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                    "dataset": a.dataset, "rows": data.size}
     os.makedirs(a.out, exist_ok=True)

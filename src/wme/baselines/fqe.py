@@ -1,5 +1,8 @@
-"""Fitted Q-Evaluation by d3rlpy (``d3rlpy.ope.FQE``; Le et al., ICML 2019; among the strongest OPE methods
-in DOPE, Fu et al., ICLR 2021), run on a wme :class:`~wme.data.Dataset` with a wme (JAX) target policy.
+"""Fitted Q-Evaluation (Le et al., ICML 2019; among the strongest OPE methods in DOPE, Fu et al., ICLR 2021)
+on a wme :class:`~wme.data.Dataset`, with two backends of the same algorithm: wme's JAX one
+(:mod:`wme.baselines.fqe_jax`, the default: K policies in one compiled program, no extra needed) and d3rlpy's
+``d3rlpy.ope.FQE`` (``FQEConfig(backend="d3rlpy")``, the optional extra ``pip install 'wme[fqe]'``: d3rlpy
+2.8.0 and the CPU build of torch), the reference the JAX backend is tested against.
 
 FQE fits Q^pi by repeated regression on the Bellman target: with the target network Q' (copied every
 ``target_update_interval`` gradient steps),
@@ -7,10 +10,9 @@ FQE fits Q^pi by repeated regression on the Bellman target: with the target netw
     min_Q  E_(s,a,r,s',d)~D [ (Q(s, a) - r - gamma (1 - d) Q'(s', pi(s')))^2 ],
 
 and estimates eta^pi = E_{s0 ~ rho}[Q(s0, pi(s0))], the mean over the dataset's episode starts (the same
-sample of rho that wme's model-based methods start their model episodes from). d3rlpy does the fitting
-(its defaults unless :class:`FQEConfig` says otherwise); this module converts the data, wraps the JAX policy
-as the target d3rlpy's FQE asks actions of (``predict_best_action`` on a batch of next states) and reads the
-estimate. Needs the optional extra ``pip install 'wme[fqe]'`` (d3rlpy 2.8.0 and the CPU build of torch).
+sample of rho that wme's model-based methods start their model episodes from). For the d3rlpy backend this
+module converts the data, wraps the JAX policy as the target d3rlpy's FQE asks actions of
+(``predict_best_action`` on a batch of next states) and reads the estimate.
 """
 
 from __future__ import annotations
@@ -51,10 +53,13 @@ class FQEConfig:
     observation_scaler: Optional[Literal["standard"]] = None
     """None (d3rlpy's default: raw states) or "standard" (d3rlpy's StandardObservationScaler: states
     standardised by the dataset's mean and std)"""
+    backend: Literal["jax", "d3rlpy"] = "jax"
+    """"jax": :func:`wme.baselines.fqe_jax.fqe_evaluate_batch` (the same algorithm, K policies in one compiled
+    program, no extra needed); "d3rlpy": d3rlpy's ``FQE`` (the optional extra ``wme[fqe]``)"""
     device: str = "cpu:0"
-    """torch device"""
+    """torch device (d3rlpy backend)"""
     torch_threads: Optional[int] = None
-    """torch's intra-op threads (process-wide; None: torch's default, one per core). 1 when another job
+    """torch's intra-op threads (d3rlpy backend; process-wide; None: torch's default, one per core). 1 when another job
     shares the cores (two thread pools on the same cores slow FQE down)"""
 
     def __post_init__(self):
@@ -67,6 +72,8 @@ class FQEConfig:
             raise ValueError(f"FQEConfig.learning_rate must be a positive number, got {self.learning_rate!r}")
         if self.torch_threads is not None and (isinstance(self.torch_threads, bool) or int(self.torch_threads) < 1):
             raise ValueError(f"FQEConfig.torch_threads must be a positive integer or None, got {self.torch_threads!r}")
+        if self.backend not in ("jax", "d3rlpy"):
+            raise ValueError(f"FQEConfig.backend must be 'jax' or 'd3rlpy', got {self.backend!r}")
         if self.observation_scaler not in (None, "standard"):
             raise ValueError(f"FQEConfig.observation_scaler must be None or 'standard', got {self.observation_scaler!r}")
         if not self.hidden_sizes or any(int(h) < 1 for h in self.hidden_sizes):
@@ -99,9 +106,10 @@ def fqe_available() -> bool:
     return all(importlib.util.find_spec(m) is not None for m in ("d3rlpy", "torch"))
 
 
-def require_fqe() -> None:
-    """ImportError with the install line where the optional extra is missing."""
-    if not fqe_available():
+def require_fqe(config: Optional["FQEConfig"] = None) -> None:
+    """ImportError with the install line where ``config`` (default: :class:`FQEConfig`) uses the d3rlpy
+    backend and the optional extra is missing."""
+    if (config or FQEConfig()).backend == "d3rlpy" and not fqe_available():
         raise ImportError(FQE_EXTRA_HINT)
 
 
@@ -216,17 +224,26 @@ def _check_policy(act: Callable, data: Dataset, action_bounds=None) -> None:
 
 
 def fqe_evaluate(data: Dataset, policy: Callable, *, gamma: float = 0.99, seed: int = 0,
-                 config: Optional[FQEConfig] = None, progress: bool = False, action_bounds=None) -> FQEResult:
-    """FQE's estimate of eta^pi for ``policy`` (``(obs, key) -> action``) from ``data``.
+                 config: Optional[FQEConfig] = None, progress: bool = False, action_bounds=None,
+                 action_samples: int = 1) -> FQEResult:
+    """FQE's estimate of eta^pi for ``policy`` (``(obs, key) -> action``) from ``data``, by ``config.backend``
+    (the jax backend: :func:`wme.baselines.fqe_jax.fqe_evaluate_batch` with this one policy).
 
     Training: ``config.n_steps`` rounded up to 10 epochs of equal length (``FQEResult.steps``); the estimate
     is read after each epoch (``estimate_curve``). Side effects, process-wide as in d3rlpy: numpy's, torch's
     and Python's global random states are seeded by ``d3rlpy.seed(seed)``; ``config.torch_threads`` sets
     torch's thread count. ``action_bounds`` = (low, high): actions outside are refused (ValueError).
+    ``action_samples``: the jax backend's draws of the policy's action per state (> 1 for a stochastic policy;
+    d3rlpy draws fresh actions at every update).
     """
+    cfg = config or FQEConfig()
+    if cfg.backend == "jax":
+        from wme.baselines.fqe_jax import fqe_evaluate_batch
+
+        return fqe_evaluate_batch(data, [policy], gamma=gamma, seed=seed, config=cfg, progress=progress,
+                                  action_bounds=action_bounds, action_samples=action_samples)[0]
     t_start = time.perf_counter()
     d3rlpy, torch = _import_d3rlpy()
-    cfg = config or FQEConfig()
     if not 0.0 < gamma < 1.0:
         raise ValueError(f"gamma must be in (0, 1), got {gamma}")
     if data.size < 2 or data.num_episodes < 1:

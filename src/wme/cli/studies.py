@@ -91,7 +91,8 @@ class BenchOPE:
 
         explicit = any(a.split("=")[0] == "--methods" for a in shlex.split(command))
         methods = optional_methods(self.config.methods, explicit=explicit,
-                                   extras={"fqe": (fqe_available(), FQE_EXTRA_HINT.split(": ", 1)[-1])})
+                                   extras={"fqe": (self.config.fqe.backend == "jax" or fqe_available(),
+                                                   FQE_EXTRA_HINT.split(": ", 1)[-1])})
         return self.config if methods == tuple(self.config.methods) else dataclasses.replace(self.config, methods=methods)
 
     def run(self, command: str) -> int:

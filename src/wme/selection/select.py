@@ -6,7 +6,8 @@ alone, with the estimators of :func:`wme.evaluate_policy`:
 - ``"simplified"`` (default): Algorithm 2, the model re-fitted on the offline rows weighted by
   w_k^alpha, w_k = d^{pi_k}_theta / d^D (alpha 0.2 by default), started from one ERM model;
 - ``"erm"``: the ERM model's Monte-Carlo estimate (alpha = 0);
-- ``"fqe"``: d3rlpy's Fitted Q-Evaluation (optional extra ``wme[fqe]``), one Q fit per candidate.
+- ``"fqe"``: Fitted Q-Evaluation (:mod:`wme.baselines.fqe`; the jax backend fits every candidate's Q in one
+  compiled program with a shared initialisation and minibatch sequence; d3rlpy's, one fit per candidate).
 
 and returns them ranked (rank 1 = highest estimate = the chosen policy) with their standard errors. The
 settings (model size, Algorithm 2's budget, the rows used, FQE's budget) are those of the OPE benchmark's
@@ -90,8 +91,9 @@ def _check(method: str, alpha: float, preset: str, seed) -> float:
         raise ValueError(f"alpha must be a finite number >= 0, got {alpha!r}")
     if method == "fqe":
         from wme.baselines.fqe import require_fqe
+        from wme.bench.ope.config import ope_preset
 
-        require_fqe()  # ImportError with the install line, before any work
+        require_fqe(ope_preset(preset).fqe)  # the d3rlpy backend without its extra: the install line, before any work
     return 0.0 if method != "simplified" else float(alpha)
 
 
@@ -128,6 +130,27 @@ def _estimate(sub, cand: Candidate, method: str, alpha: float, cfg, task, seed: 
         diag = {"ess": r.diagnostics["ess"], "diverged_fraction": r.diagnostics["diverged_fraction"],
                 "selected_iteration": r.diagnostics["selected_iteration"]}
     return {"estimate": r.estimate, "standard_error": r.standard_error, **diag, "seconds": time.perf_counter() - t0}
+
+
+def _fqe_batch(sub, cands: list, cfg, task, seed: int, progress: bool) -> list:
+    """The jax backend's FQE of every candidate in one fit (:func:`wme.baselines.fqe_jax.fqe_evaluate_batch`:
+    shared initialisation and minibatches); ``seconds``: the fit's wall time / K."""
+    from wme.baselines.fqe_jax import fqe_evaluate_batch
+    from wme.api import MUJOCO_TASKS
+    from wme.eval.scores import task_action_bounds
+
+    res = fqe_evaluate_batch(sub, [c.policy for c in cands], gamma=cfg.gamma, seed=seed, config=cfg.fqe,
+                             progress=progress, action_bounds=task_action_bounds(task) if task in MUJOCO_TASKS else None)
+    return [{"estimate": r.estimate, "standard_error": r.standard_error, "ess": None, "diverged_fraction": None,
+             "estimate_curve": r.estimate_curve, "seconds": r.seconds} for r in res]
+
+
+def _publish(path: Optional[Path], rec: dict) -> None:
+    from wme.bench.common import _write_json
+
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write_json(path, rec)
 
 
 def select_policy(dataset, candidates, method: str = "simplified", *, alpha: float = 0.2, preset: str = "cpu",
@@ -169,21 +192,27 @@ def select_policy(dataset, candidates, method: str = "simplified", *, alpha: flo
                    "seed": seed, "model": dataclasses.asdict(cfg.model_config())}
     erm, fit_s = (None, 0.0) if method == "fqe" else _erm_model(sub, cfg, seed, fingerprint, out, progress)
     tag = "fqe" if method == "fqe" else f"{method}_alpha{alpha:g}"
-    rows = []
     from tqdm.auto import tqdm
 
-    for cand in tqdm(cands, desc=f"select ({tag})", disable=not progress, leave=False):
+    paths, keys, recs = [], [], []
+    for cand in cands:
         path = None if out is None else out / "estimates" / tag / f"{_safe(cand.name)}.json"
         key = {"candidate": cand.name, "source": cand.source, "policy_sha256": _file_sha(cand.source),
                "dataset_sha256": fingerprint["dataset_sha256"], "preset": preset, "seed": seed}
         rec = _read_json(path) if path is not None and path.is_file() else None
-        if rec is None or rec.get("key") != key or cand.source == "callable":
-            rec = {"key": key, **_estimate(sub, cand, method, alpha, cfg, task, seed, erm)}
-            if path is not None:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                _write_json(path, rec)
-        rows.append({"name": cand.name, "source": cand.source,
-                     **{k: v for k, v in rec.items() if k != "key"}, "info": cand.info})
+        paths.append(path), keys.append(key)
+        recs.append(None if rec is None or rec.get("key") != key or cand.source == "callable" else rec)
+    todo = [j for j, r in enumerate(recs) if r is None]
+    if method == "fqe" and cfg.fqe.backend == "jax" and todo:  # one compiled fit for all of them
+        for j, est in zip(todo, _fqe_batch(sub, [cands[j] for j in todo], cfg, task, seed, progress)):
+            recs[j] = {"key": keys[j], **est}
+            _publish(paths[j], recs[j])
+        todo = []
+    for j in tqdm(todo, desc=f"select ({tag})", disable=not progress, leave=False):
+        recs[j] = {"key": keys[j], **_estimate(sub, cands[j], method, alpha, cfg, task, seed, erm)}
+        _publish(paths[j], recs[j])
+    rows = [{"name": c.name, "source": c.source, **{k: v for k, v in r.items() if k != "key"}, "info": c.info}
+            for c, r in zip(cands, recs)]
     order = sorted(range(len(rows)), key=lambda j: (-(rows[j]["estimate"] if rows[j]["estimate"] is not None
                                                       and math.isfinite(rows[j]["estimate"]) else -math.inf), j))
     ranking = []
@@ -205,7 +234,7 @@ def _fmt(v, spec=".4g") -> str:
 def ranking_markdown(sel: Selection) -> str:
     """ranking.md: the settings and one row per candidate, best first."""
     how = {"simplified": f"weighted model (Algorithm 2), alpha {sel.alpha:g}", "erm": "ERM model",
-           "fqe": "FQE (d3rlpy)"}[sel.method]
+           "fqe": "FQE"}[sel.method]
     lines = [f"# Policy selection on {sel.dataset}", "",
              f"Estimator: {how}; preset {sel.preset}, seed {sel.seed}, {sel.rows} rows. "
              f"Chosen: **{sel.chosen}**.", "",

@@ -33,7 +33,7 @@ def _check_arguments(cfg: OPEConfig, backend: str) -> None:
         if m not in OPE_METHODS:
             raise ValueError(f"OPE methods are {', '.join(OPE_METHODS)} (Algorithm 1 is limited to tiny models), "
                              f"got {m!r}")
-    if "fqe" in cfg.methods:  # before any work: the optional extra must be there
+    if "fqe" in cfg.methods and cfg.fqe.backend == "d3rlpy":  # before any work: the optional extra must be there
         from wme.baselines.fqe import _import_d3rlpy
 
         try:

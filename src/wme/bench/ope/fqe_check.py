@@ -23,11 +23,12 @@ def complete_episodes(data, max_steps: int = 1000) -> np.ndarray:
 
 
 def behaviour_check(data, policy, configs: dict, *, gamma: float = 0.99, seed: int = 0,
-                    max_steps: int = 1000, progress: bool = False) -> dict:
+                    max_steps: int = 1000, progress: bool = False, action_samples: int = 16) -> dict:
     """{"data_return": mean G_m, "data_return_se", "episodes", "runs": {name: {estimate, standard_error, curve,
     steps, seconds, gap, gap_in_se}}} for ``policy`` (the data's behaviour policy, ``(obs, key) -> action``,
     stochastic as it logged) and every :class:`~wme.baselines.fqe.FQEConfig` of ``configs``; estimate and gap
-    over the complete episodes' starts only (:func:`complete_episodes`)."""
+    over the complete episodes' starts only (:func:`complete_episodes`). ``action_samples``: the jax backend's
+    draws of the policy's action per state (:func:`wme.baselines.fqe_jax.fqe_evaluate_batch`)."""
     from wme.baselines.fqe import fqe_evaluate
 
     keep = complete_episodes(data, max_steps)
@@ -38,7 +39,8 @@ def behaviour_check(data, policy, configs: dict, *, gamma: float = 0.99, seed: i
     out = {"data_return": float(g.mean()), "data_return_se": se_g, "episodes": int(g.size),
            "episodes_all": int(keep.size), "gamma": gamma, "runs": {}}
     for name, cfg in configs.items():
-        r = fqe_evaluate(data, policy, gamma=gamma, seed=seed, config=cfg, progress=progress)
+        r = fqe_evaluate(data, policy, gamma=gamma, seed=seed, config=cfg, progress=progress,
+                         action_samples=action_samples)
         v = np.asarray(r.initial_values, np.float64).reshape(-1)[keep]
         est = float(v.mean())
         out["runs"][name] = {"estimate": est, "standard_error": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1
@@ -46,7 +48,8 @@ def behaviour_check(data, policy, configs: dict, *, gamma: float = 0.99, seed: i
                              "losses": r.losses, "steps": r.steps, "seconds": r.seconds,
                              "gap": est - out["data_return"],
                              "gap_in_se": (est - out["data_return"]) / se_g if se_g > 0 else None,
-                             "observation_scaler": cfg.observation_scaler, "n_steps": cfg.n_steps}
+                             "observation_scaler": cfg.observation_scaler, "n_steps": cfg.n_steps,
+                             "backend": cfg.backend}
     return out
 
 
