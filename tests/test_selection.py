@@ -242,3 +242,39 @@ def test_a_kill_between_checkpoint_and_snapshot_is_repaired_on_resume(run, smoke
     assert names == [s["name"] for s in list_snapshots(ref)]
     for n in names:
         assert sha256_file(out / "snapshots" / n / "policy.msgpack") == sha256_file(ref / "snapshots" / n / "policy.msgpack")
+
+
+def test_every_other_snapshot_keeps_the_last_and_refuses_bad_counts(run, tmp_path):
+    from wme.bench.selection import run_selection
+
+    _, out = run
+    names = [s["name"] for s in list_snapshots(out)]
+    rec = run_selection(out, ["last"], "smoke", tmp_path / "sel", every=2)
+    assert [s["name"] for s in rec["snapshots"]] == names[1::2] and rec["rules"]["last"]["chosen"] == names[-1]
+    assert rec["every"] == 2 and rec["oracle"]["score"] == max(s["real_normalized"] for s in rec["snapshots"])
+    with pytest.raises(ValueError, match="every must be a positive integer"):
+        run_selection(out, ["last"], "smoke", tmp_path / "sel", every=0)
+
+
+def test_a_cached_estimate_of_other_settings_is_recomputed(run, in_smoke_cache, tmp_path, monkeypatch):
+    """FQE estimates of two snapshots cached in --out: read back as they are by a second call, recomputed once
+    the FQE settings change (the settings are in every cached estimate's key)."""
+    import dataclasses
+
+    from wme.bench.ope import config as C
+
+    _, out = run
+    snaps = [s["path"] for s in list_snapshots(out)][:2]
+    first = wme.select_policy("hopper-medium", snaps, "fqe", preset="smoke", out=tmp_path)
+    again = wme.select_policy("hopper-medium", snaps, "fqe", preset="smoke", out=tmp_path)
+    assert [r["seconds"] for r in again.ranking] == [r["seconds"] for r in first.ranking]  # read, not refitted
+    smoke = C.ope_preset
+
+    def longer(name, **kw):
+        cfg = smoke(name, **kw)
+        return dataclasses.replace(cfg, fqe=dataclasses.replace(cfg.fqe, n_steps=2 * cfg.fqe.n_steps))
+
+    monkeypatch.setattr(C, "ope_preset", longer)
+    other = wme.select_policy("hopper-medium", snaps, "fqe", preset="smoke", out=tmp_path)
+    est = lambda sel: {r["name"]: r["estimate"] for r in sel.ranking}
+    assert est(other) != est(first) and all(np.isfinite(list(est(other).values())))

@@ -27,6 +27,8 @@ def main(argv=None) -> int:
     p.add_argument("--rules", nargs="+", default=["wme", "erm", "fqe"], choices=["wme", "erm", "fqe"])
     p.add_argument("--preset", default="cpu", choices=["smoke", "cpu"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--every", type=int, default=1, help="candidates: every N-th snapshot of a run, the last one "
+                   "included (the same set for every rule and the oracle)")
     p.add_argument("--out", default="runs/selection")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
     a = p.parse_args(argv)
@@ -38,7 +40,7 @@ def main(argv=None) -> int:
     meta = {"command": shlex.join(["python", "benchmarks/ope/selection.py", *(sys.argv[1:] if argv is None else argv)]),
             "machine": f"{cpu_model()} ({os.cpu_count()} cores), {platform.platform()}, jax {jax.__version__}",
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
-    res = run_benchmark(a.runs, a.rules, a.preset, a.out, seed=a.seed, progress=a.progress, meta=meta)
+    res = run_benchmark(a.runs, a.rules, a.preset, a.out, seed=a.seed, progress=a.progress, meta=meta, every=a.every)
     sys.stdout.write(report_markdown(res["summary"], res["runs"], meta))
     return 0
 

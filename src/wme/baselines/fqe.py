@@ -33,13 +33,16 @@ FQE_EXTRA_HINT = "FQE needs the optional extra: pip install 'wme[fqe]' (d3rlpy a
 
 @dataclasses.dataclass(frozen=True)
 class FQEConfig:
-    """Settings of d3rlpy's FQE (defaults: d3rlpy 2.8's ``FQEConfig``, except the budget, which d3rlpy
-    leaves to the caller)."""
+    """Settings of FQE (defaults: d3rlpy 2.8's ``FQEConfig``, except the budget, which d3rlpy leaves to the
+    caller, and standardised states: on hopper-medium both settings estimate the behaviour policy's value
+    within 1 standard error of the data's return once the estimate stops moving, at about 100,000 steps;
+    docs/selection.md)."""
 
-    n_steps: int = 30_000
-    """gradient steps, rounded up to 10 equal epochs (wme's choice; d3rlpy has no default, its documentation's
-    example uses 100,000). At the default copy interval, n_steps / 100 Bellman backups: the part of the
-    value beyond that many steps is missing, gamma^300 = 5 % at gamma 0.99"""
+    n_steps: int = 100_000
+    """gradient steps, rounded up to 10 equal epochs (d3rlpy has no default; its documentation's example
+    uses 100,000). At the default copy interval, n_steps / 100 Bellman backups: the part of the value beyond
+    that many steps is missing (gamma^1000 at gamma 0.99). On hopper-medium the behaviour policy's estimate
+    is 12 % short of the data's return after 20,000 steps and stops moving from about 80,000"""
     batch_size: int = 100
     """minibatch size (d3rlpy's default)"""
     learning_rate: float = 1e-4
@@ -50,12 +53,12 @@ class FQEConfig:
     """ReLU widths of the Q network (d3rlpy's default encoder)"""
     n_critics: int = 1
     """Q networks (d3rlpy's default; with more, targets take their minimum, estimates their mean)"""
-    observation_scaler: Optional[Literal["standard"]] = None
-    """None (d3rlpy's default: raw states) or "standard" (d3rlpy's StandardObservationScaler: states
-    standardised by the dataset's mean and std)"""
+    observation_scaler: Optional[Literal["standard"]] = "standard"
+    """"standard" (d3rlpy's StandardObservationScaler: states standardised by the dataset's mean and std) or
+    None (d3rlpy's default: raw states)"""
     backend: Literal["jax", "d3rlpy"] = "jax"
-    """"jax": :func:`wme.baselines.fqe_jax.fqe_evaluate_batch` (the same algorithm, K policies in one compiled
-    program, no extra needed); "d3rlpy": d3rlpy's ``FQE`` (the optional extra ``wme[fqe]``)"""
+    """jax (wme's implementation of the same algorithm: several policies in one compiled program, no extra
+    needed) or d3rlpy (d3rlpy's FQE; needs pip install 'wme[fqe]')"""
     device: str = "cpu:0"
     """torch device (d3rlpy backend)"""
     torch_threads: Optional[int] = None

@@ -39,22 +39,28 @@ PAIRS = (("wme", "last"), ("wme", "fqe"), ("wme", "erm"), ("erm", "last"), ("fqe
 
 
 def run_selection(run_dir, rules: Sequence[str], preset: str, out, seed: int = 0, progress: bool = False,
-                  dataset=None) -> dict:
+                  dataset=None, every: int = 1) -> dict:
     """Every rule's choice on one run: {run, dataset, alpha, seed, snapshots: [...], oracle, rules: {rule: {chosen,
-    score, regret, spearman, estimates, seconds, model_fit_seconds}}}; the selections cached in ``out``."""
+    score, regret, spearman, estimates, seconds, model_fit_seconds}}}; the selections cached in ``out``.
+    ``every``: the candidates are every ``every``-th snapshot, the last one included (2: the snapshots at
+    2, 4, ... evaluation intervals), for every rule and the oracle alike."""
     from wme.selection import select_policy
 
     run_dir = Path(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"every must be a positive integer, got {every!r}")
     snaps = list_snapshots(run_dir)
     if not snaps:
         raise ValueError(f"{run_dir} has no snapshots/ (trained before wme kept them)")
+    snaps = [s for j, s in enumerate(snaps) if (len(snaps) - 1 - j) % every == 0]
     real = [s["real_normalized"] for s in snaps]
     if any(r is None for r in real):
         raise ValueError(f"{run_dir}: some snapshots have no recorded real evaluation (task without one)")
     names = [s["name"] for s in snaps]
     best = int(np.argmax(real))
     rec = {"run": str(run_dir), "dataset": summary["dataset"], "alpha": summary["alpha"], "seed": summary["seed"],
+           "every": every,
            "snapshots": [{"name": s["name"], "real_normalized": s["real_normalized"]} for s in snaps],
            "oracle": {"chosen": names[best], "score": real[best]},
            "rules": {"last": {"chosen": names[-1], "score": real[-1], "regret": real[best] - real[-1]}}}
@@ -143,8 +149,10 @@ def report_markdown(summary: dict, records: list[dict], meta: dict) -> str:
 
 
 def run_benchmark(run_dirs: Sequence, rules: Sequence[str] = ("wme", "erm", "fqe"), preset: str = "cpu",
-                  out="runs/selection", seed: int = 0, progress: bool = False, meta: Optional[dict] = None) -> dict:
-    """Every run of ``run_dirs`` (each selection cached in ``out/<run name>/``), summarised; writes
+                  out="runs/selection", seed: int = 0, progress: bool = False, meta: Optional[dict] = None,
+                  every: int = 1) -> dict:
+    """Every run of ``run_dirs`` (each selection cached in ``out/<grand-parent>__<parent>__<run name>/``, e.g.
+    ``hopper-medium__alpha0__seed1`` for a ``wme bench d4rl`` cell), summarised; writes
     ``out/selection.json`` and ``out/selection.md``. Resumable."""
     from wme.bench.common import _write_json
 
@@ -155,11 +163,12 @@ def run_benchmark(run_dirs: Sequence, rules: Sequence[str] = ("wme", "erm", "fqe
     records = []
     for rd in run_dirs:
         rd = Path(rd)
-        records.append(run_selection(rd, rules, preset, out / f"{rd.parent.name}__{rd.name}", seed=seed,
-                                     progress=progress))
+        name = "__".join(p for p in (rd.parent.parent.name, rd.parent.name, rd.name) if p)  # dataset/alpha/seed
+        records.append(run_selection(rd, rules, preset, out / name, seed=seed,
+                                     progress=progress, every=every))
     summary = summarize(records, rules)
     meta = dict(meta or {})
-    res = {"meta": meta, "preset": preset, "seed": seed, "summary": summary, "runs": records}
+    res = {"meta": meta, "preset": preset, "seed": seed, "every": every, "summary": summary, "runs": records}
     _write_json(out / "selection.json", res)
     (out / "selection.md").write_text(report_markdown(summary, records, meta))
     return res

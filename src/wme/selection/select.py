@@ -145,6 +145,21 @@ def _fqe_batch(sub, cands: list, cfg, task, seed: int, progress: bool) -> list:
              "estimate_curve": r.estimate_curve, "seconds": r.seconds} for r in res]
 
 
+def _estimator_settings(method: str, cfg, task) -> str:
+    """sha256 (16 hex digits) of the settings an estimate of ``method`` depends on: FQE's configuration (not its
+    device or thread count), or the model-based estimate's keywords."""
+    import hashlib
+
+    from wme.bench.common import _clean
+
+    if method == "fqe":
+        d = {k: v for k, v in dataclasses.asdict(cfg.fqe).items() if k not in ("device", "torch_threads")}
+    else:
+        d = {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v)
+             for k, v in cfg.evaluation_kwargs(task).items()}
+    return hashlib.sha256(json.dumps(_clean(d), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def _publish(path: Optional[Path], rec: dict) -> None:
     from wme.bench.common import _write_json
 
@@ -194,11 +209,12 @@ def select_policy(dataset, candidates, method: str = "simplified", *, alpha: flo
     tag = "fqe" if method == "fqe" else f"{method}_alpha{alpha:g}"
     from tqdm.auto import tqdm
 
+    settings = _estimator_settings(method, cfg, task)  # in every cached estimate's key: other settings, other file
     paths, keys, recs = [], [], []
     for cand in cands:
         path = None if out is None else out / "estimates" / tag / f"{_safe(cand.name)}.json"
         key = {"candidate": cand.name, "source": cand.source, "policy_sha256": _file_sha(cand.source),
-               "dataset_sha256": fingerprint["dataset_sha256"], "preset": preset, "seed": seed}
+               "dataset_sha256": fingerprint["dataset_sha256"], "preset": preset, "seed": seed, "settings": settings}
         rec = _read_json(path) if path is not None and path.is_file() else None
         paths.append(path), keys.append(key)
         recs.append(None if rec is None or rec.get("key") != key or cand.source == "callable" else rec)

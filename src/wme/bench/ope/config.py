@@ -18,8 +18,8 @@ from wme.baselines.fqe import FQEConfig
 
 OPEMethod = Literal["erm", "simplified", "fqe"]
 OPE_METHODS = typing.get_args(OPEMethod)
-"""The OPE benchmark's estimators: the ERM model, Algorithm 2 once per alpha, and d3rlpy's FQE (the
-optional extra ``wme[fqe]``)."""
+"""The OPE benchmark's estimators: the ERM model, Algorithm 2 once per alpha, and FQE (wme's JAX backend or
+d3rlpy's, the optional extra ``wme[fqe]``)."""
 
 PolicySet = Literal["shipped", "behaviour"]
 POLICY_SETS = typing.get_args(PolicySet)
@@ -41,8 +41,9 @@ class OPEConfig:
     """shipped (the package's 11 target policies per task, datasets from the shipped behaviour policies) or
     behaviour (checkpoints of a behaviour run trained in the cache); one of POLICY_SETS"""
     methods: tuple[OPEMethod, ...] = ("erm", "simplified", "fqe")
-    """erm, simplified (Algorithm 2) and/or fqe (d3rlpy's FQE; needs pip install 'wme[fqe]'; the command line
-    leaves it out of the default methods where it is not installed, and says so)"""
+    """erm, simplified (Algorithm 2) and/or fqe (Fitted Q-Evaluation; with --fqe.backend d3rlpy it needs pip
+    install 'wme[fqe]', and the command line leaves it out of the default methods where that is not
+    installed, and says so)"""
     alphas: tuple[float, ...] = (0.2, 1.0)
     """powers of the weight for the simplified method"""
     seeds: tuple[int, ...] = (0, 1, 2)
@@ -94,9 +95,8 @@ class OPEConfig:
     behaviour_preset: Literal["d4rl", "smoke", "cpu", "paper"] = "d4rl"
     """preset of that behaviour run (wme.datasets.behaviour); it is trained in the cache if missing"""
     fqe: FQEConfig = FQEConfig()
-    """d3rlpy FQE's settings (its defaults; the budget, d3rlpy's to choose: 30,000 gradient steps = 300
-    target copies, which leaves gamma^300 = 5 % of a 0.99-discounted value unpropagated; 10,000 left 27 %
-    on a closed-form test; the estimate after each tenth of the steps is recorded)"""
+    """FQE's settings (d3rlpy's defaults with standardised states and 100,000 gradient steps = 1,000 target
+    copies; the estimate after each tenth of the steps is recorded)"""
 
     def __post_init__(self):
         bad = [m for m in self.methods if m not in OPE_METHODS]
