@@ -78,7 +78,7 @@ def test_fqe_matches_the_closed_form_and_moves_with_the_policy(backend):
     data = _cost_of_action_data()
     # 1,000 steps = 20 target updates: the error of the fixed point is below 0.5^20; seeds 0-2 land within 0.03
     cfg = FQEConfig(n_steps=1000, hidden_sizes=(32, 32), target_update_interval=50, learning_rate=1e-3,
-                    batch_size=64, backend=backend)
+                    batch_size=64, backend=backend, observation_scaler=None)
     got = {c: fqe_evaluate(data, _constant(c), gamma=0.5, seed=0, config=cfg) for c in (0.0, 0.9)}
     assert got[0.0].estimate == pytest.approx(0.0, abs=0.1)
     assert got[0.9].estimate == pytest.approx(-0.81 / 0.5, abs=0.15)
@@ -90,7 +90,7 @@ def test_fqe_matches_the_closed_form_and_moves_with_the_policy(backend):
 
 def test_evaluate_policy_fqe_api_and_errors():
     data = _cost_of_action_data(n_episodes=2, length=30)
-    cfg = FQEConfig(n_steps=50, hidden_sizes=(8,))
+    cfg = FQEConfig(n_steps=50, hidden_sizes=(8,), observation_scaler=None)
     out = wme.evaluate_policy(data, _constant(0.5), "fqe", gamma=0.9, fqe_config=cfg)
     assert isinstance(out, wme.PolicyEvaluation) and out.method == "fqe"
     assert np.isfinite(out.estimate) and np.isfinite(out.standard_error)

@@ -11,7 +11,8 @@ from wme.baselines import FQEConfig, fqe_evaluate, fqe_evaluate_batch
 from wme.data import Dataset
 
 GAMMA, LAM = 0.5, 0.9
-CFG = FQEConfig(n_steps=1000, hidden_sizes=(32, 32), target_update_interval=50, learning_rate=1e-3, batch_size=64)
+CFG = FQEConfig(n_steps=1000, hidden_sizes=(32, 32), target_update_interval=50, learning_rate=1e-3, batch_size=64,
+                observation_scaler=None)
 
 
 def _linear_state_data(n_episodes=40, length=20, seed=0) -> Dataset:
@@ -68,7 +69,7 @@ def test_d3rlpy_side_by_side_on_the_same_problem():
         ours = fqe_evaluate(data, _constant(c), gamma=GAMMA, seed=1, config=CFG)
         ref = fqe_evaluate(data, _constant(c), gamma=GAMMA, seed=1, config=FQEConfig(**{
             **{f: getattr(CFG, f) for f in ("n_steps", "hidden_sizes", "target_update_interval", "learning_rate",
-                                            "batch_size")}, "backend": "d3rlpy"}))
+                                            "batch_size", "observation_scaler")}, "backend": "d3rlpy"}))
         _close_to_exact(ref, _exact(data, c))
         _close_to_exact(ours, _exact(data, c))
         assert ours.estimate == pytest.approx(ref.estimate, abs=0.12)

@@ -8,8 +8,8 @@
     res.summary["normalized_score"], res.policy()
 
 ``evaluate_policy`` wraps :func:`wme.algorithms.evaluation.evaluate` (ERM, Algorithm 2, Algorithm 1; SPEC
-3.4, 3.5), or with ``method="fqe"`` d3rlpy's Fitted Q-Evaluation (:mod:`wme.baselines.fqe`, the optional
-extra ``wme[fqe]``), with the choices a logged-data user would otherwise have to make: the start
+3.4, 3.5), or with ``method="fqe"`` Fitted Q-Evaluation (:mod:`wme.baselines.fqe`: wme's JAX backend, or
+d3rlpy's with the optional extra ``wme[fqe]``), with the choices a logged-data user would otherwise have to make: the start
 states (the dataset's episode starts, our sample of rho), the task's termination rule in
 model rollouts (from the dataset name or ``task=``), and a model size. ``train`` is ``wme train``
 from Python: :func:`wme.algorithms.optimization.optimize` with a named preset and field overrides.
@@ -56,7 +56,7 @@ class PolicyEvaluation:
     For ``method="fqe"``: standard_error is that of the mean of Q(s0, pi(s0)) over the episode starts,
     diagnostics hold ``losses`` (FQE's TD loss per logging epoch), ``estimate_curve`` (the estimate after each
     of the 10 epochs), ``seconds``, ``fqe_config`` and ``task``,
-    and result is the :class:`~wme.baselines.fqe.FQEResult` (with the fitted d3rlpy object).
+    and result is the :class:`~wme.baselines.fqe.FQEResult` (with the fitted d3rlpy object on the d3rlpy backend).
     """
 
     method: str
@@ -150,8 +150,8 @@ def evaluate_policy(
       policy: JAX-traceable ``(obs (..., S), key) -> action (..., A)``, or a directory written
         by :func:`wme.agents.sac.save_policy` (loaded ``deterministic`` by default).
       method: "erm", "simplified" (Algorithm 2), "full" (Algorithm 1; one-member models with a
-        known reward and at most ``max_full_params`` parameters, refused otherwise) or "fqe" (d3rlpy's
-        FQE; needs ``pip install 'wme[fqe]'``; ``fqe_config=`` a :class:`~wme.baselines.fqe.FQEConfig`;
+        known reward and at most ``max_full_params`` parameters, refused otherwise) or "fqe" (Fitted
+        Q-Evaluation; its d3rlpy backend needs ``pip install 'wme[fqe]'``; ``fqe_config=`` a :class:`~wme.baselines.fqe.FQEConfig`;
         alpha is not used (the result says 0) and horizon, model_config, ratio_config, erm_model are
         refused).
       alpha: power of the artificial weight w^alpha (finite, >= 0; 0 = ERM). gamma: discount in (0, 1).
@@ -212,7 +212,7 @@ def evaluate_policy(
 
 
 def _evaluate_fqe(data: Dataset, pol, gamma: float, seed: int, task, progress: bool, over: dict) -> PolicyEvaluation:
-    """evaluate_policy's ``method="fqe"``: d3rlpy's FQE on ``data`` (only ``fqe_config=`` may be passed)."""
+    """evaluate_policy's ``method="fqe"``: FQE on ``data`` (``fqe_config.backend``) (only ``fqe_config=`` may be passed)."""
     from wme.baselines.fqe import FQEConfig, fqe_evaluate
 
     bad = sorted(set(over) - {"fqe_config"})

@@ -129,7 +129,7 @@ def fqe_evaluate_batch(data: Dataset, policies: Sequence[Callable], *, gamma: fl
     ``torch_threads`` are unused). ``config.n_steps`` is rounded up to 10 equal parts (``FQEResult.steps``).
     ``action_bounds`` = (low, high): a policy with actions outside is refused (ValueError). ``action_samples``:
     D, the draws of each policy's action per state (1 for deterministic policies: every draw is the same)."""
-    from wme.baselines.fqe import FQEConfig, FQEResult, _check_policy, batched_actions
+    from wme.baselines.fqe_common import FQEConfig, FQEResult, _check_policy, batched_actions
 
     t_start = time.perf_counter()
     cfg = config or FQEConfig()

@@ -41,7 +41,7 @@ class Select:
     policies: tuple[str, ...]
     """Candidate policies (paths)."""
     method: Method = "simplified"
-    """simplified (weighted model, Algorithm 2), erm (unweighted model) or fqe (d3rlpy's FQE, optional extra)."""
+    """simplified (weighted model, Algorithm 2), erm (unweighted model) or fqe (Fitted Q-Evaluation)."""
     alpha: float = 0.2
     """Weight power w^alpha of the simplified method."""
     preset: Preset = "cpu"
@@ -76,7 +76,7 @@ class EvaluatePolicy:
     policy: str
     """Policy directory (or a d3rlpy saved model)."""
     method: Method = "simplified"
-    """simplified (weighted model, Algorithm 2), erm (unweighted model) or fqe (d3rlpy's FQE, optional extra)."""
+    """simplified (weighted model, Algorithm 2), erm (unweighted model) or fqe (Fitted Q-Evaluation)."""
     alpha: float = 0.2
     """Weight power w^alpha of the simplified method."""
     preset: Preset = "cpu"

@@ -41,7 +41,7 @@ class OPEConfig:
     """shipped (the package's 11 target policies per task, datasets from the shipped behaviour policies) or
     behaviour (checkpoints of a behaviour run trained in the cache); one of POLICY_SETS"""
     methods: tuple[OPEMethod, ...] = ("erm", "simplified", "fqe")
-    """erm, simplified (Algorithm 2) and/or fqe (Fitted Q-Evaluation; with --fqe.backend d3rlpy it needs pip
+    """erm, simplified (Algorithm 2) and/or fqe (Fitted Q-Evaluation; on FQE's d3rlpy backend it needs pip
     install 'wme[fqe]', and the command line leaves it out of the default methods where that is not
     installed, and says so)"""
     alphas: tuple[float, ...] = (0.2, 1.0)

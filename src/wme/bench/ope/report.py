@@ -27,9 +27,10 @@ def format_report(summary: dict) -> str:
         f"- model: {cfg['members']} members ({cfg['elites']} elites) x {cfg['hidden']}; data subsample "
         f"{cfg['max_transitions']} rows per seed; Algorithm 2: {cfg['num_iterations']} iterations, "
         f"{cfg['refit_max_epochs']} epochs per re-fit",
-        f"- FQE (d3rlpy): {fqe.get('n_steps')} gradient steps, batch {fqe.get('batch_size')}, lr "
+        f"- FQE ({fqe.get('backend', 'd3rlpy')} backend): {fqe.get('n_steps')} gradient steps, batch {fqe.get('batch_size')}, lr "
         f"{fqe.get('learning_rate')}, target copy every {fqe.get('target_update_interval')} steps, Q network "
-        f"{fqe.get('hidden_sizes')}; on the same subsample as the models" if "fqe" in cfg["methods"] else
+        f"{fqe.get('hidden_sizes')}, states {fqe.get('observation_scaler') or 'raw'}; on the same subsample as "
+        f"the models" if "fqe" in cfg["methods"] else
         "- FQE not run",
         f"- target policies: {cfg.get('policy_set', 'behaviour')} set",
         f"- wall time: {summary['wall_time_s']:.0f} s", "",
