@@ -17,15 +17,12 @@ FQE_EXTRA_HINT = "FQE needs the optional extra: pip install 'wme[fqe]' (d3rlpy a
 @dataclasses.dataclass(frozen=True)
 class FQEConfig:
     """Settings of FQE (defaults: d3rlpy 2.8's ``FQEConfig``, except the budget, which d3rlpy leaves to the
-    caller, and standardised states: on hopper-medium both settings estimate the behaviour policy's value
-    within 1 standard error of the data's return once the estimate stops moving, at about 100,000 steps;
-    docs/selection.md)."""
+    caller, and standardised states; the behaviour-policy check behind both: docs/selection.md)."""
 
     n_steps: int = 100_000
     """gradient steps, rounded up to 10 equal epochs (d3rlpy has no default; its documentation's example
     uses 100,000). At the default copy interval, n_steps / 100 Bellman backups: the part of the value beyond
-    that many steps is missing (gamma^1000 at gamma 0.99). On hopper-medium the behaviour policy's estimate
-    is 12 % short of the data's return after 20,000 steps and stops moving from about 80,000"""
+    that many steps is missing (gamma^1000 at gamma 0.99); why 100,000: docs/selection.md"""
     batch_size: int = 100
     """minibatch size (d3rlpy's default)"""
     learning_rate: float = 1e-4
