@@ -188,7 +188,7 @@ def test_selection_benchmark_end_to_end(run, smoke_cache, in_smoke_cache, tmp_pa
         "selection_script", Path(__file__).parents[1] / "benchmarks" / "ope" / "selection.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    rules = ["wme", "erm"] + (["fqe"] if importlib.util.find_spec("d3rlpy") else [])
+    rules = ["wme", "erm", "fqe"]
     bench = tmp_path / "bench"
     assert mod.main(["--runs", str(out1), str(out2), "--rules", *rules, "--preset", "smoke", "--out", str(bench)]) == 0
     res = json.loads((bench / "selection.json").read_text())
@@ -210,6 +210,12 @@ def test_selection_benchmark_end_to_end(run, smoke_cache, in_smoke_cache, tmp_pa
     assert d["n"] == 2 and d["mean"] == pytest.approx(np.mean(
         [rec["rules"]["wme"]["regret"] - rec["rules"]["last"]["regret"] for rec in res["runs"]]))
     assert "| hopper-medium | 2 | 4 |" in (bench / "selection.md").read_text()
+    # one ERM model for the dataset and seed, fitted for the first run and read back for the second; both runs'
+    # cost counts its fit
+    assert sorted(p.name for p in (bench / "models").iterdir()) == ["hopper-medium_seed0"]
+    assert not [p for p in bench.iterdir() if (p / "model").exists()]  # no run keeps a model of its own
+    fits = [rec["rules"]["wme"]["model_fit_seconds"] for rec in res["runs"]]
+    assert fits[0] > 0 and fits[0] == fits[1] == [rec["rules"]["erm"]["model_fit_seconds"] for rec in res["runs"]][1]
 
 
 def test_a_kill_between_checkpoint_and_snapshot_is_repaired_on_resume(run, smoke_cache, tmp_path):

@@ -38,12 +38,20 @@ PAIRS = (("wme", "last"), ("wme", "fqe"), ("wme", "erm"), ("erm", "last"), ("fqe
 """Paired regret differences reported (a - b: negative = a chooses better)."""
 
 
+def _fit_seconds(sel, model_dir) -> float:
+    """The ERM fit's duration behind ``sel``: measured now, or as recorded when the shared model was fitted."""
+    if sel.model_fit_seconds or model_dir is None or not (Path(model_dir) / "fit_seconds.json").is_file():
+        return sel.model_fit_seconds
+    return float(json.loads((Path(model_dir) / "fit_seconds.json").read_text())["seconds"])
+
+
 def run_selection(run_dir, rules: Sequence[str], preset: str, out, seed: int = 0, progress: bool = False,
-                  dataset=None, every: int = 1) -> dict:
+                  dataset=None, every: int = 1, model_dir=None) -> dict:
     """Every rule's choice on one run: {run, dataset, alpha, seed, snapshots: [...], oracle, rules: {rule: {chosen,
     score, regret, spearman, estimates, seconds, model_fit_seconds}}}; the selections cached in ``out``.
     ``every``: the candidates are every ``every``-th snapshot, the last one included (2: the snapshots at
-    2, 4, ... evaluation intervals), for every rule and the oracle alike."""
+    2, 4, ... evaluation intervals), for every rule and the oracle alike. ``model_dir``: the ERM model's cache
+    (default ``out/model``; :func:`run_benchmark` shares one per dataset and seed between the runs)."""
     from wme.selection import select_policy
 
     run_dir = Path(run_dir)
@@ -70,14 +78,15 @@ def run_selection(run_dir, rules: Sequence[str], preset: str, out, seed: int = 0
         method, alpha = RULES[rule]
         t0 = time.perf_counter()
         sel = select_policy(dataset or summary["dataset"], [s["path"] for s in snaps], method, alpha=alpha,
-                            preset=preset, seed=seed, out=Path(out), task=summary["task"], progress=progress)
+                            preset=preset, seed=seed, out=Path(out), task=summary["task"], progress=progress,
+                            model_dir=model_dir)
         by_src = {Path(r["source"]).name: r for r in sel.ranking}
         est = [by_src[n]["estimate"] for n in names]
         j = names.index(Path(sel.ranking[0]["source"]).name)
         rec["rules"][rule] = {"chosen": names[j], "score": real[j], "regret": real[best] - real[j],
                               "spearman": spearman(est, real), "estimates": est,
                               "standard_errors": [by_src[n]["standard_error"] for n in names],
-                              "model_fit_seconds": sel.model_fit_seconds,
+                              "model_fit_seconds": _fit_seconds(sel, model_dir),
                               "estimate_seconds": float(sum(by_src[n]["seconds"] for n in names)),
                               "call_seconds": time.perf_counter() - t0}
     return rec
@@ -164,8 +173,9 @@ def run_benchmark(run_dirs: Sequence, rules: Sequence[str] = ("wme", "erm", "fqe
     for rd in run_dirs:
         rd = Path(rd)
         name = "__".join(p for p in (rd.parent.parent.name, rd.parent.name, rd.name) if p)  # dataset/alpha/seed
-        records.append(run_selection(rd, rules, preset, out / name, seed=seed,
-                                     progress=progress, every=every))
+        ds = json.loads((rd / "summary.json").read_text())["dataset"]
+        records.append(run_selection(rd, rules, preset, out / name, seed=seed, progress=progress, every=every,
+                                     model_dir=out / "models" / f"{ds}_seed{seed}"))
     summary = summarize(records, rules)
     meta = dict(meta or {})
     res = {"meta": meta, "preset": preset, "seed": seed, "every": every, "summary": summary, "runs": records}

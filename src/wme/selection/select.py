@@ -97,12 +97,12 @@ def _check(method: str, alpha: float, preset: str, seed) -> float:
     return 0.0 if method != "simplified" else float(alpha)
 
 
-def _erm_model(sub, cfg, seed: int, fingerprint: dict, out: Optional[Path], progress: bool):
-    """(ERM model, fit seconds): fitted with evaluate_policy's ERM key of ``seed``, or read from ``out/model``."""
+def _erm_model(sub, cfg, seed: int, fingerprint: dict, d: Optional[Path], progress: bool):
+    """(ERM model, fit seconds): fitted with evaluate_policy's ERM key of ``seed``, or read from ``d`` (seconds 0;
+    the fit's own duration is kept in ``d/fit_seconds.json``)."""
     from wme import models as wmodels
     from wme.bench.common import _clean, _read_json, _write_json
 
-    d = None if out is None else out / "model"
     if d is not None and (d / "fit.json").is_file():
         if _read_json(d / "fit.json") != json.loads(json.dumps(_clean(fingerprint))):
             raise ValueError(f"{d} holds a model of another dataset, preset or seed; use a new --out or delete it")
@@ -113,6 +113,7 @@ def _erm_model(sub, cfg, seed: int, fingerprint: dict, out: Optional[Path], prog
     secs = time.perf_counter() - t0
     if d is not None:
         wmodels.save_model(model, str(d))
+        _write_json(d / "fit_seconds.json", {"seconds": secs})
         _write_json(d / "fit.json", fingerprint)
     return model, secs
 
@@ -169,7 +170,8 @@ def _publish(path: Optional[Path], rec: dict) -> None:
 
 
 def select_policy(dataset, candidates, method: str = "simplified", *, alpha: float = 0.2, preset: str = "cpu",
-                  seed: int = 0, out=None, task: Optional[str] = None, progress: bool = False) -> Selection:
+                  seed: int = 0, out=None, task: Optional[str] = None, progress: bool = False,
+                  model_dir=None) -> Selection:
     """Rank ``candidates`` by their value estimated from ``dataset`` and choose the best (module docstring).
 
     Args:
@@ -183,6 +185,8 @@ def select_policy(dataset, candidates, method: str = "simplified", *, alpha: flo
       seed: the subsample, model fit and Monte-Carlo keys (the same for every candidate).
       out: a directory for the cache and ranking.json / ranking.md (None: nothing written).
       task: "hopper" | "walker2d" | "halfcheetah" (default: from the dataset's metadata or name).
+      model_dir: where the ERM model is cached (default ``out/model``; one directory can serve several
+        selections on the same dataset, preset and seed: a model of other ones there is refused).
     Returns: :class:`Selection`. Raises ValueError for an unknown method or preset, no candidates, or a
     candidate whose observation or action shape does not match the data (named).
     """
@@ -205,7 +209,8 @@ def select_policy(dataset, candidates, method: str = "simplified", *, alpha: flo
     out = None if out is None else Path(out)
     fingerprint = {"dataset": name, "dataset_sha256": dataset_sha256(data), "rows": sub.size, "preset": preset,
                    "seed": seed, "model": dataclasses.asdict(cfg.model_config())}
-    erm, fit_s = (None, 0.0) if method == "fqe" else _erm_model(sub, cfg, seed, fingerprint, out, progress)
+    model_dir = Path(model_dir) if model_dir is not None else (None if out is None else out / "model")
+    erm, fit_s = (None, 0.0) if method == "fqe" else _erm_model(sub, cfg, seed, fingerprint, model_dir, progress)
     tag = "fqe" if method == "fqe" else f"{method}_alpha{alpha:g}"
     from tqdm.auto import tqdm
 
