@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from wme.baselines import FQEConfig, fqe_evaluate, fqe_evaluate_batch
+from test_fqe import _constant  # the constant policy pi(s) = c
 from wme.data import Dataset
 
 GAMMA, LAM = 0.5, 0.9
@@ -43,10 +44,6 @@ def _close_to_exact(r, exact):
     assert np.mean(np.abs(r.initial_values - exact)) < 0.12, (r.initial_values, exact)
     assert np.corrcoef(r.initial_values, exact)[0, 1] > 0.99
     assert r.estimate == pytest.approx(exact.mean(), abs=0.12)
-
-
-def _constant(c):
-    return lambda obs, key: jnp.full(obs.shape[:-1] + (1,), c, jnp.float32)
 
 
 def test_every_start_states_value_matches_the_closed_form():

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Callable, Optional, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
