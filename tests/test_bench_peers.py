@@ -20,6 +20,7 @@ pytest.importorskip("d3rlpy", reason="the peers need the wme[fqe] extra (install
 from wme.bench import d4rl as D  # noqa: E402
 from wme.bench.peers import cell as C  # noqa: E402
 from wme.bench.peers import grid as G  # noqa: E402
+from wme.bench.peers import trainers  # noqa: E402
 from wme.bench.peers.protocol import wme_protocol  # noqa: E402
 from wme.bench.peers.report import welch  # noqa: E402
 from wme.bench.peers.wme_rows import read_wme_grid  # noqa: E402
@@ -153,7 +154,7 @@ def test_a_wme_grid_of_another_protocol_is_refused(grids, tmp_path):
 
 
 def test_a_finished_cell_is_read_back_not_recomputed(grids, monkeypatch):
-    monkeypatch.setattr(C, "build_peer", lambda *a, **k: pytest.fail("a finished cell was recomputed"))
+    monkeypatch.setattr(trainers, "make_trainer", lambda *a, **k: pytest.fail("a finished cell was recomputed"))
     out = G.peer_cell_dir(grids["root"] / "peers", "td3bc", "hopper-medium", 1)
     before = (out / "summary.json").read_text()
     s = C.run_peer_cell("td3bc", "hopper-medium", 1, out, wme_protocol("smoke"), "smoke")
@@ -234,3 +235,46 @@ def test_a_wme_report_file_gives_the_same_rows_and_its_build_is_checked(grids, t
     with pytest.raises(ValueError, match="another build of hopper-medium"):
         G.run_peers_grid(["td3bc"], ["hopper-medium"], SEEDS, "smoke", str(tmp_path / "p"), progress=False,
                          wme_dirs=[str(tmp_path / "other.json")], report_only=True)
+
+
+def _jax_cmd(out):
+    return [WME, "bench", "peers", "--algos", "iql", "--datasets", "hopper-medium", "--seeds", "1",
+            "--preset", "smoke", "--backend", "jax", "--out", str(out), "--no-progress"]
+
+
+def test_a_jax_cell_killed_between_evaluations_resumes_to_the_uninterrupted_result(grids, smoke_cache, tmp_path):
+    """wme's JAX IQL as a peer: a cell killed after its third training chunk (before that chunk's state was
+    published) resumes from the second evaluation and ends as the uninterrupted cell (same minibatches: the
+    chunk's key is a function of the seed and the update count); its report names the backend; a cell of
+    the other backend in its directory is refused."""
+    whole = G.run_peers_grid(["iql"], ["hopper-medium"], (1,), "smoke", str(tmp_path / "whole"), progress=False,
+                             backend="jax")
+    m = whole["rows"]["hopper-medium"]["methods"]
+    assert set(m) == {"jax iql"} and m["jax iql"]["final"]["n"] == 1
+    assert "wme's JAX implementations" in (tmp_path / "whole" / "report.md").read_text()
+    env = {**os.environ, "WME_DATA_DIR": str(smoke_cache[0]), "WME_FAULT": "peers-update:3"}
+    res = subprocess.run(_jax_cmd(tmp_path / "killed"), env=env, capture_output=True, text=True)
+    assert res.returncode == -signal.SIGKILL, res.stderr[-2000:]
+    cell = G.peer_cell_dir(tmp_path / "killed", "iql", "hopper-medium", 1)
+    assert (cell / "state.pkl").is_file() and not (cell / "summary.json").exists()
+    env.pop("WME_FAULT")
+    res = subprocess.run(_jax_cmd(tmp_path / "killed"), env=env, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-3000:]
+    resumed = json.loads((cell / "summary.json").read_text())
+    ref = json.loads((G.peer_cell_dir(tmp_path / "whole", "iql", "hopper-medium", 1) / "summary.json").read_text())
+    steps = wme_protocol("smoke").eval_steps
+    assert resumed["resumed_from"] == [steps[1]] and ref["resumed_from"] == []
+    assert resumed["backend"] == "jax" and "torch" not in resumed
+    assert _strip_clock(resumed) == _strip_clock(ref)
+    with pytest.raises(ValueError, match="another configuration"):
+        C.run_peer_cell("iql", "hopper-medium", 1, cell, wme_protocol("smoke"), "smoke", backend="d3rlpy")
+    with pytest.raises(ValueError, match="by the jax backend, not d3rlpy"):  # the report never mixes backends
+        G.run_peers_grid(["iql"], ["hopper-medium"], (1,), "smoke", str(tmp_path / "killed"), progress=False,
+                         report_only=True)
+
+
+def test_the_jax_backend_refuses_a_peer_it_does_not_implement(capsys):
+    from wme.cli.main import main
+
+    assert main(["bench", "peers", "--algos", "cql", "--preset", "smoke", "--backend", "jax"]) == 2
+    assert "the jax backend implements td3bc, iql, not cql" in capsys.readouterr().err

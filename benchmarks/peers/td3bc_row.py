@@ -44,11 +44,11 @@ def _timed_updates(algo, sampler, d3rlpy, steps: int, warmup: int) -> float:
 
 
 def td3bc_rate(data, steps: int, warmup: int, threads: int) -> dict:
-    """d3rlpy TD3+BC as ``wme bench peers`` builds it (``wme.bench.peers.cell.build_peer``: its published
+    """d3rlpy TD3+BC as ``wme bench peers`` builds it (``wme.bench.peers.trainers.build_peer``: its published
     settings, scalers fitted on the rows; ``UniformSampler`` minibatches, sampling included), ``algo.update``
     ``steps`` times after ``warmup`` untimed updates."""
     from wme.bench.peers.algos import PEER_SETTINGS, import_peers
-    from wme.bench.peers.cell import UniformSampler, build_peer
+    from wme.bench.peers.trainers import UniformSampler, build_peer
 
     d3rlpy, torch = import_peers()
     torch.set_num_threads(threads)
@@ -64,7 +64,7 @@ def sac_rate(data, steps: int, warmup: int, threads: int) -> dict:
     """d3rlpy's SAC with wme's SAC sizes (actor and critics 2 x 256, 2 critics, batch 256; d3rlpy's other
     defaults), created for the rows' shapes; ``algo.update`` on uniform minibatches, sampling included."""
     from wme.bench.peers.algos import import_peers
-    from wme.bench.peers.cell import UniformSampler
+    from wme.bench.peers.trainers import UniformSampler
 
     d3rlpy, torch = import_peers()
     torch.set_num_threads(threads)

@@ -33,38 +33,21 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from wme.baselines.nets import init_mlp, mlp, standard_scaler
 from wme.data import Dataset
-
-SCALER_EPS = 1e-3
-"""Added to the states' std by the ``standard`` scaler: (s - mean) / (std + eps), d3rlpy's
-StandardObservationScaler."""
 
 EPOCHS = 10
 """The fit is run in this many equal parts; the estimate is read after each (``FQEResult.estimate_curve``)."""
 
 
-def _torch_default_init(key, fan_in: int, fan_out: int):
-    """One torch ``nn.Linear`` layer's default parameters: W (fan_in, fan_out), b (fan_out,), uniform in
-    +-1/sqrt(fan_in)."""
-    kw, kb = jax.random.split(key)
-    lim = 1.0 / np.sqrt(fan_in)
-    return {"w": jax.random.uniform(kw, (fan_in, fan_out), jnp.float32, -lim, lim),
-            "b": jax.random.uniform(kb, (fan_out,), jnp.float32, -lim, lim)}
-
-
 def init_q(key, in_dim: int, hidden_sizes: Sequence[int]) -> list:
     """Parameters of one Q network: a list of layers {w, b}, widths in_dim -> hidden_sizes -> 1."""
-    sizes = [in_dim, *hidden_sizes, 1]
-    keys = jax.random.split(key, len(sizes) - 1)
-    return [_torch_default_init(k, a, b) for k, a, b in zip(keys, sizes[:-1], sizes[1:])]
+    return init_mlp(key, [in_dim, *hidden_sizes, 1])
 
 
 def q_value(params: list, obs, act):
     """Q(s, a) of one network: obs (..., S), act (..., A) -> (...)."""
-    x = jnp.concatenate([obs, act], axis=-1)
-    for layer in params[:-1]:
-        x = jax.nn.relu(x @ layer["w"] + layer["b"])
-    return (x @ params[-1]["w"] + params[-1]["b"])[..., 0]
+    return mlp(params, jnp.concatenate([obs, act], axis=-1))[..., 0]
 
 
 def _ensemble_q(params, obs, act):
@@ -152,10 +135,7 @@ def fqe_evaluate_batch(data: Dataset, policies: Sequence[Callable], *, gamma: fl
                                   for _ in range(action_samples)]))  # (D, N, A): fresh keys per call
         a0.append(np.stack([act(s0) for _ in range(action_samples)]))
     next_act, a0 = np.stack(next_act).astype(np.float32), np.stack(a0).astype(np.float32)
-    if cfg.observation_scaler == "standard":
-        mean, std = obs.mean(0), obs.std(0) + SCALER_EPS
-    else:
-        mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
+    mean, std = standard_scaler(obs, cfg.observation_scaler)
     scale = lambda x: jnp.asarray((x - mean) / std, jnp.float32)
     dev = {"obs": scale(obs), "actions": jnp.asarray(data.actions, jnp.float32),
            "rewards": jnp.asarray(data.rewards, jnp.float32), "next_obs": scale(nxt),

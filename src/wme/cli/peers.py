@@ -17,7 +17,7 @@ class BenchPeers:
     """Trains d3rlpy's offline RL algorithms (TD3+BC, IQL, CQL, each with its paper's settings) on wme's dataset
     files, evaluated on the same real episodes at the same update counts as `wme train --preset PRESET`, and
     writes report.md / report.json / report.png with the wme grids of --wme beside them. Re-running with the
-    same --out resumes. Needs the optional extra: pip install 'wme[fqe]'."""
+    same --out resumes. The d3rlpy backend needs the optional extra: pip install 'wme[fqe]'."""
 
     algos: tuple[PeerName, ...] = ("td3bc", "iql")
     """Peer algorithms."""
@@ -39,6 +39,9 @@ class BenchPeers:
     """Progress bars and one line per finished cell."""
     report_only: bool = False
     """Run nothing: write the report of the cells finished so far."""
+    backend: Literal["d3rlpy", "jax"] = "d3rlpy"
+    """The peers' implementation: d3rlpy's, or wme's JAX one of the same algorithm (td3bc and iql; checked
+    against d3rlpy update for update; needs no torch)."""
 
     def run(self, command: str) -> int:
         from wme.bench.peers.grid import run_peers_grid
@@ -49,7 +52,7 @@ class BenchPeers:
         out = self.out or os.path.join("runs", f"peers-{self.preset}")
         report = run_peers_grid(self.algos, self.datasets, self.seeds, self.preset, out, steps=self.steps,
                                 workers=self.workers, progress=self.progress, wme_dirs=self.wme,
-                                report_only=self.report_only)
+                                report_only=self.report_only, backend=self.backend)
         sys.stdout.write(report_markdown(report))
         print(f"wrote {os.path.join(out, 'report.md')}, report.json and report.png")
         failed = any(v["errors"] for r in report["rows"].values() for v in r["methods"].values())

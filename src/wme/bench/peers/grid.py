@@ -19,6 +19,7 @@ from wme.bench.common import _write_json
 from wme.bench.peers.algos import check_peers, import_peers
 from wme.bench.peers.cell import dataset_key, run_peer_cell
 from wme.bench.peers.protocol import EvalProtocol, wme_protocol
+from wme.bench.peers.trainers import check_backend
 
 log = logging.getLogger(__name__)
 
@@ -31,10 +32,10 @@ def peer_cell_dir(out_dir, algo: str, dataset: str, seed: int) -> Path:
     return Path(out_dir) / "cells" / algo / dataset_key(dataset) / f"seed{int(seed)}"
 
 
-def _cell_or_error(algo, ds, seed, out, protocol, preset, progress) -> dict:
+def _cell_or_error(algo, ds, seed, out, protocol, preset, progress, backend="d3rlpy") -> dict:
     """run_peer_cell, a failure returned as {"error": ...} so the other cells still run."""
     try:
-        return run_peer_cell(algo, ds, seed, out, protocol, preset, progress)
+        return run_peer_cell(algo, ds, seed, out, protocol, preset, progress, backend)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         return {"error": f"{type(e).__name__}: {e}"}
 
@@ -46,13 +47,14 @@ def _say(i, n, key, res, seconds):
     log.info("[%d/%d] %s %s seed %d: %s (%.0f s)", i, n, algo, ds, s, status, seconds)
 
 
-def run_cells(cells, protocol: EvalProtocol, preset: str, workers: int = 1, progress: bool = False) -> dict:
+def run_cells(cells, protocol: EvalProtocol, preset: str, workers: int = 1, progress: bool = False,
+              backend: str = "d3rlpy") -> dict:
     """``{(peer, dataset, seed): summary or {"error": ...}}`` of ``cells`` = [(peer, dataset, seed, dir)]."""
     results = {}
     if workers <= 1:
         for i, (algo, ds, s, out) in enumerate(cells):
             t0 = time.perf_counter()
-            results[(algo, ds, s)] = _cell_or_error(algo, ds, s, str(out), protocol, preset, progress)
+            results[(algo, ds, s)] = _cell_or_error(algo, ds, s, str(out), protocol, preset, progress, backend)
             _say(i + 1, len(cells), (algo, ds, s), results[(algo, ds, s)], time.perf_counter() - t0)
         return results
     import concurrent.futures as cf
@@ -60,7 +62,7 @@ def run_cells(cells, protocol: EvalProtocol, preset: str, workers: int = 1, prog
 
     t0 = time.perf_counter()
     with cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn")) as pool:
-        futs = {pool.submit(_cell_or_error, algo, ds, s, str(out), protocol, preset, False): (algo, ds, s)
+        futs = {pool.submit(_cell_or_error, algo, ds, s, str(out), protocol, preset, False, backend): (algo, ds, s)
                 for algo, ds, s, out in cells}
         for i, fut in enumerate(cf.as_completed(futs)):
             key = futs[fut]
@@ -88,12 +90,13 @@ def finished_peer_cells(out_dir, algos, datasets, seeds) -> dict:
 def run_peers_grid(algos: Sequence[str] = ("td3bc", "iql"), datasets: Sequence[str] = DEFAULT_DATASETS,
                    seeds: Sequence[int] = (1, 2, 3, 4, 5), preset: str = "cpu", out_dir: str = "runs/peers-cpu", *,
                    steps: Optional[int] = None, workers: int = 1, progress: bool = True,
-                   wme_dirs: Sequence[str] = (), report_only: bool = False) -> dict:
+                   wme_dirs: Sequence[str] = (), report_only: bool = False, backend: str = "d3rlpy") -> dict:
     """Train every peer on every dataset with every seed (resumable) and write the report beside the wme grids
     ``wme_dirs`` (``wme bench d4rl`` output directories or report.json files). ``steps``: updates per cell
     (None: the preset's
     num_iterations x mstep_steps, 240,000 for cpu); evaluated by :func:`~wme.bench.peers.protocol.wme_protocol`.
-    ``report_only``: run nothing, report the cells finished so far. Returns the report dict. Everything is
+    ``report_only``: run nothing, report the cells finished so far. ``backend``: "d3rlpy" (d3rlpy's
+    implementations) or "jax" (wme's of TD3+BC and IQL, :mod:`wme.bench.peers.trainers`). Returns the report dict. Everything is
     checked (peers known, d3rlpy installed, datasets found, wme directories readable) before any cell runs."""
     from wme.data.loaders import locate
     from wme.bench.peers.report import build_report, write_report
@@ -107,10 +110,12 @@ def run_peers_grid(algos: Sequence[str] = ("td3bc", "iql"), datasets: Sequence[s
     if int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     protocol = wme_protocol(preset, steps)
-    try:
-        import_peers()
-    except ImportError as e:  # one line for the user, with the install command
-        raise ValueError(str(e)) from None
+    check_backend(backend, algos)
+    if backend == "d3rlpy":
+        try:
+            import_peers()
+        except ImportError as e:  # one line for the user, with the install command
+            raise ValueError(str(e)) from None
     for ds in datasets:
         locate(ds)
     wme = [read_wme_source(d) for d in wme_dirs]
@@ -120,10 +125,11 @@ def run_peers_grid(algos: Sequence[str] = ("td3bc", "iql"), datasets: Sequence[s
     else:
         out.mkdir(parents=True, exist_ok=True)
         _write_json(out / "grid.json", {"algos": list(algos), "datasets": list(datasets), "seeds": list(seeds),
-                                        "preset": preset, "protocol": dataclasses.asdict(protocol)})
+                                        "preset": preset, "protocol": dataclasses.asdict(protocol),
+                                        "backend": backend})
         cells = [(a, ds, s, peer_cell_dir(out, a, ds, s)) for ds in datasets for a in algos for s in seeds]
-        results = run_cells(cells, protocol, preset, workers, progress)
-    report = build_report(results, algos, datasets, seeds, preset, protocol, wme)
+        results = run_cells(cells, protocol, preset, workers, progress, backend)
+    report = build_report(results, algos, datasets, seeds, preset, protocol, wme, backend)
     return write_report(out, report)
 
 

@@ -80,9 +80,10 @@ def _check_wme_protocol(grid: dict, protocol: EvalProtocol) -> None:
 
 
 def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], seeds: Sequence[int], preset: str,
-                 protocol: EvalProtocol, wme_grids: Sequence[dict] = ()) -> dict:
+                 protocol: EvalProtocol, wme_grids: Sequence[dict] = (), backend: str = "d3rlpy") -> dict:
     """The report dict from peer cell summaries ``results[(peer, dataset, seed)]`` and wme grids
-    (:func:`wme.bench.peers.wme_rows.read_wme_grid`)."""
+    (:func:`wme.bench.peers.wme_rows.read_wme_grid`); ``backend``: the peers' implementation (a cell of another
+    is refused)."""
     from wme.algorithms.optimization.run_directory import dataset_sha256
     from wme.bench.d4rl_report import data_score
     from wme.bench.peers.cell import dataset_key
@@ -108,8 +109,11 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
                     if c.get("protocol") != want_protocol or c.get("settings") != PEER_SETTINGS[algo]:
                         raise ValueError(f"the {algo} cell of {key} seed {s} has another protocol or settings: "
                                          "refused, never mixed")
+                    if c.get("backend", "d3rlpy") != backend:
+                        raise ValueError(f"the {algo} cell of {key} seed {s} was trained by the "
+                                         f"{c.get('backend', 'd3rlpy')} backend, not {backend}: refused, never mixed")
                 cells[s] = c
-            methods[f"d3rlpy {algo}"] = _method(cells, seeds, "peer")
+            methods[f"{backend} {algo}"] = _method(cells, seeds, "peer")
         for g in wme_grids:
             for label, cells in g["methods"].items():
                 mine = {s: c for (d, s), c in cells.items() if d == key}
@@ -147,7 +151,7 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
                      "differences": diffs}
     return {
         "title": "wme beside the offline RL algorithms a user would pick instead: D4RL-normalised scores",
-        "preset": preset, "algos": list(algos), "seeds": [int(s) for s in seeds], "protocol": want_protocol,
+        "preset": preset, "algos": list(algos), "backend": backend, "seeds": [int(s) for s in seeds], "protocol": want_protocol,
         "peer_settings": {a: PEER_SETTINGS[a] for a in algos},
         "wme_grids": [{"dir": g["dir"], "label": g["label"], "preset": g["preset"],
                        "assumed_preset": bool(g.get("assumed_preset"))} for g in wme_grids],
@@ -156,8 +160,9 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
                  "D4RL-normalised, mean ± std (population) over seeds",
         "difference": "mean difference [Welch 95 % interval] (scipy.stats.ttest_ind, equal_var=False); unpaired",
         "timing": "seconds: wall time per cell (peers: building, updates and evaluations; wme: model stages and "
-                  "M-steps, iteration 0 counted in every alpha's cell); updates/s: peers: d3rlpy updates per "
-                  "second of training on one torch thread; wme: M-step iterations per second of the jitted "
+                  "M-steps, iteration 0 counted in every alpha's cell); updates/s: peers: updates per second of "
+                  "training (d3rlpy: on one torch thread; jax: the jitted scan on the process's cores); wme: "
+                  "M-step iterations per second of the jitted "
                   "training chunks (one model step and one SAC update each); updates per CPU second (peers): "
                   "over the process's CPU time, the rate on a core of its own where other jobs share the cores",
         "rows": rows, "created": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine_info(),
@@ -186,8 +191,11 @@ def report_markdown(report: dict) -> str:
              f"final: {p['final_episodes']} episodes (env seeds 20,000 + seed + i), deterministic actions; the "
              "same protocol as `wme train`.",
              f"- {report['score']}.", f"- difference: {report['difference']}.", f"- timing: {report['timing']}.",
-             f"- peers: d3rlpy {', '.join(report['algos'])} with their papers' settings "
-             "(`wme.bench.peers.algos.PEER_SETTINGS`); wme: "
+             f"- peers: {', '.join(report['algos'])} with their papers' settings "
+             "(`wme.bench.peers.algos.PEER_SETTINGS`), "
+             + ("d3rlpy's implementations" if report.get("backend", "d3rlpy") == "d3rlpy" else
+                "wme's JAX implementations of d3rlpy's algorithms (checked against d3rlpy update for update)")
+             + "; wme: "
              + (", ".join(f"`{g['dir']}` ({g['label']}"
                           + (": a report that records no settings, taken as the plain preset" if g["assumed_preset"]
                              else "") + ")" for g in report["wme_grids"]) or "none given") + ".", ""]
