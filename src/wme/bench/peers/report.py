@@ -215,7 +215,7 @@ def report_markdown(report: dict) -> str:
             lines.append(f"- {name}: final {_fmt_diff(d['final'])}; last-evaluations mean "
                          f"{_fmt_diff(d['last_evals_mean'])}")
         lines.append("")
-    lines.append(f"Created {report['created']} on {report['machine'].get('processor')} "
+    lines.append(f"Created {report['created']} on {report['machine'].get('cpu_model') or report['machine'].get('processor')} "
                  f"({report['machine'].get('cpu_count')} CPUs), JAX {report['machine'].get('jax')}.")
     return "\n".join(lines) + "\n"
 
