@@ -75,8 +75,8 @@ def _d3rlpy_peer(name, data, settings, total):
     torch.set_num_threads(1)
     d3rlpy.seed(0)
     if name == "td3bc":
-        cfg = d3rlpy.algos.TD3PlusBCConfig(batch_size=64, observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(),
-                                           **settings)
+        cfg = d3rlpy.algos.TD3PlusBCConfig(
+            batch_size=64, observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(), **settings)
     else:
         schedule = d3rlpy.optimizers.CosineAnnealingLRFactory(T_max=total)
         cfg = d3rlpy.algos.IQLConfig(batch_size=64, reward_scaler=d3rlpy.preprocessing.ReturnBasedRewardScaler(

@@ -16,7 +16,8 @@ Cell directory::
 Training is the peer's update step on minibatches of ``batch_size`` rows drawn uniformly with replacement
 from the dataset's N transitions, the distribution d3rlpy's replay buffer samples from (d3rlpy: indices from
 numpy's global generator seeded by ``d3rlpy.seed(seed)``, one ``algo.update`` per minibatch; jax: indices
-from ``jax.random``, the updates between two evaluations in one compiled scan). The transitions are wme's rows as they are (s, a, r, s', terminal): a terminal row does
+from ``jax.random``, the updates between two evaluations in one compiled scan). The transitions are wme's
+rows as they are (s, a, r, s', terminal): a terminal row does
 not bootstrap, a time-out row does. torch runs on one thread; JAX on what the process is given.
 """
 

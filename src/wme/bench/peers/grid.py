@@ -96,7 +96,8 @@ def run_peers_grid(algos: Sequence[str] = ("td3bc", "iql"), datasets: Sequence[s
     (None: the preset's
     num_iterations x mstep_steps, 240,000 for cpu); evaluated by :func:`~wme.bench.peers.protocol.wme_protocol`.
     ``report_only``: run nothing, report the cells finished so far. ``backend``: "d3rlpy" (d3rlpy's
-    implementations) or "jax" (wme's of TD3+BC and IQL, :mod:`wme.bench.peers.trainers`). Returns the report dict. Everything is
+    implementations) or "jax" (wme's of TD3+BC and IQL, :mod:`wme.bench.peers.trainers`). Returns the report
+    dict. Everything is
     checked (peers known, d3rlpy installed, datasets found, wme directories readable) before any cell runs."""
     from wme.data.loaders import locate
     from wme.bench.peers.report import build_report, write_report

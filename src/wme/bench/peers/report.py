@@ -151,7 +151,8 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
                      "differences": diffs}
     return {
         "title": "wme beside the offline RL algorithms a user would pick instead: D4RL-normalised scores",
-        "preset": preset, "algos": list(algos), "backend": backend, "seeds": [int(s) for s in seeds], "protocol": want_protocol,
+        "preset": preset, "algos": list(algos), "backend": backend, "seeds": [int(s) for s in seeds],
+        "protocol": want_protocol,
         "peer_settings": {a: PEER_SETTINGS[a] for a in algos},
         "wme_grids": [{"dir": g["dir"], "label": g["label"], "preset": g["preset"],
                        "assumed_preset": bool(g.get("assumed_preset"))} for g in wme_grids],
@@ -215,7 +216,8 @@ def report_markdown(report: dict) -> str:
             lines.append(f"- {name}: final {_fmt_diff(d['final'])}; last-evaluations mean "
                          f"{_fmt_diff(d['last_evals_mean'])}")
         lines.append("")
-    lines.append(f"Created {report['created']} on {report['machine'].get('cpu_model') or report['machine'].get('processor')} "
+    cpu = report['machine'].get('cpu_model') or report['machine'].get('processor')
+    lines.append(f"Created {report['created']} on {cpu} "
                  f"({report['machine'].get('cpu_count')} CPUs), JAX {report['machine'].get('jax')}.")
     return "\n".join(lines) + "\n"
 

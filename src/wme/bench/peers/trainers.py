@@ -213,7 +213,8 @@ def trainer_identity(backend: str) -> dict:
     choice)."""
     if check_backend(backend, []) == "d3rlpy":
         d3rlpy, torch = import_peers()
-        return {"sampler": "uniform rows, numpy", "d3rlpy": d3rlpy.__version__, "torch": torch.__version__.split("+")[0]}
+        return {"sampler": "uniform rows, numpy", "d3rlpy": d3rlpy.__version__,
+                "torch": torch.__version__.split("+")[0]}
     import jax
 
     return {"backend": "jax", "sampler": "uniform rows, jax.random", "jax": jax.__version__}
