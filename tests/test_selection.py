@@ -210,6 +210,7 @@ def test_selection_benchmark_end_to_end(run, smoke_cache, in_smoke_cache, tmp_pa
     assert d["n"] == 2 and d["mean"] == pytest.approx(np.mean(
         [rec["rules"]["wme"]["regret"] - rec["rules"]["last"]["regret"] for rec in res["runs"]]))
     assert "| hopper-medium | 2 | 4 |" in (bench / "selection.md").read_text()
+    assert (bench / "selection.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # one ERM model for the dataset and seed, fitted for the first run and read back for the second; both runs'
     # cost counts its fit
     assert sorted(p.name for p in (bench / "models").iterdir()) == ["hopper-medium_seed0"]

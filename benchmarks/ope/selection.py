@@ -6,8 +6,9 @@ wme's weighted-model OPE (alpha 0.2), ERM and FQE against the best snapshot in h
     WME_DATA_DIR=/work/cache/d4rl-200k python benchmarks/ope/selection.py --runs RUN [RUN ...] \
         --rules wme erm fqe --preset cpu --out /work/runs/iss35/selection
 
-Writes OUT/selection.json (every run's choices, estimates, Spearman, compute) and OUT/selection.md (regret mean
-± std over runs per dataset, paired differences with Student-t intervals). Re-running resumes (the model and
+Writes OUT/selection.json (every run's choices, estimates, Spearman, compute), OUT/selection.md (regret mean
+± std over runs per dataset, paired differences with Student-t intervals) and OUT/selection.png (every run's
+regret per rule). Re-running resumes (the model and
 every estimate are cached under OUT/<run>/).
 """
 

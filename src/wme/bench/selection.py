@@ -162,7 +162,8 @@ def run_benchmark(run_dirs: Sequence, rules: Sequence[str] = ("wme", "erm", "fqe
                   every: int = 1) -> dict:
     """Every run of ``run_dirs`` (each selection cached in ``out/<grand-parent>__<parent>__<run name>/``, e.g.
     ``hopper-medium__alpha0__seed1`` for a ``wme bench d4rl`` cell), summarised; writes
-    ``out/selection.json`` and ``out/selection.md``. Resumable."""
+    ``out/selection.json``, ``out/selection.md`` and ``out/selection.png`` (per-run regrets,
+    :mod:`wme.bench.selection_plot`). Resumable."""
     from wme.bench.common import _write_json
 
     bad = [r for r in rules if r not in ("last", *RULES)]
@@ -181,6 +182,9 @@ def run_benchmark(run_dirs: Sequence, rules: Sequence[str] = ("wme", "erm", "fqe
     res = {"meta": meta, "preset": preset, "seed": seed, "every": every, "summary": summary, "runs": records}
     _write_json(out / "selection.json", res)
     (out / "selection.md").write_text(report_markdown(summary, records, meta))
+    from wme.bench.selection_plot import plot_regrets
+
+    plot_regrets(summary, str(out / "selection.png"))
     return res
 
 
