@@ -7,6 +7,8 @@ extra brings d3rlpy and torch).
 
   td3bc  d3rlpy's TD3+BC as ``wme bench peers`` trains it (``wme.bench.peers``: alpha 2.5, state
          normalisation, batch 256), ``--steps`` updates after ``--warmup``, torch on ``--threads`` threads
+  jax    wme's JAX TD3+BC (``wme bench peers --backend jax``: d3rlpy's algorithm update for update), the same
+         rows and settings, ``--steps`` updates in one compiled scan after the compiling call
   sac    d3rlpy's SAC (2 x 256 actor and 2 critics of 2 x 256, batch 256, its other defaults) on the rows,
          ``--steps`` updates after ``--warmup``; wme's SAC (``precision_auto.py``'s sac piece: 2 x 256, batch 256,
          sampling in the graph, precision "auto", on 100,000 Hopper-shaped random rows; the median of 3 calls
@@ -60,6 +62,18 @@ def td3bc_rate(data, steps: int, warmup: int, threads: int) -> dict:
             "d3rlpy": d3rlpy.__version__, "torch": torch.__version__}
 
 
+def jax_td3bc_rate(data, steps: int) -> dict:
+    """wme's JAX TD3+BC as ``wme bench peers --backend jax`` trains it (``wme.bench.peers.trainers.JaxTrainer``:
+    the same settings, ``steps`` updates in one compiled scan, sampling included), timed on the second call."""
+    from wme.bench.peers.trainers import make_trainer
+
+    trainer = make_trainer("jax", "td3bc", data, 240_000, 1)
+    trainer.train(steps)  # compiles
+    t0 = time.perf_counter()
+    trainer.train(steps)
+    return {"updates_per_second": steps / (time.perf_counter() - t0), "steps": steps}
+
+
 def sac_rate(data, steps: int, warmup: int, threads: int) -> dict:
     """d3rlpy's SAC with wme's SAC sizes (actor and critics 2 x 256, 2 critics, batch 256; d3rlpy's other
     defaults), created for the rows' shapes; ``algo.update`` on uniform minibatches, sampling included."""
@@ -103,6 +117,10 @@ def main():
     out["loadavg"]["td3bc"] = os.getloadavg()[0]
     out["td3bc"] = td3bc_rate(data, args.steps, args.warmup, args.threads)
     print("d3rlpy TD3+BC", out["td3bc"], flush=True)
+    out["loadavg"]["jax_td3bc"] = os.getloadavg()[0]
+    out["jax_td3bc"] = jax_td3bc_rate(data, args.steps)
+    print("wme's JAX TD3+BC", out["jax_td3bc"], flush=True)
+    out["jax_td3bc_over_td3bc"] = out["jax_td3bc"]["updates_per_second"] / out["td3bc"]["updates_per_second"]
     out["loadavg"]["d3rlpy_sac"] = os.getloadavg()[0]
     out["d3rlpy_sac"] = sac_rate(data, args.steps, args.warmup, args.threads)
     print("d3rlpy SAC", out["d3rlpy_sac"], flush=True)

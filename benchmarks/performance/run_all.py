@@ -14,7 +14,7 @@ disturbs another's timing; each writes a JSON into ``--out``):
   cost_curves     cost_curves.py           ERM epoch, E-step and 10,000 M-step iterations at 100k ... 1M rows
   quality         precision_quality.py     float32 vs bf16: ensemble NLL, ratio accuracy, c_hat, SAC return
   precision_auto  precision_auto.py        "auto" vs float32 vs bf16 in one process (ensemble, ratio, SAC, M-step)
-  peers_row       ../peers/td3bc_row.py    d3rlpy TD3+BC and SAC updates/s beside wme's cpu-preset M-step and SAC, one process
+  peers_row       ../peers/td3bc_row.py    d3rlpy TD3+BC and SAC updates/s beside wme's JAX TD3+BC, cpu-preset M-step and SAC
 
 A step whose JSON is already in ``--out`` is skipped (``--force`` reruns it), so a killed run resumes.
 Datasets come from ``$WME_DATA_DIR`` (hopper-medium etc.; ``wme data build``), also with ``--quick`` for
@@ -131,6 +131,8 @@ def summary(out: str) -> str:
         f"{pr['wme_mstep']['updates_per_second']:.1f} SAC updates/s ({pr['wme_over_td3bc']:.2f}x), same rows, one process"
         + (f"; d3rlpy SAC {pr['d3rlpy_sac']['updates_per_second']:.1f} updates/s, wme SAC "
            f"{pr['wme_sac']['updates_per_second']:.1f} ({pr['wme_sac_over_d3rlpy_sac']:.2f}x)" if "wme_sac" in pr else "")
+        + (f"; wme's JAX TD3+BC {pr['jax_td3bc']['updates_per_second']:.1f} updates/s "
+           f"({pr['jax_td3bc_over_td3bc']:.2f}x d3rlpy's)" if "jax_td3bc" in pr else "")
         if pr else "not run")
     return text
 
