@@ -32,6 +32,10 @@ STATE_FILES = {"d3rlpy": "state.pt", "jax": "state.pkl"}
 JAX_PEERS = ("td3bc", "iql")
 """The peers with a JAX implementation."""
 
+INIT_FOLD = 2 ** 31 - 1
+"""The JAX peers' networks start from ``fold_in(PRNGKey(seed), INIT_FOLD)``; their updates after n from
+``fold_in(PRNGKey(seed), n)`` (:func:`wme.baselines.offline_chunk.chunk_key`), n < INIT_FOLD."""
+
 
 def check_backend(backend: str, algos) -> str:
     """``backend`` if known and it implements every peer of ``algos``; ValueError naming the problem."""
@@ -149,7 +153,7 @@ class JaxTrainer:
         from wme.baselines.offline_chunk import device_rows
 
         self.jax, self.seed, self.name = jax, int(seed), algo_name
-        key = jax.random.fold_in(jax.random.PRNGKey(int(seed)), -1 % (2 ** 31))  # the initialisation's key
+        key = jax.random.fold_in(jax.random.PRNGKey(int(seed)), INIT_FOLD)  # the initialisation's key
         if algo_name == "td3bc":
             self.cfg = td3bc.TD3BCConfig(**{k: PEER_SETTINGS["td3bc"][k] for k in (
                 "alpha", "batch_size", "actor_learning_rate", "critic_learning_rate", "target_smoothing_sigma",
@@ -158,7 +162,7 @@ class JaxTrainer:
             self.rows = device_rows(data, self.mean, self.std)
             self.state = td3bc.init_td3bc(key, data.obs_dim, data.act_dim, self.cfg)
             self.update = functools.partial(td3bc.td3bc_update, self.cfg)
-            self.policy = jax.jit(lambda p, o: td3bc.policy_action(p, o))
+            self.policy = jax.jit(td3bc.policy_action)
         elif algo_name == "iql":
             s = PEER_SETTINGS["iql"]
             self.cfg = iql.IQLConfig(expectile=s["expectile"], weight_temp=s["weight_temp"],
@@ -169,7 +173,7 @@ class JaxTrainer:
             self.rows = device_rows(data, self.mean, self.std, iql.reward_scale(data, self.cfg.reward_multiplier))
             self.state = iql.init_iql(key, data.obs_dim, data.act_dim, total_updates, self.cfg)
             self.update = functools.partial(iql.iql_update, self.cfg, int(total_updates))
-            self.policy = jax.jit(lambda p, o: iql.policy_action(p, o))
+            self.policy = jax.jit(iql.policy_action)
         else:
             raise ValueError(f"the jax backend implements {', '.join(JAX_PEERS)}, not {algo_name!r}")
         self.step = 0
