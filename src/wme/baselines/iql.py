@@ -13,7 +13,7 @@ One update on a minibatch (s, a, r, s', d) of B rows (rewards already scaled), i
   targets: Q'_j <- tau Q_j + (1 - tau) Q'_j
 
 mu is an MLP (S -> 256 -> 256 -> A, ReLU); log sigma = -5 + 7 sigmoid(p) with a state-independent parameter
-p (A,) starting at 0; V(s) and Q_j(s, a) = MLP(concat(s, a)) are MLPs -> 1; torch's default initialisation;
+p (A,) starting at 0; V(s) = MLP(s) -> 1 and Q_j(s, a) = MLP(concat(s, a)) -> 1; torch's default initialisation;
 Adam (betas 0.9 / 0.999, eps 1e-8) for the actor, whose learning rate follows a cosine from its value to 0
 over ``total_updates`` (torch's CosineAnnealingLR, stepped after every update), and for critics + value
 together at a constant rate. These are d3rlpy 2.8's choices (``IQLImpl``, ``NormalPolicy`` with
