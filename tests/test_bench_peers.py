@@ -278,3 +278,20 @@ def test_the_jax_backend_refuses_a_peer_it_does_not_implement(capsys):
 
     assert main(["bench", "peers", "--algos", "cql", "--preset", "smoke", "--backend", "jax"]) == 2
     assert "the jax backend implements td3bc, iql, not cql" in capsys.readouterr().err
+
+
+def test_a_real_ratio_1_control_is_set_against_every_alpha_of_the_plain_preset(grids, smoke_cache):
+    """With every minibatch row from the data no model row reaches the policy, so the control run at alpha 0
+    stands for every alpha: each plain alpha gets its difference to it (here a second alpha made from the
+    first one's cells, so its difference equals the first's)."""
+    from wme.bench.peers.report import build_report
+
+    wme = read_wme_grid(grids["root"] / "wme")
+    control = read_wme_grid(grids["root"] / "control")
+    wme["methods"]["wme smoke alpha=0.2"] = dict(wme["methods"]["wme smoke alpha=0"])
+    results = G.finished_peer_cells(grids["root"] / "peers", ["td3bc"], ["hopper-medium"], SEEDS)
+    rep = build_report(results, ["td3bc"], ["hopper-medium"], SEEDS, "smoke", wme_protocol("smoke"), [wme, control])
+    d = rep["rows"]["hopper-medium"]["differences"]
+    a0 = d["wme smoke alpha=0 − wme smoke real_ratio=1 alpha=0"]["final"]
+    a2 = d["wme smoke alpha=0.2 − wme smoke real_ratio=1 alpha=0"]["final"]
+    assert a0["difference"] == pytest.approx(a2["difference"]) and a0["ci"] == pytest.approx(a2["ci"])

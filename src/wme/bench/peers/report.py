@@ -141,8 +141,12 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
         for m, v in methods.items():  # the plain preset minus each of its controls (same alpha, other settings)
             if v["kind"] == "wme" and not m.startswith(plain):
                 alpha = m.rsplit("alpha=", 1)[-1]
-                base = f"{plain}{alpha}"
-                if base in methods:
+                # real_ratio 1: no model row reaches the policy, so alpha cannot matter: every plain alpha
+                alphas = ([k[len(plain):] for k in methods if k.startswith(plain)] if " real_ratio=1 " in m
+                          else [alpha])
+                for base in [f"{plain}{x}" for x in alphas]:
+                    if base not in methods:
+                        continue
                     diffs[f"{base} − {m}"] = {
                         "final": welch(methods[base]["final"]["values"], v["final"]["values"]),
                         "last_evals_mean": welch(methods[base]["last_evals_mean"]["values"],
