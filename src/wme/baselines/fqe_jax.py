@@ -34,6 +34,7 @@ import numpy as np
 import optax
 
 from wme.baselines.nets import init_mlp, mlp, standard_scaler
+from wme.baselines.offline_chunk import device_rows
 from wme.data import Dataset
 
 EPOCHS = 10
@@ -137,9 +138,7 @@ def fqe_evaluate_batch(data: Dataset, policies: Sequence[Callable], *, gamma: fl
     next_act, a0 = np.stack(next_act).astype(np.float32), np.stack(a0).astype(np.float32)
     mean, std = standard_scaler(obs, cfg.observation_scaler)
     scale = lambda x: jnp.asarray((x - mean) / std, jnp.float32)
-    dev = {"obs": scale(obs), "actions": jnp.asarray(data.actions, jnp.float32),
-           "rewards": jnp.asarray(data.rewards, jnp.float32), "next_obs": scale(nxt),
-           "terminals": jnp.asarray(data.terminals, jnp.float32)}
+    dev = device_rows(data, mean, std)
     k = len(policies)
     per_epoch = -(-cfg.n_steps // EPOCHS) if cfg.n_steps >= EPOCHS else 1
     epochs = EPOCHS if cfg.n_steps >= EPOCHS else cfg.n_steps

@@ -128,6 +128,8 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
                 if mine:
                     methods[label] = _method(mine, sorted(mine), "wme")
                     methods[label]["dir"] = g["dir"]
+                    # every minibatch row from the data: no model row reaches the policy, alpha cannot matter
+                    methods[label]["alpha_free"] = float(g["config"].get("real_ratio") or 0.0) >= 1.0
         peers = {m: v for m, v in methods.items() if v["kind"] == "peer" and v["final"]["n"]}
         best = max(peers, key=lambda m: peers[m]["final"]["mean"]) if peers else None
         diffs = {}
@@ -141,9 +143,7 @@ def build_report(results: dict, algos: Sequence[str], datasets: Sequence[str], s
         for m, v in methods.items():  # the plain preset minus each of its controls (same alpha, other settings)
             if v["kind"] == "wme" and not m.startswith(plain):
                 alpha = m.rsplit("alpha=", 1)[-1]
-                # real_ratio 1: no model row reaches the policy, so alpha cannot matter: every plain alpha
-                alphas = ([k[len(plain):] for k in methods if k.startswith(plain)] if " real_ratio=1 " in m
-                          else [alpha])
+                alphas = [k[len(plain):] for k in methods if k.startswith(plain)] if v["alpha_free"] else [alpha]
                 for base in [f"{plain}{x}" for x in alphas]:
                     if base not in methods:
                         continue

@@ -12,6 +12,7 @@ backend's file.
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import pickle
@@ -136,6 +137,13 @@ class D3rlpyTrainer:
         return state
 
 
+@functools.lru_cache(maxsize=16)
+def _update_fn(update, *settings):
+    """One ``functools.partial(update, *settings)`` per value of the settings, so the cells of one process share
+    the compiled chunk (:func:`wme.baselines.offline_chunk.chunk_fn` caches by the function object)."""
+    return functools.partial(update, *settings)
+
+
 class JaxTrainer:
     """wme's JAX implementation: the updates of one ``train(n)`` call in one compiled scan whose minibatches
     and noise come from ``fold_in(PRNGKey(seed), updates so far)`` (a function of the seed and the count
@@ -144,8 +152,6 @@ class JaxTrainer:
     backend = "jax"
 
     def __init__(self, algo_name: str, data, total_updates: int, seed: int):
-        import functools
-
         import jax
 
         from wme.baselines import iql, td3bc
@@ -161,7 +167,7 @@ class JaxTrainer:
             self.mean, self.std = standard_scaler(data.observations, "standard")
             self.rows = device_rows(data, self.mean, self.std)
             self.state = td3bc.init_td3bc(key, data.obs_dim, data.act_dim, self.cfg)
-            self.update = functools.partial(td3bc.td3bc_update, self.cfg)
+            self.update = _update_fn(td3bc.td3bc_update, self.cfg)
             self.policy = jax.jit(td3bc.policy_action)
         elif algo_name == "iql":
             s = PEER_SETTINGS["iql"]
@@ -172,7 +178,7 @@ class JaxTrainer:
             self.mean, self.std = standard_scaler(data.observations, "none")
             self.rows = device_rows(data, self.mean, self.std, iql.reward_scale(data, self.cfg.reward_multiplier))
             self.state = iql.init_iql(key, data.obs_dim, data.act_dim, total_updates, self.cfg)
-            self.update = functools.partial(iql.iql_update, self.cfg, int(total_updates))
+            self.update = _update_fn(iql.iql_update, self.cfg, int(total_updates))
             self.policy = jax.jit(iql.policy_action)
         else:
             raise ValueError(f"the jax backend implements {', '.join(JAX_PEERS)}, not {algo_name!r}")
