@@ -121,3 +121,41 @@ def test_bad_input():
         fqe_evaluate_batch(data, [_constant(0.0), lambda o, k: jnp.zeros(o.shape[:-1] + (2,))], config=CFG)
     with pytest.raises(ValueError, match="outside the task's bounds"):
         fqe_evaluate_batch(data, [_constant(2.0)], config=CFG, action_bounds=([-1.0], [1.0]))
+
+
+def test_a_killed_fit_resumes_from_its_checkpoint_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    from wme.baselines import fqe_jax
+
+    data = _linear_state_data(n_episodes=3, length=40)
+    cfg = FQEConfig(n_steps=200, hidden_sizes=(16,), target_update_interval=20, learning_rate=1e-3, batch_size=32,
+                    n_critics=2, observation_scaler="standard")
+    pols = [_constant(0.0), _constant(0.5)]
+    whole = fqe_evaluate_batch(data, pols, gamma=0.9, seed=3, config=cfg)
+    ckpt = tmp_path / "fit.ckpt"
+    save = fqe_jax._save_checkpoint
+
+    def killed_after_part_4(path, fp, epoch, *a):
+        save(path, fp, epoch, *a)
+        if epoch == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(fqe_jax, "_save_checkpoint", killed_after_part_4)
+    with pytest.raises(KeyboardInterrupt):
+        fqe_evaluate_batch(data, pols, gamma=0.9, seed=3, config=cfg, checkpoint=ckpt)
+    monkeypatch.setattr(fqe_jax, "_save_checkpoint", save)
+    ran = []
+    run = fqe_jax._epoch_fn
+
+    def counted(*a):  # the resumed call runs only the 6 parts left
+        fn, init = run(*a)
+        return (lambda *b: ran.append(1) or fn(*b)), init
+
+    monkeypatch.setattr(fqe_jax, "_epoch_fn", counted)
+    resumed = fqe_evaluate_batch(data, pols, gamma=0.9, seed=3, config=cfg, checkpoint=ckpt)
+    assert len(ran) == 6
+    for w, r in zip(whole, resumed):
+        np.testing.assert_array_equal(w.initial_values, r.initial_values)
+        np.testing.assert_array_equal(w.estimate_curve, r.estimate_curve)
+        np.testing.assert_array_equal(w.losses, r.losses)
+    with pytest.raises(ValueError, match="checkpoint of another FQE fit"):  # another seed: another fit
+        fqe_evaluate_batch(data, pols, gamma=0.9, seed=4, config=cfg, checkpoint=ckpt)

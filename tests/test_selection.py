@@ -275,6 +275,7 @@ def test_a_cached_estimate_of_other_settings_is_recomputed(run, in_smoke_cache, 
     first = wme.select_policy("hopper-medium", snaps, "fqe", preset="smoke", out=tmp_path)
     again = wme.select_policy("hopper-medium", snaps, "fqe", preset="smoke", out=tmp_path)
     assert [r["seconds"] for r in again.ranking] == [r["seconds"] for r in first.ranking]  # read, not refitted
+    assert not list((tmp_path / "estimates" / "fqe").glob("*.ckpt"))  # the fit's checkpoint, gone once kept
     smoke = C.ope_preset
 
     def longer(name, **kw):

@@ -105,14 +105,61 @@ def _values(params, s0, a0):
     return jax.vmap(lambda p, a: jnp.mean(jax.vmap(lambda ad: _ensemble_q(p, s0, ad))(a), axis=(0, 1)))(params, a0)
 
 
+def _fingerprint(arrays: Sequence[np.ndarray], **settings) -> str:
+    """sha256 of the arrays' bytes and the settings: a checkpoint is resumed only by the same fit."""
+    import hashlib
+    import json
+
+    h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _save_checkpoint(path, fingerprint: str, epoch: int, seconds: float, losses: list, curve: list, state) -> None:
+    """Publish the fit after ``epoch`` + 1 parts atomically (flax msgpack: the state and the curves so far)."""
+    from flax import serialization
+
+    from wme.rundir import write_bytes_atomic
+
+    blob = serialization.msgpack_serialize({
+        "fingerprint": fingerprint, "epoch": int(epoch), "seconds": float(seconds),
+        "losses": np.asarray(losses, np.float64), "curve": np.asarray(curve, np.float64),
+        "state": serialization.to_state_dict(jax.device_get(state))})
+    write_bytes_atomic(path, blob)
+
+
+def _load_checkpoint(path, fingerprint: str, template):
+    """(next epoch, seconds so far, losses, curve, state) from ``path``, or None when there is none; a checkpoint
+    of another fit (other data, policies, settings or seed) is refused (ValueError)."""
+    import os
+
+    from flax import serialization
+
+    if path is None or not os.path.isfile(path):
+        return None
+    with open(path, "rb") as f:
+        d = serialization.msgpack_restore(f.read())
+    if d.get("fingerprint") != fingerprint:
+        raise ValueError(f"{path} is the checkpoint of another FQE fit (other data, policies, settings or seed); "
+                         "delete it or give another checkpoint path")
+    state = serialization.from_state_dict(template, d["state"])
+    return (int(d["epoch"]) + 1, float(d["seconds"]), [np.asarray(x) for x in d["losses"]],
+            [np.asarray(x) for x in d["curve"]], state)
+
+
 def fqe_evaluate_batch(data: Dataset, policies: Sequence[Callable], *, gamma: float = 0.99, seed: int = 0,
-                       config=None, progress: bool = False, action_bounds=None, action_samples: int = 1) -> list:
+                       config=None, progress: bool = False, action_bounds=None, action_samples: int = 1,
+                       checkpoint=None) -> list:
     """FQE's estimate of eta^pi for every policy of ``policies`` (each ``(obs, key) -> action``), one
-    :class:`~wme.baselines.fqe.FQEResult` per policy, in order; ``seconds`` is the whole call's wall time
-    divided by K. ``config``: a :class:`~wme.baselines.fqe.FQEConfig` (its d3rlpy-only fields ``device`` and
+    :class:`~wme.baselines.fqe.FQEResult` per policy, in order; ``seconds`` is the whole fit's wall time
+    (resumed parts included) divided by K. ``config``: a :class:`~wme.baselines.fqe.FQEConfig` (its d3rlpy-only fields ``device`` and
     ``torch_threads`` are unused). ``config.n_steps`` is rounded up to 10 equal parts (``FQEResult.steps``).
     ``action_bounds`` = (low, high): a policy with actions outside is refused (ValueError). ``action_samples``:
-    D, the draws of each policy's action per state (1 for deterministic policies: every draw is the same)."""
+    D, the draws of each policy's action per state (1 for deterministic policies: every draw is the same).
+    ``checkpoint``: a file path; the fit is saved there after each of its 10 parts and a re-run with the same
+    data, policies' actions, settings and seed resumes from it (the same result as an uninterrupted fit; one
+    of another fit is refused). The caller deletes it once the results are kept."""
     from wme.baselines.fqe_common import FQEConfig, FQEResult, _check_policy, batched_actions
 
     t_start = time.perf_counter()
@@ -150,16 +197,30 @@ def fqe_evaluate_batch(data: Dataset, policies: Sequence[Callable], *, gamma: fl
     params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (k, *x.shape)), one)
     state = (params, params, init_opt(params))
     s0_dev, a0_dev, next_dev = scale(s0), jnp.asarray(a0), jnp.asarray(next_act)
-    losses, curve = [], []
+    losses, curve, first, before = [], [], 0, 0.0
+    fp = None
+    if checkpoint is not None:
+        fp = _fingerprint([obs, nxt, s0, np.asarray(data.actions), np.asarray(data.rewards),
+                           np.asarray(data.terminals), next_act, a0], gamma=float(gamma), seed=int(seed), k=k,
+                          steps=per_epoch * epochs, config={f: getattr(cfg, f) for f in (
+                              "n_steps", "batch_size", "learning_rate", "target_update_interval", "hidden_sizes",
+                              "n_critics", "observation_scaler")})
+        resumed = _load_checkpoint(checkpoint, fp, state)
+        if resumed is not None:
+            first, before, losses, curve, state = resumed
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=epochs * per_epoch, desc=f"FQE ({k} policies)", unit="step")
+        bar = tqdm(total=epochs * per_epoch, initial=first * per_epoch, desc=f"FQE ({k} policies)", unit="step")
     for e, key in enumerate(jax.random.split(key_fit, epochs)):
+        if e < first:
+            continue
         state, loss = run(state, dev, next_dev, key, jnp.int32(e * per_epoch))
         losses.append(np.asarray(loss, np.float64))
         curve.append(np.asarray(_values(state[0], s0_dev, a0_dev), np.float64).mean(axis=1))
+        if checkpoint is not None:
+            _save_checkpoint(checkpoint, fp, e, before + time.perf_counter() - t_start, losses, curve, state)
         if bar is not None:
             bar.update(per_epoch)
     if bar is not None:
@@ -169,7 +230,7 @@ def fqe_evaluate_batch(data: Dataset, policies: Sequence[Callable], *, gamma: fl
         bad = np.flatnonzero(~np.all(np.isfinite(values), axis=1)).tolist()
         raise FloatingPointError(f"FQE's Q values at the start states are not finite for policies {bad} "
                                  "(the fit diverged)")
-    seconds = (time.perf_counter() - t_start) / k
+    seconds = (before + time.perf_counter() - t_start) / k
     m = values.shape[1]
     out = []
     for j in range(k):

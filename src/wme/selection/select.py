@@ -16,7 +16,8 @@ presets (:func:`wme.bench.ope.ope_preset`: ``smoke`` or ``cpu``); every candidat
 
 With ``out``, the work is cached and a re-run resumes: ``out/model/`` holds the ERM model (fitted once
 per dataset, preset and seed; shared by every method and candidate, guarded by ``out/model/fit.json``),
-``out/estimates/<method>/<candidate>.json`` each candidate's estimate, and ``out/ranking.json`` /
+``out/estimates/<method>/<candidate>.json`` each candidate's estimate (FQE's one fit of all candidates is
+checkpointed after each tenth of its steps in ``out/estimates/fqe/fit-<id>.ckpt`` until they are kept), and ``out/ranking.json`` /
 ``out/ranking.md`` the ranking.
 """
 
@@ -133,15 +134,17 @@ def _estimate(sub, cand: Candidate, method: str, alpha: float, cfg, task, seed: 
     return {"estimate": r.estimate, "standard_error": r.standard_error, **diag, "seconds": time.perf_counter() - t0}
 
 
-def _fqe_batch(sub, cands: list, cfg, task, seed: int, progress: bool) -> list:
+def _fqe_batch(sub, cands: list, cfg, task, seed: int, progress: bool, checkpoint=None) -> list:
     """The jax backend's FQE of every candidate in one fit (:func:`wme.baselines.fqe_jax.fqe_evaluate_batch`:
-    shared initialisation and minibatches); ``seconds``: the fit's wall time / K."""
+    shared initialisation and minibatches, resumed from ``checkpoint`` when given); ``seconds``: the fit's
+    wall time / K."""
     from wme.baselines.fqe_jax import fqe_evaluate_batch
     from wme.api import MUJOCO_TASKS
     from wme.eval.scores import task_action_bounds
 
     res = fqe_evaluate_batch(sub, [c.policy for c in cands], gamma=cfg.gamma, seed=seed, config=cfg.fqe,
-                             progress=progress, action_bounds=task_action_bounds(task) if task in MUJOCO_TASKS else None)
+                             progress=progress, action_bounds=task_action_bounds(task) if task in MUJOCO_TASKS else None,
+                             checkpoint=checkpoint)
     return [{"estimate": r.estimate, "standard_error": r.standard_error, "ess": None, "diverged_fraction": None,
              "estimate_curve": r.estimate_curve, "seconds": r.seconds} for r in res]
 
@@ -225,9 +228,16 @@ def select_policy(dataset, candidates, method: str = "simplified", *, alpha: flo
         recs.append(None if rec is None or rec.get("key") != key or cand.source == "callable" else rec)
     todo = [j for j, r in enumerate(recs) if r is None]
     if method == "fqe" and cfg.fqe.backend == "jax" and todo:  # one compiled fit for all of them
-        for j, est in zip(todo, _fqe_batch(sub, [cands[j] for j in todo], cfg, task, seed, progress)):
+        ckpt = None  # the fit's parts so far, named by the candidates it fits: a killed selection resumes it
+        if out is not None:
+            ident = hashlib.sha256(json.dumps([keys[j] for j in todo], sort_keys=True).encode()).hexdigest()[:16]
+            ckpt = out / "estimates" / tag / f"fit-{ident}.ckpt"
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+        for j, est in zip(todo, _fqe_batch(sub, [cands[j] for j in todo], cfg, task, seed, progress, ckpt)):
             recs[j] = {"key": keys[j], **est}
             _publish(paths[j], recs[j])
+        if ckpt is not None:
+            ckpt.unlink(missing_ok=True)
         todo = []
     for j in tqdm(todo, desc=f"select ({tag})", disable=not progress, leave=False):
         recs[j] = {"key": keys[j], **_estimate(sub, cands[j], method, alpha, cfg, task, seed, erm)}
