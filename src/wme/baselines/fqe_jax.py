@@ -153,10 +153,11 @@ def fqe_evaluate_batch(data: Dataset, policies: Sequence[Callable], *, gamma: fl
                        checkpoint=None) -> list:
     """FQE's estimate of eta^pi for every policy of ``policies`` (each ``(obs, key) -> action``), one
     :class:`~wme.baselines.fqe.FQEResult` per policy, in order; ``seconds`` is the whole fit's wall time
-    (resumed parts included) divided by K. ``config``: a :class:`~wme.baselines.fqe.FQEConfig` (its d3rlpy-only fields ``device`` and
-    ``torch_threads`` are unused). ``config.n_steps`` is rounded up to 10 equal parts (``FQEResult.steps``).
-    ``action_bounds`` = (low, high): a policy with actions outside is refused (ValueError). ``action_samples``:
-    D, the draws of each policy's action per state (1 for deterministic policies: every draw is the same).
+    (resumed parts included) divided by K. ``config``: a :class:`~wme.baselines.fqe.FQEConfig` (its d3rlpy-only
+    fields ``device`` and ``torch_threads`` are unused). ``config.n_steps`` is rounded up to 10 equal parts
+    (``FQEResult.steps``). ``action_bounds`` = (low, high): a policy with actions outside is refused
+    (ValueError). ``action_samples``: D, the draws of each policy's action per state (1 for deterministic
+    policies: every draw is the same).
     ``checkpoint``: a file path; the fit is saved there after each of its 10 parts and a re-run with the same
     data, policies' actions, settings and seed resumes from it (the same result as an uninterrupted fit; one
     of another fit is refused). The caller deletes it once the results are kept."""

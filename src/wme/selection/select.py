@@ -17,8 +17,8 @@ presets (:func:`wme.bench.ope.ope_preset`: ``smoke`` or ``cpu``); every candidat
 With ``out``, the work is cached and a re-run resumes: ``out/model/`` holds the ERM model (fitted once
 per dataset, preset and seed; shared by every method and candidate, guarded by ``out/model/fit.json``),
 ``out/estimates/<method>/<candidate>.json`` each candidate's estimate (FQE's one fit of all candidates is
-checkpointed after each tenth of its steps in ``out/estimates/fqe/fit-<id>.ckpt`` until they are kept), and ``out/ranking.json`` /
-``out/ranking.md`` the ranking.
+checkpointed after each tenth of its steps in ``out/estimates/fqe/fit-<id>.ckpt`` until they are kept), and
+``out/ranking.json`` / ``out/ranking.md`` the ranking.
 """
 
 from __future__ import annotations
@@ -143,8 +143,8 @@ def _fqe_batch(sub, cands: list, cfg, task, seed: int, progress: bool, checkpoin
     from wme.eval.scores import task_action_bounds
 
     res = fqe_evaluate_batch(sub, [c.policy for c in cands], gamma=cfg.gamma, seed=seed, config=cfg.fqe,
-                             progress=progress, action_bounds=task_action_bounds(task) if task in MUJOCO_TASKS else None,
-                             checkpoint=checkpoint)
+                             progress=progress, checkpoint=checkpoint,
+                             action_bounds=task_action_bounds(task) if task in MUJOCO_TASKS else None)
     return [{"estimate": r.estimate, "standard_error": r.standard_error, "ess": None, "diverged_fraction": None,
              "estimate_curve": r.estimate_curve, "seconds": r.seconds} for r in res]
 
