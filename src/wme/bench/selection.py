@@ -16,7 +16,8 @@ regret of a perfect estimator is not 0 but the winner's curse of those evaluatio
 std over runs, the paired differences between rules with Student-t intervals
 (:func:`wme.bench.stats.paired_difference`), and per run the Spearman rank correlation of each estimate with
 the recorded real scores over the snapshots (:func:`wme.bench.ope.metrics.spearman`). The cost of one
-selection (model fit plus K estimates) is recorded per method.
+selection (model fit plus K estimates) is recorded per method. With runs of several datasets, the same summary
+over all of them together (:func:`pooled`) is a last row of each table.
 """
 
 from __future__ import annotations
@@ -92,39 +93,56 @@ def run_selection(run_dir, rules: Sequence[str], preset: str, out, seed: int = 0
     return rec
 
 
+def _row(rs: list[dict], rules: Sequence[str]) -> dict:
+    """The summary of the runs ``rs``: regret mean / std / n per rule, paired differences, mean Spearman, cost."""
+    row = {"runs": len(rs), "regret": {}, "paired": {}, "spearman": {}, "cost_seconds": {}}
+    for rule in ["last", *[q for q in rules if q != "last"]]:
+        reg = [r["rules"][rule]["regret"] for r in rs if rule in r["rules"]]
+        row["regret"][rule] = {"mean": float(np.mean(reg)) if reg else None,
+                               "std": float(np.std(reg, ddof=1)) if len(reg) > 1 else None, "n": len(reg),
+                               "per_run": reg}
+        sp = [r["rules"][rule].get("spearman") for r in rs if rule in r["rules"]]
+        sp = [s for s in sp if s is not None]
+        if rule != "last":
+            row["spearman"][rule] = {"mean": float(np.mean(sp)) if sp else None, "per_run": sp}
+            cost = [r["rules"][rule]["model_fit_seconds"] + r["rules"][rule]["estimate_seconds"] for r in rs
+                    if rule in r["rules"]]
+            row["cost_seconds"][rule] = float(np.mean(cost)) if cost else None
+    for a, b in PAIRS:
+        if a in row["regret"] and b in row["regret"]:
+            ra = [r["rules"][a]["regret"] if a in r["rules"] else None for r in rs]
+            rb = [r["rules"][b]["regret"] if b in r["rules"] else None for r in rs]
+            row["paired"][f"{a}-{b}"] = paired_difference(ra, rb)
+    return row
+
+
 def summarize(records: list[dict], rules: Sequence[str]) -> dict:
     """Per dataset: regret mean / std / n per rule, paired differences (:data:`PAIRS`), mean Spearman."""
-    out = {}
-    for ds in sorted({r["dataset"] for r in records}):
-        rs = [r for r in records if r["dataset"] == ds]
-        row = {"runs": len(rs), "regret": {}, "paired": {}, "spearman": {}, "cost_seconds": {}}
-        for rule in ["last", *[q for q in rules if q != "last"]]:
-            reg = [r["rules"][rule]["regret"] for r in rs if rule in r["rules"]]
-            row["regret"][rule] = {"mean": float(np.mean(reg)) if reg else None,
-                                   "std": float(np.std(reg, ddof=1)) if len(reg) > 1 else None, "n": len(reg),
-                                   "per_run": reg}
-            sp = [r["rules"][rule].get("spearman") for r in rs if rule in r["rules"]]
-            sp = [s for s in sp if s is not None]
-            if rule != "last":
-                row["spearman"][rule] = {"mean": float(np.mean(sp)) if sp else None, "per_run": sp}
-                cost = [r["rules"][rule]["model_fit_seconds"] + r["rules"][rule]["estimate_seconds"] for r in rs
-                        if rule in r["rules"]]
-                row["cost_seconds"][rule] = float(np.mean(cost)) if cost else None
-        for a, b in PAIRS:
-            if a in row["regret"] and b in row["regret"]:
-                ra = [r["rules"][a]["regret"] if a in r["rules"] else None for r in rs]
-                rb = [r["rules"][b]["regret"] if b in r["rules"] else None for r in rs]
-                row["paired"][f"{a}-{b}"] = paired_difference(ra, rb)
-        out[ds] = row
-    return out
+    return {ds: _row([r for r in records if r["dataset"] == ds], rules)
+            for ds in sorted({r["dataset"] for r in records})}
+
+
+def pooled(records: list[dict], rules: Sequence[str]) -> Optional[dict]:
+    """The same summary over the runs of every dataset together (None with fewer than two datasets): each run
+    one paired observation, so the paired differences' n is the number of runs of all datasets. A coarser
+    question than the per-dataset rows (the datasets' regrets differ in scale), with more runs to decide it."""
+    if len({r["dataset"] for r in records}) < 2:
+        return None
+    return _row(records, rules)
 
 
 def _f(x, spec=".1f") -> str:
     return "—" if x is None else format(x, spec)
 
 
-def report_markdown(summary: dict, records: list[dict], meta: dict) -> str:
-    """selection.md: the regret table, the paired differences, Spearman and the cost."""
+POOLED = "all datasets (pooled)"
+"""The label of the :func:`pooled` rows in selection.md."""
+
+
+def report_markdown(summary: dict, records: list[dict], meta: dict, pooled_row: Optional[dict] = None) -> str:
+    """selection.md: the regret table, the paired differences, Spearman and the cost; with ``pooled_row``
+    (:func:`pooled`) a last row of each table over the runs of every dataset."""
+    rows = {**summary, **({POOLED: pooled_row} if pooled_row else {})}
     rules = sorted({k for row in summary.values() for k in row["regret"]}, key=lambda k: ["last", "wme", "erm",
                                                                                           "fqe"].index(k))
     lines = ["# Offline policy selection among a run's snapshots", "",
@@ -133,13 +151,14 @@ def report_markdown(summary: dict, records: list[dict], meta: dict) -> str:
              "mean ± std over runs (seeds).", "",
              "| dataset | runs | K | " + " | ".join(f"regret {r}" for r in rules) + " |",
              "|---|---:|---:|" + "---:|" * len(rules)]
-    for ds, row in summary.items():
-        k = len(next(r for r in records if r["dataset"] == ds)["snapshots"])
+    for ds, row in rows.items():
+        ks = sorted({len(r["snapshots"]) for r in records if ds == POOLED or r["dataset"] == ds})
+        k = "/".join(str(x) for x in ks)
         cells = [f"{_f(row['regret'][r]['mean'])} ± {_f(row['regret'][r]['std'])}" for r in rules]
         lines.append(f"| {ds} | {row['runs']} | {k} | " + " | ".join(cells) + " |")
     lines += ["", "Paired differences of regret (a - b; negative: a chooses better), 95 % Student-t interval:", "",
               "| dataset | pair | mean | 95 % CI | n |", "|---|---|---:|---|---:|"]
-    for ds, row in summary.items():
+    for ds, row in rows.items():
         for pair, d in row["paired"].items():
             ci = "—" if d["ci"] is None else f"[{d['ci'][0]:+.1f}, {d['ci'][1]:+.1f}]"
             lines.append(f"| {ds} | {pair} | {_f(d['mean'], '+.1f')} | {ci} | {d['n']} |")
@@ -148,7 +167,7 @@ def report_markdown(summary: dict, records: list[dict], meta: dict) -> str:
               "| dataset | " + " | ".join(f"Spearman {r}" for r in rules if r != "last") + " | "
               + " | ".join(f"seconds {r}" for r in rules if r != "last") + " |",
               "|---|" + "---:|" * (2 * (len(rules) - 1))]
-    for ds, row in summary.items():
+    for ds, row in rows.items():
         sp = [_f(row["spearman"][r]["mean"], ".2f") for r in rules if r != "last"]
         cs = [_f(row["cost_seconds"][r], ".0f") for r in rules if r != "last"]
         lines.append(f"| {ds} | " + " | ".join(sp + cs) + " |")
@@ -177,15 +196,17 @@ def run_benchmark(run_dirs: Sequence, rules: Sequence[str] = ("wme", "erm", "fqe
         ds = json.loads((rd / "summary.json").read_text())["dataset"]
         records.append(run_selection(rd, rules, preset, out / name, seed=seed, progress=progress, every=every,
                                      model_dir=out / "models" / f"{ds}_seed{seed}"))
-    summary = summarize(records, rules)
+    summary, pool = summarize(records, rules), pooled(records, rules)
     meta = dict(meta or {})
-    res = {"meta": meta, "preset": preset, "seed": seed, "every": every, "summary": summary, "runs": records}
+    res = {"meta": meta, "preset": preset, "seed": seed, "every": every, "summary": summary, "pooled": pool,
+           "runs": records}
     _write_json(out / "selection.json", res)
-    (out / "selection.md").write_text(report_markdown(summary, records, meta))
+    (out / "selection.md").write_text(report_markdown(summary, records, meta, pool))
     from wme.bench.selection_plot import plot_regrets
 
     plot_regrets(summary, str(out / "selection.png"))
     return res
 
 
-__all__ = ["PAIRS", "RULES", "report_markdown", "run_benchmark", "run_selection", "summarize"]
+__all__ = ["PAIRS", "POOLED", "RULES", "pooled", "report_markdown", "run_benchmark", "run_selection",
+           "summarize"]
